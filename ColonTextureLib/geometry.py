@@ -1,0 +1,162 @@
+"""Image geometry: the small object that ties a numpy volume to LPS millimetres.
+
+Numpy volumes are indexed ``[z, y, x]`` (SimpleITK's ``GetArrayFromImage`` order). Physical
+points are LPS millimetres, as in ITK and in Slicer's files::
+
+    point_lps = origin + direction @ (spacing * [i, j, k])      # i = x index, j = y, k = z
+
+where ``direction`` is ITK's direction matrix (its columns are the image axes in LPS).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    import SimpleITK as sitk
+
+__all__ = ["ImageGeometry"]
+
+
+def _as_vector(values, name: str) -> np.ndarray:
+    array = np.asarray(values, dtype=float).reshape(-1)
+    if array.shape != (3,) or not np.all(np.isfinite(array)):
+        msg = f"{name} must be three finite numbers, got {values!r}"
+        raise ValueError(msg)
+    return array
+
+
+@dataclass(frozen=True)
+class ImageGeometry:
+    """Grid of a 3D image in LPS millimetres.
+
+    Parameters
+    ----------
+    shape
+        Array shape ``(nz, ny, nx)``.
+    spacing
+        Voxel size ``(sx, sy, sz)`` in mm, ITK order (x first).
+    origin
+        LPS position of voxel ``[0, 0, 0]`` in mm.
+    direction
+        3 x 3 direction cosine matrix (columns are the x, y, z image axes in LPS).
+
+    Examples
+    --------
+    >>> g = ImageGeometry((10, 20, 30), spacing=(0.7, 0.7, 1.0))
+    >>> g.zyx_to_lps([[1, 0, 0]])
+    array([[0., 0., 1.]])
+    """
+
+    shape: tuple[int, int, int]
+    spacing: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    direction: tuple[float, ...] = field(default=(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0))
+
+    def __post_init__(self) -> None:
+        shape = tuple(int(n) for n in self.shape)
+        if len(shape) != 3 or min(shape) < 1:
+            msg = f"shape must be three positive sizes (nz, ny, nx), got {self.shape!r}"
+            raise ValueError(msg)
+        spacing = _as_vector(self.spacing, "spacing")
+        if np.any(spacing <= 0):
+            msg = f"spacing must be positive millimetres, got {tuple(spacing)}"
+            raise ValueError(msg)
+        origin = _as_vector(self.origin, "origin")
+        direction = np.asarray(self.direction, dtype=float).reshape(3, 3)
+        if not np.allclose(direction.T @ direction, np.eye(3), atol=1e-4):
+            msg = "direction must be an orthonormal 3 x 3 matrix"
+            raise ValueError(msg)
+        object.__setattr__(self, "shape", shape)
+        object.__setattr__(self, "spacing", tuple(float(s) for s in spacing))
+        object.__setattr__(self, "origin", tuple(float(o) for o in origin))
+        object.__setattr__(self, "direction", tuple(float(d) for d in direction.reshape(-1)))
+
+    # --- matrices -------------------------------------------------------------------------
+    @property
+    def direction_matrix(self) -> np.ndarray:
+        """3 x 3 direction cosines (columns: image x, y, z axes in LPS)."""
+        return np.asarray(self.direction).reshape(3, 3)
+
+    @property
+    def spacing_zyx(self) -> tuple[float, float, float]:
+        """Spacing in array-axis order ``(sz, sy, sx)``, as ``scipy.ndimage`` expects."""
+        return (self.spacing[2], self.spacing[1], self.spacing[0])
+
+    @property
+    def voxel_volume_mm3(self) -> float:
+        return float(np.prod(self.spacing))
+
+    def affine(self) -> np.ndarray:
+        """4 x 4 matrix mapping homogeneous ``(i, j, k, 1)`` (x index first) to LPS mm."""
+        matrix = np.eye(4)
+        matrix[:3, :3] = self.direction_matrix * np.asarray(self.spacing)[None, :]
+        matrix[:3, 3] = self.origin
+        return matrix
+
+    # --- point mapping --------------------------------------------------------------------
+    def zyx_to_lps(self, zyx) -> np.ndarray:
+        """Map ``(N, 3)`` continuous ``[z, y, x]`` indices to ``(N, 3)`` LPS points in mm."""
+        zyx = np.asarray(zyx, dtype=float).reshape(-1, 3)
+        ijk = zyx[:, ::-1]
+        return ijk @ (self.direction_matrix * np.asarray(self.spacing)[None, :]).T + np.asarray(self.origin)
+
+    def lps_to_zyx(self, points) -> np.ndarray:
+        """Map ``(N, 3)`` LPS points in mm to continuous ``[z, y, x]`` indices."""
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        ijk = (points - np.asarray(self.origin)) @ self.direction_matrix / np.asarray(self.spacing)[None, :]
+        return ijk[:, ::-1]
+
+    def contains_zyx(self, zyx) -> np.ndarray:
+        """Whether rounded ``[z, y, x]`` indices fall inside the grid."""
+        index = np.rint(np.asarray(zyx, dtype=float).reshape(-1, 3)).astype(np.int64)
+        return np.all((index >= 0) & (index < np.asarray(self.shape)[None, :]), axis=1)
+
+    # --- derived grids --------------------------------------------------------------------
+    def crop(self, lower_zyx, upper_zyx) -> ImageGeometry:
+        """Geometry of the sub-grid ``[lower, upper)`` (``[z, y, x]`` voxel indices; may extend outside)."""
+        lower = np.asarray(lower_zyx, dtype=int)
+        upper = np.asarray(upper_zyx, dtype=int)
+        origin = self.zyx_to_lps(lower[None, :])[0]
+        return ImageGeometry(tuple(int(n) for n in upper - lower), self.spacing, tuple(origin), self.direction)
+
+    def axis_of_world(self, world_axis: int) -> tuple[int, float]:
+        """The array axis (0=z, 1=y, 2=x) most aligned with an LPS axis, and the sign of that alignment."""
+        column = np.abs(self.direction_matrix[world_axis, :])  # contribution of image x, y, z to world axis
+        image_axis = int(np.argmax(column))
+        sign = float(np.sign(self.direction_matrix[world_axis, image_axis]))
+        return 2 - image_axis, sign
+
+    # --- SimpleITK bridge -----------------------------------------------------------------
+    @classmethod
+    def from_sitk(cls, image: sitk.Image) -> ImageGeometry:
+        """Geometry of a 3D SimpleITK image."""
+        if image.GetDimension() != 3:
+            msg = f"expected a 3D image, got {image.GetDimension()}D"
+            raise ValueError(msg)
+        size = image.GetSize()
+        return cls((size[2], size[1], size[0]), image.GetSpacing(), image.GetOrigin(), image.GetDirection())
+
+    def to_sitk(self, array: np.ndarray) -> sitk.Image:
+        """Wrap a ``[z, y, x]`` array of this geometry's shape as a SimpleITK image."""
+        import SimpleITK as sitk
+
+        if tuple(array.shape) != self.shape:
+            msg = f"array shape {array.shape} does not match geometry shape {self.shape}"
+            raise ValueError(msg)
+        image = sitk.GetImageFromArray(array)
+        image.SetSpacing(self.spacing)
+        image.SetOrigin(self.origin)
+        image.SetDirection(self.direction)
+        return image
+
+    def to_dict(self) -> dict:
+        return {
+            "shape_zyx": list(self.shape),
+            "spacing": list(self.spacing),
+            "origin": list(self.origin),
+            "direction": list(self.direction),
+        }

@@ -1,0 +1,264 @@
+"""Reading images and meshes, writing results atomically.
+
+Images are read with SimpleITK (any format it reads, or a DICOM series folder) and keep their
+LPS geometry. Results go to a hidden staging folder beside the output folder and are moved in
+only when everything succeeded, so a failed run leaves nothing partial behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import SimpleITK as sitk
+import vtk
+
+from .errors import InputError
+from .geometry import ImageGeometry
+
+__all__ = [
+    "atomic_output_dir",
+    "image_to_array",
+    "input_sha256",
+    "read_image",
+    "read_polydata",
+    "write_json",
+    "write_polydata",
+]
+
+
+def _dicom_series(folder: Path) -> sitk.Image:
+    """Read the single DICOM series in ``folder`` (error if none or several)."""
+    reader = sitk.ImageSeriesReader()
+    series = reader.GetGDCMSeriesIDs(str(folder))
+    if not series:
+        msg = f"'{folder}' is a folder without a DICOM series; give a DICOM series folder or an image file"
+        raise InputError(msg)
+    if len(series) > 1:
+        shown = ", ".join(series[:3]) + (", ..." if len(series) > 3 else "")
+        msg = f"'{folder}' holds {len(series)} DICOM series ({shown}); put one series per folder"
+        raise InputError(msg)
+    files = reader.GetGDCMSeriesFileNames(str(folder), series[0])
+    if len(files) < 2:
+        msg = f"the DICOM series in '{folder}' has {len(files)} slice; a 3D volume needs at least 2"
+        raise InputError(msg)
+    _check_dicom_spacing(files)
+    reader.SetFileNames(files)
+    reader.MetaDataDictionaryArrayUpdateOn()
+    reader.LoadPrivateTagsOff()
+    try:
+        image = reader.Execute()
+    except RuntimeError as error:
+        msg = f"cannot read the DICOM series in '{folder}': {_first_line(error)}"
+        raise InputError(msg) from error
+    position = reader.GetMetaData(0, "0018|5100").strip() if reader.HasMetaDataKey(0, "0018|5100") else ""
+    if position:
+        image.SetMetaData("0018|5100", position)
+    return image
+
+
+def _check_dicom_spacing(files) -> None:
+    """Refuse series with missing slices (uneven gaps) or mixed orientations."""
+    positions, orientations = [], set()
+    reader = sitk.ImageFileReader()
+    for name in files:
+        reader.SetFileName(name)
+        try:
+            reader.ReadImageInformation()
+        except RuntimeError as error:
+            msg = f"cannot read DICOM file '{name}': {_first_line(error)}"
+            raise InputError(msg) from error
+        if reader.HasMetaDataKey("0020|0032") and reader.HasMetaDataKey("0020|0037"):
+            positions.append([float(x) for x in reader.GetMetaData("0020|0032").split("\\")])
+            orientations.add(tuple(round(float(x), 4) for x in reader.GetMetaData("0020|0037").split("\\")))
+    if len(orientations) > 1:
+        msg = "the DICOM series mixes slice orientations; export one orientation per series"
+        raise InputError(msg)
+    if len(positions) == len(files) and len(positions) > 2:
+        row, col = np.array(next(iter(orientations))).reshape(2, 3)
+        normal = np.cross(row, col)
+        depth = np.sort(np.asarray(positions) @ normal)
+        gaps = np.diff(depth)
+        if np.any(gaps <= 1e-4):
+            msg = "the DICOM series has duplicate slice positions (mixed or repeated series); put one series per folder"
+            raise InputError(msg)
+        if gaps.max() > 1.5 * np.median(gaps):
+            msg = (
+                f"the DICOM series has missing slices (gap of {gaps.max():.2f} mm where the slice step is "
+                f"{np.median(gaps):.2f} mm); export the complete series"
+            )
+            raise InputError(msg)
+
+
+def _first_line(error: Exception) -> str:
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    useful = [line for line in lines if not line.startswith(("Exception thrown", "/"))]
+    return (useful or lines or ["unknown error"])[-1][:300]
+
+
+def read_image(path: str | os.PathLike) -> sitk.Image:
+    """Read a 3D scalar image (any SimpleITK format) or a DICOM series folder.
+
+    Raises
+    ------
+    InputError
+        When the path is missing or unreadable, not 3D, not scalar, or holds non-finite values.
+
+    Examples
+    --------
+    >>> read_image("/no/such/file.nrrd")  # doctest: +IGNORE_EXCEPTION_DETAIL
+    Traceback (most recent call last):
+    InputError: '/no/such/file.nrrd' does not exist
+    """
+    path = Path(path)
+    if not path.exists():
+        msg = f"'{path}' does not exist"
+        raise InputError(msg)
+    if path.is_dir():
+        image = _dicom_series(path)
+    else:
+        try:
+            image = sitk.ReadImage(str(path))
+        except RuntimeError as error:
+            msg = f"cannot read '{path}' as an image: {_first_line(error)}"
+            raise InputError(msg) from error
+    if image.GetDimension() != 3 or min(image.GetSize()) < 2:
+        msg = f"'{path}' is a {image.GetDimension()}D image of size {image.GetSize()}; a 3D volume is needed"
+        raise InputError(msg)
+    if image.GetNumberOfComponentsPerPixel() != 1:
+        msg = f"'{path}' has {image.GetNumberOfComponentsPerPixel()} components per voxel; a scalar volume is needed"
+        raise InputError(msg)
+    return image
+
+
+def image_to_array(image: sitk.Image) -> tuple[np.ndarray, ImageGeometry]:
+    """Voxels ``[z, y, x]`` and geometry of an image; non-finite voxels are an error."""
+    array = sitk.GetArrayFromImage(image)
+    if np.issubdtype(array.dtype, np.floating) and not np.all(np.isfinite(array)):
+        bad = int(np.count_nonzero(~np.isfinite(array)))
+        msg = f"the image has {bad} non-finite (NaN or infinite) voxels; fix or mask them"
+        raise InputError(msg)
+    return array, ImageGeometry.from_sitk(image)
+
+
+def input_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 of a file, or of a folder's files in name order (a DICOM series)."""
+    path = Path(path)
+    digest = hashlib.sha256()
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    for name in files:
+        if path.is_dir():
+            digest.update(name.relative_to(path).as_posix().encode())
+        with open(name, "rb") as handle:
+            for block in iter(lambda: handle.read(1 << 20), b""):
+                digest.update(block)
+    return digest.hexdigest()
+
+
+_WRITERS = {
+    ".vtp": vtk.vtkXMLPolyDataWriter,
+    ".vtk": vtk.vtkPolyDataWriter,
+    ".stl": vtk.vtkSTLWriter,
+    ".ply": vtk.vtkPLYWriter,
+}
+_READERS = {
+    ".vtp": vtk.vtkXMLPolyDataReader,
+    ".vtk": vtk.vtkPolyDataReader,
+    ".stl": vtk.vtkSTLReader,
+    ".ply": vtk.vtkPLYReader,
+}
+
+
+def write_polydata(polydata: vtk.vtkPolyData, path: str | os.PathLike) -> Path:
+    """Write polydata by extension (``.vtp`` keeps every array, binary and compressed)."""
+    path = Path(path)
+    writer_type = _WRITERS.get(path.suffix.lower())
+    if writer_type is None:
+        msg = f"cannot write '{path.suffix}' meshes (use one of {', '.join(_WRITERS)})"
+        raise ValueError(msg)
+    writer = writer_type()
+    writer.SetFileName(str(path))
+    writer.SetInputData(polydata)
+    if isinstance(writer, vtk.vtkXMLPolyDataWriter):
+        writer.SetDataModeToBinary()
+        writer.SetCompressorTypeToZLib()
+    elif isinstance(writer, (vtk.vtkPolyDataWriter, vtk.vtkSTLWriter, vtk.vtkPLYWriter)):
+        writer.SetFileTypeToBinary()
+    if not writer.Write():
+        msg = f"could not write '{path}'"
+        raise OSError(msg)
+    return path
+
+
+def read_polydata(path: str | os.PathLike) -> vtk.vtkPolyData:
+    """Read polydata by extension."""
+    path = Path(path)
+    reader_type = _READERS.get(path.suffix.lower())
+    if reader_type is None or not path.is_file():
+        msg = f"cannot read mesh '{path}'"
+        raise InputError(msg)
+    reader = reader_type()
+    reader.SetFileName(str(path))
+    reader.Update()
+    output = vtk.vtkPolyData()
+    output.DeepCopy(reader.GetOutput())
+    if output.GetNumberOfPoints() == 0:
+        msg = f"'{path}' holds no points"
+        raise InputError(msg)
+    return output
+
+
+def write_json(value, path: str | os.PathLike) -> Path:
+    path = Path(path)
+    path.write_text(json.dumps(value, indent=2, sort_keys=False, default=_json_default) + "\n")
+    return path
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    msg = f"{type(value).__name__} is not JSON serialisable"
+    raise TypeError(msg)
+
+
+@contextlib.contextmanager
+def atomic_output_dir(out_dir: str | os.PathLike) -> Iterator[Path]:
+    """Yield a staging folder; on success move its files into ``out_dir``, on failure delete it.
+
+    The staging folder sits beside ``out_dir`` (same file system), so each move is a rename.
+    ``out_dir`` is only created once everything succeeded.
+    """
+    out_dir = Path(out_dir).absolute()
+    parent = out_dir.parent
+    parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    staging.chmod(0o777 & ~umask)  # mkdtemp makes it private; the result should not be
+    try:
+        yield staging
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    try:
+        if not out_dir.exists():
+            staging.rename(out_dir)
+            return
+        for item in staging.iterdir():
+            target = out_dir / item.name
+            if target.is_dir() and not target.is_symlink():
+                shutil.rmtree(target)
+            os.replace(item, target)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)

@@ -1,0 +1,203 @@
+"""Quality of a parameterisation, measured per triangle in the unwrapped chart.
+
+The chart maps a vertex to ``(U * pi * r_mean, V * L)`` in millimetres: U around the colon
+scaled by the mean radius, V along it scaled by the centreline length L. Within each triangle U
+is unwrapped (and V too on a closed loop) so a triangle across the seam is measured as the
+small triangle it is.
+
+- folded triangle: signed chart area of the sign opposite to the majority;
+- tear: an edge whose circular U difference x pi x local radius, or whose |dV| x L, exceeds
+  three times its 3D length plus 1 mm;
+- Sander et al. (2001) L2 and L-infinity stretch, mesh L2 normalised so that 1 is ideal;
+- conformality K = Gamma / gamma (ratio of the chart Jacobian's singular values, 1 = conformal);
+- normalised area distortion (3D area / chart area over the mesh-wide ratio, 1 = ideal).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "TEAR_FACTOR",
+    "TEAR_SLACK_MM",
+    "chart_coordinates",
+    "circular_difference",
+    "distortion_report",
+    "folded_triangles",
+    "mesh_edges",
+    "summary",
+    "tear_edges",
+    "triangle_distortion",
+]
+
+TEAR_FACTOR = 3.0  # an edge is torn when its chart length exceeds 3 x its 3D length ...
+TEAR_SLACK_MM = 1.0  # ... plus 1 mm
+
+
+def circular_difference(a: np.ndarray, b: np.ndarray, period: float) -> np.ndarray:
+    """``a - b`` wrapped into ``[-period/2, period/2)``."""
+    return np.mod(np.asarray(a) - np.asarray(b) + 0.5 * period, period) - 0.5 * period
+
+
+def chart_coordinates(
+    triangles: np.ndarray, u: np.ndarray, v: np.ndarray, *, radius_mm: float, length_mm: float, closed: bool = False
+) -> np.ndarray:
+    """``(M, 3, 2)`` chart corners ``(U pi r, V L)`` of each triangle, unwrapped within the triangle.
+
+    Parameters
+    ----------
+    triangles
+        ``(M, 3)`` vertex indices.
+    u, v
+        Per-vertex U in [0, 2) and V in [0, 1].
+    radius_mm
+        Mean radius r (scales U).
+    length_mm
+        Centreline length L (scales V).
+    closed
+        V is periodic (unwrap it as well).
+    """
+    tu, tv = u[triangles], v[triangles]
+    tu = tu[:, :1] + circular_difference(tu, tu[:, :1], 2.0)
+    if closed:
+        tv = tv[:, :1] + circular_difference(tv, tv[:, :1], 1.0)
+    return np.stack([tu * np.pi * radius_mm, tv * length_mm], axis=-1)
+
+
+def _signed_areas(chart: np.ndarray) -> np.ndarray:
+    e1 = chart[:, 1] - chart[:, 0]
+    e2 = chart[:, 2] - chart[:, 0]
+    return 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+
+def folded_triangles(chart: np.ndarray, *, relative_tolerance: float = 1e-9) -> tuple[np.ndarray, np.ndarray, int]:
+    """Folded and degenerate triangles of a chart.
+
+    Returns
+    -------
+    folded, degenerate, majority_sign
+        Boolean masks (folded: non-degenerate with the minority sign; degenerate: chart area
+        within ``relative_tolerance`` of the mean absolute area) and the majority sign (+1/-1).
+    """
+    area = _signed_areas(chart)
+    scale = float(np.mean(np.abs(area))) if area.size else 0.0
+    degenerate = np.abs(area) <= relative_tolerance * max(scale, 1e-300)
+    positive = int(np.count_nonzero((area > 0) & ~degenerate))
+    negative = int(np.count_nonzero((area < 0) & ~degenerate))
+    majority = 1 if positive >= negative else -1
+    folded = ~degenerate & (np.sign(area) == -majority)
+    return folded, degenerate, majority
+
+
+def mesh_edges(triangles: np.ndarray) -> np.ndarray:
+    """Unique undirected edges ``(E, 2)`` of a triangle mesh."""
+    edges = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    edges.sort(axis=1)
+    return np.unique(edges, axis=0)
+
+
+def tear_edges(
+    points: np.ndarray,
+    edges: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    local_radius_mm: np.ndarray,
+    *,
+    length_mm: float,
+    closed: bool = False,
+) -> np.ndarray:
+    """Mask of torn edges.
+
+    An edge tears when ``|dU|_circular * pi * r_local`` or ``|dV| * L`` exceeds
+    ``TEAR_FACTOR * |edge| + TEAR_SLACK_MM``. On a closed loop dV is circular, which excepts the
+    edges that cross the V wrap. ``local_radius_mm`` is each vertex's distance from the
+    centreline measured in the plane normal to the heading, so edges round a cap's pole,
+    where U legitimately spans every value, are measured at their true small circumference.
+    """
+    a, b = edges[:, 0], edges[:, 1]
+    length3d = np.linalg.norm(points[a] - points[b], axis=1)
+    limit = TEAR_FACTOR * length3d + TEAR_SLACK_MM
+    radius = 0.5 * (local_radius_mm[a] + local_radius_mm[b])
+    around = np.abs(circular_difference(u[a], u[b], 2.0)) * np.pi * radius
+    along = np.abs(circular_difference(v[a], v[b], 1.0) if closed else v[a] - v[b]) * length_mm
+    return (around > limit) | (along > limit)
+
+
+def triangle_distortion(points: np.ndarray, triangles: np.ndarray, chart: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-triangle stretch, conformality and area distortion of the chart map.
+
+    Follows Sander et al. (2001): ``S`` maps chart coordinates to the surface; its Jacobian
+    columns ``S_s``, ``S_t`` give ``a = S_s.S_s``, ``b = S_s.S_t``, ``c = S_t.S_t`` and the
+    singular values ``Gamma >= gamma``. L2 stretch is ``sqrt((a + c) / 2)``, L-infinity stretch
+    ``Gamma``, conformality ``K = Gamma / gamma``.
+
+    Returns
+    -------
+    dict
+        ``area_3d``, ``area_chart`` (absolute), ``l2``, ``linf``, ``conformality`` and
+        ``area_ratio`` (``area_3d / area_chart``) per triangle; NaN for degenerate triangles.
+    """
+    q1, q2, q3 = (points[triangles[:, k]] for k in range(3))
+    s1, s2, s3 = (chart[:, k, 0] for k in range(3))
+    t1, t2, t3 = (chart[:, k, 1] for k in range(3))
+    twice_area = (s2 - s1) * (t3 - t1) - (s3 - s1) * (t2 - t1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / twice_area
+        ss = (q1 * (t2 - t3)[:, None] + q2 * (t3 - t1)[:, None] + q3 * (t1 - t2)[:, None]) * inv[:, None]
+        st = (q1 * (s3 - s2)[:, None] + q2 * (s1 - s3)[:, None] + q3 * (s2 - s1)[:, None]) * inv[:, None]
+        a = np.sum(ss * ss, axis=1)
+        b = np.sum(ss * st, axis=1)
+        c = np.sum(st * st, axis=1)
+        root = np.sqrt((a - c) ** 2 + 4.0 * b * b)
+        big = np.sqrt(np.maximum(0.5 * (a + c + root), 0.0))
+        small = np.sqrt(np.maximum(0.5 * (a + c - root), 0.0))
+        area3d = 0.5 * np.linalg.norm(np.cross(q2 - q1, q3 - q1), axis=1)
+        area_chart = 0.5 * np.abs(twice_area)
+        result = {
+            "area_3d": area3d,
+            "area_chart": area_chart,
+            "l2": np.sqrt(0.5 * (a + c)),
+            "linf": big,
+            "conformality": big / small,
+            "area_ratio": area3d / area_chart,
+        }
+    bad = ~np.isfinite(inv) | (area_chart <= 0)
+    for key in ("l2", "linf", "conformality", "area_ratio"):
+        result[key] = np.where(bad, np.nan, result[key])
+    return result
+
+
+def summary(values: np.ndarray) -> dict[str, float]:
+    """Median, 95th and 99th percentile and maximum of the finite values."""
+    finite = np.asarray(values, dtype=float)
+    finite = finite[np.isfinite(finite)]
+    if finite.size == 0:
+        return {"median": float("nan"), "p95": float("nan"), "p99": float("nan"), "max": float("nan")}
+    p50, p95, p99 = np.percentile(finite, [50, 95, 99])
+    return {"median": float(p50), "p95": float(p95), "p99": float(p99), "max": float(finite.max())}
+
+
+def distortion_report(points: np.ndarray, triangles: np.ndarray, chart: np.ndarray) -> dict:
+    """Mesh-level stretch, conformality and area-distortion statistics (numbers for ``report.json``)."""
+    per = triangle_distortion(points, triangles, chart)
+    valid = np.isfinite(per["l2"])
+    area3d = per["area_3d"][valid]
+    area_chart = per["area_chart"][valid]
+    scale = np.sqrt(np.sum(area_chart) / np.sum(area3d)) if valid.any() else float("nan")
+    # Sander's mesh norms, made scale-free: 1 for a map that is isometric up to one uniform scale
+    l2_mesh = (
+        float(np.sqrt(np.sum(per["l2"][valid] ** 2 * area3d) / np.sum(area3d)) * scale) if valid.any() else float("nan")
+    )
+    linf_mesh = float(np.nanmax(per["linf"]) * scale) if valid.any() else float("nan")
+    area_distortion = per["area_ratio"] / (np.sum(area3d) / np.sum(area_chart)) if valid.any() else per["area_ratio"]
+    conformality = per["conformality"]
+    return {
+        "stretch_l2_mesh": l2_mesh,
+        "stretch_linf_mesh": linf_mesh,
+        "stretch_l2": summary(per["l2"] * scale),
+        "conformality": summary(conformality),
+        "conformality_above_2_fraction": float(np.mean(conformality[np.isfinite(conformality)] > 2.0))
+        if np.isfinite(conformality).any()
+        else float("nan"),
+        "area_distortion": summary(area_distortion),
+    }

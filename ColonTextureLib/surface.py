@@ -1,0 +1,179 @@
+"""Paper section 2.2: surface mesh of the binary lumen.
+
+Marching cubes (VTK's flying edges) on the mask, windowed-sinc smoothing, quadric decimation
+(regularised, so that flat terraces do not turn into needles), a light relaxation, and normals
+that point into the lumen (the simulator's camera is inside the colon).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import vtk
+from vtk.util import numpy_support
+
+from .geometry import ImageGeometry
+
+__all__ = ["mesh_lumen", "numpy_to_vtk_image", "polydata_points", "polydata_triangles"]
+
+
+def numpy_to_vtk_image(array: np.ndarray) -> vtk.vtkImageData:
+    """Wrap a ``[z, y, x]`` array as ``vtkImageData`` in index space (unit spacing, zero origin)."""
+    image = vtk.vtkImageData()
+    image.SetDimensions(array.shape[2], array.shape[1], array.shape[0])
+    scalars = numpy_support.numpy_to_vtk(np.ascontiguousarray(array).ravel(), deep=True)
+    image.GetPointData().SetScalars(scalars)
+    return image
+
+
+def polydata_points(polydata: vtk.vtkPolyData) -> np.ndarray:
+    """Points of a polydata as an ``(N, 3)`` float array."""
+    return numpy_support.vtk_to_numpy(polydata.GetPoints().GetData()).astype(float)
+
+
+def polydata_triangles(polydata: vtk.vtkPolyData) -> np.ndarray:
+    """Triangles of an all-triangle polydata as an ``(M, 3)`` int array."""
+    polys = polydata.GetPolys()
+    if polys.GetNumberOfCells() == 0:
+        return np.zeros((0, 3), dtype=np.int64)
+    offsets = numpy_support.vtk_to_numpy(polys.GetOffsetsArray())
+    if not np.all(np.diff(offsets) == 3):
+        msg = "mesh must contain triangles only"
+        raise ValueError(msg)
+    return numpy_support.vtk_to_numpy(polys.GetConnectivityArray()).reshape(-1, 3).astype(np.int64)
+
+
+def _transform_points(polydata: vtk.vtkPolyData, geometry: ImageGeometry, shift_zyx) -> None:
+    """Map index-space points (x, y, z order, shifted) to LPS mm in place."""
+    ijk = polydata_points(polydata)
+    zyx = ijk[:, ::-1] + np.asarray(shift_zyx, dtype=float)[None, :]
+    lps = geometry.zyx_to_lps(zyx)
+    polydata.GetPoints().SetData(numpy_support.numpy_to_vtk(lps, deep=True))
+
+
+def mesh_lumen(
+    mask: np.ndarray,
+    geometry: ImageGeometry,
+    *,
+    smoothing_iterations: int = 20,
+    smoothing_passband: float = 0.01,
+    decimation_target_reduction: float = 0.75,
+    decimation_regularization: float = 0.05,
+    relaxation_iterations: int = 10,
+) -> vtk.vtkPolyData:
+    """Closed triangle surface of a binary lumen in LPS mm, normals pointing into the lumen.
+
+    Parameters
+    ----------
+    mask
+        ``[z, y, x]`` array, nonzero inside the lumen (one component).
+    geometry
+        Grid of ``mask``.
+    smoothing_iterations
+        Windowed-sinc smoothing iterations (0 disables smoothing).
+    smoothing_passband
+        Windowed-sinc pass band (0 < band < 2; smaller smooths more). 0.01 removes the
+        voxel staircase while keeping folds of a few millimetres.
+    decimation_target_reduction
+        Fraction of triangles removed by ``vtkQuadricDecimation`` (0 keeps all).
+    decimation_regularization
+        Weight of the decimation's regularisation term, which keeps flat regions (the terraces
+        of coarse slices) from collapsing into needle triangles; 0 disables it.
+    relaxation_iterations
+        Light windowed-sinc iterations after decimation that even out triangle shapes.
+
+    Returns
+    -------
+    vtk.vtkPolyData
+        Triangles with point ``Normals`` facing the lumen, no other arrays.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> m = np.zeros((20, 20, 20), np.uint8); m[5:15, 5:15, 5:15] = 1
+    >>> surface = mesh_lumen(m, ImageGeometry(m.shape), decimation_target_reduction=0.5)
+    >>> surface.GetNumberOfPolys() > 0
+    True
+    """
+    if not 0.0 <= decimation_target_reduction < 1.0:
+        msg = f"decimation_target_reduction must be in [0, 1), got {decimation_target_reduction}"
+        raise ValueError(msg)
+    if not 0.0 < smoothing_passband < 2.0:
+        msg = f"smoothing_passband must be in (0, 2), got {smoothing_passband}"
+        raise ValueError(msg)
+    # pad so the surface closes where the lumen touches the grid border
+    padded = np.pad((np.asarray(mask) != 0).astype(np.uint8), 1)
+    contour = vtk.vtkFlyingEdges3D()
+    contour.SetInputData(numpy_to_vtk_image(padded))
+    contour.SetValue(0, 0.5)
+    contour.ComputeNormalsOff()
+    contour.ComputeGradientsOff()
+    contour.ComputeScalarsOff()
+    contour.Update()
+    surface = vtk.vtkPolyData()
+    surface.DeepCopy(contour.GetOutput())
+    if surface.GetNumberOfPoints() == 0:
+        msg = "the lumen mask produced an empty surface"
+        raise ValueError(msg)
+    # physical space before smoothing so anisotropic voxels are smoothed isotropically in mm
+    _transform_points(surface, geometry, (-1.0, -1.0, -1.0))
+
+    if smoothing_iterations > 0:
+        smoother = vtk.vtkWindowedSincPolyDataFilter()
+        smoother.SetInputData(surface)
+        smoother.SetNumberOfIterations(int(smoothing_iterations))
+        smoother.SetPassBand(float(smoothing_passband))
+        smoother.BoundarySmoothingOff()
+        smoother.FeatureEdgeSmoothingOff()
+        smoother.NonManifoldSmoothingOn()
+        smoother.NormalizeCoordinatesOn()
+        smoother.Update()
+        surface = smoother.GetOutput()
+
+    if decimation_target_reduction > 0:
+        triangles = vtk.vtkTriangleFilter()
+        triangles.SetInputData(surface)
+        decimate = vtk.vtkQuadricDecimation()
+        decimate.SetInputConnection(triangles.GetOutputPort())
+        decimate.SetTargetReduction(float(decimation_target_reduction))
+        decimate.VolumePreservationOn()
+        if decimation_regularization > 0:
+            decimate.RegularizeOn()
+            decimate.SetRegularization(float(decimation_regularization))
+        decimate.Update()
+        surface = decimate.GetOutput()
+
+    if relaxation_iterations > 0:
+        relax = vtk.vtkWindowedSincPolyDataFilter()
+        relax.SetInputData(surface)
+        relax.SetNumberOfIterations(int(relaxation_iterations))
+        relax.SetPassBand(0.1)
+        relax.BoundarySmoothingOff()
+        relax.FeatureEdgeSmoothingOff()
+        relax.NonManifoldSmoothingOn()
+        relax.NormalizeCoordinatesOn()
+        relax.Update()
+        surface = relax.GetOutput()
+
+    clean = vtk.vtkCleanPolyData()
+    clean.SetInputData(surface)
+    clean.PointMergingOn()
+    # keep the largest connected surface: internal cavities of the mask would add inner shells
+    connectivity = vtk.vtkPolyDataConnectivityFilter()
+    connectivity.SetInputConnection(clean.GetOutputPort())
+    connectivity.SetExtractionModeToLargestRegion()
+    # outward-consistent normals, then flipped: the camera sits inside the lumen
+    normals = vtk.vtkPolyDataNormals()
+    normals.SetInputConnection(connectivity.GetOutputPort())
+    normals.ComputePointNormalsOn()
+    normals.ComputeCellNormalsOff()
+    normals.SplittingOff()
+    normals.ConsistencyOn()
+    normals.AutoOrientNormalsOn()
+    normals.FlipNormalsOn()
+    normals.Update()
+    clean2 = vtk.vtkCleanPolyData()
+    clean2.SetInputConnection(normals.GetOutputPort())
+    clean2.Update()
+    result = vtk.vtkPolyData()
+    result.DeepCopy(clean2.GetOutput())
+    return result

@@ -1,0 +1,242 @@
+"""Paper section 2.5: U, V texture coordinates.
+
+For each surface voxel X_0 with centreline point X_c = phi_0(X_0) (eq. 5), V is the normalised
+arc length of X_c on the spline (eq. 6-8) and U in [0, 2) is the angle of N = X_0 - X_c around
+the heading, measured from the propagated up-vector (eq. 9-10). Vertex values come from
+inverse-distance weighting of the surface voxels within a cut-off; U (and V on a closed loop)
+is averaged as an angle, so no average ever crosses the U = 0/2 seam. U1 and U2 are the
+mirrored and rotated coordinates of the two-texture method (eq. 11-12).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .centreline import Centreline
+
+__all__ = [
+    "VertexTCoords",
+    "attach_tcoords",
+    "interpolate_to_vertices",
+    "mirrored_u",
+    "rotated_u",
+    "u_from_frame",
+    "voxel_tcoords",
+]
+
+
+def u_from_frame(offset: np.ndarray, heading: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """U in [0, 2) of offsets ``N = X_0 - X_c`` in the local frame (eq. 9-10).
+
+    ``B = acos(Y . N) / pi`` with ``U = B`` where ``(Y x N) . Z > 0`` and ``2 - B`` otherwise:
+    the angle from the up-vector Y, counter-clockwise about the heading Z, over pi. N is first
+    projected onto the plane normal to Z, which equals eq. 9 when N lies in that plane and
+    keeps U an exact angle when it does not.
+    """
+    cosine = np.sum(offset * up, axis=1)
+    sine = np.sum(np.cross(up, offset) * heading, axis=1)
+    return np.mod(np.arctan2(sine, cosine) / np.pi, 2.0)
+
+
+def voxel_tcoords(
+    surface_lps: np.ndarray, centreline_lps: np.ndarray, centreline: Centreline
+) -> tuple[np.ndarray, np.ndarray]:
+    """U and V of surface voxels from their correspondences (eq. 5-10).
+
+    Parameters
+    ----------
+    surface_lps
+        ``(N, 3)`` surface voxel centres X_0.
+    centreline_lps
+        ``(N, 3)`` their correspondences ``phi_0(X_0)``.
+    centreline
+        The spline ``f_c`` with its frame.
+
+    Returns
+    -------
+    U, V
+        U in [0, 2), V in [0, 1] (``[0, 1)`` on a loop); NaN where the correspondence is unresolved.
+    """
+    u = np.full(len(surface_lps), np.nan)
+    v = np.full(len(surface_lps), np.nan)
+    known = np.isfinite(centreline_lps).all(axis=1)  # unresolved correspondences stay NaN
+    s = centreline.locate(centreline_lps[known])
+    position, heading, up = centreline.frame_at(s)
+    u[known] = u_from_frame(surface_lps[known] - position, heading, up)
+    v[known] = np.mod(s / centreline.length, 1.0) if centreline.closed else s / centreline.length
+    return u, v
+
+
+@dataclass
+class VertexTCoords:
+    """Texture coordinates interpolated onto mesh vertices.
+
+    Attributes
+    ----------
+    u, v
+        Per-vertex U in [0, 2) and V in [0, 1].
+    filled_by_nearest
+        Vertices with no surface voxel inside the cut-off, which took the nearest voxel's values.
+    """
+
+    u: np.ndarray
+    v: np.ndarray
+    filled_by_nearest: int
+
+
+def _circular_mean(values: np.ndarray, weights: np.ndarray, period: float) -> np.ndarray:
+    angle = values * (2.0 * np.pi / period)
+    c = np.sum(weights * np.cos(angle), axis=1)
+    s = np.sum(weights * np.sin(angle), axis=1)
+    return np.mod(np.arctan2(s, c) * (period / (2.0 * np.pi)), period)
+
+
+def interpolate_to_vertices(
+    vertices_lps: np.ndarray,
+    voxel_lps: np.ndarray,
+    voxel_u: np.ndarray,
+    voxel_v: np.ndarray,
+    *,
+    cutoff_mm: float = 2.0,
+    neighbours: int = 16,
+    power: float = 2.0,
+    closed: bool = False,
+    method: str = "linear",
+) -> VertexTCoords:
+    """Inverse-distance interpolation of voxel U, V onto vertices within ``cutoff_mm``.
+
+    Parameters
+    ----------
+    vertices_lps
+        ``(M, 3)`` mesh vertices.
+    voxel_lps, voxel_u, voxel_v
+        Surface voxel centres and their U, V (voxels with non-finite values are ignored).
+    cutoff_mm
+        Only voxels closer than this contribute.
+    neighbours
+        At most this many nearest voxels contribute.
+    power
+        Inverse-distance exponent.
+    closed
+        V is periodic (a closed loop): average it as an angle too.
+    method
+        ``"idw"``: the inverse-distance weighted (circular) mean, as in the paper.
+        ``"linear"``: an inverse-distance weighted least-squares fit of an affine function,
+        evaluated at the vertex. It removes the first-order bias of the plain mean where the
+        voxels lie unevenly round a vertex, which keeps thin triangles from folding; it is
+        clipped to the range of the neighbours' values, and falls back to ``"idw"`` where fewer
+        than 6 voxels are in reach.
+
+    Returns
+    -------
+    VertexTCoords
+    """
+    if cutoff_mm <= 0:
+        msg = f"cutoff_mm must be positive, got {cutoff_mm}"
+        raise ValueError(msg)
+    if method not in ("linear", "idw"):
+        msg = f"unknown interpolation method {method!r} (use 'linear' or 'idw')"
+        raise ValueError(msg)
+    good = np.isfinite(voxel_u) & np.isfinite(voxel_v)
+    voxel_lps, voxel_u, voxel_v = voxel_lps[good], voxel_u[good], voxel_v[good]
+    if voxel_lps.shape[0] == 0:
+        msg = "no surface voxel has texture coordinates"
+        raise ValueError(msg)
+    tree = cKDTree(voxel_lps)
+    k = min(neighbours, len(voxel_lps))
+    distance, index = tree.query(vertices_lps, k=k, distance_upper_bound=cutoff_mm, workers=-1)
+    distance = distance.reshape(len(vertices_lps), k)
+    index = index.reshape(len(vertices_lps), k)
+    hit = np.isfinite(distance)
+    empty = ~hit.any(axis=1)
+    if np.any(empty):
+        _, nearest = tree.query(vertices_lps[empty], k=1, workers=-1)
+        distance[empty, 0] = 0.0
+        index[empty, 0] = nearest
+        hit[empty, 0] = True
+    index = np.where(hit, index, 0)
+    weights = np.where(hit, 1.0 / np.maximum(distance, 1e-6) ** power, 0.0)
+    u = _circular_mean(voxel_u[index], weights, 2.0)
+    v = (
+        _circular_mean(voxel_v[index], weights, 1.0)
+        if closed
+        else np.sum(weights * voxel_v[index], axis=1) / np.sum(weights, axis=1)
+    )
+    if method == "linear":
+        offsets = voxel_lps[index] - vertices_lps[:, None, :]
+        fit = hit.sum(axis=1) >= 6
+        u = _local_linear(voxel_u[index], u, offsets, weights, fit, period=2.0)
+        v = _local_linear(voxel_v[index], v, offsets, weights, fit, period=1.0 if closed else None)
+    if not closed:
+        v = np.clip(v, 0.0, 1.0)
+    return VertexTCoords(u, v, int(np.count_nonzero(empty)))
+
+
+def _local_linear(
+    values: np.ndarray,
+    centre: np.ndarray,
+    offsets: np.ndarray,
+    weights: np.ndarray,
+    fit: np.ndarray,
+    *,
+    period: float | None,
+) -> np.ndarray:
+    """Weighted least-squares affine fit ``value ~ a + g . offset`` evaluated at the vertex (``a``).
+
+    Periodic values are unwrapped about ``centre`` (their circular mean) first. A small ridge on
+    ``g`` keeps the fit well-posed where the voxels are nearly coplanar.
+    """
+    local = values if period is None else centre[:, None] + _wrap(values - centre[:, None], period)
+    design = np.concatenate([np.ones((*offsets.shape[:2], 1)), offsets], axis=2)
+    weighted = design * weights[..., None]
+    normal = np.einsum("mki,mkj->mij", weighted, design)
+    ridge = 1e-2 * weights.sum(axis=1)  # mm^2 x total weight
+    normal[:, 1:, 1:] += ridge[:, None, None] * np.eye(3)[None]
+    rhs = np.einsum("mki,mk->mi", weighted, local)
+    result = centre.copy()
+    solved = np.linalg.solve(normal[fit], rhs[fit][..., None])[..., 0, 0]
+    lower = np.where(weights[fit] > 0, local[fit], np.inf).min(axis=1)
+    upper = np.where(weights[fit] > 0, local[fit], -np.inf).max(axis=1)
+    result[fit] = np.clip(solved, lower, upper)
+    return result if period is None else np.mod(result, period)
+
+
+def _wrap(difference: np.ndarray, period: float) -> np.ndarray:
+    return np.mod(difference + 0.5 * period, period) - 0.5 * period
+
+
+def mirrored_u(u: np.ndarray) -> np.ndarray:
+    """U1 of eq. 11: U mirrored from [0, 2) into [0, 1, 0]."""
+    u = np.asarray(u, dtype=float)
+    return np.where(u < 1.0, u, 2.0 - u)
+
+
+def rotated_u(u: np.ndarray) -> np.ndarray:
+    """U2 of eq. 12: U rotated by half a turn of the mirrored range (90 degrees of texture)."""
+    u = np.asarray(u, dtype=float)
+    return np.where(u <= 0.5, u + 0.5, np.where(u < 1.5, 1.5 - u, u - 1.5))
+
+
+def attach_tcoords(polydata, u: np.ndarray, v: np.ndarray) -> None:
+    """Store U, V as the active TCoords ``TextureCoordinates`` and add the ``U1``, ``U2`` point arrays.
+
+    Parameters
+    ----------
+    polydata
+        ``vtkPolyData`` whose points the values belong to (modified in place).
+    u, v
+        Per-point U in [0, 2) and V in [0, 1].
+    """
+    from vtk.util import numpy_support
+
+    data = polydata.GetPointData()
+    tcoords = numpy_support.numpy_to_vtk(np.ascontiguousarray(np.stack([u, v], axis=1), dtype=np.float32), deep=True)
+    tcoords.SetName("TextureCoordinates")
+    data.SetTCoords(tcoords)
+    for name, values in (("U1", mirrored_u(u)), ("U2", rotated_u(u))):
+        array = numpy_support.numpy_to_vtk(np.ascontiguousarray(values, dtype=np.float32), deep=True)
+        array.SetName(name)
+        data.AddArray(array)

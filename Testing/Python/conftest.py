@@ -1,0 +1,76 @@
+"""Shared fixtures: phantom pipeline runs are made once per session (each takes seconds)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+
+REPO = Path(__file__).resolve().parents[2]
+SHARED = Path(os.environ.get("COLONTEXTURE_SHARED", REPO.parent / "shared"))
+REAL_COLON = SHARED / "data" / "gca-edin-00090"
+REAL_CT = SHARED / "data" / "totalseg-example"
+
+
+def circular_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Absolute difference of angles (radians) after removing their best constant offset."""
+    difference = np.angle(np.exp(1j * (a - b)))
+    offset = np.angle(np.mean(np.exp(1j * difference)))
+    return np.abs(np.angle(np.exp(1j * (difference - offset))))
+
+
+@pytest.fixture(scope="session")
+def torus_phantom():
+    from ColonTextureLib import phantoms
+
+    return phantoms.torus_phantom(spacing=(0.7, 0.7, 1.0))
+
+
+@pytest.fixture(scope="session")
+def torus_result(torus_phantom):
+    from ColonTextureLib import pipeline
+
+    return pipeline.texture_mask(torus_phantom.mask, torus_phantom.geometry, closed=True)
+
+
+@pytest.fixture(scope="session")
+def tube_phantom():
+    from ColonTextureLib import phantoms
+
+    return phantoms.tube_phantom(spacing=(0.7, 0.7, 1.0))
+
+
+@pytest.fixture(scope="session")
+def tube_result(tube_phantom):
+    from ColonTextureLib import pipeline
+
+    truth = tube_phantom.truth
+    return pipeline.texture_mask(
+        tube_phantom.mask, tube_phantom.geometry, rectum=truth["rectum_lps"], caecum=truth["caecum_lps"]
+    )
+
+
+@pytest.fixture(scope="session")
+def real_colon():
+    if not (REAL_COLON / "mask.nrrd").is_file():
+        pytest.skip(f"real colon data not found at {REAL_COLON} (needs ../shared beside the repository)")
+    path = json.loads((REAL_COLON / "path.json").read_text())
+    return {"mask": REAL_COLON / "mask.nrrd", "points": np.asarray(path["points"]), "landmarks": path["landmarks"]}
+
+
+def tcoords_of(polydata) -> tuple[np.ndarray, np.ndarray]:
+    from vtk.util import numpy_support
+
+    uv = numpy_support.vtk_to_numpy(polydata.GetPointData().GetTCoords()).astype(float)
+    return uv[:, 0], uv[:, 1]
+
+
+def points_of(polydata) -> np.ndarray:
+    from vtk.util import numpy_support
+
+    return numpy_support.vtk_to_numpy(polydata.GetPoints().GetData()).astype(float)

@@ -1,0 +1,80 @@
+"""Laplace's equation and the Eulerian correspondence (eq. 1-4) on analytic shapes."""
+
+import numpy as np
+import pytest
+
+from ColonTextureLib import centreline as cl
+from ColonTextureLib import correspondence as co
+from ColonTextureLib.geometry import ImageGeometry
+
+
+def straight_tube(spacing, radius=8.0, length=60.0):
+    """Cylinder along LPS x with round cross-section, on an anisotropic grid."""
+    sx, sy, sz = spacing
+    nx, ny, nz = int(length / sx) + 8, int(2 * radius / sy) + 8, int(2 * radius / sz) + 8
+    g = ImageGeometry((nz, ny, nx), spacing=spacing, origin=(-4 * sx, -radius - 4 * sy, -radius - 4 * sz))
+    zz, yy, xx = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
+    p = g.zyx_to_lps(np.stack([zz.ravel(), yy.ravel(), xx.ravel()], 1))
+    inside = (np.hypot(p[:, 1], p[:, 2]) < radius) & (p[:, 0] > 0) & (p[:, 0] < length)
+    return inside.reshape(g.shape).astype(np.uint8), g
+
+
+@pytest.mark.parametrize("spacing", [(0.7, 0.7, 1.0), (1.0, 0.7, 0.7), (0.6, 1.1, 0.8)])
+def test_straight_tube_maps_voxels_straight_in(spacing):
+    mask, g = straight_tube(spacing)
+    axis = np.stack([np.linspace(0, 60, 600), np.zeros(600), np.zeros(600)], axis=1)
+    c = cl.build_centreline(axis, smoothing_window_mm=0)
+    correspondence, laplace, _ = co.surface_correspondence(mask, g, c, tolerance=1e-6)
+    assert correspondence.unresolved == 0
+    assert laplace.potential.min() >= 0 and laplace.potential.max() <= co.SURFACE_POTENTIAL  # maximum principle
+    # away from the ends the trajectories run radially: X_c shares the voxel's x
+    x0 = correspondence.surface_lps[:, 0]
+    xc = correspondence.centreline_lps[:, 0]
+    middle = (x0 > 15) & (x0 < 45)
+    assert np.median(np.abs(x0[middle] - xc[middle])) < 0.1
+    assert np.max(np.abs(x0[middle] - xc[middle])) < 0.6 * max(spacing)
+
+
+def test_correspondence_is_a_centreline_point():
+    mask, g = straight_tube((0.8, 0.8, 0.8))
+    axis = np.stack([np.linspace(0, 60, 600), np.zeros(600), np.zeros(600)], axis=1)
+    c = cl.build_centreline(axis, smoothing_window_mm=0)
+    correspondence, _, _ = co.surface_correspondence(mask, g, c)
+    off_axis = np.hypot(correspondence.centreline_lps[:, 1], correspondence.centreline_lps[:, 2])
+    assert np.max(off_axis) < 1e-6  # averages of points on a straight line stay on it
+
+
+def test_laplace_matches_the_cylindrical_solution():
+    # between a thin axis and the wall, a long cylinder's potential is logarithmic in r
+    mask, g = straight_tube((0.5, 0.5, 0.5), radius=10.0, length=80.0)
+    axis = np.stack([np.linspace(0, 80, 800), np.zeros(800), np.zeros(800)], axis=1)
+    c = cl.build_centreline(axis, smoothing_window_mm=0)
+    flat, _ = co.voxelise_centreline(c, mask, g)
+    domain = co.build_domain(mask, flat)
+    solution = co.solve_laplace(domain, g, tolerance=1e-8, dtype=np.float64)
+    p = g.zyx_to_lps(np.stack(np.unravel_index(domain.node_flat[: domain.n_unknown], g.shape), 1))
+    r = np.hypot(p[:, 1], p[:, 2])
+    middle = (p[:, 0] > 30) & (p[:, 0] < 50) & (r > 3) & (r < 8)
+    u = solution.potential[middle]
+    # u is a function of r alone, increasing: check monotonic and log-shaped (u ~ a + b ln r)
+    coefficients = np.polyfit(np.log(r[middle]), u, 1)
+    residual = u - np.polyval(coefficients, np.log(r[middle]))
+    assert coefficients[0] > 0
+    assert np.sqrt(np.mean(residual**2)) < 0.01 * co.SURFACE_POTENTIAL
+
+
+def test_solvers_agree():
+    mask, g = straight_tube((0.8, 0.8, 0.8))
+    axis = np.stack([np.linspace(0, 60, 600), np.zeros(600), np.zeros(600)], axis=1)
+    c = cl.build_centreline(axis, smoothing_window_mm=0)
+    flat, _ = co.voxelise_centreline(c, mask, g)
+    domain = co.build_domain(mask, flat)
+    a = co.solve_laplace(domain, g, tolerance=1e-8, solver="cg", dtype=np.float64)
+    b = co.solve_laplace(domain, g, tolerance=1e-8, solver="amg", dtype=np.float64)
+    assert np.max(np.abs(a.potential - b.potential)) < 0.5  # volts, of 10000
+
+
+def test_domain_requires_padding():
+    mask = np.ones((5, 5, 5), np.uint8)
+    with pytest.raises(ValueError, match="border"):
+        co.build_domain(mask, np.array([62]))

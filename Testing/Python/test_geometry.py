@@ -1,0 +1,57 @@
+"""Image geometry: LPS mapping round trips with anisotropic spacing and rotated directions."""
+
+import numpy as np
+import pytest
+import SimpleITK as sitk
+
+from ColonTextureLib.geometry import ImageGeometry
+
+
+def rotation(angle_deg: float, axis) -> np.ndarray:
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    angle = np.radians(angle_deg)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def test_round_trip_with_rotation_and_anisotropy():
+    direction = rotation(30, (1, 2, 3))
+    g = ImageGeometry((20, 30, 40), spacing=(0.7, 0.8, 1.3), origin=(-10, 5, 2), direction=direction.ravel())
+    zyx = np.random.default_rng(0).uniform(0, 20, size=(100, 3))
+    assert np.allclose(g.lps_to_zyx(g.zyx_to_lps(zyx)), zyx)
+
+
+def test_matches_simpleitk():
+    direction = rotation(-20, (0, 1, 1))
+    image = sitk.Image(12, 10, 8, sitk.sitkUInt8)
+    image.SetSpacing((0.7, 0.9, 1.5))
+    image.SetOrigin((3.0, -4.0, 5.0))
+    image.SetDirection(direction.ravel())
+    g = ImageGeometry.from_sitk(image)
+    for ijk in [(0, 0, 0), (11, 9, 7), (3, 5, 2)]:
+        expected = image.TransformIndexToPhysicalPoint(ijk)
+        assert np.allclose(g.zyx_to_lps([ijk[::-1]])[0], expected)
+    assert g.shape == (8, 10, 12)
+
+
+def test_crop_keeps_physical_positions():
+    g = ImageGeometry(
+        (20, 30, 40), spacing=(0.7, 0.8, 1.3), origin=(1, 2, 3), direction=rotation(45, (0, 0, 1)).ravel()
+    )
+    sub = g.crop((2, 3, 4), (10, 12, 14))
+    assert sub.shape == (8, 9, 10)
+    assert np.allclose(sub.zyx_to_lps([[1, 1, 1]]), g.zyx_to_lps([[3, 4, 5]]))
+
+
+@pytest.mark.parametrize(
+    ("bad", "message"),
+    [
+        ({"spacing": (0, 1, 1)}, "spacing"),
+        ({"direction": (2, 0, 0, 0, 1, 0, 0, 0, 1)}, "orthonormal"),
+        ({"shape": (0, 2, 2)}, "shape"),
+    ],
+)
+def test_rejects_bad_geometry(bad, message):
+    arguments = {"shape": (2, 2, 2)} | bad
+    with pytest.raises(ValueError, match=message):
+        ImageGeometry(**arguments)

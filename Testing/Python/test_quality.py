@@ -1,0 +1,90 @@
+"""Quality metrics against hand-computed values on small meshes."""
+
+import numpy as np
+import pytest
+
+from ColonTextureLib import quality
+
+
+def grid_strip(nx=6, ny=4):
+    x, y = np.meshgrid(np.arange(nx, dtype=float), np.arange(ny, dtype=float), indexing="ij")
+    points = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    index = np.arange(x.size).reshape(nx, ny)
+    triangles = []
+    for i in range(nx - 1):
+        for j in range(ny - 1):
+            a, b, c, d = index[i, j], index[i + 1, j], index[i + 1, j + 1], index[i, j + 1]
+            triangles += [(a, b, c), (a, c, d)]
+    return points, np.asarray(triangles)
+
+
+def test_affine_strip_has_the_affine_singular_values():
+    points, triangles = grid_strip()
+    affine = np.array([[2.0, 0.0], [0.0, 0.5]])  # chart = A . (x, y): S = A^-1 has singular values 0.5 and 2
+    chart = points[triangles][..., :2] @ affine.T
+    per = quality.triangle_distortion(points, triangles, chart)
+    assert np.allclose(per["linf"], 2.0)
+    assert np.allclose(per["l2"], np.sqrt((0.5**2 + 2.0**2) / 2))
+    assert np.allclose(per["conformality"], 4.0)
+    assert np.allclose(per["area_ratio"], 1.0)  # det A = 1: area preserved
+    report = quality.distortion_report(points, triangles, chart)
+    assert report["stretch_l2_mesh"] == pytest.approx(np.sqrt((0.25 + 4.0) / 2))
+    assert report["conformality_above_2_fraction"] == 1.0
+
+
+def test_similarity_is_ideal():
+    points, triangles = grid_strip()
+    angle = 0.3
+    similarity = 3.0 * np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    chart = points[triangles][..., :2] @ similarity.T
+    report = quality.distortion_report(points, triangles, chart)
+    assert report["stretch_l2_mesh"] == pytest.approx(1.0)  # normalised: a uniform scale is ideal
+    assert report["conformality"]["max"] == pytest.approx(1.0)
+    assert report["area_distortion"]["max"] == pytest.approx(1.0)
+
+
+def test_cylinder_with_exact_coordinates_is_isometric():
+    radius, count, rings = 10.0, 64, 20
+    theta = np.linspace(0, 2 * np.pi, count, endpoint=False)
+    z = np.linspace(0, 50, rings)
+    tt, zz = np.meshgrid(theta, z, indexing="ij")
+    points = np.stack([radius * np.cos(tt.ravel()), radius * np.sin(tt.ravel()), zz.ravel()], axis=1)
+    index = np.arange(tt.size).reshape(count, rings)
+    triangles = []
+    for i in range(count):
+        for j in range(rings - 1):
+            a, b, c, d = index[i, j], index[(i + 1) % count, j], index[(i + 1) % count, j + 1], index[i, j + 1]
+            triangles += [(a, b, c), (a, c, d)]
+    triangles = np.asarray(triangles)
+    u = tt.ravel() / np.pi  # U in [0, 2)
+    v = zz.ravel() / 50.0
+    chart = quality.chart_coordinates(triangles, u, v, radius_mm=radius, length_mm=50.0)
+    folded, degenerate, _ = quality.folded_triangles(chart)
+    assert folded.sum() == 0 and degenerate.sum() == 0  # the seam triangles are unwrapped, not folded
+    per = quality.triangle_distortion(points, triangles, chart)
+    assert np.nanmax(np.abs(per["conformality"] - 1)) < 2e-3  # chords vs arcs only
+    edges = quality.mesh_edges(triangles)
+    torn = quality.tear_edges(points, edges, u, v, np.full(len(points), radius), length_mm=50.0)
+    assert torn.sum() == 0
+
+
+def test_a_folded_triangle_is_found():
+    points, triangles = grid_strip()
+    chart = points[triangles][..., :2].copy()
+    chart[5] = chart[5][[0, 2, 1]]  # reverse one triangle's chart orientation
+    folded, degenerate, majority = quality.folded_triangles(chart)
+    assert np.flatnonzero(folded).tolist() == [5]
+    assert majority == 1 and degenerate.sum() == 0
+
+
+def test_tears_and_the_closed_v_wrap():
+    points = np.array([[0.0, 0, 0], [1.0, 0, 0], [0, 1.0, 0]])
+    edges = np.array([[0, 1], [0, 2]])
+    radius = np.full(3, 10.0)
+    # U jumps by 0.5 (a quarter turn, 15.7 mm at r = 10) over a 1 mm edge: torn
+    torn = quality.tear_edges(points, edges, np.array([0.0, 0.5, 0.0]), np.zeros(3), radius, length_mm=100.0)
+    assert torn.tolist() == [True, False]
+    # V from 0.999 to 0.001 on a closed loop is 0.2 mm apart, not 99.8
+    v = np.array([0.999, 0.001, 0.999])
+    assert not quality.tear_edges(points, edges, np.zeros(3), v, radius, length_mm=100.0, closed=True).any()
+    assert quality.tear_edges(points, edges, np.zeros(3), v, radius, length_mm=100.0, closed=False)[0]

@@ -1,0 +1,97 @@
+"""Off-screen rendering with the real VTK shader replacements (no mocked render window)."""
+
+import numpy as np
+import pytest
+import vtk
+from scipy import ndimage
+
+from ColonTextureLib import render, textures
+
+
+@pytest.fixture(scope="module")
+def small_tube_result():
+    from ColonTextureLib import phantoms, pipeline
+
+    tube = phantoms.tube_phantom(spacing=(1.2, 1.2, 1.2))
+    return pipeline.texture_mask(
+        tube.mask, tube.geometry, rectum=tube.truth["rectum_lps"], caecum=tube.truth["caecum_lps"]
+    )
+
+
+BACKGROUND = np.array([0.08, 0.08, 0.1]) * 255
+
+
+def foreground(image):
+    return np.any(np.abs(image.astype(float) - BACKGROUND) > 6, axis=2)
+
+
+@pytest.mark.parametrize("method", render.METHODS)
+def test_every_method_renders_the_checker(small_tube_result, method):
+    from ColonTextureLib.seam import seam_view
+
+    overview = render.render(small_tube_result.surface, method=method, texture="checker", size=(320, 240))
+    assert foreground(overview).mean() > 0.05  # the colon fills part of the view
+    # close up (texels larger than pixels) and unlit
+    actor = render.make_actor(small_tube_result.surface, method=method, texture="checker", lighting=False)
+    image = render.render_actors(
+        [actor],
+        size=(400, 300),
+        background=(0, 0, 0),
+        camera=seam_view(small_tube_result.surface, 0.4, 0.5, field_mm=60),
+    )
+    mask = ndimage.binary_erosion(image.sum(axis=2) > 0, iterations=4)
+    grey = image[mask].astype(float).mean(axis=1)
+    # unlit, the pixels take the texture's two colours (25 and 235, or their sum for two-texture)
+    near_texture = (np.abs(grey - 25) < 40) | (grey > 195)
+    assert near_texture.mean() > 0.8
+    assert (grey > 195).mean() > 0.2 and (grey < 65).mean() > 0.2
+
+
+def test_two_texture_mucosa_is_pink(small_tube_result):
+    image = render.render(small_tube_result.surface, method="two-texture", texture="mucosa", size=(320, 240))
+    pixels = image[foreground(image)].astype(float)
+    assert np.mean((pixels[:, 0] > pixels[:, 1] + 20) & (pixels[:, 0] > pixels[:, 2] + 20)) > 0.9
+
+
+def test_endoscopic_view(small_tube_result):
+    image = render.render(
+        small_tube_result.surface,
+        method="two-texture",
+        texture="mucosa",
+        view="endoscopic",
+        v=0.4,
+        centreline=small_tube_result.centreline_polydata,
+        size=(320, 240),
+    )
+    lit = image.astype(float).sum(axis=2) > 30
+    assert lit.mean() > 0.9  # inside the lumen the wall fills the view
+
+
+def test_endoscopic_view_needs_a_centreline(small_tube_result):
+    with pytest.raises(ValueError, match="centreline"):
+        render.render(small_tube_result.surface, view="endoscopic")
+
+
+def test_shader_errors_raise_instead_of_a_black_image(small_tube_result):
+    actor = render.make_actor(small_tube_result.surface, extra_fragment_code="this is not glsl;\n")
+    with pytest.raises(render.ShaderError, match="error"):
+        render.render_actors([actor], size=(64, 48))
+
+
+@pytest.mark.parametrize("name", ["two_texture.vert", "two_texture.frag", "single_texture.vert", "single_texture.frag"])
+def test_standalone_shaders_compile_as_they_are(name):
+    window = render._render_window((64, 64))
+    window.AddRenderer(vtk.vtkRenderer())
+    window.Render()
+    window.MakeCurrent()
+    shader = vtk.vtkShader()
+    shader.SetType(vtk.vtkShader.Vertex if name.endswith(".vert") else vtk.vtkShader.Fragment)
+    shader.SetSource(render.shader_source(name))
+    assert shader.Compile(), shader.GetError()
+    window.Finalize()
+
+
+def test_png_written(small_tube_result, tmp_path):
+    path = render.render_png(small_tube_result.surface, tmp_path / "x.png", size=(200, 150))
+    image = textures.read_png(path)
+    assert image.shape == (150, 200, 3) and foreground(image).mean() > 0.05
