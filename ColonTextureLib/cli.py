@@ -112,7 +112,94 @@ def build_parser() -> argparse.ArgumentParser:
         help="output folder (default ./colontexture-demo)",
     )
     demo.add_argument("--quiet", action="store_true", help="no progress output")
+    render = commands.add_parser(
+        "render",
+        help="render a run's colon.vtp off screen to a PNG",
+        description="Render DIR/colon.vtp with the two-texture shading (or another method).",
+    )
+    render.add_argument("dir", type=Path, help="a folder written by 'colontexture run'")
+    render.add_argument("--png", required=True, type=Path, metavar="FILE", help="output PNG")
+    render.add_argument(
+        "--method",
+        default="two-texture",
+        choices=("two-texture", "single", "mirrored", "naive"),
+        help="shading: the paper's two textures, the seam-free single texture, or a baseline",
+    )
+    render.add_argument("--texture", default="mucosa", choices=("mucosa", "checker", "strips"))
+    render.add_argument("--view", default="outside", choices=("outside", "endoscopic"))
+    render.add_argument("--v", type=float, default=0.3, help="endoscopic camera position along the colon, 0..1")
+    render.add_argument("--size", nargs=2, type=int, default=(800, 600), metavar=("W", "H"))
+
+    export = commands.add_parser("export", help="write simulator files (glTF binary, OBJ) from a run's colon.vtp")
+    export.add_argument("dir", type=Path, help="a folder written by 'colontexture run'")
+    export.add_argument("--glb", type=Path, metavar="FILE", help="glTF 2.0 binary with both texture-coordinate sets")
+    export.add_argument("--obj", type=Path, metavar="FILE", help="OBJ + MTL with one UV set (repeating texture)")
+    export.add_argument("--texture", default="mucosa", choices=("mucosa", "checker", "strips"))
+    export.add_argument("--repeats", type=float, default=None, help="texture repeats along V (default: from the mesh)")
     return parser
+
+
+def _read_run(folder: Path, *, centreline: bool = False):
+    from .io import read_polydata
+
+    colon = folder / "colon.vtp"
+    if not colon.is_file():
+        msg = f"'{folder}' has no colon.vtp; give a folder written by 'colontexture run'"
+        raise InputError(msg)
+    surface = read_polydata(colon)
+    if surface.GetPointData().GetTCoords() is None:
+        msg = f"'{colon}' has no texture coordinates"
+        raise InputError(msg)
+    if not centreline:
+        return surface, None
+    line = folder / "centreline.vtp"
+    if not line.is_file():
+        msg = f"'{folder}' has no centreline.vtp, which the endoscopic view needs"
+        raise InputError(msg)
+    return surface, read_polydata(line)
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    from .render import render_png
+
+    if not 0.0 <= args.v <= 1.0:
+        msg = f"--v must be between 0 and 1, got {args.v}"
+        raise InputError(msg)
+    if min(args.size) < 16 or max(args.size) > 8192:
+        msg = f"--size must be between 16 and 8192 pixels, got {args.size}"
+        raise InputError(msg)
+    surface, line = _read_run(args.dir, centreline=args.view == "endoscopic")
+    args.png.parent.mkdir(parents=True, exist_ok=True)
+    render_png(
+        surface,
+        args.png,
+        method=args.method,
+        texture=args.texture,
+        view=args.view,
+        v=args.v,
+        size=tuple(args.size),
+        centreline=line,
+    )
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from .export import write_glb, write_obj
+
+    if args.glb is None and args.obj is None:
+        msg = "say what to write: --glb FILE and/or --obj FILE"
+        raise InputError(msg)
+    if args.repeats is not None and args.repeats <= 0:
+        msg = "--repeats must be positive"
+        raise InputError(msg)
+    surface, _ = _read_run(args.dir)
+    if args.glb is not None:
+        args.glb.parent.mkdir(parents=True, exist_ok=True)
+        write_glb(surface, args.glb, texture=args.texture, v_repeats=args.repeats)
+    if args.obj is not None:
+        args.obj.parent.mkdir(parents=True, exist_ok=True)
+        write_obj(surface, args.obj, texture=args.texture, v_repeats=args.repeats)
+    return 0
 
 
 class _StageProgress:
@@ -265,7 +352,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    handlers = {"run": _cmd_run, "phantom": _cmd_phantom, "demo": _cmd_demo}
+    handlers = {
+        "run": _cmd_run,
+        "phantom": _cmd_phantom,
+        "demo": _cmd_demo,
+        "render": _cmd_render,
+        "export": _cmd_export,
+    }
     try:
         return handlers[args.command](args)
     except InputError as error:

@@ -140,7 +140,8 @@ class Result:
     ----------
     surface
         Decimated surface in LPS mm with active TCoords ``TextureCoordinates`` (U in [0, 2),
-        V in [0, 1]) and point arrays ``U1``, ``U2``, ``Normals`` (into the lumen).
+        V in [0, 1]) and point arrays ``U1``, ``U2``, ``Normals`` (into the lumen), ``Tangents``
+        (along increasing U) and ``Bitangents`` (along increasing V).
     centreline
         The spline ``f_c`` with its frame.
     centreline_polydata
@@ -475,10 +476,14 @@ def texture_mask(
             method=parameters.interpolation,
         )
         tcoords_stage.attach_tcoords(surface, vertex.u, vertex.v)
+        tcoords_stage.attach_tangents(surface)
         v_repeats = _attach_field_data(surface, points, centreline)
 
     with stage("quality"):
-        quality = _quality(points, polydata_triangles(surface), vertex, centreline)
+        quality = quality_stage.parameterisation_quality(
+            points, polydata_triangles(surface), vertex.u, vertex.v, centreline
+        )
+        quality["filled_by_nearest"] = vertex.filled_by_nearest
         quality["unresolved_surface_voxels"] = correspondence.unresolved
 
     report = {
@@ -561,35 +566,3 @@ def _attach_field_data(surface: vtk.vtkPolyData, points: np.ndarray, centreline:
         array.SetName(name)
         surface.GetFieldData().AddArray(array)
     return v_repeats
-
-
-def _quality(
-    points: np.ndarray,
-    triangles: np.ndarray,
-    vertex: tcoords_stage.VertexTCoords,
-    centreline: centreline_stage.Centreline,
-) -> dict:
-    position, heading, _ = centreline.frame_at(vertex.v * centreline.length)
-    offset = points - position
-    radial = offset - np.sum(offset * heading, axis=1, keepdims=True) * heading
-    local_radius = np.linalg.norm(radial, axis=1)
-    mean_radius = float(np.mean(np.linalg.norm(offset, axis=1)))
-    chart = quality_stage.chart_coordinates(
-        triangles, vertex.u, vertex.v, radius_mm=mean_radius, length_mm=centreline.length, closed=centreline.closed
-    )
-    folded, degenerate, majority = quality_stage.folded_triangles(chart)
-    edges = quality_stage.mesh_edges(triangles)
-    torn = quality_stage.tear_edges(
-        points, edges, vertex.u, vertex.v, local_radius, length_mm=centreline.length, closed=centreline.closed
-    )
-    report = {
-        "folded_triangles": int(np.count_nonzero(folded)),
-        "folded_fraction": float(np.mean(folded)) if folded.size else 0.0,
-        "degenerate_triangles": int(np.count_nonzero(degenerate)),
-        "chart_orientation": majority,
-        "tears": int(np.count_nonzero(torn)),
-        "filled_by_nearest": vertex.filled_by_nearest,
-        "mean_radius_mm": round(mean_radius, 3),
-    }
-    report.update(quality_stage.distortion_report(points, triangles, chart))
-    return report

@@ -24,7 +24,9 @@ __all__ = [
     "circular_difference",
     "distortion_report",
     "folded_triangles",
+    "local_radius",
     "mesh_edges",
+    "parameterisation_quality",
     "summary",
     "tear_edges",
     "triangle_distortion",
@@ -201,3 +203,47 @@ def distortion_report(points: np.ndarray, triangles: np.ndarray, chart: np.ndarr
         else float("nan"),
         "area_distortion": summary(area_distortion),
     }
+
+
+def local_radius(points: np.ndarray, v: np.ndarray, centreline) -> tuple[np.ndarray, np.ndarray]:
+    """Each vertex's distance from its centreline point (at ``V * L``): in the normal plane, and in 3D."""
+    position, heading, _ = centreline.frame_at(np.asarray(v) * centreline.length)
+    offset = points - position
+    radial = offset - np.sum(offset * heading, axis=1, keepdims=True) * heading
+    return np.linalg.norm(radial, axis=1), np.linalg.norm(offset, axis=1)
+
+
+def parameterisation_quality(
+    points: np.ndarray, triangles: np.ndarray, u: np.ndarray, v: np.ndarray, centreline
+) -> dict:
+    """Folds, tears and distortion of a (U, V) parameterisation of a mesh (numbers for ``report.json``).
+
+    Parameters
+    ----------
+    points, triangles
+        The mesh.
+    u, v
+        Per-vertex U in [0, 2) and V in [0, 1].
+    centreline
+        The :class:`~ColonTextureLib.centreline.Centreline` (its length L scales V; its frame gives
+        each vertex's local radius for the tear test).
+    """
+    radius_in_plane, distance = local_radius(points, v, centreline)
+    mean_radius = float(np.mean(distance))
+    chart = chart_coordinates(
+        triangles, u, v, radius_mm=mean_radius, length_mm=centreline.length, closed=centreline.closed
+    )
+    folded, degenerate, majority = folded_triangles(chart)
+    torn = tear_edges(
+        points, mesh_edges(triangles), u, v, radius_in_plane, length_mm=centreline.length, closed=centreline.closed
+    )
+    report = {
+        "folded_triangles": int(np.count_nonzero(folded)),
+        "folded_fraction": float(np.mean(folded)) if folded.size else 0.0,
+        "degenerate_triangles": int(np.count_nonzero(degenerate)),
+        "chart_orientation": majority,
+        "tears": int(np.count_nonzero(torn)),
+        "mean_radius_mm": round(mean_radius, 3),
+    }
+    report.update(distortion_report(points, triangles, chart))
+    return report

@@ -19,10 +19,12 @@ from .centreline import Centreline
 
 __all__ = [
     "VertexTCoords",
+    "attach_tangents",
     "attach_tcoords",
     "interpolate_to_vertices",
     "mirrored_u",
     "rotated_u",
+    "tangent_frames",
     "u_from_frame",
     "voxel_tcoords",
 ]
@@ -240,3 +242,63 @@ def attach_tcoords(polydata, u: np.ndarray, v: np.ndarray) -> None:
         array = numpy_support.numpy_to_vtk(np.ascontiguousarray(values, dtype=np.float32), deep=True)
         array.SetName(name)
         data.AddArray(array)
+
+
+def tangent_frames(
+    points: np.ndarray, triangles: np.ndarray, normals: np.ndarray, u: np.ndarray, v: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-vertex unit tangents along increasing U and bitangents along increasing V (normal mapping).
+
+    Each triangle's ``dP/dU`` and ``dP/dV`` come from its (seam-unwrapped) U, V; they are summed at
+    the vertices, projected onto the plane normal to the vertex normal and normalised.
+
+    Returns
+    -------
+    tangents, bitangents
+        ``(N, 3)`` arrays; zero where a vertex has no usable triangle.
+    """
+    tu = u[triangles]
+    tu = tu[:, :1] + _wrap(tu - tu[:, :1], 2.0)
+    tv = v[triangles]
+    p0, p1, p2 = (points[triangles[:, k]] for k in range(3))
+    e1, e2 = p1 - p0, p2 - p0
+    du1, du2 = tu[:, 1] - tu[:, 0], tu[:, 2] - tu[:, 0]
+    dv1, dv2 = tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0]
+    determinant = du1 * dv2 - du2 * dv1
+    usable = np.abs(determinant) > 1e-12
+    inverse = np.where(usable, 1.0 / np.where(usable, determinant, 1.0), 0.0)[:, None]
+    along_u = (e1 * dv2[:, None] - e2 * dv1[:, None]) * inverse
+    along_v = (e2 * du1[:, None] - e1 * du2[:, None]) * inverse
+    area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)[:, None]
+
+    def accumulate(per_triangle: np.ndarray) -> np.ndarray:
+        # weight each triangle by its area, with its derivative normalised, so tiny or steep ones do not dominate
+        length = np.linalg.norm(per_triangle, axis=1, keepdims=True)
+        unit = np.where(length > 0, per_triangle / np.maximum(length, 1e-300), 0.0) * area
+        total = np.zeros_like(points)
+        for k in range(3):
+            np.add.at(total, triangles[:, k], unit)
+        total -= np.sum(total * normals, axis=1, keepdims=True) * normals
+        norm = np.linalg.norm(total, axis=1, keepdims=True)
+        return np.where(norm > 0, total / np.maximum(norm, 1e-300), 0.0)
+
+    return accumulate(along_u), accumulate(along_v)
+
+
+def attach_tangents(polydata) -> None:
+    """Add ``Tangents`` (along increasing U, also the active tangents) and ``Bitangents`` (along V)."""
+    from vtk.util import numpy_support
+
+    data = polydata.GetPointData()
+    points = numpy_support.vtk_to_numpy(polydata.GetPoints().GetData()).astype(float)
+    polys = numpy_support.vtk_to_numpy(polydata.GetPolys().GetConnectivityArray()).reshape(-1, 3)
+    normals = numpy_support.vtk_to_numpy(data.GetNormals()).astype(float)
+    uv = numpy_support.vtk_to_numpy(data.GetTCoords()).astype(float)
+    tangents, bitangents = tangent_frames(points, polys, normals, uv[:, 0], uv[:, 1])
+    for name, values in (("Tangents", tangents), ("Bitangents", bitangents)):
+        array = numpy_support.numpy_to_vtk(np.ascontiguousarray(values, dtype=np.float32), deep=True)
+        array.SetName(name)
+        if name == "Tangents":
+            data.SetTangents(array)
+        else:
+            data.AddArray(array)

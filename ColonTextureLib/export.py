@@ -1,0 +1,228 @@
+"""Files a simulator loads: glTF 2.0 binary with both texture-coordinate sets, and OBJ + MTL.
+
+glTF (``.glb``)
+    Positions and normals in glTF's frame: metres, +Y = patient superior, +Z = patient anterior,
+    +X = patient left (a proper rotation of LPS, so triangle winding is kept; front faces face
+    the lumen). ``TEXCOORD_0 = (U1, V * repeats)`` and ``TEXCOORD_1 = (U2, V * repeats)`` (eq. 11-12),
+    ``TANGENT`` along increasing ``TEXCOORD_0.s`` with the handedness in w. The two strip textures
+    are embedded: texture 1 is the material's base colour (on ``TEXCOORD_0``); texture 2 is
+    named in the material's ``extras.colontexture`` (on ``TEXCOORD_1``). The colour is
+    ``texture1(TEXCOORD_0) + texture2(TEXCOORD_1)``, as ``Resources/Shaders/two_texture.frag`` does;
+    a viewer that only knows the core material shows texture 1 alone (black bands).
+
+OBJ (``.obj`` + ``.mtl``)
+    LPS millimetres, one UV set ``(U / 2, V * repeats)`` with one ordinary repeating texture.
+    OBJ stores UVs per face corner, so the triangles across the U = 0/2 seam get U unwrapped by
+    one turn: with the texture set to repeat (the default in most tools) there is no seam; a
+    tool that clamps UVs to [0, 1] shows one along U = 0.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import vtk
+from vtk.util import numpy_support
+
+from .render import resources_dir, v_repeats_of
+from .tcoords import mirrored_u, rotated_u
+
+__all__ = ["LPS_TO_GLTF", "describe", "write_glb", "write_obj"]
+
+# glTF axes (x, y, z) = (patient left, superior, anterior) in metres
+LPS_TO_GLTF = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]) * 1e-3
+
+
+def _arrays(surface: vtk.vtkPolyData) -> dict[str, np.ndarray]:
+    data = surface.GetPointData()
+    if data.GetTCoords() is None or data.GetNormals() is None:
+        msg = "the mesh needs TextureCoordinates and Normals (a colon.vtp written by 'colontexture run')"
+        raise ValueError(msg)
+    arrays = {
+        "points": numpy_support.vtk_to_numpy(surface.GetPoints().GetData()).astype(float),
+        "triangles": numpy_support.vtk_to_numpy(surface.GetPolys().GetConnectivityArray()).reshape(-1, 3),
+        "normals": numpy_support.vtk_to_numpy(data.GetNormals()).astype(float),
+        "uv": numpy_support.vtk_to_numpy(data.GetTCoords()).astype(float),
+    }
+    if data.GetArray("Tangents") is None or data.GetArray("Bitangents") is None:
+        from .tcoords import tangent_frames
+
+        arrays["tangents"], arrays["bitangents"] = tangent_frames(
+            arrays["points"], arrays["triangles"], arrays["normals"], arrays["uv"][:, 0], arrays["uv"][:, 1]
+        )
+    else:
+        arrays["tangents"] = numpy_support.vtk_to_numpy(data.GetArray("Tangents")).astype(float)
+        arrays["bitangents"] = numpy_support.vtk_to_numpy(data.GetArray("Bitangents")).astype(float)
+    return arrays
+
+
+def write_glb(
+    surface: vtk.vtkPolyData, path: str | Path, *, texture: str = "mucosa", v_repeats: float | None = None
+) -> Path:
+    """Write the textured colon as glTF 2.0 binary (see the module notes for the layout).
+
+    Parameters
+    ----------
+    surface
+        A ``colon.vtp`` mesh.
+    path
+        Output ``.glb`` file.
+    texture
+        Strip pair to embed: ``mucosa``, ``checker`` or ``strips``.
+    v_repeats
+        Texture repeats along V (default: the mesh's ``VRepeats``).
+    """
+    import pygltflib as gl
+
+    arrays = _arrays(surface)
+    repeats = v_repeats_of(surface) if v_repeats is None else float(v_repeats)
+    u, v = arrays["uv"][:, 0], arrays["uv"][:, 1]
+    position = (arrays["points"] @ LPS_TO_GLTF.T).astype(np.float32)
+    rotation = LPS_TO_GLTF / 1e-3
+    normal = (arrays["normals"] @ rotation.T).astype(np.float32)
+    # glTF tangents follow TEXCOORD_0.s = U1, which runs backwards where U >= 1
+    direction = np.where(u < 1.0, 1.0, -1.0)[:, None]
+    tangent_lps = arrays["tangents"] * direction
+    handedness = np.sign(np.sum(np.cross(arrays["normals"], tangent_lps) * arrays["bitangents"], axis=1))
+    handedness[handedness == 0] = 1.0
+    tangent = np.concatenate([tangent_lps @ rotation.T, handedness[:, None]], axis=1).astype(np.float32)
+    texcoord0 = np.stack([mirrored_u(u), v * repeats], axis=1).astype(np.float32)
+    texcoord1 = np.stack([rotated_u(u), v * repeats], axis=1).astype(np.float32)
+    indices = arrays["triangles"].astype(np.uint32).reshape(-1)
+    images = [(resources_dir() / "Textures" / f"{texture}_strip{k}.png").read_bytes() for k in (1, 2)]
+
+    chunks: list[bytes] = []
+    views: list[gl.BufferView] = []
+    offset = 0
+
+    def add(data: bytes, target=None) -> int:
+        nonlocal offset
+        padding = (-len(data)) % 4
+        chunks.append(data + b"\0" * padding)
+        views.append(gl.BufferView(buffer=0, byteOffset=offset, byteLength=len(data), target=target))
+        offset += len(data) + padding
+        return len(views) - 1
+
+    accessors = []
+
+    def attribute(values: np.ndarray, kind: str, bounds: bool = False) -> int:
+        view = add(values.tobytes(), gl.ARRAY_BUFFER)
+        accessor = gl.Accessor(bufferView=view, componentType=gl.FLOAT, count=len(values), type=kind)
+        if bounds:
+            accessor.min = values.min(axis=0).tolist()
+            accessor.max = values.max(axis=0).tolist()
+        accessors.append(accessor)
+        return len(accessors) - 1
+
+    attributes = gl.Attributes(
+        POSITION=attribute(position, gl.VEC3, bounds=True),
+        NORMAL=attribute(normal, gl.VEC3),
+        TANGENT=attribute(tangent, gl.VEC4),
+        TEXCOORD_0=attribute(texcoord0, gl.VEC2),
+        TEXCOORD_1=attribute(texcoord1, gl.VEC2),
+    )
+    index_view = add(indices.tobytes(), gl.ELEMENT_ARRAY_BUFFER)
+    accessors.append(
+        gl.Accessor(bufferView=index_view, componentType=gl.UNSIGNED_INT, count=len(indices), type=gl.SCALAR)
+    )
+    image_views = [add(data) for data in images]
+    gltf = gl.GLTF2(
+        asset=gl.Asset(version="2.0", generator="ColonTexture"),
+        scene=0,
+        scenes=[gl.Scene(nodes=[0])],
+        nodes=[gl.Node(mesh=0, name="colon")],
+        meshes=[
+            gl.Mesh(
+                name="colon",
+                primitives=[
+                    gl.Primitive(attributes=attributes, indices=len(accessors) - 1, material=0, mode=gl.TRIANGLES)
+                ],
+            )
+        ],
+        accessors=accessors,
+        bufferViews=views,
+        buffers=[gl.Buffer(byteLength=offset)],
+        images=[
+            gl.Image(bufferView=view, mimeType="image/png", name=f"{texture}_strip{k + 1}")
+            for k, view in enumerate(image_views)
+        ],
+        samplers=[gl.Sampler(magFilter=gl.LINEAR, minFilter=gl.LINEAR_MIPMAP_LINEAR, wrapS=gl.REPEAT, wrapT=gl.REPEAT)],
+        textures=[gl.Texture(source=0, sampler=0), gl.Texture(source=1, sampler=0)],
+        materials=[
+            gl.Material(
+                name="colon-two-texture",
+                pbrMetallicRoughness=gl.PbrMetallicRoughness(
+                    baseColorTexture=gl.TextureInfo(index=0, texCoord=0), metallicFactor=0.0, roughnessFactor=0.6
+                ),
+                doubleSided=True,
+                extras={
+                    "colontexture": {
+                        "method": "colour = texture1(TEXCOORD_0) + texture2(TEXCOORD_1) (rotated U, eq. 11-12)",
+                        "texture1": {"index": 0, "texCoord": 0},
+                        "texture2": {"index": 1, "texCoord": 1},
+                        "v_repeats": repeats,
+                        "units": "metres; +X patient left, +Y superior, +Z anterior",
+                    }
+                },
+            )
+        ],
+    )
+    gltf.set_binary_blob(b"".join(chunks))
+    path = Path(path)
+    gltf.save_binary(str(path))
+    return path
+
+
+def write_obj(
+    surface: vtk.vtkPolyData, path: str | Path, *, texture: str = "mucosa", v_repeats: float | None = None
+) -> list[Path]:
+    """Write ``path`` (.obj), the ``.mtl`` beside it and the texture PNG (LPS millimetres).
+
+    Returns the written files.
+    """
+    arrays = _arrays(surface)
+    repeats = v_repeats_of(surface) if v_repeats is None else float(v_repeats)
+    path = Path(path)
+    triangles = arrays["triangles"]
+    u = arrays["uv"][:, 0][triangles]
+    # unwrap each triangle's corners to within half a turn of its first corner
+    u = u[:, :1] + np.mod(u - u[:, :1] + 1.0, 2.0) - 1.0
+    s = 0.5 * u
+    t = arrays["uv"][:, 1][triangles] * repeats
+    texture_file = path.with_name(f"{path.stem}_{texture}.png")
+    shutil.copyfile(resources_dir() / "Textures" / f"{texture}.png", texture_file)
+    mtl = path.with_suffix(".mtl")
+    material = [
+        "# ColonTexture",
+        "newmtl colon",
+        "Ka 0.15 0.15 0.15",
+        "Kd 1 1 1",
+        "Ks 0.1 0.1 0.1",
+        "Ns 20",
+        f"map_Kd {texture_file.name}",
+    ]
+    mtl.write_text("\n".join(material) + "\n")
+    corner_uv = np.stack([s.reshape(-1), t.reshape(-1)], axis=1)
+    with open(path, "w") as handle:
+        handle.write(
+            "# ColonTexture colon surface, LPS millimetres; UVs per face corner, seam-free with a repeating texture\n"
+        )
+        handle.write(f"mtllib {mtl.name}\no colon\nusemtl colon\n")
+        np.savetxt(handle, arrays["points"], fmt="v %.5f %.5f %.5f")
+        np.savetxt(handle, arrays["normals"], fmt="vn %.5f %.5f %.5f")
+        np.savetxt(handle, corner_uv, fmt="vt %.6f %.6f")
+        corners = np.arange(len(corner_uv)).reshape(-1, 3) + 1
+        vertices = triangles + 1
+        faces = np.stack([vertices, corners, vertices], axis=2).reshape(len(triangles), 9)
+        np.savetxt(handle, faces, fmt="f %d/%d/%d %d/%d/%d %d/%d/%d")
+    return [path, mtl, texture_file]
+
+
+def describe(path: str | Path) -> dict:
+    """Read the JSON chunk of a ``.glb`` (for reports and tests)."""
+    data = Path(path).read_bytes()
+    length = int.from_bytes(data[12:16], "little")
+    return json.loads(data[20 : 20 + length])
