@@ -79,6 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--caecum", **_point("caecum"))
     run.add_argument("--closed", action="store_true", help="the lumen is a closed loop (torus phantom)")
     run.add_argument("--quiet", action="store_true", help="no progress output")
+    run.add_argument("--report-html", action="store_true", help="also write the visual QC report DIR/report.html")
     _add_parameters(run)
 
     phantom = commands.add_parser("phantom", help="write an analytic phantom mask and its truth JSON")
@@ -130,6 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--v", type=float, default=0.3, help="endoscopic camera position along the colon, 0..1")
     render.add_argument("--size", nargs=2, type=int, default=(800, 600), metavar=("W", "H"))
 
+    report = commands.add_parser("report", help="write the visual quality report DIR/report.html of a run")
+    report.add_argument("dir", type=Path, help="a folder written by 'colontexture run'")
+
     export = commands.add_parser("export", help="write simulator files (glTF binary, OBJ) from a run's colon.vtp")
     export.add_argument("dir", type=Path, help="a folder written by 'colontexture run'")
     export.add_argument("--glb", type=Path, metavar="FILE", help="glTF 2.0 binary with both texture-coordinate sets")
@@ -180,6 +184,18 @@ def _cmd_render(args: argparse.Namespace) -> int:
         size=tuple(args.size),
         centreline=line,
     )
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from .qc import write_qc_report
+
+    _read_run(args.dir, centreline=True)
+    if not (args.dir / "report.json").is_file():
+        msg = f"'{args.dir}' has no report.json"
+        raise InputError(msg)
+    path = write_qc_report(args.dir)
+    sys.stderr.write(f"wrote {path}\n")
     return 0
 
 
@@ -292,6 +308,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     )
     with atomic_output_dir(args.out) as staging:
         _write_outputs(result, staging)
+        if args.report_html:
+            from .qc import write_qc_report
+
+            write_qc_report(staging, lumen=result.lumen, lumen_geometry=result.lumen_geometry)
     if not args.quiet:
         q = result.report["quality"]
         sys.stderr.write(
@@ -358,6 +378,7 @@ def main(argv: list[str] | None = None) -> int:
         "demo": _cmd_demo,
         "render": _cmd_render,
         "export": _cmd_export,
+        "report": _cmd_report,
     }
     try:
         return handlers[args.command](args)

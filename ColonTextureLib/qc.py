@@ -1,0 +1,270 @@
+"""A visual quality-control report per case: ``DIR/report.html`` with PNG figures beside it.
+
+It shows the colon from outside and from two endoscopic positions with a checkerboard, the
+flattened chart (triangles in U, V coloured by conformality K), histograms of stretch and K,
+the centreline over a projection of the lumen, and the numbers with a verdict per check, so a
+person sees at once whether a case is fit for the simulator. The page references only the
+files beside it.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+from pathlib import Path
+
+import numpy as np
+import vtk
+from vtk.util import numpy_support
+
+from . import quality
+from .render import render_png
+
+__all__ = ["CHECKS", "write_qc_report"]
+
+# (report key, label, limit, how to compare): what "fit for the simulator" means here
+CHECKS = (
+    ("folded_fraction", "folded triangles", 0.001, "at most 0.1 % of the triangles fold in (U, V)"),
+    ("tears", "tears", 0, "no edge jumps in U or V"),
+    ("unresolved_surface_voxels", "unresolved surface voxels", 0, "every surface voxel reaches the centreline"),
+    ("conformality_above_2_fraction", "triangles with K > 2", 0.25, "at most a quarter of the triangles stretch 2:1"),
+)
+
+_FIGURES = (
+    "qc_outside.png",
+    "qc_endoscopic_1.png",
+    "qc_endoscopic_2.png",
+    "qc_chart.png",
+    "qc_histograms.png",
+    "qc_centreline.png",
+)
+
+
+def _arrays(surface: vtk.vtkPolyData):
+    points = numpy_support.vtk_to_numpy(surface.GetPoints().GetData()).astype(float)
+    triangles = numpy_support.vtk_to_numpy(surface.GetPolys().GetConnectivityArray()).reshape(-1, 3)
+    uv = numpy_support.vtk_to_numpy(surface.GetPointData().GetTCoords()).astype(float)
+    return points, triangles, uv[:, 0], uv[:, 1]
+
+
+def _centreline_points(centreline: vtk.vtkPolyData) -> np.ndarray:
+    return numpy_support.vtk_to_numpy(centreline.GetPoints().GetData()).astype(float)
+
+
+def _figure_chart(points, triangles, u, v, length, mean_radius, closed, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import colors, pyplot
+    from matplotlib.collections import PolyCollection
+
+    chart = quality.chart_coordinates(triangles, u, v, radius_mm=mean_radius, length_mm=length, closed=closed)
+    k = quality.triangle_distortion(points, triangles, chart)["conformality"]
+    folded, _, _ = quality.folded_triangles(chart)
+    figure, axis = pyplot.subplots(figsize=(12, 3.6), dpi=110)
+    polygons = chart / np.array([np.pi * mean_radius, length])  # back to (U, V) units
+    collection = PolyCollection(
+        polygons[:, :, ::-1],
+        array=np.nan_to_num(k, nan=50.0),
+        cmap="viridis",
+        norm=colors.LogNorm(vmin=1.0, vmax=4.0),
+        edgecolors="none",
+    )
+    axis.add_collection(collection)
+    if folded.any():
+        axis.add_collection(PolyCollection(polygons[folded][:, :, ::-1], facecolors="red", edgecolors="red"))
+    axis.set_xlim(0, 1)
+    axis.set_ylim(0, 2)
+    axis.set_xlabel("V (rectum 0 -> caecum 1)")
+    axis.set_ylabel("U")
+    axis.set_title(f"flattened chart coloured by conformality K ({int(folded.sum())} folded triangles in red)")
+    figure.colorbar(collection, ax=axis, label="K")
+    figure.tight_layout()
+    figure.savefig(path)
+    pyplot.close(figure)
+
+
+def _figure_histograms(points, triangles, u, v, length, mean_radius, closed, path: Path) -> None:
+    from matplotlib import pyplot
+
+    chart = quality.chart_coordinates(triangles, u, v, radius_mm=mean_radius, length_mm=length, closed=closed)
+    per = quality.triangle_distortion(points, triangles, chart)
+    valid = np.isfinite(per["l2"])
+    scale = np.sqrt(np.sum(per["area_chart"][valid]) / np.sum(per["area_3d"][valid]))
+    figure, axes = pyplot.subplots(1, 2, figsize=(10, 3.4), dpi=110)
+    axes[0].hist(np.clip(per["l2"][valid] * scale, 0, 4), bins=80, color="#3b75af")
+    axes[0].set_xlabel("L2 stretch per triangle (1 = ideal)")
+    axes[1].hist(np.clip(per["conformality"][valid], 1, 6), bins=80, color="#518d3b")
+    axes[1].set_xlabel("conformality K per triangle (1 = conformal)")
+    for axis in axes:
+        axis.set_ylabel("triangles")
+        axis.set_yscale("log")
+    figure.tight_layout()
+    figure.savefig(path)
+    pyplot.close(figure)
+
+
+def _figure_centreline(points: np.ndarray, line: np.ndarray, lumen_lps: np.ndarray | None, path: Path) -> None:
+    """Coronal view from the front (patient right on the left, superior up): lumen projection and centreline."""
+    from matplotlib import pyplot
+
+    source = lumen_lps if lumen_lps is not None else points
+    x, z = source[:, 0], source[:, 2]
+    bins = (np.arange(x.min() - 5, x.max() + 5, 1.5), np.arange(z.min() - 5, z.max() + 5, 1.5))
+    projection, _, _ = np.histogram2d(x, z, bins=bins)
+    from scipy import ndimage
+
+    projection = ndimage.gaussian_filter(projection, 0.8)  # no moire between voxel and pixel grids
+    figure, axis = pyplot.subplots(figsize=(6, 7), dpi=110)
+    axis.imshow(
+        np.log1p(projection.T), origin="lower", cmap="gray", extent=(bins[0][0], bins[0][-1], bins[1][0], bins[1][-1])
+    )
+    axis.plot(line[:, 0], line[:, 2], color="#ff5a36", linewidth=1.6)
+    axis.plot(line[0, 0], line[0, 2], "o", color="#ffd23f", label="V = 0 (rectum)")
+    axis.plot(line[-1, 0], line[-1, 2], "s", color="#36c5ff", label="V = 1 (caecum)")
+    axis.set_xlabel("patient right  <-  x (mm, LPS)  ->  patient left")
+    axis.set_ylabel("z (mm, superior up)")
+    kind = "maximum-intensity projection of the lumen" if lumen_lps is not None else "projection of the surface"
+    axis.set_title(f"centreline over a {kind}", fontsize=9)
+    axis.legend(loc="lower right", fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path)
+    pyplot.close(figure)
+
+
+def _lumen_points(folder: Path, report: dict, lumen, lumen_geometry) -> np.ndarray | None:
+    if lumen is None:
+        candidates = [folder / "segmentation.nrrd"]
+        if report.get("input", {}).get("mode") == "mask" and report["input"].get("path"):
+            candidates.append(Path(report["input"]["path"]))
+        for candidate in candidates:
+            if candidate.is_file():
+                from .io import image_to_array, read_image
+
+                lumen, lumen_geometry = image_to_array(read_image(candidate))
+                break
+    if lumen is None:
+        return None
+    voxels = np.argwhere(np.asarray(lumen) != 0)
+    if len(voxels) > 2_000_000:  # a projection needs no more
+        voxels = voxels[:: len(voxels) // 2_000_000 + 1]
+    return lumen_geometry.zyx_to_lps(voxels)
+
+
+def _verdicts(report: dict) -> list[tuple[str, str, str, bool]]:
+    rows = []
+    numbers = report.get("quality", {})
+    for key, label, limit, meaning in CHECKS:
+        value = numbers.get(key)
+        if value is None:
+            continue
+        ok = value <= limit
+        shown = f"{100 * value:.2f} %" if key.endswith("fraction") else f"{value}"
+        rows.append((label, shown, meaning, ok))
+    return rows
+
+
+def write_qc_report(folder: str | Path, *, lumen=None, lumen_geometry=None, size=(640, 480)) -> Path:
+    """Write ``report.html`` and its figures into a run folder.
+
+    Parameters
+    ----------
+    folder
+        A folder with ``colon.vtp``, ``centreline.vtp`` and ``report.json``.
+    lumen, lumen_geometry
+        Optional lumen mask for the projection (else ``segmentation.nrrd`` or the input mask
+        named in the report, else a projection of the surface).
+    size
+        Rendering size in pixels.
+
+    Returns
+    -------
+    Path
+        The HTML file.
+    """
+    from .io import read_polydata
+
+    folder = Path(folder)
+    surface = read_polydata(folder / "colon.vtp")
+    centreline = read_polydata(folder / "centreline.vtp")
+    report = json.loads((folder / "report.json").read_text())
+    points, triangles, u, v = _arrays(surface)
+    line = _centreline_points(centreline)
+    length = float(report.get("centreline_length_mm") or np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1)))
+    mean_radius = float(report.get("quality", {}).get("mean_radius_mm") or 10.0)
+    closed = bool(report.get("closed", False))
+
+    render_png(surface, folder / _FIGURES[0], method="single", texture="checker", size=size)
+    for name, position in zip(_FIGURES[1:3], (0.33, 0.66), strict=True):
+        render_png(
+            surface,
+            folder / name,
+            method="single",
+            texture="checker",
+            view="endoscopic",
+            v=position,
+            centreline=centreline,
+            size=size,
+        )
+    _figure_chart(points, triangles, u, v, length, mean_radius, closed, folder / _FIGURES[3])
+    _figure_histograms(points, triangles, u, v, length, mean_radius, closed, folder / _FIGURES[4])
+    _figure_centreline(points, line, _lumen_points(folder, report, lumen, lumen_geometry), folder / _FIGURES[5])
+
+    verdicts = _verdicts(report)
+    fit = all(ok for *_, ok in verdicts)
+    rows = "\n".join(
+        f"<tr class='{'ok' if ok else 'bad'}'><td>{html.escape(label)}</td><td>{html.escape(value)}</td>"
+        f"<td>{'pass' if ok else 'check'}</td><td>{html.escape(meaning)}</td></tr>"
+        for label, value, meaning, ok in verdicts
+    )
+    numbers = {
+        "centreline length (mm)": report.get("centreline_length_mm"),
+        "triangles": report.get("counts", {}).get("triangles"),
+        "vertices": report.get("counts", {}).get("vertices"),
+        "lumen voxels": report.get("counts", {}).get("lumen_voxels"),
+        "mean radius (mm)": report.get("quality", {}).get("mean_radius_mm"),
+        "stretch L2 (mesh, 1 = ideal)": report.get("quality", {}).get("stretch_l2_mesh"),
+        "conformality K median / p95": "{:.3f} / {:.3f}".format(
+            report.get("quality", {}).get("conformality", {}).get("median", float("nan")),
+            report.get("quality", {}).get("conformality", {}).get("p95", float("nan")),
+        ),
+        "vertices filled by nearest value": report.get("quality", {}).get("filled_by_nearest"),
+        "total time (s)": round(sum(report.get("timings_s", {}).values()), 1),
+    }
+    number_rows = "\n".join(
+        f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(val))}</td></tr>" for k, val in numbers.items()
+    )
+    source = html.escape(str(report.get("input", {}).get("path", "")))
+    page = f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>ColonTexture QC: {html.escape(folder.name)}</title>
+<style>
+body {{ font-family: sans-serif; margin: 1.5em; color: #222; max-width: 1300px; }}
+.verdict {{ font-size: 1.4em; padding: 0.4em 0.8em; border-radius: 6px; display: inline-block; }}
+.fit {{ background: #d7f5d7; }} .unfit {{ background: #ffe0d6; }}
+table {{ border-collapse: collapse; margin: 0.8em 0; }} td, th {{ border: 1px solid #ccc; padding: 0.25em 0.6em; }}
+tr.ok td:nth-child(3) {{ color: #17730f; font-weight: bold; }}
+tr.bad td:nth-child(3) {{ color: #b3261e; font-weight: bold; }}
+img {{ max-width: 100%; border: 1px solid #ddd; margin: 0.3em 0; }}
+.row {{ display: flex; gap: 0.6em; flex-wrap: wrap; }} .row img {{ max-width: 32%; }}
+</style></head><body>
+<h1>ColonTexture quality report</h1>
+<p>Case <b>{html.escape(folder.name)}</b> &middot; input {source}</p>
+<p class="verdict {"fit" if fit else "unfit"}">{"Fit for the simulator" if fit else "Check before use"}</p>
+<h2>Checks</h2><table><tr><th>check</th><th>value</th><th>result</th><th>meaning</th></tr>
+{rows}</table>
+<h2>The colon with a checkerboard</h2>
+<div class="row"><img src="{_FIGURES[0]}" alt="outside view"><img src="{_FIGURES[1]}" alt="endoscopic view at V = 0.33">
+<img src="{_FIGURES[2]}" alt="endoscopic view at V = 0.66"></div>
+<p>Outside (from anterior), and endoscopic views at V = 0.33 and 0.66: squares should look square and
+run on without jumps.</p>
+<h2>Flattened chart</h2><img src="{_FIGURES[3]}" alt="chart coloured by conformality">
+<h2>Distortion</h2><img src="{_FIGURES[4]}" alt="histograms of stretch and conformality">
+<h2>Centreline</h2><img src="{_FIGURES[5]}" alt="centreline over the lumen projection" style="max-width: 480px">
+<h2>Numbers</h2><table>{number_rows}</table>
+<p>All numbers are in <code>report.json</code>. Chart: (U &middot; &pi; &middot; r&#772;, V &middot; L); K is the ratio
+of the chart Jacobian's singular values.</p>
+</body></html>
+"""
+    target = folder / "report.html"
+    target.write_text(page)
+    return target
