@@ -18,7 +18,7 @@ import numpy as np
 if TYPE_CHECKING:
     import SimpleITK as sitk
 
-__all__ = ["ImageGeometry"]
+__all__ = ["ImageGeometry", "downsample_mask"]
 
 
 def _as_vector(values, name: str) -> np.ndarray:
@@ -160,3 +160,31 @@ class ImageGeometry:
             "origin": list(self.origin),
             "direction": list(self.direction),
         }
+
+
+def downsample_mask(
+    mask: np.ndarray, geometry: ImageGeometry, *, factor: int = 2, pad: int = 0
+) -> tuple[np.ndarray, ImageGeometry]:
+    """Block-downsample a binary mask: a coarse voxel is inside when at least half its fine voxels are.
+
+    Coarse voxel ``k`` covers fine voxels ``factor*k .. factor*k + factor - 1`` (the array is
+    zero-extended to a multiple of ``factor``); ``pad`` adds empty coarse voxels round it.
+
+    Returns
+    -------
+    mask, geometry
+        ``bool`` coarse mask and its grid (spacing times ``factor``, same direction).
+    """
+    inside = np.asarray(mask) != 0
+    shape = [n + (-n % factor) for n in inside.shape]
+    padded = np.zeros(shape, dtype=bool)
+    padded[: inside.shape[0], : inside.shape[1], : inside.shape[2]] = inside
+    blocks = padded.reshape(shape[0] // factor, factor, shape[1] // factor, factor, shape[2] // factor, factor)
+    count = blocks.sum(axis=(1, 3, 5), dtype=np.int32)
+    coarse = count * 2 >= factor**3
+    if pad:
+        coarse = np.pad(coarse, pad)
+    centre = 0.5 * (factor - 1) - pad * factor
+    origin = geometry.zyx_to_lps(np.array([[centre, centre, centre]]))[0]
+    grid = ImageGeometry(coarse.shape, tuple(factor * np.asarray(geometry.spacing)), tuple(origin), geometry.direction)
+    return coarse, grid

@@ -276,29 +276,63 @@ def tube_phantom(
     return Phantom(mask, geometry, truth)
 
 
-# A simplified colon frame in LPS mm (x: patient left, y: posterior, z: superior), from the anal
-# verge through rectum, sigmoid, descending, splenic flexure, transverse, hepatic flexure and
-# ascending colon to the caecal pole, centred on the body axis.
-COLON_FRAME_LPS = np.array(
+# An anatomically ordered colon frame in LPS mm (x: patient left, y: posterior, z: superior)
+# with a lumen radius at each control point: the rectum along the sacrum, the sigmoid loop
+# swinging anteriorly, the descending colon up the left flank, the splenic flexure, the
+# transverse colon sagging anteriorly, the hepatic flexure, the ascending colon down the right
+# flank and the caecum in the right iliac fossa. It fits a 36 cm wide abdomen; segments keep
+# at least 15 mm apart at every scale used here.
+COLON_FRAME = np.array(
     [
-        [0.0, 40.0, -150.0],  # anal verge region (rectum, inferior)
-        [0.0, 55.0, -110.0],  # rectum, hugging the sacrum
-        [10.0, 45.0, -75.0],  # recto-sigmoid junction
-        [-25.0, 0.0, -55.0],  # sigmoid loop swings right and anterior
-        [20.0, -25.0, -40.0],
-        [60.0, 10.0, -45.0],  # descending-sigmoid junction (left iliac fossa)
-        [85.0, 25.0, -10.0],  # descending colon (left, posterior)
-        [95.0, 25.0, 50.0],
-        [90.0, 15.0, 105.0],  # splenic flexure (high, left)
-        [50.0, -30.0, 85.0],  # transverse colon sags anteriorly
-        [0.0, -50.0, 55.0],
-        [-50.0, -30.0, 80.0],
-        [-90.0, 10.0, 95.0],  # hepatic flexure (right)
-        [-95.0, 20.0, 45.0],  # ascending colon (right, posterior)
-        [-90.0, 15.0, -5.0],
-        [-80.0, 0.0, -45.0],  # caecum (right iliac fossa)
-        [-70.0, -10.0, -70.0],  # caecal pole
+        [0.0, 62.0, -178.0, 18.0],
+        [2.0, 76.0, -140.0, 24.0],
+        [4.0, 70.0, -102.0, 22.0],  # rectum
+        [-10.0, 32.0, -72.0, 17.0],
+        [-26.0, -6.0, -56.0, 17.0],
+        [4.0, -38.0, -40.0, 17.0],  # sigmoid
+        [46.0, -40.0, -56.0, 17.0],
+        [76.0, -6.0, -82.0, 17.0],
+        [92.0, 30.0, -62.0, 18.0],
+        [104.0, 46.0, -16.0, 20.0],
+        [108.0, 46.0, 42.0, 21.0],
+        [102.0, 40.0, 98.0, 22.0],  # descending
+        [88.0, 22.0, 140.0, 24.0],
+        [60.0, -14.0, 134.0, 25.0],  # splenic flexure
+        [28.0, -56.0, 92.0, 27.0],
+        [-2.0, -66.0, 62.0, 27.0],
+        [-36.0, -56.0, 80.0, 27.0],  # transverse
+        [-76.0, -16.0, 116.0, 28.0],
+        [-102.0, 20.0, 104.0, 29.0],  # hepatic flexure
+        [-108.0, 40.0, 50.0, 30.0],
+        [-104.0, 40.0, -8.0, 32.0],  # ascending
+        [-96.0, 24.0, -56.0, 35.0],
+        [-86.0, 8.0, -92.0, 30.0],  # caecum, pole
     ]
+)
+COLON_SEGMENTS = (
+    "rectum",
+    "rectum",
+    "rectum",
+    "sigmoid",
+    "sigmoid",
+    "sigmoid",
+    "sigmoid",
+    "sigmoid",
+    "sigmoid",
+    "descending",
+    "descending",
+    "descending",
+    "splenic flexure",
+    "splenic flexure",
+    "transverse",
+    "transverse",
+    "transverse",
+    "hepatic flexure",
+    "hepatic flexure",
+    "ascending",
+    "ascending",
+    "caecum",
+    "caecum",
 )
 
 
@@ -317,26 +351,41 @@ def _catmull_rom(control: np.ndarray, samples_per_segment: int = 200) -> np.ndar
     return np.vstack(pieces)
 
 
-def colon_frame_centreline(scale: float = 1.0, samples_per_segment: int = 200) -> np.ndarray:
-    """Dense LPS samples of :data:`COLON_FRAME_LPS` (scaled about the origin), rectum first."""
-    return _catmull_rom(COLON_FRAME_LPS * scale, samples_per_segment)
+def colon_frame_centreline(scale: float = 1.0, radius_scale: float = 1.0, *, smoothing_mm: float = 35.0,
+                           step_mm: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+    """Dense LPS samples of :data:`COLON_FRAME` (positions scaled about the origin) and the radius at each.
+
+    The Catmull-Rom curve through the control points is smoothed along its length (Gaussian,
+    ``smoothing_mm``; the end points stay) so that no bend is much tighter than the lumen is wide.
+    """
+    frame = np.column_stack([COLON_FRAME[:, :3] * scale, COLON_FRAME[:, 3] * radius_scale])
+    dense = _catmull_rom(frame, 200)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense[:, :3], axis=0), axis=1))])
+    s = np.arange(0.0, arc[-1], step_mm)
+    samples = np.stack([np.interp(s, arc, dense[:, k]) for k in range(4)], axis=1)
+    if smoothing_mm > 0:
+        from scipy.ndimage import gaussian_filter1d
+
+        sigma = smoothing_mm / step_mm
+        pad = min(int(4 * sigma), len(samples) - 2)
+        # odd reflection about each end keeps the end points and their direction
+        extended = np.vstack([2 * samples[0] - samples[pad:0:-1], samples, 2 * samples[-1] - samples[-2:-pad - 2:-1]])
+        samples = gaussian_filter1d(extended, sigma, axis=0)[pad:-pad]
+    return samples[:, :3], samples[:, 3]
 
 
 def colon_frame_phantom(
-    *, spacing=(0.8, 0.8, 0.7), radius_range_mm=(22.0, 36.0), scale: float = 1.6, margin_mm: float = 5.0
+    *, spacing=(0.8, 0.8, 0.7), scale: float = 1.1, radius_scale: float = 1.25, margin_mm: float = 5.0
 ) -> Phantom:
-    """Large insufflated-colon-like lumen: a tube along an anatomical colon frame.
+    """Large insufflated-colon-like lumen: a tube of anatomical calibre along :data:`COLON_FRAME`.
 
-    With the defaults (1.35 m long, radius 22-36 mm) it holds about 8 million voxels at
+    With the defaults it is 1.1 m long, about 30 x 22 x 41 cm, and holds about 8 million voxels at
     0.8 x 0.8 x 0.7 mm, the size of an insufflated CT colonography colon; the benchmarks use it.
     """
-    points = colon_frame_centreline(scale)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-    low, high = radius_range_mm
-    # narrow rectum and sigmoid, wide caecum, with a slow variation in between
-    radius = low + (high - low) * (0.5 * (arc / arc[-1]) + 0.5 * np.sin(5 * np.pi * arc / arc[-1]) ** 2)
+    points, radius = colon_frame_centreline(scale, radius_scale)
     geometry = _grid_around(points, float(radius.max()) + margin_mm, spacing)
     mask = curve_tube_mask(points, radius, geometry)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
     truth = {
         "kind": "colon-frame",
         "closed": False,

@@ -35,13 +35,14 @@ from . import quality as quality_stage
 from . import surface as surface_stage
 from . import tcoords as tcoords_stage
 from .errors import InputError
-from .geometry import ImageGeometry
+from .geometry import ImageGeometry, downsample_mask
 from .surface import polydata_points, polydata_triangles
 
 __all__ = ["STAGES", "Parameters", "Result", "texture_mask"]
 
 STAGES = ("prepare", "surface", "centreline", "laplace", "correspondence", "texture", "quality")
 CROP_MARGIN_VOXELS = 3  # empty voxels kept round the lumen (the Laplace boundary layer needs one)
+AUTO_COARSE_CENTRELINE_VOXELS = 4_000_000  # above this, the centreline is traced on a grid twice as coarse
 
 Progress = Callable[[str, float], None]
 
@@ -61,6 +62,9 @@ class Parameters:
         0.05, "quadric decimation regularisation against needle triangles (0: off)"
     )
     relaxation_iterations: int = _param(10, "light smoothing iterations after decimation that even out triangles")
+    centreline_grid: int = _param(
+        0, "trace the centreline on a grid this many times coarser (0: 2 above 4 million lumen voxels, else 1)"
+    )
     speed_power: float = _param(
         2.0, "fast-marching speed is the distance map to this power (1: the paper's plain distance)"
     )
@@ -102,6 +106,7 @@ class Parameters:
                 "backtracking must be 'max-distance' or 'steepest-descent'",
             ),
             (self.speed_power > 0, "speed_power must be > 0"),
+            (self.centreline_grid in (0, 1, 2, 3, 4), "centreline_grid must be 0 (auto) or 1 to 4"),
             (self.centreline_smoothing_mm >= 0, "centreline_smoothing_mm must be >= 0"),
             (self.spline_control_spacing_mm > 0, "spline_control_spacing_mm must be > 0"),
             (self.centreline_sample_spacing_mm > 0, "centreline_sample_spacing_mm must be > 0"),
@@ -306,7 +311,15 @@ def _prepare(mask: np.ndarray, geometry: ImageGeometry, rectum, caecum, closed: 
     del component
     filled = 0
     if parameters.fill_holes:
-        solid = ndimage.binary_fill_holes(cropped)
+        # ITK's face-connected hole filling: same result as scipy's binary_fill_holes, four times faster
+        import SimpleITK as sitk
+
+        solid = (
+            sitk.GetArrayFromImage(
+                sitk.BinaryFillhole(sitk.GetImageFromArray(cropped.astype(np.uint8)), fullyConnected=False)
+            )
+            != 0
+        )
         filled = int(np.count_nonzero(solid) - np.count_nonzero(cropped))
         cropped = solid
     crop_geometry = geometry.crop(lower, upper)
@@ -397,43 +410,18 @@ def texture_mask(
         )
 
     with stage("centreline"):
-        distance = centreline_stage.distance_map(lumen, grid)
-        thickest = float(distance.max())
-        if thickest < 1.5 * max(grid.spacing):
-            msg = (
-                f"the lumen is at most {2 * thickest:.1f} mm across; a colon needs to be several voxels "
-                f"({max(grid.spacing):.2f} mm) wide"
-            )
-            raise InputError(msg)
-        voxels = dict(prepared["voxels"])
-        endpoints = prepared["endpoints"]
-        inside = lumen != 0
-        if closed:
-            path = centreline_stage.closed_loop_path(
-                inside, distance, grid, rule=parameters.backtracking, speed_power=parameters.speed_power
-            )
-            start = grid.zyx_to_lps(voxels["rectum"][None, :])[0] if "rectum" in voxels else None
-        else:
-            voxels = _open_endpoints(inside, distance, grid, voxels, endpoints)
-            path = centreline_stage.open_path(
-                inside,
-                distance,
-                grid,
-                voxels["rectum"],
-                voxels["caecum"],
-                rule=parameters.backtracking,
-                speed_power=parameters.speed_power,
-            )
-            start = None
-        path_lps = grid.zyx_to_lps(path)
+        factor = parameters.centreline_grid or (2 if np.count_nonzero(lumen) > AUTO_COARSE_CENTRELINE_VOXELS else 1)
+        path_lps, voxels, distance, distance_grid = _centreline_path(
+            lumen, grid, prepared["voxels"], prepared["endpoints"], closed, parameters, factor
+        )
         extension = {"rectum_mm": 0.0, "caecum_mm": 0.0}
         if parameters.extend_ends and not closed:
-            path_lps, head, tail = centreline_stage.extend_to_walls(path_lps, distance, grid)
+            path_lps, head, tail = centreline_stage.extend_to_walls(path_lps, distance, distance_grid)
             extension = {"rectum_mm": round(head, 2), "caecum_mm": round(tail, 2)}
-        for name, voxel in voxels.items():
-            endpoints.setdefault(name, {"source": "given"})["used_lps"] = [
-                round(float(x), 3) for x in grid.zyx_to_lps(np.asarray(voxel)[None, :])[0]
-            ]
+        endpoints = prepared["endpoints"]
+        for name, point in voxels.items():
+            endpoints.setdefault(name, {"source": "given"})["used_lps"] = [round(float(x), 3) for x in point]
+        start = voxels.get("rectum") if closed else None
         centreline = centreline_stage.build_centreline(
             path_lps,
             closed=closed,
@@ -442,6 +430,7 @@ def texture_mask(
             sample_spacing_mm=parameters.centreline_sample_spacing_mm,
             start_lps=start,
         )
+        surface_distance = distance if factor == 1 else None
 
     with stage("laplace"):
         centre_flat, centre_lps = correspondence_stage.voxelise_centreline(centreline, lumen, grid)
@@ -451,9 +440,9 @@ def texture_mask(
             grid,
             tolerance=parameters.laplace_tolerance,
             solver=parameters.laplace_solver,
-            surface_distance=distance,
+            surface_distance=surface_distance,
         )
-        del distance
+        del distance, surface_distance
 
     with stage("correspondence"):
         correspondence = correspondence_stage.eulerian_correspondence(domain, grid, laplace, centre_lps)
@@ -507,6 +496,7 @@ def texture_mask(
             "triangles": int(surface.GetNumberOfPolys()),
         },
         "centreline_length_mm": round(float(centreline.length), 3),
+        "centreline_grid_factor": factor,
         "centreline_extension": extension,
         "texture_v_repeats": v_repeats,
         "centreline_holonomy_deg": round(float(np.degrees(centreline.holonomy)), 4),
@@ -519,6 +509,68 @@ def texture_mask(
         "timings_s": stage.timings,
     }
     return Result(surface, centreline, centreline.to_polydata(), report, lumen, grid)
+
+
+def _centreline_path(
+    lumen: np.ndarray,
+    grid: ImageGeometry,
+    voxels: dict,
+    endpoints: dict,
+    closed: bool,
+    parameters: Parameters,
+    factor: int,
+):
+    """Voxel centreline (LPS) found on the lumen grid, or on one ``factor`` times coarser.
+
+    Returns the path, the endpoints used (LPS), the distance map and the grid it was computed on.
+    """
+    if factor > 1:
+        work, work_grid = downsample_mask(lumen, grid, factor=factor, pad=1)
+        voxels = {
+            name: _nearest_inside(work, np.rint(work_grid.lps_to_zyx(grid.zyx_to_lps(v[None, :]))[0]).astype(int))
+            for name, v in voxels.items()
+        }
+    else:
+        work, work_grid = lumen != 0, grid
+    distance = centreline_stage.distance_map(work, work_grid)
+    thickest = float(distance.max())
+    if thickest < 1.5 * max(grid.spacing):
+        msg = (
+            f"the lumen is at most {2 * thickest:.1f} mm across; a colon needs to be several voxels "
+            f"({max(grid.spacing):.2f} mm) wide"
+        )
+        raise InputError(msg)
+    if closed:
+        path = centreline_stage.closed_loop_path(
+            work, distance, work_grid, rule=parameters.backtracking, speed_power=parameters.speed_power
+        )
+    else:
+        voxels = _open_endpoints(work, distance, work_grid, voxels, endpoints)
+        path = centreline_stage.open_path(
+            work,
+            distance,
+            work_grid,
+            voxels["rectum"],
+            voxels["caecum"],
+            rule=parameters.backtracking,
+            speed_power=parameters.speed_power,
+        )
+    used = {name: work_grid.zyx_to_lps(np.asarray(v)[None, :])[0] for name, v in voxels.items()}
+    return work_grid.zyx_to_lps(path), used, distance, work_grid
+
+
+def _nearest_inside(mask: np.ndarray, voxel: np.ndarray, reach: int = 2) -> np.ndarray:
+    """``voxel`` if inside ``mask``, else the nearest inside voxel within ``reach`` voxels."""
+    shape = np.asarray(mask.shape)
+    voxel = np.clip(voxel, 0, shape - 1)
+    if mask[tuple(voxel)]:
+        return voxel
+    lower, upper = np.maximum(voxel - reach, 0), np.minimum(voxel + reach + 1, shape)
+    candidates = np.argwhere(mask[lower[0] : upper[0], lower[1] : upper[1], lower[2] : upper[2]]) + lower
+    if candidates.size == 0:
+        msg = "an endpoint lies in a part of the lumen too thin to follow"
+        raise InputError(msg)
+    return candidates[np.argmin(np.linalg.norm(candidates - voxel, axis=1))]
 
 
 def _open_endpoints(

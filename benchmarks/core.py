@@ -36,10 +36,19 @@ r = pipeline.texture_mask(p.mask, p.geometry, rectum=p.truth['rectum_lps'], caec
 """,
 }
 SUFFIX = """
+import numpy as np
+from scipy.spatial import cKDTree
 t = r.report['timings_s']
+error = float('nan')
+if 'p' in dir() and 'centreline_lps' in p.truth:
+    c = r.centreline
+    e = r.report['centreline_extension']
+    keep = (c.arc_length >= e['rectum_mm'] + 1) & (c.arc_length <= c.length - e['caecum_mm'] - 1)
+    error = float(cKDTree(np.asarray(p.truth['centreline_lps'])).query(c.points[keep])[0].mean())
 RESULT = {'voxels': r.report['counts']['lumen_voxels'], 'triangles': r.report['counts']['triangles'],
           'total_s': sum(t.values()), **{k + '_s': v for k, v in t.items()},
-          'folded': r.report['quality']['folded_triangles'], 'tears': r.report['quality']['tears']}
+          'folded': r.report['quality']['folded_triangles'], 'tears': r.report['quality']['tears'],
+          'centreline_error_mm': error, 'grid': r.report['centreline_grid_factor']}
 """
 
 
@@ -58,7 +67,8 @@ def main(selected: list[str]) -> None:
     columns += [
         (f"{s}_s", s) for s in ("prepare", "surface", "centreline", "laplace", "correspondence", "texture", "quality")
     ]
-    columns += [("total_s", "total s"), ("peak_gb", "peak GB")]
+    columns += [("total_s", "total s"), ("peak_gb", "peak GB"), ("grid", "centreline grid"),
+                ("centreline_error_mm", "centreline error mm"), ("folded", "folded"), ("tears", "tears")]
     print()
     print(table(rows, columns))
 
