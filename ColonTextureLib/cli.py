@@ -55,6 +55,32 @@ def _add_parameters(parser: argparse.ArgumentParser) -> None:
             )
 
 
+def _add_segmentation_parameters(parser: argparse.ArgumentParser) -> None:
+    from .segmentation import SegmentationParameters
+
+    group = parser.add_argument_group("CT segmentation parameters (CT input only; recorded in report.json)")
+    for spec in dataclasses.fields(SegmentationParameters):
+        unit = f" [{spec.metadata['unit']}]" if spec.metadata.get("unit") else ""
+        group.add_argument(
+            "--" + spec.name.replace("_", "-"),
+            dest="seg_" + spec.name,
+            type=type(spec.default),
+            default=None,
+            help=f"{spec.metadata['help']}{unit} (default: {spec.default})",
+        )
+
+
+def _segmentation_parameters_from(args: argparse.Namespace):
+    from .segmentation import SegmentationParameters
+
+    given = {
+        f.name: getattr(args, "seg_" + f.name)
+        for f in dataclasses.fields(SegmentationParameters)
+        if getattr(args, "seg_" + f.name) is not None
+    }
+    return SegmentationParameters(**given)
+
+
 def _parameters_from(args: argparse.Namespace):
     from .pipeline import Parameters
 
@@ -77,13 +103,36 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--mask", action="store_true", help="the input is a binary colon mask (nonzero = lumen)")
     run.add_argument("--rectum", **_point("rectum"))
     run.add_argument("--caecum", **_point("caecum"))
+    run.add_argument(
+        "--seed",
+        action="append",
+        nargs=3,
+        type=float,
+        default=[],
+        metavar=("X", "Y", "Z"),
+        help="extra point inside the colon (CT input; repeat for colons split by collapsed segments)",
+    )
+    run.add_argument(
+        "--position",
+        choices=("supine", "prone", "left-decubitus", "right-decubitus"),
+        default=None,
+        help="patient position for the vertical filter (CT input; default: the DICOM Patient Position, else supine)",
+    )
+    run.add_argument(
+        "--roi",
+        nargs=6,
+        type=float,
+        metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
+        help="process only this LPS box (mm)",
+    )
     run.add_argument("--closed", action="store_true", help="the lumen is a closed loop (torus phantom)")
     run.add_argument("--quiet", action="store_true", help="no progress output")
     run.add_argument("--report-html", action="store_true", help="also write the visual QC report DIR/report.html")
     _add_parameters(run)
+    _add_segmentation_parameters(run)
 
     phantom = commands.add_parser("phantom", help="write an analytic phantom mask and its truth JSON")
-    phantom.add_argument("kind", choices=("torus", "tube"))
+    phantom.add_argument("kind", choices=("torus", "tube", "abdomen"))
     phantom.add_argument("--out", required=True, type=Path, metavar="FILE", help="mask file (.nrrd, .nii.gz, .mha)")
     phantom.add_argument(
         "--spacing",
@@ -104,7 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="colon-like tube radius range [mm] (default 10 25)",
     )
 
-    demo = commands.add_parser("demo", help="run the whole pipeline on a built-in phantom and render a picture")
+    demo = commands.add_parser("demo", help="build a synthetic CT colonography scan, run the whole pipeline, render it")
     demo.add_argument(
         "--out",
         type=Path,
@@ -219,23 +268,39 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 class _StageProgress:
-    """A bar per stage on a terminal: stage name, bar and elapsed time (nothing when piped)."""
+    """A bar per stage on a terminal: stage name, bar and elapsed time (nothing when piped).
+
+    On a terminal too narrow for a bar (or reporting no width), one plain line per finished stage.
+    """
 
     def __init__(self, enabled: bool, stages) -> None:
+        import shutil
+
         self.enabled = enabled and sys.stderr.isatty()
         self.stages = list(stages)
         self.bar = None
+        self.started = 0.0
+        self.plain = shutil.get_terminal_size(fallback=(0, 0)).columns < 40
+
+    def _label(self, stage: str) -> str:
+        index = self.stages.index(stage) + 1 if stage in self.stages else 0
+        return f"[{index}/{len(self.stages)}] {stage:<14}"
 
     def __call__(self, stage: str, fraction: float) -> None:
         if not self.enabled:
             return
+        if self.plain:
+            if fraction <= 0.0:
+                self.started = time.perf_counter()
+            elif fraction >= 1.0:
+                sys.stderr.write(f"{self._label(stage)} done in {time.perf_counter() - self.started:.1f} s\n")
+            return
         from tqdm import tqdm
 
         if fraction <= 0.0:
-            index = self.stages.index(stage) + 1 if stage in self.stages else 0
             self.bar = tqdm(
                 total=1.0,
-                desc=f"[{index}/{len(self.stages)}] {stage:<14}",
+                desc=self._label(stage),
                 file=sys.stderr,
                 leave=True,
                 bar_format="{desc} |{bar:24}| {elapsed}",
@@ -273,41 +338,95 @@ def _write_outputs(result, folder: Path) -> None:
     write_json(result.report, folder / "report.json")
 
 
+# processing needs about this many bytes per input voxel (measured peaks, with headroom; benchmarks/)
+BYTES_PER_VOXEL = {"ct": 40.0, "mask": 30.0}
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .io import atomic_output_dir, image_to_array, input_sha256, read_image
-    from .pipeline import STAGES, texture_mask
+    from .io import (
+        atomic_output_dir,
+        check_memory,
+        crop_to_roi,
+        image_information,
+        image_to_array,
+        input_sha256,
+        read_image,
+    )
+    from .pipeline import CT_STAGES, STAGES, texture_ct, texture_mask
 
     if args.out.exists() and not args.out.is_dir():
         msg = f"--out '{args.out}' exists and is not a folder"
         raise InputError(msg)
     parameters = _parameters_from(args)
+    segmentation_parameters = None if args.mask else _segmentation_parameters_from(args)
+    header = image_information(args.input)
+    if header["size"] is not None and args.roi is None:
+        check_memory(int(np.prod(header["size"])), BYTES_PER_VOXEL["mask" if args.mask else "ct"], f"'{args.input}'")
     image = read_image(args.input)
+    if args.roi is not None:
+        image = crop_to_roi(image, args.roi)
+        check_memory(int(np.prod(image.GetSize())), BYTES_PER_VOXEL["mask" if args.mask else "ct"], "the --roi box")
     array, geometry = image_to_array(image)
-    if not args.mask:
-        values = np.unique(array[:: max(1, array.shape[0] // 8)])
-        if values.size <= 2 and values.min() >= 0:
-            msg = "the input holds only the values {} - it looks like a binary mask; add --mask".format(
-                ", ".join(f"{v:g}" for v in values)
-            )
-            raise InputError(msg)
-        msg = "CT input is not supported yet; pass a binary colon mask with --mask"
-        raise InputError(msg)
-    progress = _progress(not args.quiet, STAGES)
     start = time.perf_counter()
-    result = texture_mask(
-        array,
-        geometry,
-        rectum=args.rectum,
-        caecum=args.caecum,
-        closed=args.closed,
-        parameters=parameters,
-        progress=progress,
-    )
+    if args.mask:
+        if args.seed:
+            msg = "--seed is for CT input; with --mask the lumen is given"
+            raise InputError(msg)
+        progress = _progress(not args.quiet, STAGES)
+        result = texture_mask(
+            array,
+            geometry,
+            rectum=args.rectum,
+            caecum=args.caecum,
+            closed=args.closed,
+            parameters=parameters,
+            progress=progress,
+        )
+        mode, position = "mask", None
+    else:
+        if args.closed:
+            msg = "--closed needs a mask (--mask); CT input is an open colon"
+            raise InputError(msg)
+        from .ct_phantom import DICOM_POSITIONS
+
+        dicom_position = (
+            image.GetMetaData("0018|5100").strip() if image.HasMetaDataKey("0018|5100") else header.get("position", "")
+        )
+        position = args.position or DICOM_POSITIONS.get(dicom_position.upper(), "supine")
+        progress = _progress(not args.quiet, CT_STAGES)
+        result = texture_ct(
+            array,
+            geometry,
+            rectum=args.rectum,
+            caecum=args.caecum,
+            seeds=args.seed,
+            position=position,
+            parameters=parameters,
+            segmentation_parameters=segmentation_parameters,
+            progress=progress,
+        )
+        result.report["segmentation"]["position_source"] = (
+            "--position"
+            if args.position
+            else ("DICOM Patient Position" if dicom_position in DICOM_POSITIONS else "default (supine)")
+        )
+        mode = "ct"
     result.report["input"].update(
-        {"path": str(Path(args.input).absolute()), "sha256": input_sha256(args.input), "mode": "mask"}
+        {
+            "path": str(Path(args.input).absolute()),
+            "sha256": input_sha256(args.input),
+            "mode": mode,
+            "roi_lps": args.roi,
+        }
     )
     with atomic_output_dir(args.out) as staging:
         _write_outputs(result, staging)
+        if result.segmentation is not None:
+            import SimpleITK as sitk
+
+            sitk.WriteImage(
+                geometry.to_sitk(result.segmentation.astype(np.uint8)), str(staging / "segmentation.nrrd"), True
+            )
         if args.report_html:
             from .qc import write_qc_report
 
@@ -332,6 +451,8 @@ def _cmd_phantom(args: argparse.Namespace) -> int:
     if min(args.spacing) <= 0:
         msg = "--spacing must be positive millimetres"
         raise InputError(msg)
+    if args.kind == "abdomen":
+        return _write_abdomen(args)
     try:
         if args.kind == "torus":
             phantom = phantoms.torus_phantom(
@@ -346,26 +467,83 @@ def _cmd_phantom(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_abdomen(args: argparse.Namespace) -> int:
+    import json
+
+    import SimpleITK as sitk
+
+    from .ct_phantom import abdomen_phantom
+
+    if min(args.size) < 32 or int(np.prod(args.size)) > 400_000_000:
+        msg = "--size must be at least 32 voxels per axis and at most 400 million voxels in all"
+        raise InputError(msg)
+    phantom = abdomen_phantom(
+        size=tuple(args.size), spacing=tuple(args.spacing), position=args.position, seed=args.seed
+    )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    stem = args.out.name.split(".")[0]
+    truth_path = args.out.with_name(stem + "_truth.nrrd")
+    sitk.WriteImage(phantom.geometry.to_sitk(phantom.mask), str(args.out), True)
+    sitk.WriteImage(phantom.geometry.to_sitk(phantom.truth["lumen_mask"]), str(truth_path), True)
+    info = {k: v for k, v in phantom.truth.items() if k not in ("lumen_mask", "fluid_mask")}
+    info["geometry"] = phantom.geometry.to_dict()
+    json_path = args.out.with_name(stem + ".json")
+    json_path.write_text(json.dumps(info, indent=1))
+    sys.stderr.write(f"wrote {args.out} (CT), {truth_path} (truth lumen) and {json_path} (endpoints)\n")
+    return 0
+
+
+DEMO_SIZE, DEMO_SPACING = (288, 288, 256), (1.25, 1.25, 1.75)  # the default field of view, coarser
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from . import phantoms
+    import SimpleITK as sitk
+
+    from .ct_phantom import abdomen_phantom
     from .io import atomic_output_dir
-    from .pipeline import STAGES, texture_mask
+    from .pipeline import CT_STAGES, texture_ct
     from .render import render_png
 
+    start = time.perf_counter()
     if not args.quiet:
-        sys.stderr.write("building the colon-like tube phantom (0.7 x 0.7 x 1.0 mm)...\n")
-    tube = phantoms.tube_phantom()
-    progress = _progress(not args.quiet, STAGES)
-    result = texture_mask(
-        tube.mask, tube.geometry, rectum=tube.truth["rectum_lps"], caecum=tube.truth["caecum_lps"], progress=progress
+        sys.stderr.write(
+            f"building a synthetic CT colonography scan ({DEMO_SIZE[0]} x {DEMO_SIZE[1]} x {DEMO_SIZE[2]}, "
+            f"{DEMO_SPACING[0]} x {DEMO_SPACING[1]} x {DEMO_SPACING[2]} mm, supine)...\n"
+        )
+    phantom = abdomen_phantom(size=DEMO_SIZE, spacing=DEMO_SPACING)
+    progress = _progress(not args.quiet, CT_STAGES)
+    result = texture_ct(
+        phantom.mask,
+        phantom.geometry,
+        rectum=phantom.truth["rectum_lps"],
+        caecum=phantom.truth["caecum_lps"],
+        progress=progress,
     )
-    result.report["input"].update({"path": "built-in colon-like tube phantom", "mode": "mask"})
+    result.report["input"].update({"path": "built-in synthetic CT colonography scan", "mode": "ct"})
     with atomic_output_dir(args.out) as staging:
-        phantoms.write_phantom(tube, staging / "phantom.nrrd")
+        sitk.WriteImage(phantom.geometry.to_sitk(phantom.mask), str(staging / "ct.nrrd"), True)
+        sitk.WriteImage(phantom.geometry.to_sitk(result.segmentation), str(staging / "segmentation.nrrd"), True)
         _write_outputs(result, staging)
         render_png(result.surface, staging / "colon.png", texture="checker", method="mirrored", view="outside")
+        render_png(result.surface, staging / "colon_two_texture.png", texture="mucosa", method="two-texture")
+        render_png(
+            result.surface,
+            staging / "endoscopic.png",
+            texture="mucosa",
+            method="two-texture",
+            view="endoscopic",
+            v=0.55,
+            centreline=result.centreline_polydata,
+        )
     if not args.quiet:
-        sys.stderr.write(f"wrote {args.out}/colon.vtp, centreline.vtp, report.json and colon.png\n")
+        q = result.report["quality"]
+        sys.stderr.write(
+            f"wrote {args.out}/: ct.nrrd, segmentation.nrrd, colon.vtp, centreline.vtp, report.json, "
+            f"colon.png (checkerboard on U1, V), colon_two_texture.png, endoscopic.png\n"
+            f"colon {result.report['centreline_length_mm']:.0f} mm, "
+            f"{result.report['counts']['triangles']} triangles, {q['folded_triangles']} folded, "
+            f"{q['tears']} tears, {time.perf_counter() - start:.0f} s\n"
+        )
     return 0
 
 

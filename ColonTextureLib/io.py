@@ -25,6 +25,10 @@ from .geometry import ImageGeometry
 
 __all__ = [
     "atomic_output_dir",
+    "available_memory_bytes",
+    "check_memory",
+    "crop_to_roi",
+    "image_information",
     "image_to_array",
     "input_sha256",
     "read_image",
@@ -262,3 +266,70 @@ def atomic_output_dir(out_dir: str | os.PathLike) -> Iterator[Path]:
             os.replace(item, target)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+
+
+def image_information(path: str | os.PathLike) -> dict:
+    """Size, spacing and the DICOM patient position of an image, from its header alone (no pixels read)."""
+    path = Path(path)
+    if not path.exists():
+        msg = f"'{path}' does not exist"
+        raise InputError(msg)
+    reader = sitk.ImageFileReader()
+    if path.is_dir():
+        series = sitk.ImageSeriesReader.GetGDCMSeriesIDs(str(path))
+        files = sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(path), series[0]) if series else ()
+        if not files:
+            return {"size": None, "position": ""}
+        reader.SetFileName(files[0])
+        count = len(files)
+    else:
+        reader.SetFileName(str(path))
+        count = None
+    try:
+        reader.ReadImageInformation()
+    except RuntimeError as error:
+        msg = f"cannot read '{path}' as an image: {_first_line(error)}"
+        raise InputError(msg) from error
+    size = list(reader.GetSize())
+    if count is not None:
+        size = [*size[:2], count]
+    position = reader.GetMetaData("0018|5100").strip() if reader.HasMetaDataKey("0018|5100") else ""
+    return {"size": size, "spacing": list(reader.GetSpacing()), "position": position}
+
+
+def available_memory_bytes() -> int | None:
+    """Memory the system can still give this process (Linux MemAvailable), or None if unknown."""
+    try:
+        with open("/proc/meminfo") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+def check_memory(voxels: int, bytes_per_voxel: float, what: str) -> None:
+    """Refuse a volume whose processing would not fit in the available memory (before allocating it)."""
+    available = available_memory_bytes()
+    need = voxels * bytes_per_voxel
+    if available is not None and need > 0.9 * available:
+        msg = (
+            f"{what} has {voxels / 1e6:.0f} million voxels and needs about {need / 2**30:.1f} GB, but only "
+            f"{available / 2**30:.1f} GB are available; crop it to a region of interest round the colon with "
+            "--roi X0 Y0 Z0 X1 Y1 Z1 (LPS mm)"
+        )
+        raise InputError(msg)
+
+
+def crop_to_roi(image: sitk.Image, roi_lps) -> sitk.Image:
+    """The part of ``image`` inside the LPS box ``(x0, y0, z0, x1, y1, z1)``."""
+    roi = np.asarray(roi_lps, dtype=float).reshape(2, 3)
+    corners = np.array([[x, y, z] for x in roi[:, 0] for y in roi[:, 1] for z in roi[:, 2]])
+    index = np.array([image.TransformPhysicalPointToContinuousIndex(tuple(c)) for c in corners])
+    lower = np.clip(np.floor(index.min(axis=0)).astype(int), 0, np.asarray(image.GetSize()) - 1)
+    upper = np.clip(np.ceil(index.max(axis=0)).astype(int) + 1, 1, np.asarray(image.GetSize()))
+    if np.any(upper - lower < 2):
+        msg = f"--roi {list(roi.ravel())} does not overlap the image"
+        raise InputError(msg)
+    return sitk.RegionOfInterest(image, [int(n) for n in upper - lower], [int(i) for i in lower])

@@ -351,8 +351,9 @@ def _catmull_rom(control: np.ndarray, samples_per_segment: int = 200) -> np.ndar
     return np.vstack(pieces)
 
 
-def colon_frame_centreline(scale: float = 1.0, radius_scale: float = 1.0, *, smoothing_mm: float = 35.0,
-                           step_mm: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+def colon_frame_centreline(
+    scale: float = 1.0, radius_scale: float = 1.0, *, smoothing_mm: float = 35.0, step_mm: float = 0.25
+) -> tuple[np.ndarray, np.ndarray]:
     """Dense LPS samples of :data:`COLON_FRAME` (positions scaled about the origin) and the radius at each.
 
     The Catmull-Rom curve through the control points is smoothed along its length (Gaussian,
@@ -369,7 +370,9 @@ def colon_frame_centreline(scale: float = 1.0, radius_scale: float = 1.0, *, smo
         sigma = smoothing_mm / step_mm
         pad = min(int(4 * sigma), len(samples) - 2)
         # odd reflection about each end keeps the end points and their direction
-        extended = np.vstack([2 * samples[0] - samples[pad:0:-1], samples, 2 * samples[-1] - samples[-2:-pad - 2:-1]])
+        extended = np.vstack(
+            [2 * samples[0] - samples[pad:0:-1], samples, 2 * samples[-1] - samples[-2 : -pad - 2 : -1]]
+        )
         samples = gaussian_filter1d(extended, sigma, axis=0)[pad:-pad]
     return samples[:, :3], samples[:, 3]
 

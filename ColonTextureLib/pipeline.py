@@ -38,9 +38,10 @@ from .errors import InputError
 from .geometry import ImageGeometry, downsample_mask
 from .surface import polydata_points, polydata_triangles
 
-__all__ = ["STAGES", "Parameters", "Result", "texture_mask"]
+__all__ = ["CT_STAGES", "STAGES", "Parameters", "Result", "texture_ct", "texture_mask"]
 
 STAGES = ("prepare", "surface", "centreline", "laplace", "correspondence", "texture", "quality")
+CT_STAGES = ("segment", *STAGES)
 CROP_MARGIN_VOXELS = 3  # empty voxels kept round the lumen (the Laplace boundary layer needs one)
 AUTO_COARSE_CENTRELINE_VOXELS = 4_000_000  # above this, the centreline is traced on a grid twice as coarse
 
@@ -163,6 +164,7 @@ class Result:
     report: dict
     lumen: np.ndarray
     lumen_geometry: ImageGeometry
+    segmentation: np.ndarray | None = None  # the CT front end's colon mask on the CT grid
 
 
 class _Stages:
@@ -618,3 +620,71 @@ def _attach_field_data(surface: vtk.vtkPolyData, points: np.ndarray, centreline:
         array.SetName(name)
         surface.GetFieldData().AddArray(array)
     return v_repeats
+
+
+def texture_ct(
+    ct,
+    geometry: ImageGeometry | None = None,
+    *,
+    rectum=None,
+    caecum=None,
+    seeds=(),
+    position: str = "supine",
+    parameters: Parameters | None = None,
+    segmentation_parameters=None,
+    progress: Progress | None = None,
+) -> Result:
+    """Textured colon surface from a CT colonography scan (section 2.1 then the mask pipeline).
+
+    Parameters
+    ----------
+    ct
+        ``[z, y, x]`` CT in HU with ``geometry``, or a 3D SimpleITK image.
+    geometry
+        Grid of ``ct`` (omit for a SimpleITK image).
+    rectum, caecum, seeds
+        Points in LPS mm inside the colon (see :func:`ColonTextureLib.segmentation.segment_colon`).
+    position
+        Patient position (gravity for the vertical filter).
+    parameters, segmentation_parameters
+        :class:`Parameters` and :class:`~ColonTextureLib.segmentation.SegmentationParameters`.
+    progress
+        ``progress(stage, fraction)``, with the stages of :data:`CT_STAGES`.
+
+    Returns
+    -------
+    Result
+        With ``segmentation`` (the colon mask on the CT grid) and the segmentation report under
+        ``report["segmentation"]``.
+    """
+    from .segmentation import segment_colon
+
+    if geometry is None:
+        import SimpleITK as sitk
+
+        if not isinstance(ct, sitk.Image):
+            msg = "give the geometry of a numpy CT (or pass a SimpleITK image)"
+            raise TypeError(msg)
+        geometry = ImageGeometry.from_sitk(ct)
+        ct = sitk.GetArrayFromImage(ct)
+    if progress:
+        progress("segment", 0.0)
+    start = time.perf_counter()
+    segmented = segment_colon(
+        np.asarray(ct),
+        geometry,
+        rectum=rectum,
+        caecum=caecum,
+        seeds=seeds,
+        position=position,
+        parameters=segmentation_parameters,
+        progress=progress,
+    )
+    elapsed = round(time.perf_counter() - start, 3)
+    result = texture_mask(
+        segmented.mask, geometry, rectum=rectum, caecum=caecum, parameters=parameters, progress=progress
+    )
+    result.segmentation = segmented.mask
+    result.report["segmentation"] = segmented.report
+    result.report["timings_s"] = {"segment": elapsed, **result.report["timings_s"]}
+    return result

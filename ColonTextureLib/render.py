@@ -249,7 +249,7 @@ def camera_for_view(
         if abs(direction @ up) > 0.95:
             up = np.array([0.0, -1.0, 0.0])
         camera.SetViewAngle(30.0)
-        distance = radius / np.tan(np.radians(15.0)) * 1.05
+        distance = radius / np.tan(np.radians(15.0)) * 0.8  # the bounding sphere is loose for a colon
         camera.SetFocalPoint(*centre)
         camera.SetPosition(*(centre + distance * direction))
         camera.SetViewUp(*up)

@@ -67,8 +67,14 @@ def main(selected: list[str]) -> None:
     columns += [
         (f"{s}_s", s) for s in ("prepare", "surface", "centreline", "laplace", "correspondence", "texture", "quality")
     ]
-    columns += [("total_s", "total s"), ("peak_gb", "peak GB"), ("grid", "centreline grid"),
-                ("centreline_error_mm", "centreline error mm"), ("folded", "folded"), ("tears", "tears")]
+    columns += [
+        ("total_s", "total s"),
+        ("peak_gb", "peak GB"),
+        ("grid", "centreline grid"),
+        ("centreline_error_mm", "centreline error mm"),
+        ("folded", "folded"),
+        ("tears", "tears"),
+    ]
     print()
     print(table(rows, columns))
 

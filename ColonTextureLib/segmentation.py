@@ -1,0 +1,486 @@
+"""Paper section 2.1: the colon lumen (air and tagged fluid) from a CT colonography scan.
+
+1. Outside air (connected to the image border, on a coarse grid so a rectal tube does not join
+   it to the colon) and lung-density air components are set aside.
+2. Curvature anisotropic diffusion (ITK) smooths the CT, restricted to the box round the colon
+   air candidates (the filter dominates the run time otherwise), with a time step stable for the
+   voxel spacing.
+3. Thresholds give air (<= -800 HU) and tagged fluid (>= +200 HU).
+4. The vertical filter merges the partial-volume layer between air above and fluid below: along
+   gravity (from the patient position and the direction cosines, not the array axes), a voxel
+   lying within ``interface_gap_mm`` below air and above fluid joins the lumen.
+5. The colon is the labelled component holding the rectum, caecum and seed points (or the
+   largest air-holding one inside the body); fluid joins only where it touches that lumen, so
+   bone, contrast-filled vessels and kidneys stay out. The air boundary grows into its
+   partial-volume voxels (``air_boundary_hu``) and enclosed holes are filled.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import SimpleITK as sitk
+from scipy import ndimage
+
+from .ct_phantom import gravity_for_position, gravity_key
+from .errors import InputError
+from .geometry import ImageGeometry, downsample_mask
+
+__all__ = ["SegmentationParameters", "SegmentationResult", "segment_colon", "stable_time_step"]
+
+
+def _param(default, help_text: str, unit: str = ""):
+    return field(default=default, metadata={"help": help_text, "unit": unit})
+
+
+@dataclass
+class SegmentationParameters:
+    """The CT front end's parameters (all recorded in ``report.json``)."""
+
+    air_threshold_hu: float = _param(-800.0, "air: smoothed CT at or below this", "HU")
+    fluid_threshold_hu: float = _param(200.0, "tagged fluid: smoothed CT at or above this", "HU")
+    air_boundary_hu: float = _param(-500.0, "the air lumen grows into neighbours below this (partial volume)", "HU")
+    diffusion_iterations: int = _param(3, "curvature anisotropic diffusion iterations (0: none)")
+    diffusion_conductance: float = _param(1.5, "curvature anisotropic diffusion conductance")
+    interface_gap_mm: float = _param(5.0, "thickest air-fluid partial-volume layer the vertical filter merges", "mm")
+    body_threshold_hu: float = _param(-500.0, "outside air and body are told apart at this level", "HU")
+    lung_mean_hu: float = _param(-930.0, "air components whose mean is above this are lung, not bowel gas", "HU")
+    point_snap_mm: float = _param(10.0, "a point outside the lumen candidates snaps to one within this", "mm")
+    fluid_level_fraction: float = _param(0.5, "fluid joins the colon when this share of its top surface has air above")
+    bridge_radius_mm: float = _param(
+        3.0, "radius of the tube that joins colon parts split by a collapsed segment", "mm"
+    )
+    max_bridge_mm: float = _param(60.0, "longest gap between colon parts that is bridged", "mm")
+
+    def __post_init__(self) -> None:
+        if not self.air_threshold_hu < self.air_boundary_hu < self.fluid_threshold_hu:
+            msg = "thresholds must satisfy air_threshold_hu < air_boundary_hu < fluid_threshold_hu"
+            raise InputError(msg)
+        if self.diffusion_iterations < 0 or self.interface_gap_mm < 0 or self.point_snap_mm < 0:
+            msg = "diffusion_iterations, interface_gap_mm and point_snap_mm must be >= 0"
+            raise InputError(msg)
+        if self.diffusion_conductance <= 0:
+            msg = "diffusion_conductance must be > 0"
+            raise InputError(msg)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class SegmentationResult:
+    """The colon mask on the CT grid and what was found on the way."""
+
+    mask: np.ndarray
+    report: dict
+
+
+def stable_time_step(spacing) -> float:
+    """A time step of ITK's 3D curvature anisotropic diffusion that is stable for the voxel spacing.
+
+    ITK's stability bound is ``min spacing / 2^(N+1)`` (N = 3: ``EstimateOptimalTimeStep``), but
+    the curvature filter itself warns above ``0.5 / 2^N`` whatever the spacing; 90 % of the smaller
+    of the two satisfies both.
+    """
+    return 0.9 * min(float(min(spacing)), 1.0) / 16.0
+
+
+def _check_ct(ct: np.ndarray) -> None:
+    low, high = float(ct.min()), float(ct.max())
+    values = np.unique(ct[:: max(1, ct.shape[0] // 16)])
+    if values.size <= 2 and low >= 0:
+        msg = "the input holds only the values {} - it looks like a binary mask; add --mask".format(
+            ", ".join(f"{v:g}" for v in values)
+        )
+        raise InputError(msg)
+    if low > -500 or high < 0:
+        msg = (
+            f"the CT values run from {low:g} to {high:g}: not Hounsfield units of an abdominal CT "
+            "(air is about -1000 HU); check the rescale or pass a mask with --mask"
+        )
+        raise InputError(msg)
+
+
+def _outside_and_body(ct: np.ndarray, geometry: ImageGeometry, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Outside air (border-connected on a grid of ~2.5 mm cells, so a rectal tube does not connect it to
+    the colon) and the body (everything else)."""
+    factor = max(1, round(2.5 / min(geometry.spacing)))
+    loose = ct < threshold
+    coarse, _ = downsample_mask(loose, geometry, factor=factor)
+    labels, _ = ndimage.label(coarse)
+    border = np.unique(
+        np.concatenate([labels[[0, -1]].ravel(), labels[:, [0, -1]].ravel(), labels[:, :, [0, -1]].ravel()])
+    )
+    outside_coarse = np.isin(labels, border[border > 0])
+    outside_coarse = ndimage.binary_dilation(outside_coarse)  # reach the partial-volume skin
+    outside = np.repeat(np.repeat(np.repeat(outside_coarse, factor, 0), factor, 1), factor, 2)
+    outside = outside[: ct.shape[0], : ct.shape[1], : ct.shape[2]] & loose
+    return outside, ~outside
+
+
+def _gravity_axis(geometry: ImageGeometry, gravity_lps: np.ndarray) -> tuple[int, int, float]:
+    """Array axis (0=z, 1=y, 2=x) closest to gravity, the sign of gravity along it, and |cos| of the angle."""
+    along_image_axes = geometry.direction_matrix.T @ gravity_lps  # gravity in image x, y, z
+    image_axis = int(np.argmax(np.abs(along_image_axes)))
+    return 2 - image_axis, int(np.sign(along_image_axes[image_axis])), float(abs(along_image_axes[image_axis]))
+
+
+def vertical_filter(air: np.ndarray, fluid: np.ndarray, axis: int, sign: int, gap_voxels: int) -> np.ndarray:
+    """Voxels of the air-fluid partial-volume layer: air within ``gap_voxels`` above, fluid within it below.
+
+    "Above" is against gravity: gravity points along ``sign`` times array ``axis``.
+    """
+    if gap_voxels <= 0:
+        return np.zeros_like(air)
+    a = np.moveaxis(air, axis, 0)
+    f = np.moveaxis(fluid, axis, 0)
+    if sign < 0:  # make gravity point to increasing index
+        a, f = a[::-1], f[::-1]
+    count = a.shape[0]
+    index = np.arange(count).reshape(-1, 1, 1)
+    # last air index at or above (smaller index) and next fluid index at or below each voxel
+    last_air = np.maximum.accumulate(np.where(a, index, -(10**6)), axis=0)
+    next_fluid = np.minimum.accumulate(np.where(f, index, 10**6)[::-1], axis=0)[::-1]
+    layer = (
+        ((index - last_air) <= gap_voxels)
+        & ((next_fluid - index) <= gap_voxels)
+        & ((next_fluid - last_air) <= gap_voxels + 1)
+        & ~a
+        & ~f
+    )
+    if sign < 0:
+        layer = layer[::-1]
+    return np.moveaxis(layer, 0, axis)
+
+
+def _check_point(point, geometry: ImageGeometry, body: np.ndarray, name: str) -> None:
+    """A point must lie in the CT and inside the body."""
+    point = np.asarray(point, dtype=float).reshape(3)
+    voxel = np.rint(geometry.lps_to_zyx(point[None, :])[0]).astype(int)
+    where = f"the {name} point ({point[0]:.1f}, {point[1]:.1f}, {point[2]:.1f}) LPS mm"
+    if np.any(voxel < 0) or np.any(voxel >= np.asarray(body.shape)):
+        msg = f"{where} is outside the CT; coordinates are LPS millimetres"
+        raise InputError(msg)
+    if not body[tuple(voxel)]:
+        msg = f"{where} lies outside the body; place it inside the colon (coordinates are LPS millimetres)"
+        raise InputError(msg)
+
+
+def _snap(
+    point, candidates: np.ndarray, geometry: ImageGeometry, snap_mm: float, name: str, body: np.ndarray
+) -> tuple[int, ...]:
+    point = np.asarray(point, dtype=float).reshape(3)
+    centre = np.rint(geometry.lps_to_zyx(point[None, :])[0]).astype(int)
+    shape = np.asarray(candidates.shape)
+    if np.all(centre >= 0) and np.all(centre < shape) and candidates[tuple(centre)]:
+        return tuple(centre)
+    reach = np.ceil(snap_mm / np.asarray(geometry.spacing_zyx)).astype(int) + 1
+    lower, upper = np.clip(centre - reach, 0, shape), np.clip(centre + reach + 1, 0, shape)
+    near = np.argwhere(candidates[lower[0] : upper[0], lower[1] : upper[1], lower[2] : upper[2]]) + lower
+    if near.size:
+        distance = np.linalg.norm(geometry.zyx_to_lps(near) - point, axis=1)
+        best = int(np.argmin(distance))
+        if distance[best] <= snap_mm:
+            return tuple(near[best])
+    msg = (
+        f"the {name} point ({point[0]:.1f}, {point[1]:.1f}, {point[2]:.1f}) LPS mm is not within {snap_mm:g} mm of "
+        "air or tagged fluid; place it inside the colon lumen"
+    )
+    raise InputError(msg)
+
+
+def segment_colon(
+    ct: np.ndarray,
+    geometry: ImageGeometry,
+    *,
+    rectum=None,
+    caecum=None,
+    seeds: Sequence = (),
+    position: str = "supine",
+    parameters: SegmentationParameters | None = None,
+    progress: Callable[[str, float], None] | None = None,
+) -> SegmentationResult:
+    """Colon lumen mask (air + tagged fluid) from a CT in HU.
+
+    Parameters
+    ----------
+    ct
+        ``[z, y, x]`` CT in Hounsfield units.
+    geometry
+        Its grid.
+    rectum, caecum, seeds
+        Points (LPS mm) inside the colon; the components holding them are kept. Without any,
+        the largest air-holding component inside the body (not lung) is.
+    position
+        Patient position (``supine``, ``prone``, ``left-decubitus``, ``right-decubitus`` or a DICOM
+        code such as ``HFS``): gravity's direction for the vertical filter.
+    parameters
+        :class:`SegmentationParameters`.
+    progress
+        ``progress("segment", fraction)``.
+
+    Returns
+    -------
+    SegmentationResult
+
+    Raises
+    ------
+    InputError
+        For a non-CT input, points outside the body or far from any lumen, or no colon found.
+    """
+    parameters = parameters or SegmentationParameters()
+    ct = np.asarray(ct)
+    if ct.ndim != 3:
+        msg = f"the CT must be a 3D volume, got shape {ct.shape}"
+        raise InputError(msg)
+    _check_ct(ct)
+    timings: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def step(name: str, fraction: float):
+        start = time.perf_counter()
+        yield
+        timings[name] = round(time.perf_counter() - start, 3)
+        if progress:
+            progress("segment", fraction)
+
+    gravity = gravity_for_position(position)
+    axis, sign, alignment = _gravity_axis(geometry, gravity)
+
+    with step("outside_and_lungs", 0.1):
+        outside, body = _outside_and_body(ct, geometry, parameters.body_threshold_hu)
+        air_raw = (ct <= parameters.air_threshold_hu) & body
+        labels, count = ndimage.label(air_raw)
+        sums = ndimage.sum_labels(ct.astype(np.float64), labels, index=np.arange(1, count + 1)) if count else []
+        sizes = np.bincount(labels.reshape(-1), minlength=count + 1)[1:]
+        means = np.asarray(sums) / np.maximum(sizes, 1)
+        lung_labels = (
+            np.flatnonzero((means > parameters.lung_mean_hu) & (sizes * geometry.voxel_volume_mm3 > 50_000)) + 1
+        )
+        lung = np.isin(labels, lung_labels) if lung_labels.size else np.zeros(ct.shape, dtype=bool)
+        if lung.any():
+            lung = ndimage.binary_dilation(lung, iterations=2)
+        gas = air_raw & ~lung
+        del labels, air_raw
+    for name, point in [("rectum", rectum), ("caecum", caecum)] + [(f"seed {k + 1}", p) for k, p in enumerate(seeds)]:
+        if point is not None:
+            _check_point(point, geometry, body, name)
+    if not gas.any():
+        msg = f"no air inside the body below {parameters.air_threshold_hu:g} HU: is this a CT colonography scan?"
+        raise InputError(msg)
+
+    with step("crop", 0.15):
+        margin = np.ceil(30.0 / np.asarray(geometry.spacing_zyx)).astype(int)
+        where = [np.flatnonzero(gas.any(axis=tuple(a for a in range(3) if a != k))) for k in range(3)]
+        lower = np.maximum([w[0] for w in where] - margin, 0)
+        upper = np.minimum([w[-1] + 1 for w in where] + margin, ct.shape)
+        box = tuple(slice(lo, hi) for lo, hi in zip(lower, upper, strict=True))
+        crop_geometry = geometry.crop(lower, upper)
+
+    with step("diffusion", 0.6):
+        image = crop_geometry.to_sitk(ct[box].astype(np.float32))
+        if parameters.diffusion_iterations > 0:
+            image = sitk.CurvatureAnisotropicDiffusion(
+                image,
+                timeStep=stable_time_step(geometry.spacing),
+                conductanceParameter=parameters.diffusion_conductance,
+                numberOfIterations=parameters.diffusion_iterations,
+            )
+        smooth = sitk.GetArrayFromImage(image)
+        del image
+
+    with step("thresholds_and_vertical_filter", 0.7):
+        inside = body[box] & ~lung[box]
+        air = (smooth <= parameters.air_threshold_hu) & inside
+        fluid = (smooth >= parameters.fluid_threshold_hu) & inside
+        gap = int(np.floor(parameters.interface_gap_mm / geometry.spacing_zyx[axis]))
+        layer = vertical_filter(air, fluid, axis, sign, gap) & inside
+
+    with step("select", 0.85):
+        keep, chosen_count, bridges, fluid_kept, fluid_rejected = _select_colon(
+            air, fluid, layer, axis, sign, gap, crop_geometry, body[box], rectum, caecum, seeds, parameters
+        )
+        # the air lumen's own partial-volume skin
+        skin = ndimage.binary_dilation(keep, iterations=2) & ~keep & (smooth < parameters.air_boundary_hu) & inside
+        keep |= skin
+        keep = (
+            sitk.GetArrayFromImage(
+                sitk.BinaryFillhole(sitk.GetImageFromArray(keep.astype(np.uint8)), fullyConnected=False)
+            )
+            != 0
+        )
+
+    mask = np.zeros(ct.shape, dtype=np.uint8)
+    mask[box] = keep
+    if progress:
+        progress("segment", 1.0)
+    report = {
+        "parameters": parameters.to_dict(),
+        "position": gravity_key(position),
+        "gravity_lps": gravity.tolist(),
+        "gravity_array_axis": "zyx"[axis],
+        "gravity_axis_cosine": round(alignment, 4),
+        "diffusion_time_step": stable_time_step(geometry.spacing),
+        "diffusion_box_zyx": [list(map(int, lower)), list(map(int, upper))],
+        "counts": {
+            "air_voxels": int(air.sum()),
+            "fluid_voxels": int(fluid.sum()),
+            "interface_voxels": int(layer.sum()),
+            "selected_air_components": chosen_count,
+            "fluid_regions_kept": fluid_kept,
+            "fluid_regions_rejected": fluid_rejected,
+            "lung_components": int(lung_labels.size),
+            "outside_air_voxels": int(outside.sum()),
+            "colon_voxels": int(mask.sum()),
+        },
+        "bridges": [
+            {
+                "from_lps": crop_geometry.zyx_to_lps(a[None])[0].round(2).tolist(),
+                "to_lps": crop_geometry.zyx_to_lps(b[None])[0].round(2).tolist(),
+                "length_mm": round(
+                    float(
+                        np.linalg.norm(
+                            crop_geometry.zyx_to_lps(np.stack([a, b]))[1]
+                            - crop_geometry.zyx_to_lps(np.stack([a, b]))[0]
+                        )
+                    ),
+                    2,
+                ),
+            }
+            for a, b in bridges
+        ],
+        "timings_s": timings,
+    }
+    return SegmentationResult(mask, report)
+
+
+def _select_colon(air, fluid, layer, axis, sign, gap, geometry, body, rectum, caecum, seeds, parameters):
+    """The colon: air components (with the merged layer) holding the points, or the largest; plus the
+    fluid regions that sit under them like pools; joined across collapsed segments.
+
+    Returns the mask, the number of air components chosen, the bridges, and the fluid regions kept and
+    rejected.
+    """
+    gaseous = air | layer
+    air_labels, _ = ndimage.label(gaseous)
+    fluid_labels, fluid_count = ndimage.label(fluid)
+    candidates = gaseous | fluid
+    points = [(name, p) for name, p in (("rectum", rectum), ("caecum", caecum)) if p is not None]
+    points += [(f"seed {k + 1}", p) for k, p in enumerate(seeds)]
+    chosen_air, chosen_fluid, voxels = set(), set(), []
+    for name, point in points:
+        voxel = _snap(point, candidates, geometry, parameters.point_snap_mm, name, body)
+        voxels.append(voxel)
+        if air_labels[voxel]:
+            chosen_air.add(int(air_labels[voxel]))
+        else:  # a point in fluid: that fluid region, and the air resting on it
+            region = fluid_labels == fluid_labels[voxel]
+            chosen_fluid.add(int(fluid_labels[voxel]))
+            touching = np.unique(air_labels[ndimage.binary_dilation(region) & gaseous])
+            chosen_air.update(int(t) for t in touching if t)
+    if not points:
+        sizes = np.bincount(air_labels[air].reshape(-1))  # by air volume: dense tissue must not win
+        sizes[0] = 0
+        if sizes.size < 2 or sizes.max() == 0:
+            msg = "no air-holding lumen was found inside the body"
+            raise InputError(msg)
+        chosen_air = {int(np.argmax(sizes))}
+    colon_air = np.isin(air_labels, sorted(chosen_air)) if chosen_air else np.zeros_like(air)
+    del air_labels
+    # fluid regions: touching the chosen air, with air resting on most of their top surface
+    touching = np.unique(fluid_labels[ndimage.binary_dilation(colon_air) & fluid])
+    touching = touching[touching > 0]
+    ratio = _air_on_top(fluid_labels, fluid_count, colon_air, axis, sign, max(gap, 1))
+    kept = {int(t) for t in touching if ratio[t] >= parameters.fluid_level_fraction} | chosen_fluid
+    keep = colon_air | np.isin(fluid_labels, sorted(kept))
+    del fluid_labels
+    labels, _ = ndimage.label(keep)
+    parts = sorted({int(labels[v]) for v in voxels if labels[v]})
+    bridges = _bridge(labels, parts, geometry, parameters) if len(parts) > 1 else []
+    for start, end in bridges:
+        keep |= _tube_between(start, end, parameters.bridge_radius_mm, geometry, keep.shape)
+    if voxels:
+        labels, _ = ndimage.label(keep)
+        keep = np.isin(labels, sorted({int(labels[v]) for v in voxels if labels[v]}))
+    return keep, len(chosen_air), bridges, len(kept), int(touching.size - len(kept & set(touching.tolist())))
+
+
+def _air_on_top(
+    fluid_labels: np.ndarray, count: int, colon_air: np.ndarray, axis: int, sign: int, reach: int
+) -> np.ndarray:
+    """Per fluid region: the share of its top surface (fluid voxels with no fluid just above, against
+    gravity) that has colon air within ``reach`` voxels above."""
+    labels = np.moveaxis(fluid_labels, axis, 0)
+    gas = np.moveaxis(colon_air, axis, 0)
+    if sign < 0:  # make "above" the smaller index
+        labels, gas = labels[::-1], gas[::-1]
+    top = np.zeros(labels.shape, dtype=bool)
+    top[1:] = (labels[1:] > 0) & (labels[:-1] == 0)
+    covered = np.zeros(labels.shape, dtype=bool)
+    for k in range(1, reach + 1):
+        covered[k:] |= gas[:-k]
+    totals = np.bincount(labels[top], minlength=count + 1).astype(float)
+    hits = np.bincount(labels[top & covered], minlength=count + 1).astype(float)
+    return hits / np.maximum(totals, 1.0)
+
+
+def _boundary_points(labels: np.ndarray, label: int, geometry: ImageGeometry) -> tuple[np.ndarray, np.ndarray]:
+    part = labels == label
+    voxels = np.argwhere(part & ~ndimage.binary_erosion(part))
+    return voxels, geometry.zyx_to_lps(voxels)
+
+
+def _bridge(
+    labels: np.ndarray, parts: list[int], geometry: ImageGeometry, parameters: SegmentationParameters
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Join separate colon parts (a collapsed segment) by their shortest gaps, nearest part first."""
+    from scipy.spatial import cKDTree
+
+    joined_voxels, joined_points = _boundary_points(labels, parts[0], geometry)
+    remaining = parts[1:]
+    bridges = []
+    while remaining:
+        tree = cKDTree(joined_points)
+        best = None
+        for part in remaining:
+            voxels, points = _boundary_points(labels, part, geometry)
+            distance, index = tree.query(points, workers=-1)
+            k = int(np.argmin(distance))
+            if best is None or distance[k] < best[0]:
+                best = (float(distance[k]), part, voxels[k], joined_voxels[index[k]], voxels, points)
+        gap, part, start, end, voxels, points = best
+        if gap > parameters.max_bridge_mm:
+            where = geometry.zyx_to_lps(np.stack([start, end])).mean(axis=0)
+            msg = (
+                f"the colon parts holding the given points are {gap:.1f} mm apart (near LPS {where[0]:.1f}, "
+                f"{where[1]:.1f}, {where[2]:.1f}), more than the {parameters.max_bridge_mm:g} mm bridged; "
+                "check the points or segment the collapsed segment by hand"
+            )
+            raise InputError(msg)
+        bridges.append((start, end))
+        joined_voxels = np.vstack([joined_voxels, voxels])
+        joined_points = np.vstack([joined_points, points])
+        remaining.remove(part)
+    return bridges
+
+
+def _tube_between(start: np.ndarray, end: np.ndarray, radius_mm: float, geometry: ImageGeometry, shape) -> np.ndarray:
+    """Voxels within ``radius_mm`` of the segment from voxel ``start`` to voxel ``end``."""
+    a, b = geometry.zyx_to_lps(np.stack([start, end]))
+    reach = np.ceil((radius_mm + 1.0) / np.asarray(geometry.spacing_zyx)).astype(int)
+    lower = np.maximum(np.minimum(start, end) - reach, 0)
+    upper = np.minimum(np.maximum(start, end) + reach + 1, shape)
+    grid = np.stack(
+        np.meshgrid(*[np.arange(lo, hi) for lo, hi in zip(lower, upper, strict=True)], indexing="ij"), axis=-1
+    ).reshape(-1, 3)
+    points = geometry.zyx_to_lps(grid)
+    axis = b - a
+    t = np.clip(((points - a) @ axis) / max(float(axis @ axis), 1e-9), 0.0, 1.0)
+    near = np.linalg.norm(points - (a + t[:, None] * axis), axis=1) <= radius_mm
+    tube = np.zeros(shape, dtype=bool)
+    tube[tuple(grid[near].T)] = True
+    return tube
