@@ -339,7 +339,7 @@ def _write_outputs(result, folder: Path) -> None:
 
 
 # processing needs about this many bytes per input voxel (measured peaks, with headroom; benchmarks/)
-BYTES_PER_VOXEL = {"ct": 40.0, "mask": 30.0}
+BYTES_PER_VOXEL = {"ct": 40.0, "mask": 45.0}
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
