@@ -31,6 +31,7 @@ __all__ = [
     "TEXTURE_CHOICES",
     "VIEWS",
     "ShaderError",
+    "apply_shading",
     "camera_for_view",
     "make_actor",
     "render",
@@ -158,7 +159,7 @@ def make_actor(
     surface: vtk.vtkPolyData,
     *,
     method: str = "two-texture",
-    texture: str = "mucosa",
+    texture="mucosa",
     v_repeats: float | None = None,
     lighting: bool = True,
     extra_fragment_code: str = "",
@@ -185,15 +186,6 @@ def make_actor(
     -------
     vtk.vtkActor
     """
-    if method not in METHODS:
-        msg = f"unknown method {method!r} (choose from {', '.join(METHODS)})"
-        raise ValueError(msg)
-    if isinstance(texture, str) and texture not in TEXTURE_CHOICES:
-        msg = f"unknown texture {texture!r} (choose from {', '.join(TEXTURE_CHOICES)})"
-        raise ValueError(msg)
-    if surface.GetPointData().GetTCoords() is None:
-        msg = "the mesh has no texture coordinates (TextureCoordinates)"
-        raise ValueError(msg)
     mapper = vtk.vtkPolyDataMapper()
     mapper.SetInputData(surface)
     mapper.ScalarVisibilityOff()
@@ -208,9 +200,40 @@ def make_actor(
         prop.SetSpecularPower(20.0)
     else:
         prop.LightingOff()
+    apply_shading(
+        actor, surface, method=method, texture=texture, v_repeats=v_repeats, extra_fragment_code=extra_fragment_code
+    )
+    return actor
+
+
+def apply_shading(
+    actor: vtk.vtkActor,
+    surface: vtk.vtkPolyData,
+    *,
+    method: str = "two-texture",
+    texture="mucosa",
+    v_repeats: float | None = None,
+    extra_fragment_code: str = "",
+) -> vtk.vtkActor:
+    """Give an existing actor (one of a 3D Slicer view, say) a method's textures and shader code.
+
+    The actor's mapper must draw ``surface`` with its (U, V) texture coordinates active; its
+    colour and lighting are left as they are. Returns the actor.
+    """
+    if method not in METHODS:
+        msg = f"unknown method {method!r} (choose from {', '.join(METHODS)})"
+        raise ValueError(msg)
+    if isinstance(texture, str) and texture not in TEXTURE_CHOICES:
+        msg = f"unknown texture {texture!r} (choose from {', '.join(TEXTURE_CHOICES)})"
+        raise ValueError(msg)
+    if surface.GetPointData().GetTCoords() is None:
+        msg = "the mesh has no texture coordinates (TextureCoordinates)"
+        raise ValueError(msg)
+    prop = actor.GetProperty()
     for uniform, name in _textures_for(method, texture):
         prop.SetTexture(uniform, _texture(name))
     shaders = actor.GetShaderProperty()
+    shaders.ClearAllShaderReplacements()
     vs_dec, vs_impl = _vertex_code(method)
     fs_dec, fs_impl = _fragment_code(method)
     shaders.AddVertexShaderReplacement("//VTK::TCoord::Dec", True, "//VTK::TCoord::Dec\n" + vs_dec, False)

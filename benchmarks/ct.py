@@ -54,14 +54,20 @@ def main() -> None:
         run_child(GENERATE)
     result = run_child(RUN)
     result["peak_gb"] = result["peak_rss_mb"] / 1024
-    other = result["end_to_end_s"] - sum(v for k, v in result.items() if k.endswith("_s") and not k.startswith(
-        ("seg_", "end_to_end")))
+    other = result["end_to_end_s"] - sum(
+        v for k, v in result.items() if k.endswith("_s") and not k.startswith(("seg_", "end_to_end"))
+    )
     result["read_write_s"] = other
-    stages = [("end_to_end_s", "end to end s"), ("peak_gb", "peak GB"), ("read_write_s", "read + write"),
-              ("segment_s", "segment")]
+    stages = [
+        ("end_to_end_s", "end to end s"),
+        ("peak_gb", "peak GB"),
+        ("read_write_s", "read + write"),
+        ("segment_s", "segment"),
+    ]
     stages += [(k, k[4:-2].replace("_", " ")) for k in result if k.startswith("seg_")]
-    stages += [(f"{s}_s", s) for s in ("prepare", "surface", "centreline", "laplace", "correspondence", "texture",
-                                       "quality")]
+    stages += [
+        (f"{s}_s", s) for s in ("prepare", "surface", "centreline", "laplace", "correspondence", "texture", "quality")
+    ]
     stages += [("lumen_voxels", "lumen voxels"), ("triangles", "triangles"), ("folded", "folded"), ("tears", "tears")]
     print(table([result], stages))
 

@@ -95,3 +95,24 @@ def test_png_written(small_tube_result, tmp_path):
     path = render.render_png(small_tube_result.surface, tmp_path / "x.png", size=(200, 150))
     image = textures.read_png(path)
     assert image.shape == (150, 200, 3) and foreground(image).mean() > 0.05
+
+
+def test_apply_shading_on_an_existing_actor_matches(small_tube_result):
+    """The module shades the actor of Slicer's 3D view in place; an actor set up the same way renders the same."""
+    from ColonTextureLib.seam import seam_view
+
+    surface = small_tube_result.surface
+    mapper = vtk.vtkPolyDataMapper()
+    mapper.SetInputData(surface)
+    mapper.ScalarVisibilityOff()
+    slicer_like = vtk.vtkActor()
+    slicer_like.SetMapper(mapper)
+    slicer_like.GetProperty().LightingOff()
+    slicer_like.SetTexture(render._texture("checker"))  # the display node's own texture, as Slicer sets it
+    render.apply_shading(slicer_like, surface, method="two-texture", texture="mucosa")
+    ours = render.make_actor(surface, method="two-texture", texture="mucosa", lighting=False)
+    camera = seam_view(surface, 0.2, 0.5, field_mm=60)
+    a = render.render_actors([slicer_like], size=(200, 150), background=(0, 0, 0), camera=camera).astype(float)
+    b = render.render_actors([ours], size=(200, 150), background=(0, 0, 0), camera=camera).astype(float)
+    assert (a.sum(axis=2) > 0).mean() > 0.5
+    assert np.abs(a - b).mean() < 1.0

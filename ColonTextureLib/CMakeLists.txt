@@ -1,0 +1,22 @@
+#-----------------------------------------------------------------------------
+# The library, packaged with the extension as a sub-folder of the scripted modules
+# (the DICOMLib pattern), so the ColonTexture module can "import ColonTextureLib".
+set(MODULE_NAME ColonTextureLib)
+
+file(GLOB MODULE_PYTHON_SCRIPTS RELATIVE ${CMAKE_CURRENT_SOURCE_DIR} ${CMAKE_CURRENT_SOURCE_DIR}/*.py)
+string(REGEX REPLACE "\\.py" "" MODULE_PYTHON_SCRIPTS "${MODULE_PYTHON_SCRIPTS}")
+
+slicerMacroBuildScriptedModule(
+  NAME ${MODULE_NAME}
+  SCRIPTS ${MODULE_PYTHON_SCRIPTS}
+  WITH_SUBDIR
+  )
+
+#-----------------------------------------------------------------------------
+# Shaders and textures beside the library (ColonTextureLib/Resources), in the build and install trees
+set(_resources ${CMAKE_CURRENT_SOURCE_DIR}/../Resources)
+file(COPY ${_resources}/Shaders ${_resources}/Textures
+  DESTINATION ${CMAKE_BINARY_DIR}/${Slicer_QTSCRIPTEDMODULES_LIB_DIR}/${MODULE_NAME}/Resources)
+install(DIRECTORY ${_resources}/Shaders ${_resources}/Textures
+  DESTINATION ${Slicer_INSTALL_QTSCRIPTEDMODULES_LIB_DIR}/${MODULE_NAME}/Resources
+  COMPONENT RuntimeLibraries)
