@@ -17,7 +17,7 @@ import numpy as np
 from . import __version__
 from .errors import InputError
 
-OUTPUT_FILES = ("colon.vtp", "centreline.vtp", "report.json")
+POSITIONS = ("supine", "prone", "left-decubitus", "right-decubitus")  # the keys of ct_phantom.GRAVITY_LPS
 
 
 class _Parser(argparse.ArgumentParser):
@@ -114,7 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--position",
-        choices=("supine", "prone", "left-decubitus", "right-decubitus"),
+        choices=POSITIONS,
         default=None,
         help="patient position for the vertical filter (CT input; default: the DICOM Patient Position, else supine)",
     )
@@ -152,6 +152,21 @@ def build_parser() -> argparse.ArgumentParser:
         metavar=("MIN", "MAX"),
         help="colon-like tube radius range [mm] (default 10 25)",
     )
+    phantom.add_argument(
+        "--size",
+        nargs=3,
+        type=int,
+        default=(512, 512, 450),
+        metavar=("NX", "NY", "NZ"),
+        help="abdomen grid size in voxels (default 512 512 450)",
+    )
+    phantom.add_argument(
+        "--position",
+        choices=POSITIONS,
+        default="supine",
+        help="abdomen patient position: where the tagged fluid pools (default supine)",
+    )
+    phantom.add_argument("--seed", type=int, default=0, help="abdomen noise and anatomy seed (default 0)")
 
     demo = commands.add_parser("demo", help="build a synthetic CT colonography scan, run the whole pipeline, render it")
     demo.add_argument(
@@ -182,6 +197,34 @@ def build_parser() -> argparse.ArgumentParser:
 
     report = commands.add_parser("report", help="write the visual quality report DIR/report.html of a run")
     report.add_argument("dir", type=Path, help="a folder written by 'colontexture run'")
+
+    batch = commands.add_parser(
+        "batch",
+        help="texture many cases on a local or remote Dask cluster (resumable, with a summary)",
+        description=(
+            "Run every case of a manifest CSV (columns id, input, mode, rectum, caecum, seeds, parameters) or every "
+            "image file / DICOM folder in a folder. Each case writes ROOT/<id>/ as 'colontexture run' does; "
+            "ROOT/summary.csv and ROOT/summary.json list every case. Exit status 0 if every case succeeded, "
+            "1 if some failed, 2 for bad arguments."
+        ),
+    )
+    batch.add_argument("manifest", help="manifest CSV, or a folder of inputs (one case per file or DICOM folder)")
+    batch.add_argument("--out", required=True, type=Path, metavar="ROOT", help="output root folder")
+    batch.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="local worker processes (default: as many as cores and memory allow for the largest case)",
+    )
+    batch.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="submit to an existing Dask scheduler (tcp://HOST:PORT) instead of starting a local cluster",
+    )
+    batch.add_argument("--force", action="store_true", help="recompute cases whose outputs are up to date")
+    batch.add_argument("--quiet", action="store_true", help="no progress bar")
 
     export = commands.add_parser("export", help="write simulator files (glTF binary, OBJ) from a run's colon.vtp")
     export.add_argument("dir", type=Path, help="a folder written by 'colontexture run'")
@@ -330,112 +373,30 @@ def _progress(enabled: bool, stages) -> _StageProgress:
     return bar
 
 
-def _write_outputs(result, folder: Path) -> None:
-    from .io import write_json, write_polydata
-
-    write_polydata(result.surface, folder / "colon.vtp")
-    write_polydata(result.centreline_polydata, folder / "centreline.vtp")
-    write_json(result.report, folder / "report.json")
-
-
-# processing needs about this many bytes per input voxel (measured peaks, with headroom; benchmarks/)
-BYTES_PER_VOXEL = {"ct": 40.0, "mask": 45.0}
-
-
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .io import (
-        atomic_output_dir,
-        check_memory,
-        crop_to_roi,
-        image_information,
-        image_to_array,
-        input_sha256,
-        read_image,
-    )
-    from .pipeline import CT_STAGES, STAGES, texture_ct, texture_mask
+    from .runner import run_to_folder
 
-    if args.out.exists() and not args.out.is_dir():
-        msg = f"--out '{args.out}' exists and is not a folder"
-        raise InputError(msg)
-    parameters = _parameters_from(args)
-    segmentation_parameters = None if args.mask else _segmentation_parameters_from(args)
-    header = image_information(args.input)
-    if header["size"] is not None and args.roi is None:
-        check_memory(int(np.prod(header["size"])), BYTES_PER_VOXEL["mask" if args.mask else "ct"], f"'{args.input}'")
-    image = read_image(args.input)
-    if args.roi is not None:
-        image = crop_to_roi(image, args.roi)
-        check_memory(int(np.prod(image.GetSize())), BYTES_PER_VOXEL["mask" if args.mask else "ct"], "the --roi box")
-    array, geometry = image_to_array(image)
     start = time.perf_counter()
-    if args.mask:
-        if args.seed:
-            msg = "--seed is for CT input; with --mask the lumen is given"
-            raise InputError(msg)
-        progress = _progress(not args.quiet, STAGES)
-        result = texture_mask(
-            array,
-            geometry,
-            rectum=args.rectum,
-            caecum=args.caecum,
-            closed=args.closed,
-            parameters=parameters,
-            progress=progress,
-        )
-        mode, position = "mask", None
-    else:
-        if args.closed:
-            msg = "--closed needs a mask (--mask); CT input is an open colon"
-            raise InputError(msg)
-        from .ct_phantom import DICOM_POSITIONS
-
-        dicom_position = (
-            image.GetMetaData("0018|5100").strip() if image.HasMetaDataKey("0018|5100") else header.get("position", "")
-        )
-        position = args.position or DICOM_POSITIONS.get(dicom_position.upper(), "supine")
-        progress = _progress(not args.quiet, CT_STAGES)
-        result = texture_ct(
-            array,
-            geometry,
-            rectum=args.rectum,
-            caecum=args.caecum,
-            seeds=args.seed,
-            position=position,
-            parameters=parameters,
-            segmentation_parameters=segmentation_parameters,
-            progress=progress,
-        )
-        result.report["segmentation"]["position_source"] = (
-            "--position"
-            if args.position
-            else ("DICOM Patient Position" if dicom_position in DICOM_POSITIONS else "default (supine)")
-        )
-        mode = "ct"
-    result.report["input"].update(
-        {
-            "path": str(Path(args.input).absolute()),
-            "sha256": input_sha256(args.input),
-            "mode": mode,
-            "roi_lps": args.roi,
-        }
+    report = run_to_folder(
+        args.input,
+        args.out,
+        mask=args.mask,
+        rectum=args.rectum,
+        caecum=args.caecum,
+        seeds=args.seed,
+        closed=args.closed,
+        position=args.position,
+        roi=args.roi,
+        parameters=_parameters_from(args),
+        segmentation_parameters=None if args.mask else _segmentation_parameters_from(args),
+        report_html=args.report_html,
+        progress=lambda stages: _progress(not args.quiet, stages),
     )
-    with atomic_output_dir(args.out) as staging:
-        _write_outputs(result, staging)
-        if result.segmentation is not None:
-            import SimpleITK as sitk
-
-            sitk.WriteImage(
-                geometry.to_sitk(result.segmentation.astype(np.uint8)), str(staging / "segmentation.nrrd"), True
-            )
-        if args.report_html:
-            from .qc import write_qc_report
-
-            write_qc_report(staging, lumen=result.lumen, lumen_geometry=result.lumen_geometry)
     if not args.quiet:
-        q = result.report["quality"]
+        q = report["quality"]
         sys.stderr.write(
-            f"wrote {args.out}/colon.vtp: {result.report['counts']['triangles']} triangles, "
-            f"centreline {result.report['centreline_length_mm']:.0f} mm, {q['folded_triangles']} folded, "
+            f"wrote {args.out}/colon.vtp: {report['counts']['triangles']} triangles, "
+            f"centreline {report['centreline_length_mm']:.0f} mm, {q['folded_triangles']} folded, "
             f"{q['tears']} tears ({time.perf_counter() - start:.1f} s)\n"
         )
     return 0
@@ -503,6 +464,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .io import atomic_output_dir
     from .pipeline import CT_STAGES, texture_ct
     from .render import render_png
+    from .runner import write_outputs
 
     start = time.perf_counter()
     if not args.quiet:
@@ -523,7 +485,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     with atomic_output_dir(args.out) as staging:
         sitk.WriteImage(phantom.geometry.to_sitk(phantom.mask), str(staging / "ct.nrrd"), True)
         sitk.WriteImage(phantom.geometry.to_sitk(result.segmentation), str(staging / "segmentation.nrrd"), True)
-        _write_outputs(result, staging)
+        write_outputs(result, staging)
         render_png(result.surface, staging / "colon.png", texture="checker", method="mirrored", view="outside")
         render_png(result.surface, staging / "colon_two_texture.png", texture="mucosa", method="two-texture")
         render_png(
@@ -547,6 +509,39 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_batch(args: argparse.Namespace) -> int:
+    from .batch import read_cases, run_batch
+
+    if args.workers is not None and args.workers < 1:
+        msg = "--workers must be at least 1"
+        raise InputError(msg)
+    if args.scheduler and args.workers:
+        msg = "--workers is for the local cluster; a --scheduler's cluster has its own workers"
+        raise InputError(msg)
+    if args.out.exists() and not args.out.is_dir():
+        msg = f"--out '{args.out}' exists and is not a folder"
+        raise InputError(msg)
+    read_cases(args.manifest)  # a bad manifest is a bad argument: exit 2 before any cluster starts
+    records = run_batch(
+        args.manifest,
+        args.out,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        force=args.force,
+        progress=not args.quiet and sys.stderr.isatty(),
+    )
+    counts = {status: sum(r["status"] == status for r in records) for status in ("done", "skipped", "failed")}
+    if not args.quiet:
+        sys.stderr.write(
+            f"{len(records)} cases: {counts['done']} done, {counts['skipped']} skipped, {counts['failed']} failed; "
+            f"see {args.out}/summary.csv\n"
+        )
+        for record in records:
+            if record["status"] == "failed":
+                sys.stderr.write(f"  {record['id']}: {record['error']}\n")
+    return 1 if counts["failed"] else 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -557,6 +552,7 @@ def main(argv: list[str] | None = None) -> int:
         "render": _cmd_render,
         "export": _cmd_export,
         "report": _cmd_report,
+        "batch": _cmd_batch,
     }
     try:
         return handlers[args.command](args)

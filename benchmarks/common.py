@@ -34,3 +34,32 @@ def table(rows: list[dict], columns: list[tuple[str, str]]) -> str:
             cells.append(f"{value:.2f}" if isinstance(value, float) else str(value))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def phantom_and_real_results(*, torus: bool = False):
+    """``(name, pipeline result)`` for the curved tube (0.7 x 0.7 x 1.0 mm), optionally the torus, and the
+    real colon mask when ../shared is present (run in this process)."""
+    import json
+
+    import numpy as np
+
+    from ColonTextureLib import io, phantoms, pipeline
+
+    tube = phantoms.tube_phantom(spacing=(0.7, 0.7, 1.0))
+    truth = tube.truth
+    yield (
+        "tube",
+        pipeline.texture_mask(tube.mask, tube.geometry, rectum=truth["rectum_lps"], caecum=truth["caecum_lps"]),
+    )
+    if torus:
+        loop = phantoms.torus_phantom(spacing=(0.7, 0.7, 1.0))
+        yield "torus", pipeline.texture_mask(loop.mask, loop.geometry, closed=True)
+    folder = SHARED / "data" / "gca-edin-00090"
+    if not (folder / "mask.nrrd").is_file():
+        print("skipping the real colon: ../shared is absent")
+        return
+    path = json.loads((folder / "path.json").read_text())
+    points, landmarks = np.asarray(path["points"]), path["landmarks"]
+    mask, geometry = io.image_to_array(io.read_image(folder / "mask.nrrd"))
+    caecum = points[(landmarks["ICVc"] + landmarks["AO"]) // 2]
+    yield "real colon", pipeline.texture_mask(mask, geometry, rectum=points[0], caecum=caecum)

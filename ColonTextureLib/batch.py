@@ -1,0 +1,406 @@
+"""Many cases at once on a Dask cluster: resumable, fault-isolated, with a summary.
+
+Each case runs :func:`ColonTextureLib.runner.run_to_folder` in a Dask worker process and writes
+``ROOT/<id>/`` exactly as ``colontexture run`` would. A case whose ``report.json`` already matches
+its input (sha256), parameters and points is skipped. A failing case is recorded with its error
+and the others go on; a case lost with its worker is retried once (Dask reschedules work lost
+with a worker; ``distributed.scheduler.allowed-failures`` is set to 1). Without a scheduler
+address a local cluster of worker processes is started, as many as memory allows for the
+largest case.
+
+Manifest (CSV, header row): ``id, input, mode, rectum, caecum, seeds, parameters`` where ``mode`` is
+``ct``, ``mask`` or empty (decided from the voxels), points are ``X Y Z`` in LPS mm, ``seeds`` is
+several points separated by ``;`` and ``parameters`` a JSON object of pipeline and CT
+segmentation parameter overrides (e.g. ``{"decimation": 0.5, "air_threshold_hu": -850}``), plus
+``position``, ``closed`` and ``roi`` keys.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import io
+import json
+import os
+import re
+import shutil
+import sys
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import InputError
+
+__all__ = ["Case", "local_workers", "read_cases", "run_batch", "run_case", "summarise"]
+
+ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # a case id is a folder name under ROOT
+RESERVED_IDS = ("summary.csv", "summary.json")
+ATTEMPTS = ".attempts"  # bookkeeping folder inside ROOT while a batch runs
+IMAGE_SUFFIXES = (".nrrd", ".nhdr", ".nii", ".nii.gz", ".mha", ".mhd", ".dcm")
+SUMMARY_COLUMNS = (
+    "id",
+    "status",
+    "error",
+    "attempts",
+    "seconds",
+    "mode",
+    "input",
+    "output",
+    "triangles",
+    "centreline_length_mm",
+    "folded_triangles",
+    "tears",
+    "filled_by_nearest",
+)
+
+
+@dataclass
+class Case:
+    """One row of a manifest."""
+
+    id: str
+    input: str
+    mode: str | None = None  # "ct", "mask" or None (from the voxels)
+    rectum: list[float] | None = None
+    caecum: list[float] | None = None
+    seeds: list[list[float]] = field(default_factory=list)
+    parameters: dict = field(default_factory=dict)
+
+
+def _point(text: str, where: str) -> list[float] | None:
+    text = (text or "").strip()
+    if not text:
+        return None
+    values = re.split(r"[\s,]+", text)
+    try:
+        point = [float(v) for v in values]
+    except ValueError:
+        point = []
+    if len(point) != 3:
+        msg = f"{where}: a point needs three numbers 'X Y Z' (LPS mm), got {text!r}"
+        raise InputError(msg)
+    return point
+
+
+def read_cases(source: str | os.PathLike) -> list[Case]:
+    """Cases from a manifest CSV, or one per image file / DICOM series folder in a folder."""
+    source = Path(source)
+    if not source.exists():
+        msg = f"'{source}' does not exist"
+        raise InputError(msg)
+    if source.is_dir():
+        cases = []
+        for item in sorted(source.iterdir()):
+            name = item.name.lower()
+            if item.is_dir() or name.endswith(IMAGE_SUFFIXES):
+                stem = item.name.split(".")[0] if item.is_file() else item.name
+                stem = re.sub(r"[^A-Za-z0-9._-]", "_", stem).lstrip("._-") or "case"
+                case_id, number = stem, 2
+                while case_id in {c.id for c in cases}:  # ct.nrrd beside ct.nii.gz
+                    case_id, number = f"{stem}-{number}", number + 1
+                cases.append(Case(id=case_id, input=str(item)))
+        if not cases:
+            msg = f"'{source}' holds no image files or DICOM folders"
+            raise InputError(msg)
+        return cases
+    with open(source, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    if not rows or "id" not in rows[0] or "input" not in rows[0]:
+        msg = f"'{source}' must be a CSV with at least the columns id and input"
+        raise InputError(msg)
+    cases, seen = [], set()
+    for number, row in enumerate(rows, start=2):
+        where = f"{source.name} line {number}"
+        case_id = (row.get("id") or "").strip()
+        if not ID_PATTERN.fullmatch(case_id) or case_id in seen or case_id in RESERVED_IDS:
+            msg = (
+                f"{where}: the id must be unique, start with a letter or digit and hold only letters, digits, "
+                f"'.', '_' or '-', got {case_id!r}"
+            )
+            raise InputError(msg)
+        seen.add(case_id)
+        path = Path((row.get("input") or "").strip())
+        if not path.is_absolute():
+            path = (source.parent / path).resolve()
+        mode = (row.get("mode") or "").strip().lower() or None
+        if mode not in (None, "ct", "mask"):
+            msg = f"{where}: mode must be ct, mask or empty, got {mode!r}"
+            raise InputError(msg)
+        try:
+            parameters = json.loads(row.get("parameters") or "{}")
+        except json.JSONDecodeError as error:
+            msg = f"{where}: parameters must be a JSON object ({error.msg})"
+            raise InputError(msg) from error
+        if not isinstance(parameters, dict):
+            msg = f"{where}: parameters must be a JSON object"
+            raise InputError(msg)
+        seeds = [_point(s, where) for s in (row.get("seeds") or "").split(";") if s.strip()]
+        case = Case(
+            case_id, str(path), mode, _point(row.get("rectum"), where), _point(row.get("caecum"), where), seeds,
+            parameters,
+        )  # fmt: skip
+        try:
+            _split_parameters(case)
+        except (InputError, TypeError, ValueError) as error:
+            msg = f"{where}: {error}"
+            raise InputError(msg) from error
+        cases.append(case)
+    return cases
+
+
+def _split_parameters(case: Case):
+    from .pipeline import Parameters
+    from .segmentation import SegmentationParameters
+
+    pipeline_names = {f.name for f in dataclasses.fields(Parameters)}
+    segmentation_names = {f.name for f in dataclasses.fields(SegmentationParameters)}
+    extra = {"position", "closed", "roi"}
+    unknown = set(case.parameters) - pipeline_names - segmentation_names - extra
+    if unknown:
+        msg = f"unknown parameter(s) {', '.join(sorted(unknown))}"
+        raise InputError(msg)
+    pipeline = Parameters(**{k: v for k, v in case.parameters.items() if k in pipeline_names})
+    segmentation = SegmentationParameters(**{k: v for k, v in case.parameters.items() if k in segmentation_names})
+    return pipeline, segmentation, {k: case.parameters[k] for k in extra if k in case.parameters}
+
+
+def _up_to_date(case: Case, folder: Path, pipeline, segmentation, options: dict) -> bool:
+    """Whether ``folder`` already holds this case's outputs for the same input, parameters and points."""
+    from .io import input_sha256
+
+    report_path = folder / "report.json"
+    if not all((folder / name).is_file() for name in ("colon.vtp", "centreline.vtp", "report.json")):
+        return False
+    try:
+        report = json.loads(report_path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    if report.get("input", {}).get("sha256") != input_sha256(case.input):
+        return False
+    if report.get("parameters") != json.loads(json.dumps(pipeline.to_dict())):
+        return False
+    requested = {name: report.get("endpoints", {}).get(name, {}).get("requested_lps") for name in ("rectum", "caecum")}
+    if requested != {"rectum": case.rectum, "caecum": case.caecum}:
+        return False
+    if report.get("input", {}).get("mode") == "ct":
+        seg = report.get("segmentation", {})
+        if seg.get("parameters") != segmentation.to_dict() or seg.get("seeds_lps", []) != case.seeds:
+            return False
+        if options.get("position") and seg.get("position") != options["position"]:
+            return False
+    return report.get("input", {}).get("roi_lps") == options.get("roi")
+
+
+def run_case(case: Case, root: str, force: bool = False, threads: int | None = None) -> dict:
+    """Run one case (in a Dask worker); never raises: failures come back as records.
+
+    ``threads`` caps ITK's threads so that local workers side by side do not oversubscribe the cores
+    (results do not depend on it).
+    """
+    from .runner import run_to_folder
+
+    if threads:
+        import SimpleITK as sitk
+
+        sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(threads)
+    start = time.perf_counter()
+    folder = Path(root) / case.id
+    # the attempt count survives a worker that dies: Dask runs the case again in a fresh process
+    marker = Path(root) / ATTEMPTS / f"{case.id}.json"
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    attempts = json.loads(marker.read_text())["attempts"] + 1 if marker.is_file() else 1
+    marker.write_text(json.dumps({"attempts": attempts, "pid": os.getpid()}))
+    for stale in Path(root).glob(f".{case.id}.partial-*"):  # left by an attempt whose worker was killed
+        shutil.rmtree(stale, ignore_errors=True)
+    record = {
+        "id": case.id,
+        "input": case.input,
+        "output": str(folder),
+        "attempts": attempts,
+        "error": "",
+        "mode": case.mode or "",
+    }
+    try:
+        pipeline, segmentation, options = _split_parameters(case)
+        if not force and _up_to_date(case, folder, pipeline, segmentation, options):
+            report = json.loads((folder / "report.json").read_text())
+            record["status"] = "skipped"
+        else:
+            mask = {"mask": True, "ct": False}.get(case.mode) if case.mode else None
+            with contextlib.redirect_stderr(io.StringIO()):
+                report = run_to_folder(
+                    case.input,
+                    folder,
+                    mask=mask,
+                    rectum=case.rectum,
+                    caecum=case.caecum,
+                    seeds=case.seeds,
+                    closed=bool(options.get("closed", False)),
+                    position=options.get("position"),
+                    roi=options.get("roi"),
+                    parameters=pipeline,
+                    segmentation_parameters=segmentation,
+                )
+            record["status"] = "done"
+        record.update(_quality(report))
+    except InputError as error:
+        record.update(status="failed", error=str(error))
+    except MemoryError:
+        record.update(status="failed", error="out of memory; process it alone or with an --roi")
+    except Exception as error:
+        record.update(status="failed", error=f"{type(error).__name__}: {error}".splitlines()[0][:500])
+    record["seconds"] = round(time.perf_counter() - start, 2)
+    return record
+
+
+def _quality(report: dict) -> dict:
+    quality = report.get("quality", {})
+    return {
+        "mode": report.get("input", {}).get("mode", ""),
+        "triangles": report.get("counts", {}).get("triangles"),
+        "centreline_length_mm": report.get("centreline_length_mm"),
+        "folded_triangles": quality.get("folded_triangles"),
+        "tears": quality.get("tears"),
+        "filled_by_nearest": quality.get("filled_by_nearest"),
+        "timings_s": report.get("timings_s", {}),
+    }
+
+
+def summarise(records: list[dict], root: Path, cluster: dict | None = None) -> tuple[Path, Path]:
+    """Write ``summary.csv`` and ``summary.json`` (atomically) and return their paths."""
+    records = sorted(records, key=lambda r: r["id"])
+    csv_path, json_path = root / "summary.csv", root / "summary.json"
+    temporary = root / ".summary.csv.partial"
+    with open(temporary, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=SUMMARY_COLUMNS, extrasaction="ignore")
+        writer.writeheader()
+        for record in records:
+            writer.writerow(record)
+    os.replace(temporary, csv_path)
+    counts = {status: sum(r["status"] == status for r in records) for status in ("done", "skipped", "failed")}
+    temporary = root / ".summary.json.partial"
+    temporary.write_text(json.dumps({"counts": counts, "cluster": cluster or {}, "cases": records}, indent=2) + "\n")
+    os.replace(temporary, json_path)
+    return csv_path, json_path
+
+
+MEMORY_SHARE = 0.85  # of the available memory, for the local workers together
+MIN_CASE_BYTES = 1.0e9  # a worker process with the libraries loaded, whatever the image
+
+
+def local_workers(
+    cases: list[Case], requested: int | None = None, *, available_bytes: float | None = None, cpus: int | None = None
+) -> tuple[int, int]:
+    """Worker count and per-worker memory limit (bytes) so that the largest case fits beside the others.
+
+    Each case's peak is estimated from its image header (:func:`ColonTextureLib.runner.estimate_memory_bytes`);
+    unreadable inputs count as small (they fail fast). ``requested`` is an upper bound.
+    """
+    from .io import available_memory_bytes
+    from .runner import BYTES_PER_VOXEL, estimate_memory_bytes
+
+    largest = MIN_CASE_BYTES
+    for case in cases:
+        modes = [case.mode] if case.mode else list(BYTES_PER_VOXEL)
+        for mode in modes:
+            with contextlib.suppress(Exception):
+                largest = max(largest, estimate_memory_bytes(case.input, mode) or 0.0)
+    available = available_bytes or available_memory_bytes() or 8 * 2**30
+    cpus = cpus or os.cpu_count() or 1
+    fit = max(1, int(MEMORY_SHARE * available // largest))
+    workers = max(1, min(requested or cpus, fit, len(cases)))
+    return workers, int(MEMORY_SHARE * available / workers)
+
+
+def run_batch(
+    source: str | os.PathLike,
+    root: str | os.PathLike,
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    force: bool = False,
+    progress: bool = True,
+) -> list[dict]:
+    """Run every case of a manifest (or folder) and write the summary; returns the case records."""
+    try:
+        import dask
+        from dask.distributed import Client, LocalCluster, as_completed
+    except ImportError as error:
+        msg = "batch processing needs Dask: pip install 'colontexture[batch]'"
+        raise InputError(msg) from error
+
+    cases = read_cases(source)
+    root = Path(root).absolute()
+    root.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(root / ATTEMPTS, ignore_errors=True)  # attempts count within one run
+    with dask.config.set(
+        {
+            "distributed.scheduler.allowed-failures": 1,
+            "distributed.worker.daemon": False,
+            "distributed.logging.distributed": "error",
+        }
+    ):
+        if scheduler:
+            cluster, threads = None, None
+            client = Client(scheduler)
+        else:
+            count, memory = local_workers(cases, workers)
+            threads = max(1, (os.cpu_count() or 1) // count)
+            cluster = LocalCluster(
+                n_workers=count,
+                threads_per_worker=1,
+                processes=True,
+                memory_limit=memory,
+                dashboard_address=None,
+                silence_logs=50,
+            )
+            client = Client(cluster)
+        info = {
+            "scheduler": scheduler or "local",
+            "workers": len(client.scheduler_info(n_workers=-1)["workers"]) if scheduler else count,
+            "memory_limit_per_worker_bytes": None if scheduler else memory,
+        }
+        if scheduler and not info["workers"]:
+            sys.stderr.write(f"note: {scheduler} has no workers yet; the cases wait until workers join\n")
+        try:
+            token = uuid.uuid4().hex[:8]  # two batches on one scheduler must not share task keys
+            futures = {
+                client.submit(run_case, case, str(root), force, threads, key=f"colontexture-{case.id}-{token}"): case
+                for case in cases
+            }
+            bar = None
+            if progress:
+                from tqdm import tqdm
+
+                bar = tqdm(total=len(futures), desc="cases", unit="case", file=sys.stderr)
+            records = []
+            for future in as_completed(futures):
+                case = futures[future]
+                try:
+                    record = future.result()
+                except Exception as error:  # the case's worker died twice (killed, out of memory)
+                    record = {
+                        "id": case.id,
+                        "input": case.input,
+                        "output": str(root / case.id),
+                        "status": "failed",
+                        "error": f"worker lost twice ({type(error).__name__}): killed or out of memory",
+                        "attempts": 2,
+                        "seconds": None,
+                        "mode": case.mode or "",
+                    }
+                records.append(record)
+                if bar:
+                    bar.update(1)
+                    bar.set_postfix(failed=sum(r["status"] == "failed" for r in records))
+            if bar:
+                bar.close()
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    shutil.rmtree(root / ATTEMPTS, ignore_errors=True)
+    summarise(records, root, info)
+    return records

@@ -1,0 +1,72 @@
+"""How tight the Laplace solve must be: correspondences at several tolerances against a tight reference.
+
+For the curved tube phantom (0.7 x 0.7 x 1.0 mm) and the real colon mask, the lumen and
+centreline of one pipeline run are kept; Laplace's equation is then solved at each tolerance
+(conjugate gradients from the cascadic initial guess, float32, as the pipeline does) and the
+Eulerian correspondence computed. Each is compared with a float64 solve to 1e-9: the distance
+between corresponding centreline points X_c (mm; this is the error in V times the length).
+
+    .venv/bin/python benchmarks/laplace_tolerance.py
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+from common import phantom_and_real_results, table
+
+from ColonTextureLib import correspondence as co
+
+TOLERANCES = (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
+REFERENCE = 1e-9
+
+
+def main() -> None:
+    rows = []
+    for name, result in phantom_and_real_results():
+        lumen, geometry = result.lumen, result.lumen_geometry
+        centre_flat, centre_lps = co.voxelise_centreline(result.centreline, lumen, geometry)
+        domain = co.build_domain(lumen, centre_flat)
+        reference = co.solve_laplace(domain, geometry, tolerance=REFERENCE, dtype=np.float64, max_iterations=20000)
+        truth = co.eulerian_correspondence(domain, geometry, reference, centre_lps).centreline_lps
+        for tolerance in TOLERANCES:
+            start = time.perf_counter()
+            laplace = co.solve_laplace(domain, geometry, tolerance=tolerance)
+            seconds = time.perf_counter() - start
+            found = co.eulerian_correspondence(domain, geometry, laplace, centre_lps).centreline_lps
+            distance = np.linalg.norm(found - truth, axis=1)
+            distance = distance[np.isfinite(distance)]
+            rows.append(
+                {
+                    "case": name,
+                    "unknowns": domain.n_unknown,
+                    "tolerance": f"{tolerance:.0e}",
+                    "iterations": laplace.iterations,
+                    "solve_s": seconds,
+                    "mean_mm": float(distance.mean()),
+                    "p99_mm": float(np.percentile(distance, 99)),
+                    "max_mm": float(distance.max()),
+                }
+            )
+            print(f"{name} {tolerance:.0e}: {seconds:.2f} s, max {distance.max():.3f} mm", flush=True)
+    print(f"\nCorrespondence X_c against a float64 solve to {REFERENCE:.0e}\n")
+    columns = [
+        ("case", "case"),
+        ("unknowns", "unknowns"),
+        ("tolerance", "tolerance"),
+        ("iterations", "CG iterations"),
+        ("solve_s", "solve [s]"),
+        ("mean_mm", "mean |dX_c| [mm]"),
+        ("p99_mm", "p99 [mm]"),
+        ("max_mm", "max [mm]"),
+    ]
+    print(table(rows, columns))
+
+
+if __name__ == "__main__":
+    main()
