@@ -220,8 +220,10 @@ def solve_laplace(
         Grid of ``domain`` (its spacing weights the stencil).
     tolerance
         Relative residual ``|b - A u| / |b|`` at which the iteration stops. At 1e-4 the
-        correspondences agree with a 1e-9 solve to 0.1 mm along the colon and 0.01 degrees
-        around it (``benchmarks/laplace_tolerance.py``).
+        surface voxels' centreline points agree with a float64 1e-9 solve to 0.08 mm (99th
+        percentile) on the tube phantom and 0.5 mm on the real colon, where 0.2 % of them sit
+        on watershed lines and move to another stretch of the centreline at any tolerance
+        (``benchmarks/laplace_tolerance.py``).
     solver
         ``"cg"``: conjugate gradients from the cascadic initial guess; ``"amg"``: conjugate
         gradients preconditioned by pyamg smoothed aggregation (fewer iterations, costly setup).

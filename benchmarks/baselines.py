@@ -57,7 +57,7 @@ def main() -> None:
         try:
             harmonic = baselines.harmonic_tcoords(points, triangles, centreline)
         except baselines.NotApplicableError as error:
-            rows.append({"case": name, "method": "harmonic", "folded": f"not applicable: {error}"})
+            rows.append({"case": name, "method": "harmonic", "folded": str(error)})
         else:
             seconds = time.perf_counter() - start
             q = quality.parameterisation_quality(

@@ -4,7 +4,10 @@ For the curved tube phantom (0.7 x 0.7 x 1.0 mm) and the real colon mask, the lu
 centreline of one pipeline run are kept; Laplace's equation is then solved at each tolerance
 (conjugate gradients from the cascadic initial guess, float32, as the pipeline does) and the
 Eulerian correspondence computed. Each is compared with a float64 solve to 1e-9: the distance
-between corresponding centreline points X_c (mm; this is the error in V times the length).
+between corresponding centreline points X_c at the surface voxels (mm; the error in V times the
+length), and how many surface voxels jump by more than JUMP_MM: those sit where streamlines from
+neighbouring wall points part for different stretches of the centreline (contacts, deep folds),
+so any change in the potential can send them either way.
 
     .venv/bin/python benchmarks/laplace_tolerance.py
 """
@@ -24,6 +27,7 @@ from ColonTextureLib import correspondence as co
 
 TOLERANCES = (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
 REFERENCE = 1e-9
+JUMP_MM = 5.0  # a move this large is a different stretch of the centreline, not an error
 
 
 def main() -> None:
@@ -48,22 +52,28 @@ def main() -> None:
                     "tolerance": f"{tolerance:.0e}",
                     "iterations": laplace.iterations,
                     "solve_s": seconds,
+                    "median_mm": float(np.median(distance)),
                     "mean_mm": float(distance.mean()),
                     "p99_mm": float(np.percentile(distance, 99)),
                     "max_mm": float(distance.max()),
+                    "jumps": int((distance > JUMP_MM).sum()),
+                    "jumps_pct": 100 * float((distance > JUMP_MM).mean()),
                 }
             )
             print(f"{name} {tolerance:.0e}: {seconds:.2f} s, max {distance.max():.3f} mm", flush=True)
-    print(f"\nCorrespondence X_c against a float64 solve to {REFERENCE:.0e}\n")
+    print(f"\nCorrespondence X_c at the surface voxels against a float64 solve to {REFERENCE:.0e}\n")
     columns = [
         ("case", "case"),
         ("unknowns", "unknowns"),
         ("tolerance", "tolerance"),
         ("iterations", "CG iterations"),
         ("solve_s", "solve [s]"),
-        ("mean_mm", "mean |dX_c| [mm]"),
+        ("median_mm", "median |dX_c| [mm]"),
+        ("mean_mm", "mean [mm]"),
         ("p99_mm", "p99 [mm]"),
         ("max_mm", "max [mm]"),
+        ("jumps", f"voxels > {JUMP_MM:g} mm"),
+        ("jumps_pct", "%"),
     ]
     print(table(rows, columns))
 

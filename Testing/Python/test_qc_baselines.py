@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -66,15 +67,24 @@ def test_harmonic_baseline_rejects_a_handle():
         baselines.harmonic_tcoords(points, polydata_triangles(result.surface), result.centreline)
 
 
-def test_qc_report(tmp_path, tube_phantom):
+@pytest.fixture(scope="module")
+def qc_case(tmp_path_factory) -> Path:
+    """A run folder with ``report.html``, from the tube phantom at 1.2 mm."""
     from ColonTextureLib import phantoms
-    from ColonTextureLib.textures import read_png
 
-    mask_path, _ = phantoms.write_phantom(phantoms.tube_phantom(spacing=(1.2, 1.2, 1.2)), tmp_path / "t.nrrd")
-    out = tmp_path / "case"
+    folder = tmp_path_factory.mktemp("qc")
+    mask_path, _ = phantoms.write_phantom(phantoms.tube_phantom(spacing=(1.2, 1.2, 1.2)), folder / "t.nrrd")
+    out = folder / "case"
     subprocess.run(
         [str(EXECUTABLE), "run", str(mask_path), "--mask", "--out", str(out), "--quiet", "--report-html"], check=True
     )
+    return out
+
+
+def test_qc_report(qc_case):
+    from ColonTextureLib.textures import read_png
+
+    out = qc_case
     page = (out / "report.html").read_text()
     references = re.findall(r'(?:src|href)="([^"]+)"', page)
     assert references, "the report shows figures"
@@ -87,3 +97,42 @@ def test_qc_report(tmp_path, tube_phantom):
     (out / "report.html").unlink()
     subprocess.run([str(EXECUTABLE), "report", str(out)], check=True, capture_output=True)
     assert (out / "report.html").is_file()
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no Chromium on this machine (.ci/run installs Debian's chromium)")
+def test_qc_report_in_a_real_browser(qc_case):
+    """Chromium opens the report from disk: every figure decodes, nothing is fetched from elsewhere."""
+    playwright = pytest.importorskip("playwright.sync_api", reason="playwright is in the test extra")
+    page_url = (qc_case / "report.html").as_uri()
+    requested, failed, errors = [], [], []
+    with playwright.sync_playwright() as driver:
+        browser = driver.chromium.launch(
+            executable_path=CHROMIUM,
+            args=["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update"],
+        )
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.on("request", lambda request: requested.append(request.url))
+            page.on("requestfailed", lambda request: failed.append(request.url))
+            page.on("pageerror", lambda error: errors.append(str(error)))
+            page.goto(page_url, wait_until="load")
+            images = page.eval_on_selector_all(
+                "img", "els => els.map(e => [e.getAttribute('src'), e.complete, e.naturalWidth, e.naturalHeight])"
+            )
+            text = page.inner_text("body")
+            width = page.evaluate("document.documentElement.scrollWidth")
+            screenshot = page.screenshot(full_page=True)
+        finally:
+            browser.close()
+    assert not errors and not failed, (errors, failed)
+    assert all(url.startswith("file://") for url in requested), requested
+    assert len(images) >= 5, images
+    for src, complete, natural_width, natural_height in images:
+        assert complete and natural_width > 50 and natural_height > 50, f"{src} did not decode in the browser"
+    assert "Fit for the simulator" in text or "Check before use" in text
+    assert "folded" in text.lower()
+    assert width <= 1280 + 1, "the report fits the window without sideways scrolling"
+    assert len(screenshot) > 10_000
