@@ -340,6 +340,20 @@ def _prepare(mask: np.ndarray, geometry: ImageGeometry, rectum, caecum, closed: 
 
 
 # --- the pipeline --------------------------------------------------------------------------------------
+
+
+def _voxels_and_geometry(image, geometry: ImageGeometry | None, what: str) -> tuple[np.ndarray, ImageGeometry]:
+    """``[z, y, x]`` voxels and geometry of a numpy array with its geometry, or of a SimpleITK image."""
+    if geometry is None:
+        import SimpleITK as sitk
+
+        if not isinstance(image, sitk.Image):
+            msg = f"give the geometry of a numpy {what} (or pass a SimpleITK image)"
+            raise TypeError(msg)
+        return sitk.GetArrayFromImage(image), ImageGeometry.from_sitk(image)
+    return np.asarray(image), geometry
+
+
 def texture_mask(
     mask,
     geometry: ImageGeometry | None = None,
@@ -382,15 +396,7 @@ def texture_mask(
         points in different components, a lumen too thin to follow.
     """
     parameters = parameters or Parameters()
-    if geometry is None:
-        import SimpleITK as sitk
-
-        if not isinstance(mask, sitk.Image):
-            msg = "give the geometry of a numpy mask (or pass a SimpleITK image)"
-            raise TypeError(msg)
-        geometry = ImageGeometry.from_sitk(mask)
-        mask = sitk.GetArrayFromImage(mask)
-    mask = np.asarray(mask)
+    mask, geometry = _voxels_and_geometry(mask, geometry, "mask")
     if tuple(mask.shape) != geometry.shape:
         msg = f"mask shape {mask.shape} does not match geometry shape {geometry.shape}"
         raise ValueError(msg)
@@ -659,19 +665,12 @@ def texture_ct(
     """
     from .segmentation import segment_colon
 
-    if geometry is None:
-        import SimpleITK as sitk
-
-        if not isinstance(ct, sitk.Image):
-            msg = "give the geometry of a numpy CT (or pass a SimpleITK image)"
-            raise TypeError(msg)
-        geometry = ImageGeometry.from_sitk(ct)
-        ct = sitk.GetArrayFromImage(ct)
+    ct, geometry = _voxels_and_geometry(ct, geometry, "CT")
     if progress:
         progress("segment", 0.0)
     start = time.perf_counter()
     segmented = segment_colon(
-        np.asarray(ct),
+        ct,
         geometry,
         rectum=rectum,
         caecum=caecum,

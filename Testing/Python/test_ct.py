@@ -259,27 +259,28 @@ def test_points_outside_the_body(ct_files):
     assert_error(result, folder / "bad2", "outside the body")
 
 
-@pytest.mark.real_data
-def test_dicom_with_a_missing_slice(tmp_path):
+@pytest.fixture
+def dicom_copy(tmp_path) -> Path:
+    """A writable copy of the real DICOM series, to break."""
     folder = REAL_CT / "dicom"
     if not folder.is_dir():
         pytest.skip(f"DICOM series not found at {folder}")
     copy = tmp_path / "series"
     shutil.copytree(folder, copy)
-    files = sorted(sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(copy)))
+    return copy
+
+
+@pytest.mark.real_data
+def test_dicom_with_a_missing_slice(dicom_copy, tmp_path):
+    files = sorted(sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(dicom_copy)))
     Path(files[len(files) // 2]).unlink()
-    assert_error(colontexture("run", copy, "--out", tmp_path / "o"), tmp_path / "o", "missing slices")
+    assert_error(colontexture("run", dicom_copy, "--out", tmp_path / "o"), tmp_path / "o", "missing slices")
 
 
 @pytest.mark.real_data
-def test_dicom_with_mixed_series(tmp_path):
-    folder = REAL_CT / "dicom"
-    if not folder.is_dir():
-        pytest.skip(f"DICOM series not found at {folder}")
-    copy = tmp_path / "series"
-    shutil.copytree(folder, copy)
+def test_dicom_with_mixed_series(dicom_copy, tmp_path):
     # a second series over the same slices in the same folder (these anonymised files share an empty
     # series UID, so the series only differ by file): the slice positions repeat
-    for name in sorted(folder.iterdir()):
-        shutil.copyfile(name, copy / f"second_{name.name}")
-    assert_error(colontexture("run", copy, "--out", tmp_path / "o"), tmp_path / "o", "series")
+    for name in sorted((REAL_CT / "dicom").iterdir()):
+        shutil.copyfile(name, dicom_copy / f"second_{name.name}")
+    assert_error(colontexture("run", dicom_copy, "--out", tmp_path / "o"), tmp_path / "o", "series")
