@@ -29,9 +29,8 @@ from slicer.ScriptedLoadableModule import (
 )
 from slicer.util import VTKObservationMixin
 
-POSITIONS = ["supine", "prone", "left-decubitus", "right-decubitus"]
-TEXTURES = ["mucosa", "checker", "strips"]
-
+from ColonTextureLib.outputs import USER_TEXTURES as TEXTURES  # numpy-free choice lists, no VTK import
+from ColonTextureLib.position import POSITIONS
 
 #
 # ColonTexture
@@ -179,7 +178,9 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
     def onApplyButton(self) -> None:
         """Run the pipeline with a progress dialog; errors are shown (and re-raised) by tryWithErrorDisplay."""
         node = self._parameterNode
-        stages = ["segment", "prepare", "surface", "centreline", "laplace", "correspondence", "texture", "quality"]
+        from ColonTextureLib.pipeline import CT_STAGES
+
+        stages = list(CT_STAGES)
         dialog = slicer.util.createProgressDialog(labelText=_("Texturing the colon..."), maximum=len(stages))
 
         def progress(stage, fraction):
@@ -223,7 +224,7 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
 
     def applyShading(self, modelNode, texture: str) -> None:
         """Two-texture rotated-U shading (eq. 11-12) on the model's actor in every 3D view."""
-        from ColonTextureLib.render import apply_shading
+        from ColonTextureLib.outputs.render import apply_shading
 
         displayNode = modelNode.GetDisplayNode()
         layoutManager = slicer.app.layoutManager()
@@ -324,7 +325,7 @@ class ColonTextureLogic(ScriptedLoadableModuleLogic):
         self.ensureDependencies()
         from ColonTextureLib import mrml
         from ColonTextureLib.pipeline import Parameters
-        from ColonTextureLib.segmentation import SegmentationParameters
+        from ColonTextureLib.stages.segmentation import SegmentationParameters
 
         parameters = Parameters(
             decimation=decimation,
@@ -354,8 +355,8 @@ class ColonTextureLogic(ScriptedLoadableModuleLogic):
         """Write ``colon.vtp`` (LPS, the CLI's format) and the simulator formats into ``folder``."""
         self.ensureDependencies()
         from ColonTextureLib import mrml
-        from ColonTextureLib.export import write_glb, write_obj
         from ColonTextureLib.io import write_polydata
+        from ColonTextureLib.outputs.export import write_glb, write_obj
 
         if not folder:
             msg = "choose an export folder"
@@ -390,7 +391,7 @@ class ColonTextureTest(ScriptedLoadableModuleTest):
     def test_ColonTexture_phantom(self):
         import numpy as np
 
-        from ColonTextureLib import phantoms
+        from ColonTextureLib.synthetic import phantoms
 
         self.delayDisplay("Building a colon-like tube phantom")
         tube = phantoms.tube_phantom(spacing=(1.5, 1.5, 1.5))

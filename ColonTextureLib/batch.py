@@ -33,7 +33,7 @@ from pathlib import Path
 
 from .errors import InputError
 
-__all__ = ["Case", "local_workers", "read_cases", "run_batch", "run_case", "summarise"]
+__all__ = ["Case", "case_request", "local_workers", "read_cases", "run_batch", "run_case", "summarise"]
 
 ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # a case id is a folder name under ROOT
 RESERVED_IDS = ("summary.csv", "summary.json")
@@ -142,7 +142,7 @@ def read_cases(source: str | os.PathLike) -> list[Case]:
             parameters,
         )  # fmt: skip
         try:
-            _split_parameters(case)
+            case_request(case)
         except (InputError, TypeError, ValueError) as error:
             msg = f"{where}: {error}"
             raise InputError(msg) from error
@@ -150,9 +150,11 @@ def read_cases(source: str | os.PathLike) -> list[Case]:
     return cases
 
 
-def _split_parameters(case: Case):
-    from .pipeline import Parameters
-    from .segmentation import SegmentationParameters
+def case_request(case: Case):
+    """The :class:`~ColonTextureLib.request.CaseRequest` of a manifest row (what ``colontexture run`` would get)."""
+    from .parameters import Parameters
+    from .request import CaseRequest
+    from .stages.segmentation import SegmentationParameters
 
     pipeline_names = {f.name for f in dataclasses.fields(Parameters)}
     segmentation_names = {f.name for f in dataclasses.fields(SegmentationParameters)}
@@ -161,36 +163,35 @@ def _split_parameters(case: Case):
     if unknown:
         msg = f"unknown parameter(s) {', '.join(sorted(unknown))}"
         raise InputError(msg)
-    pipeline = Parameters(**{k: v for k, v in case.parameters.items() if k in pipeline_names})
-    segmentation = SegmentationParameters(**{k: v for k, v in case.parameters.items() if k in segmentation_names})
-    return pipeline, segmentation, {k: case.parameters[k] for k in extra if k in case.parameters}
+    return CaseRequest(
+        case.input,
+        mode=case.mode,
+        rectum=case.rectum,
+        caecum=case.caecum,
+        seeds=case.seeds,
+        position=case.parameters.get("position"),
+        closed=bool(case.parameters.get("closed", False)),
+        roi=case.parameters.get("roi"),
+        parameters=Parameters(**{k: v for k, v in case.parameters.items() if k in pipeline_names}),
+        segmentation_parameters=SegmentationParameters(
+            **{k: v for k, v in case.parameters.items() if k in segmentation_names}
+        ),
+    )
 
 
-def _up_to_date(case: Case, folder: Path, pipeline, segmentation, options: dict) -> bool:
-    """Whether ``folder`` already holds this case's outputs for the same input, parameters and points."""
+def _up_to_date(request, folder: Path) -> bool:
+    """Whether ``folder`` holds a complete run of this very request (same input checksum, every option)."""
     from .io import input_sha256
+    from .report import Report
 
-    report_path = folder / "report.json"
-    if not all((folder / name).is_file() for name in ("colon.vtp", "centreline.vtp", "report.json")):
-        return False
     try:
-        report = json.loads(report_path.read_text())
-    except (OSError, json.JSONDecodeError):
+        report = Report.read(folder)
+    except InputError:
         return False
-    if report.get("input", {}).get("sha256") != input_sha256(case.input):
+    if not report.outputs or not all((folder / name).is_file() for name in report.outputs):
         return False
-    if report.get("parameters") != json.loads(json.dumps(pipeline.to_dict())):
-        return False
-    requested = {name: report.get("endpoints", {}).get(name, {}).get("requested_lps") for name in ("rectum", "caecum")}
-    if requested != {"rectum": case.rectum, "caecum": case.caecum}:
-        return False
-    if report.get("input", {}).get("mode") == "ct":
-        seg = report.get("segmentation", {})
-        if seg.get("parameters") != segmentation.to_dict() or seg.get("seeds_lps", []) != case.seeds:
-            return False
-        if options.get("position") and seg.get("position") != options["position"]:
-            return False
-    return report.get("input", {}).get("roi_lps") == options.get("roi")
+    wanted = json.loads(json.dumps(request.fingerprint(input_sha256(request.path), report.input.mode)))
+    return report.request == wanted
 
 
 def run_case(case: Case, root: str, force: bool = False, threads: int | None = None) -> dict:
@@ -199,6 +200,7 @@ def run_case(case: Case, root: str, force: bool = False, threads: int | None = N
     ``threads`` caps ITK's threads so that local workers side by side do not oversubscribe the cores
     (results do not depend on it).
     """
+    from .report import Report
     from .runner import run_to_folder
 
     if threads:
@@ -223,26 +225,13 @@ def run_case(case: Case, root: str, force: bool = False, threads: int | None = N
         "mode": case.mode or "",
     }
     try:
-        pipeline, segmentation, options = _split_parameters(case)
-        if not force and _up_to_date(case, folder, pipeline, segmentation, options):
-            report = json.loads((folder / "report.json").read_text())
+        request = case_request(case)
+        if not force and _up_to_date(request, folder):
+            report = Report.read(folder)
             record["status"] = "skipped"
         else:
-            mask = {"mask": True, "ct": False}.get(case.mode) if case.mode else None
             with contextlib.redirect_stderr(io.StringIO()):
-                report = run_to_folder(
-                    case.input,
-                    folder,
-                    mask=mask,
-                    rectum=case.rectum,
-                    caecum=case.caecum,
-                    seeds=case.seeds,
-                    closed=bool(options.get("closed", False)),
-                    position=options.get("position"),
-                    roi=options.get("roi"),
-                    parameters=pipeline,
-                    segmentation_parameters=segmentation,
-                )
+                report = run_to_folder(request, folder)
             record["status"] = "done"
         record.update(_quality(report))
     except InputError as error:
@@ -255,16 +244,16 @@ def run_case(case: Case, root: str, force: bool = False, threads: int | None = N
     return record
 
 
-def _quality(report: dict) -> dict:
-    quality = report.get("quality", {})
+def _quality(report) -> dict:
+    quality = report.quality
     return {
-        "mode": report.get("input", {}).get("mode", ""),
-        "triangles": report.get("counts", {}).get("triangles"),
-        "centreline_length_mm": report.get("centreline_length_mm"),
+        "mode": report.input.mode,
+        "triangles": report.counts.get("triangles"),
+        "centreline_length_mm": report.centreline_length_mm,
         "folded_triangles": quality.get("folded_triangles"),
         "tears": quality.get("tears"),
         "filled_by_nearest": quality.get("filled_by_nearest"),
-        "timings_s": report.get("timings_s", {}),
+        "timings_s": report.timings_s,
     }
 
 
@@ -295,11 +284,11 @@ def local_workers(
 ) -> tuple[int, int]:
     """Worker count and per-worker memory limit (bytes) so that the largest case fits beside the others.
 
-    Each case's peak is estimated from its image header (:func:`ColonTextureLib.runner.estimate_memory_bytes`);
+    Each case's peak is estimated from its image header (:func:`ColonTextureLib.request.estimate_memory_bytes`);
     unreadable inputs count as small (they fail fast). ``requested`` is an upper bound.
     """
     from .io import available_memory_bytes
-    from .runner import BYTES_PER_VOXEL, estimate_memory_bytes
+    from .request import BYTES_PER_VOXEL, estimate_memory_bytes
 
     largest = MIN_CASE_BYTES
     for case in cases:

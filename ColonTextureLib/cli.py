@@ -16,8 +16,8 @@ import numpy as np
 
 from . import __version__
 from .errors import InputError
-
-POSITIONS = ("supine", "prone", "left-decubitus", "right-decubitus")  # the keys of ct_phantom.GRAVITY_LPS
+from .outputs import METHODS, USER_TEXTURES, VIEWS
+from .position import POSITIONS
 
 
 class _Parser(argparse.ArgumentParser):
@@ -56,7 +56,7 @@ def _add_parameters(parser: argparse.ArgumentParser) -> None:
 
 
 def _add_segmentation_parameters(parser: argparse.ArgumentParser) -> None:
-    from .segmentation import SegmentationParameters
+    from .stages.segmentation import SegmentationParameters
 
     group = parser.add_argument_group("CT segmentation parameters (CT input only; recorded in report.json)")
     for spec in dataclasses.fields(SegmentationParameters):
@@ -71,7 +71,7 @@ def _add_segmentation_parameters(parser: argparse.ArgumentParser) -> None:
 
 
 def _segmentation_parameters_from(args: argparse.Namespace):
-    from .segmentation import SegmentationParameters
+    from .stages.segmentation import SegmentationParameters
 
     given = {
         f.name: getattr(args, "seg_" + f.name)
@@ -187,11 +187,11 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument(
         "--method",
         default="two-texture",
-        choices=("two-texture", "single", "mirrored", "naive"),
+        choices=METHODS,
         help="shading: the paper's two textures, the seam-free single texture, or a baseline",
     )
-    render.add_argument("--texture", default="mucosa", choices=("mucosa", "checker", "strips"))
-    render.add_argument("--view", default="outside", choices=("outside", "endoscopic"))
+    render.add_argument("--texture", default="mucosa", choices=USER_TEXTURES)
+    render.add_argument("--view", default="outside", choices=VIEWS)
     render.add_argument("--v", type=float, default=0.3, help="endoscopic camera position along the colon, 0..1")
     render.add_argument("--size", nargs=2, type=int, default=(800, 600), metavar=("W", "H"))
 
@@ -230,7 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("dir", type=Path, help="a folder written by 'colontexture run'")
     export.add_argument("--glb", type=Path, metavar="FILE", help="glTF 2.0 binary with both texture-coordinate sets")
     export.add_argument("--obj", type=Path, metavar="FILE", help="OBJ + MTL with one UV set (repeating texture)")
-    export.add_argument("--texture", default="mucosa", choices=("mucosa", "checker", "strips"))
+    export.add_argument("--texture", default="mucosa", choices=USER_TEXTURES)
     export.add_argument("--repeats", type=float, default=None, help="texture repeats along V (default: from the mesh)")
     return parser
 
@@ -256,7 +256,7 @@ def _read_run(folder: Path, *, centreline: bool = False):
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
-    from .render import render_png
+    from .outputs.render import render_png
 
     if not 0.0 <= args.v <= 1.0:
         msg = f"--v must be between 0 and 1, got {args.v}"
@@ -280,19 +280,19 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from .qc import write_qc_report
+    from .evaluation.qc import write_qc_report
+    from .report import Report
 
     _read_run(args.dir, centreline=True)
-    if not (args.dir / "report.json").is_file():
-        msg = f"'{args.dir}' has no report.json"
-        raise InputError(msg)
-    path = write_qc_report(args.dir)
-    sys.stderr.write(f"wrote {path}\n")
+    report = Report.read(args.dir)
+    files = write_qc_report(args.dir, report=report)
+    report.with_outputs({path.name: path for path in files}, by="report", base=args.dir).write(args.dir)
+    sys.stderr.write(f"wrote {files[0]}\n")
     return 0
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from .export import write_glb, write_obj
+    from .outputs.export import write_glb, write_obj
 
     if args.glb is None and args.obj is None:
         msg = "say what to write: --glb FILE and/or --obj FILE"
@@ -301,26 +301,39 @@ def _cmd_export(args: argparse.Namespace) -> int:
         msg = "--repeats must be positive"
         raise InputError(msg)
     surface, _ = _read_run(args.dir)
+    written = {}
     if args.glb is not None:
         args.glb.parent.mkdir(parents=True, exist_ok=True)
-        write_glb(surface, args.glb, texture=args.texture, v_repeats=args.repeats)
+        written[str(args.glb)] = write_glb(surface, args.glb, texture=args.texture, v_repeats=args.repeats)
     if args.obj is not None:
         args.obj.parent.mkdir(parents=True, exist_ok=True)
-        write_obj(surface, args.obj, texture=args.texture, v_repeats=args.repeats)
+        for path in write_obj(surface, args.obj, texture=args.texture, v_repeats=args.repeats):
+            written[str(path)] = path
+    _record_outputs(args.dir, written, by="export")
     return 0
+
+
+def _record_outputs(folder: Path, files: dict, *, by: str) -> None:
+    """Name files a later command wrote in the run's report (a run folder from before reports named outputs
+    is left as it is)."""
+    from .report import Report
+
+    if (folder / "report.json").is_file():
+        Report.read(folder).with_outputs(files, by=by, base=folder).write(folder)
 
 
 class _StageProgress:
     """A bar per stage on a terminal: stage name, bar and elapsed time (nothing when piped).
 
     On a terminal too narrow for a bar (or reporting no width), one plain line per finished stage.
+    The stage list is the CT one when the first stage is ``segment`` (a run decides its mode as it loads).
     """
 
-    def __init__(self, enabled: bool, stages) -> None:
+    def __init__(self, enabled: bool) -> None:
         import shutil
 
         self.enabled = enabled and sys.stderr.isatty()
-        self.stages = list(stages)
+        self.stages: list[str] = []
         self.bar = None
         self.started = 0.0
         self.plain = shutil.get_terminal_size(fallback=(0, 0)).columns < 40
@@ -332,6 +345,10 @@ class _StageProgress:
     def __call__(self, stage: str, fraction: float) -> None:
         if not self.enabled:
             return
+        if not self.stages:
+            from .pipeline import CT_STAGES, STAGES
+
+            self.stages = list(CT_STAGES if stage == CT_STAGES[0] else STAGES)
         if self.plain:
             if fraction <= 0.0:
                 self.started = time.perf_counter()
@@ -367,43 +384,46 @@ class _StageProgress:
 _PROGRESS: list[_StageProgress] = []
 
 
-def _progress(enabled: bool, stages) -> _StageProgress:
-    bar = _StageProgress(enabled, stages)
+def _progress(enabled: bool) -> _StageProgress:
+    bar = _StageProgress(enabled)
     _PROGRESS.append(bar)
     return bar
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    from .request import CaseRequest
     from .runner import run_to_folder
 
     start = time.perf_counter()
-    report = run_to_folder(
+    request = CaseRequest(
         args.input,
-        args.out,
-        mask=args.mask,
+        mode="mask" if args.mask else "ct",
         rectum=args.rectum,
         caecum=args.caecum,
         seeds=args.seed,
-        closed=args.closed,
         position=args.position,
+        closed=args.closed,
         roi=args.roi,
         parameters=_parameters_from(args),
-        segmentation_parameters=None if args.mask else _segmentation_parameters_from(args),
-        report_html=args.report_html,
-        progress=lambda stages: _progress(not args.quiet, stages),
+        segmentation_parameters=_segmentation_parameters_from(args),
+        progress=_progress(not args.quiet),
     )
+    report = run_to_folder(request, args.out, report_html=args.report_html)
     if not args.quiet:
-        q = report["quality"]
-        sys.stderr.write(
-            f"wrote {args.out}/colon.vtp: {report['counts']['triangles']} triangles, "
-            f"centreline {report['centreline_length_mm']:.0f} mm, {q['folded_triangles']} folded, "
-            f"{q['tears']} tears ({time.perf_counter() - start:.1f} s)\n"
-        )
+        _summary_line(f"{args.out}/colon.vtp", report, time.perf_counter() - start)
     return 0
 
 
+def _summary_line(what: str, report, seconds: float) -> None:
+    q = report.quality
+    sys.stderr.write(
+        f"wrote {what}: {report.counts['triangles']} triangles, centreline {report.centreline_length_mm:.0f} mm, "
+        f"{q['folded_triangles']} folded, {q['tears']} tears ({seconds:.1f} s)\n"
+    )
+
+
 def _cmd_phantom(args: argparse.Namespace) -> int:
-    from . import phantoms
+    from .synthetic import phantoms
 
     name = args.out.name.lower()
     if not name.endswith((".nrrd", ".nii.gz", ".nii", ".mha", ".mhd", ".nhdr")):
@@ -433,7 +453,7 @@ def _write_abdomen(args: argparse.Namespace) -> int:
 
     import SimpleITK as sitk
 
-    from .ct_phantom import abdomen_phantom
+    from .synthetic.ct_phantom import abdomen_phantom
 
     if min(args.size) < 32 or int(np.prod(args.size)) > 400_000_000:
         msg = "--size must be at least 32 voxels per axis and at most 400 million voxels in all"
@@ -460,11 +480,12 @@ DEMO_SIZE, DEMO_SPACING = (288, 288, 256), (1.25, 1.25, 1.75)  # the default fie
 def _cmd_demo(args: argparse.Namespace) -> int:
     import SimpleITK as sitk
 
-    from .ct_phantom import abdomen_phantom
     from .io import atomic_output_dir
-    from .pipeline import CT_STAGES, texture_ct
-    from .render import render_png
-    from .runner import write_outputs
+    from .outputs.render import render_png
+    from .pipeline import run
+    from .request import CaseRequest
+    from .runner import write_run
+    from .synthetic.ct_phantom import abdomen_phantom
 
     start = time.perf_counter()
     if not args.quiet:
@@ -473,39 +494,37 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             f"{DEMO_SPACING[0]} x {DEMO_SPACING[1]} x {DEMO_SPACING[2]} mm, supine)...\n"
         )
     phantom = abdomen_phantom(size=DEMO_SIZE, spacing=DEMO_SPACING)
-    progress = _progress(not args.quiet, CT_STAGES)
-    result = texture_ct(
-        phantom.mask,
-        phantom.geometry,
-        rectum=phantom.truth["rectum_lps"],
-        caecum=phantom.truth["caecum_lps"],
-        progress=progress,
-    )
-    result.report["input"].update({"path": "built-in synthetic CT colonography scan", "mode": "ct"})
-    with atomic_output_dir(args.out) as staging:
-        sitk.WriteImage(phantom.geometry.to_sitk(phantom.mask), str(staging / "ct.nrrd"), True)
-        sitk.WriteImage(phantom.geometry.to_sitk(result.segmentation), str(staging / "segmentation.nrrd"), True)
-        write_outputs(result, staging)
-        render_png(result.surface, staging / "colon.png", texture="checker", method="mirrored", view="outside")
-        render_png(result.surface, staging / "colon_two_texture.png", texture="mucosa", method="two-texture")
-        render_png(
-            result.surface,
-            staging / "endoscopic.png",
-            texture="mucosa",
-            method="two-texture",
-            view="endoscopic",
-            v=0.55,
-            centreline=result.centreline_polydata,
+    result = run(
+        CaseRequest(
+            phantom.mask,
+            phantom.geometry,
+            mode="ct",
+            rectum=phantom.truth["rectum_lps"],
+            caecum=phantom.truth["caecum_lps"],
+            description="built-in synthetic CT colonography scan",
+            progress=_progress(not args.quiet),
         )
+    )
+    with atomic_output_dir(args.out) as staging:
+        files = {"ct.nrrd": staging / "ct.nrrd"}
+        sitk.WriteImage(phantom.geometry.to_sitk(phantom.mask), str(files["ct.nrrd"]), True)
+        for name, options in (
+            ("colon.png", {"texture": "checker", "method": "mirrored", "view": "outside"}),
+            ("colon_two_texture.png", {"texture": "mucosa", "method": "two-texture"}),
+            (
+                "endoscopic.png",
+                {"texture": "mucosa", "method": "two-texture", "view": "endoscopic", "v": 0.55,
+                 "centreline": result.centreline_polydata},
+            ),
+        ):  # fmt: skip
+            files[name] = render_png(result.surface, staging / name, **options)
+        report = write_run(result, staging, extra=files)
     if not args.quiet:
-        q = result.report["quality"]
         sys.stderr.write(
             f"wrote {args.out}/: ct.nrrd, segmentation.nrrd, colon.vtp, centreline.vtp, report.json, "
             f"colon.png (checkerboard on U1, V), colon_two_texture.png, endoscopic.png\n"
-            f"colon {result.report['centreline_length_mm']:.0f} mm, "
-            f"{result.report['counts']['triangles']} triangles, {q['folded_triangles']} folded, "
-            f"{q['tears']} tears, {time.perf_counter() - start:.0f} s\n"
         )
+        _summary_line("the demo", report, time.perf_counter() - start)
     return 0
 
 

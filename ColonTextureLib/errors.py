@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["InputError"]
+__all__ = ["CancelledError", "InputError"]
 
 
 class InputError(ValueError):
@@ -10,3 +10,7 @@ class InputError(ValueError):
 
     The message is one line that says what to fix.
     """
+
+
+class CancelledError(Exception):
+    """A run stopped because its cancel callback asked it to; nothing was written or added."""

@@ -22,6 +22,7 @@ import vtk
 
 from .errors import InputError
 from .geometry import ImageGeometry
+from .report import REPORT_NAME, json_default
 
 __all__ = [
     "atomic_output_dir",
@@ -221,19 +222,8 @@ def read_polydata(path: str | os.PathLike) -> vtk.vtkPolyData:
 
 def write_json(value, path: str | os.PathLike) -> Path:
     path = Path(path)
-    path.write_text(json.dumps(value, indent=2, sort_keys=False, default=_json_default) + "\n")
+    path.write_text(json.dumps(value, indent=2, sort_keys=False, default=json_default) + "\n")
     return path
-
-
-def _json_default(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    msg = f"{type(value).__name__} is not JSON serialisable"
-    raise TypeError(msg)
 
 
 @contextlib.contextmanager
@@ -259,7 +249,8 @@ def atomic_output_dir(out_dir: str | os.PathLike) -> Iterator[Path]:
         if not out_dir.exists():
             staging.rename(out_dir)
             return
-        for item in staging.iterdir():
+        # report.json last: it names the set, so a reader never sees it beside older files
+        for item in sorted(staging.iterdir(), key=lambda item: item.name == REPORT_NAME):
             target = out_dir / item.name
             if target.is_dir() and not target.is_symlink():
                 shutil.rmtree(target)

@@ -15,8 +15,12 @@ import numpy as np
 import vtk
 from vtk.util import numpy_support
 
+from .arrays import looks_binary, polydata_points
 from .errors import InputError
 from .geometry import ImageGeometry
+from .parameters import Parameters
+from .request import CaseRequest
+from .stages.segmentation import SegmentationParameters
 
 __all__ = [
     "LPS_TO_RAS",
@@ -118,10 +122,7 @@ def input_to_image(node) -> tuple[np.ndarray, ImageGeometry, str]:
         array, geometry = segmentation_to_mask(node)
         return array, geometry, "mask"
     array, geometry = volume_to_image(node)
-    is_label = node.IsA("vtkMRMLLabelMapVolumeNode")
-    if not is_label:
-        values = np.unique(array[:: max(1, array.shape[0] // 8)])
-        is_label = values.size <= 2 and values.min() >= 0
+    is_label = node.IsA("vtkMRMLLabelMapVolumeNode") or looks_binary(array)
     return array, geometry, ("mask" if is_label else "ct")
 
 
@@ -174,7 +175,7 @@ def add_centreline_curve(
     scene, centreline_lps: vtk.vtkPolyData, name: str, *, control_spacing_mm: float = 10.0, curve_node=None
 ):
     """A markups curve (RAS) through the centreline, a control point every ``control_spacing_mm``."""
-    points = numpy_support.vtk_to_numpy(centreline_lps.GetPoints().GetData()).astype(float)
+    points = polydata_points(centreline_lps)
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
     keep = np.unique(
         np.concatenate([np.searchsorted(arc, np.arange(0.0, arc[-1], control_spacing_mm)), [len(points) - 1]])
@@ -229,6 +230,7 @@ def texture_colon(
     curve_node=None,
     texture: str = "checker",
     progress=None,
+    cancel=None,
 ) -> dict:
     """Run the pipeline on scene nodes and put the results in the scene (what the module's Logic does).
 
@@ -250,38 +252,38 @@ def texture_colon(
         Texture shown on the model display node: ``checker``, ``mucosa`` or ``strips`` (strip 1).
     progress
         ``progress(stage, fraction)``.
+    cancel
+        ``cancel()`` returning True stops the run (:class:`~ColonTextureLib.errors.CancelledError`) before
+        anything is added to the scene.
 
     Returns
     -------
     dict
         ``model``, ``curve``, ``texture`` nodes, the pipeline ``result`` and its ``report``.
     """
-    from . import pipeline
-    from .render import resources_dir
-    from .textures import read_png
+    from .outputs.render import resources_dir
+    from .outputs.textures import read_png
+    from .pipeline import run
 
     array, geometry, mode = input_to_image(input_node)
     points = markups_points_lps(points_node)
-    rectum = points[0] if len(points) > 0 else None
-    caecum = points[1] if len(points) > 1 else None
-    seeds = points[2:]
-    if mode == "mask":
-        result = pipeline.texture_mask(
-            array, geometry, rectum=rectum, caecum=caecum, parameters=parameters, progress=progress
-        )
-    else:
-        result = pipeline.texture_ct(
+    name = input_node.GetName()
+    result = run(
+        CaseRequest(
             array,
             geometry,
-            rectum=rectum,
-            caecum=caecum,
-            seeds=seeds,
+            mode=mode,
+            rectum=points[0] if len(points) > 0 else None,
+            caecum=points[1] if len(points) > 1 else None,
+            seeds=points[2:] if mode == "ct" else (),
             position=position,
-            parameters=parameters,
-            segmentation_parameters=segmentation_parameters,
+            parameters=parameters or Parameters(),
+            segmentation_parameters=segmentation_parameters or SegmentationParameters(),
+            node=name,
             progress=progress,
+            cancel=cancel,
         )
-    name = input_node.GetName()
+    )
     model = add_model(scene, result.surface, f"{name} colon", model_node)
     curve = add_centreline_curve(scene, result.centreline_polydata, f"{name} centreline", curve_node=curve_node)
     image = read_png(resources_dir() / "Textures" / (f"{texture}.png" if texture != "strips" else "strips_strip1.png"))
@@ -289,7 +291,6 @@ def texture_colon(
         scene, image, f"{name} colon texture"
     )
     attach_texture(model, texture_volume)
-    result.report["input"].update({"node": name, "mode": mode})
     return {"model": model, "curve": curve, "texture": texture_volume, "result": result, "report": result.report}
 
 

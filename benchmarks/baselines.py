@@ -23,8 +23,8 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(__file__))
 from common import phantom_and_real_results, table
 
-from ColonTextureLib import baselines, quality
-from ColonTextureLib.surface import polydata_points, polydata_triangles
+from ColonTextureLib.arrays import polydata_points, polydata_triangles
+from ColonTextureLib.evaluation import baselines, quality
 
 
 def row(case: str, method: str, q: dict, seconds: float) -> dict:

@@ -43,7 +43,8 @@ def phantom_and_real_results(*, torus: bool = False):
 
     import numpy as np
 
-    from ColonTextureLib import io, phantoms, pipeline
+    from ColonTextureLib import io, pipeline
+    from ColonTextureLib.synthetic import phantoms
 
     tube = phantoms.tube_phantom(spacing=(0.7, 0.7, 1.0))
     truth = tube.truth

@@ -18,7 +18,8 @@ from common import SHARED, run_child, table
 
 CASES = {
     "torus 0.5 mm": """
-from ColonTextureLib import phantoms, pipeline
+from ColonTextureLib.synthetic import phantoms
+from ColonTextureLib import pipeline
 p = phantoms.torus_phantom(spacing=(0.5, 0.5, 0.5))
 r = pipeline.texture_mask(p.mask, p.geometry, closed=True)
 """,
@@ -30,7 +31,8 @@ mask, g = io.image_to_array(io.read_image('{SHARED}/data/gca-edin-00090/mask.nrr
 r = pipeline.texture_mask(mask, g, rectum=pts[0], caecum=pts[(lm['ICVc'] + lm['AO']) // 2])
 """,
     "8M-voxel lumen": """
-from ColonTextureLib import phantoms, pipeline
+from ColonTextureLib.synthetic import phantoms
+from ColonTextureLib import pipeline
 p = phantoms.colon_frame_phantom()
 r = pipeline.texture_mask(p.mask, p.geometry, rectum=p.truth['rectum_lps'], caecum=p.truth['caecum_lps'])
 """,

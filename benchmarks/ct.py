@@ -21,7 +21,7 @@ CACHE = Path(tempfile.gettempdir()) / "colontexture-benchmark-abdomen.nrrd"
 
 GENERATE = f"""
 import SimpleITK as sitk, json
-from ColonTextureLib import ct_phantom
+from ColonTextureLib.synthetic import ct_phantom
 p = ct_phantom.abdomen_phantom()
 sitk.WriteImage(p.geometry.to_sitk(p.mask), '{CACHE}', True)
 json.dump({{'rectum': p.truth['rectum_lps'], 'caecum': p.truth['caecum_lps']}}, open('{CACHE}.json', 'w'))

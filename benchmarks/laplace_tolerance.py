@@ -23,7 +23,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(__file__))
 from common import phantom_and_real_results, table
 
-from ColonTextureLib import correspondence as co
+from ColonTextureLib.stages import correspondence as co
 
 TOLERANCES = (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
 REFERENCE = 1e-9

@@ -17,8 +17,10 @@ import sys
 sys.path.insert(0, os.path.dirname(__file__))
 from common import REPO, table
 
-from ColonTextureLib import phantoms, pipeline, seam
-from ColonTextureLib.textures import write_png
+from ColonTextureLib import pipeline
+from ColonTextureLib.evaluation import seam
+from ColonTextureLib.outputs.textures import write_png
+from ColonTextureLib.synthetic import phantoms
 
 
 def main() -> None:

@@ -26,7 +26,7 @@ def circular_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="session")
 def torus_phantom():
-    from ColonTextureLib import phantoms
+    from ColonTextureLib.synthetic import phantoms
 
     return phantoms.torus_phantom(spacing=(0.7, 0.7, 1.0))
 
@@ -40,7 +40,7 @@ def torus_result(torus_phantom):
 
 @pytest.fixture(scope="session")
 def tube_phantom():
-    from ColonTextureLib import phantoms
+    from ColonTextureLib.synthetic import phantoms
 
     return phantoms.tube_phantom(spacing=(0.7, 0.7, 1.0))
 

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from ColonTextureLib import centreline as cl
 from ColonTextureLib.geometry import ImageGeometry
+from ColonTextureLib.stages import centreline as cl
 
 
 def helix(turns=2.0, radius=30.0, pitch=20.0, count=4000):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import SimpleITK as sitk
 
-from ColonTextureLib import phantoms
+from ColonTextureLib.synthetic import phantoms
 
 EXECUTABLE = Path(sys.executable).parent / "colontexture"
 

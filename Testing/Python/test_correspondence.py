@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from ColonTextureLib import centreline as cl
-from ColonTextureLib import correspondence as co
 from ColonTextureLib.geometry import ImageGeometry
+from ColonTextureLib.stages import centreline as cl
+from ColonTextureLib.stages import correspondence as co
 
 
 def straight_tube(spacing, radius=8.0, length=60.0):

@@ -18,8 +18,9 @@ import pytest
 import SimpleITK as sitk
 from conftest import REAL_CT
 
-from ColonTextureLib import ct_phantom, segmentation
 from ColonTextureLib.geometry import ImageGeometry
+from ColonTextureLib.stages import segmentation
+from ColonTextureLib.synthetic import ct_phantom
 
 EXECUTABLE = Path(sys.executable).parent / "colontexture"
 SMALL = {"size": (256, 256, 225), "spacing": (1.4, 1.4, 2.0)}  # the default field of view, coarser

@@ -56,7 +56,7 @@ def test_glb_round_trip(run_folder, tube_result):
 
     out = run_folder / "colon.glb"
     subprocess.run([str(EXECUTABLE), "export", str(run_folder), "--glb", str(out)], check=True)
-    from ColonTextureLib.export import LPS_TO_GLTF
+    from ColonTextureLib.outputs.export import LPS_TO_GLTF
 
     points = points_of(tube_result.surface)
     u, v = tcoords_of(tube_result.surface)
@@ -111,8 +111,8 @@ def test_tangents_run_along_increasing_u_and_v(tube_result):
     normals = numpy_support.vtk_to_numpy(data.GetNormals()).astype(float)
     assert np.abs(np.sum(tangents * normals, axis=1)).max() < 1e-5
     assert np.allclose(np.linalg.norm(tangents, axis=1), 1, atol=1e-5)
-    from ColonTextureLib.quality import circular_difference, mesh_edges
-    from ColonTextureLib.surface import polydata_triangles
+    from ColonTextureLib.arrays import polydata_triangles
+    from ColonTextureLib.evaluation.quality import circular_difference, mesh_edges
 
     points = points_of(tube_result.surface)
     u, v = tcoords_of(tube_result.surface)
@@ -128,7 +128,7 @@ def test_tangents_run_along_increasing_u_and_v(tube_result):
 
 
 def test_render_command(run_folder, tmp_path):
-    from ColonTextureLib.textures import read_png
+    from ColonTextureLib.outputs.textures import read_png
 
     png = tmp_path / "endo.png"
     subprocess.run(

@@ -5,7 +5,8 @@ import pytest
 from conftest import circular_error, points_of, tcoords_of
 from scipy.spatial import cKDTree
 
-from ColonTextureLib import phantoms, pipeline
+from ColonTextureLib import pipeline
+from ColonTextureLib.synthetic import phantoms
 
 
 def torus_errors(result, phantom):
@@ -48,8 +49,8 @@ def test_torus_with_permuted_spacing():
 
 def test_torus_conformality_matches_analytic(torus_result, torus_phantom):
     """Issue 6: on the torus K = max(rho / R, R / rho) (rho: distance from the torus axis)."""
-    from ColonTextureLib import quality
-    from ColonTextureLib.surface import polydata_triangles
+    from ColonTextureLib.arrays import polydata_triangles
+    from ColonTextureLib.evaluation import quality
 
     points = points_of(torus_result.surface)
     triangles = polydata_triangles(torus_result.surface)
@@ -149,3 +150,22 @@ def test_real_colon_end_to_end(real_colon):
     assert np.all(np.isfinite(u)) and np.all(np.isfinite(v))
     assert distance.mean() < 3.0  # loose guard: the midline is followed, no loop is skipped
     assert back.mean() < 3.0
+    # the shared colon's walls touch in two places: two handles in the mesh, measured and reported
+    topology = result.report["topology"]
+    print(f"real colon topology: {topology}, folded chart area {100 * quality['folded_area_fraction']:.2f} %")
+    assert topology["components"] == 1 and topology["boundary_edges"] == 0 and topology["non_manifold_edges"] == 0
+    assert topology["genus"] == 2.0
+    assert 0.0 < quality["folded_area_fraction"] < 0.05
+
+
+def test_topology_of_the_phantoms(torus_result, tube_result):
+    assert torus_result.report["topology"] == {
+        "components": 1,
+        "euler_characteristic": 0,
+        "genus": 1.0,
+        "boundary_edges": 0,
+        "boundary_loops": 0,
+        "non_manifold_edges": 0,
+    }
+    tube = tube_result.report["topology"]
+    assert tube["genus"] == 0.0 and tube["euler_characteristic"] == 2

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from conftest import points_of, tcoords_of
 
-from ColonTextureLib import baselines, quality
-from ColonTextureLib.surface import polydata_triangles
+from ColonTextureLib.arrays import polydata_triangles
+from ColonTextureLib.evaluation import baselines, quality
 
 EXECUTABLE = Path(sys.executable).parent / "colontexture"
 
@@ -70,7 +70,7 @@ def test_harmonic_baseline_rejects_a_handle():
 @pytest.fixture(scope="module")
 def qc_case(tmp_path_factory) -> Path:
     """A run folder with ``report.html``, from the tube phantom at 1.2 mm."""
-    from ColonTextureLib import phantoms
+    from ColonTextureLib.synthetic import phantoms
 
     folder = tmp_path_factory.mktemp("qc")
     mask_path, _ = phantoms.write_phantom(phantoms.tube_phantom(spacing=(1.2, 1.2, 1.2)), folder / "t.nrrd")
@@ -82,7 +82,7 @@ def qc_case(tmp_path_factory) -> Path:
 
 
 def test_qc_report(qc_case):
-    from ColonTextureLib.textures import read_png
+    from ColonTextureLib.outputs.textures import read_png
 
     out = qc_case
     page = (out / "report.html").read_text()

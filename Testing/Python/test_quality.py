@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ColonTextureLib import quality
+from ColonTextureLib.evaluation import quality
 
 
 def grid_strip(nx=6, ny=4):
@@ -88,3 +88,40 @@ def test_tears_and_the_closed_v_wrap():
     v = np.array([0.999, 0.001, 0.999])
     assert not quality.tear_edges(points, edges, np.zeros(3), v, radius, length_mm=100.0, closed=True).any()
     assert quality.tear_edges(points, edges, np.zeros(3), v, radius, length_mm=100.0, closed=False)[0]
+
+
+def test_topology_counts_handles_boundaries_and_non_manifold_edges():
+    import vtk
+
+    from ColonTextureLib.arrays import polydata_triangles
+
+    def triangles_of(source):
+        source.Update()
+        clean = vtk.vtkTriangleFilter()
+        clean.SetInputConnection(source.GetOutputPort())
+        clean.Update()
+        return polydata_triangles(clean.GetOutput()), clean.GetOutput().GetNumberOfPoints()
+
+    sphere = vtk.vtkSphereSource()
+    sphere.SetThetaResolution(16)
+    sphere.SetPhiResolution(12)
+    topology = quality.surface_topology(*triangles_of(sphere))
+    assert (topology["genus"], topology["euler_characteristic"], topology["boundary_edges"]) == (0.0, 2, 0)
+    # an open tube: two boundary loops, genus 0
+    tube = vtk.vtkCylinderSource()
+    tube.SetResolution(24)
+    tube.CappingOff()
+    topology = quality.surface_topology(*triangles_of(tube))
+    assert (topology["genus"], topology["boundary_loops"], topology["components"]) == (0.0, 2, 1)
+    # two tetrahedra sharing one edge: that edge has four triangles
+    tetra = np.array([[0, 1, 2], [0, 3, 1], [1, 3, 2], [2, 3, 0]])
+    other = np.array([[0, 1, 4], [0, 5, 1], [1, 5, 4], [4, 5, 0]])
+    topology = quality.surface_topology(np.vstack([tetra, other]))
+    assert topology["non_manifold_edges"] == 1
+
+
+def test_folded_area_fraction_is_the_folded_share_of_chart_area():
+    chart = np.array([[[0, 0], [1, 0], [0, 1]], [[1, 0], [0, 1], [3, 3]]], dtype=float)  # the second flips
+    folded, _, _ = quality.folded_triangles(chart)
+    assert folded.tolist() == [False, True]
+    assert quality.folded_area_fraction(chart, folded) == pytest.approx(2.5 / 3.0)  # areas 0.5 and 2.5

@@ -5,12 +5,13 @@ import pytest
 import vtk
 from scipy import ndimage
 
-from ColonTextureLib import render, textures
+from ColonTextureLib.outputs import render, textures
 
 
 @pytest.fixture(scope="module")
 def small_tube_result():
-    from ColonTextureLib import phantoms, pipeline
+    from ColonTextureLib import pipeline
+    from ColonTextureLib.synthetic import phantoms
 
     tube = phantoms.tube_phantom(spacing=(1.2, 1.2, 1.2))
     return pipeline.texture_mask(
@@ -27,7 +28,7 @@ def foreground(image):
 
 @pytest.mark.parametrize("method", render.METHODS)
 def test_every_method_renders_the_checker(small_tube_result, method):
-    from ColonTextureLib.seam import seam_view
+    from ColonTextureLib.evaluation.seam import seam_view
 
     overview = render.render(small_tube_result.surface, method=method, texture="checker", size=(320, 240))
     assert foreground(overview).mean() > 0.05  # the colon fills part of the view
@@ -99,7 +100,7 @@ def test_png_written(small_tube_result, tmp_path):
 
 def test_apply_shading_on_an_existing_actor_matches(small_tube_result):
     """The module shades the actor of Slicer's 3D view in place; an actor set up the same way renders the same."""
-    from ColonTextureLib.seam import seam_view
+    from ColonTextureLib.evaluation.seam import seam_view
 
     surface = small_tube_result.surface
     mapper = vtk.vtkPolyDataMapper()

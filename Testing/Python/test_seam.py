@@ -2,7 +2,7 @@
 
 import pytest
 
-from ColonTextureLib import seam
+from ColonTextureLib.evaluation import seam
 
 
 @pytest.fixture(scope="module")

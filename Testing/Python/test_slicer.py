@@ -20,7 +20,8 @@ vtk = pytest.importorskip("vtk")
 from conftest import REPO  # noqa: E402
 from vtk.util import numpy_support  # noqa: E402
 
-from ColonTextureLib import mrml, phantoms  # noqa: E402
+from ColonTextureLib import mrml  # noqa: E402
+from ColonTextureLib.synthetic import phantoms  # noqa: E402
 
 MODULE = REPO / "ColonTexture" / "ColonTexture.py"
 UI = REPO / "ColonTexture" / "Resources" / "UI" / "ColonTexture.ui"

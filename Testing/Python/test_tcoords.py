@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from ColonTextureLib import tcoords
+from ColonTextureLib.stages import tcoords
 
 
 def test_u_from_frame_matches_eq_9_10():

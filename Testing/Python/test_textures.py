@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from ColonTextureLib import render, tcoords, textures
+from ColonTextureLib.outputs import render, textures
+from ColonTextureLib.stages import tcoords
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,7 @@
 
 Body outline with subcutaneous fat and soft tissue, liver, spine and pelvis bone, contrast-filled
 aorta and kidneys (above the fluid threshold, so they must not enter the colon mask), lungs at the
-top, air outside the body, and an anatomically ordered colon (:data:`~ColonTextureLib.phantoms.COLON_FRAME`)
+top, air outside the body, and an anatomically ordered colon (:data:`~ColonTextureLib.synthetic.phantoms.COLON_FRAME`)
 with haustral folds, insufflated air and tagged-fluid pools whose levels are flat and
 perpendicular to gravity in the dependent segments for the patient position. Partial volume
 (each voxel near the wall or a fluid level mixes the two sides by how much of it lies on each),
@@ -17,10 +17,11 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from .geometry import ImageGeometry
+from ..geometry import ImageGeometry
+from ..position import canonical, gravity_lps
 from .phantoms import COLON_FRAME, Phantom, colon_frame_centreline
 
-__all__ = ["GRAVITY_LPS", "HU", "abdomen_phantom", "gravity_for_position"]
+__all__ = ["HU", "abdomen_phantom"]
 
 # Hounsfield units of the tissues
 HU = {
@@ -35,35 +36,6 @@ HU = {
     "marrow": 250.0,
     "fluid": 650.0,
 }
-
-# gravity as a unit vector in LPS for each patient position (LPS: +x left, +y posterior, +z superior)
-GRAVITY_LPS = {
-    "supine": (0.0, 1.0, 0.0),  # lying on the back: fluid pools posteriorly
-    "prone": (0.0, -1.0, 0.0),  # on the front: anteriorly
-    "left-decubitus": (1.0, 0.0, 0.0),  # on the left side: towards patient left
-    "right-decubitus": (-1.0, 0.0, 0.0),
-}
-
-# DICOM Patient Position (0018,5100) -> position
-DICOM_POSITIONS = {
-    "HFS": "supine",
-    "FFS": "supine",
-    "HFP": "prone",
-    "FFP": "prone",
-    "HFDL": "left-decubitus",
-    "FFDL": "left-decubitus",
-    "HFDR": "right-decubitus",
-    "FFDR": "right-decubitus",
-}
-
-
-def gravity_for_position(position: str) -> np.ndarray:
-    """Unit gravity vector (LPS) for a patient position name or DICOM Patient Position code."""
-    name = DICOM_POSITIONS.get(position.upper(), position.lower())
-    if name not in GRAVITY_LPS:
-        msg = f"unknown patient position {position!r} (use {', '.join(GRAVITY_LPS)} or a DICOM code like HFS)"
-        raise ValueError(msg)
-    return np.asarray(GRAVITY_LPS[name])
 
 
 @dataclass
@@ -205,7 +177,7 @@ def abdomen_phantom(
     extent = np.asarray(size) * np.asarray(spacing)
     origin = direction @ (-(extent - np.asarray(spacing)) / 2.0)
     geometry = ImageGeometry((size[2], size[1], size[0]), spacing, tuple(origin), tuple(direction.reshape(-1)))
-    gravity = gravity_for_position(position)
+    gravity = gravity_lps(position)
     frame_points, frame_radius = colon_frame_centreline(1.0, 1.0)
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(frame_points, axis=0), axis=1))])
     # haustral folds: indentations every ~28 mm outside the rectum and sigmoid
@@ -217,7 +189,7 @@ def abdomen_phantom(
     tree = cKDTree(frame_points)
 
     pool_levels = []
-    for pool in _POOLS[gravity_key(position)]:
+    for pool in _POOLS[canonical(position)]:
         lo = np.searchsorted(arc, control_arc[pool.first])
         hi = np.searchsorted(arc, control_arc[pool.last])
         along = frame_points[lo:hi] @ gravity
@@ -259,7 +231,7 @@ def abdomen_phantom(
     ct = np.clip(np.rint(hu), -1024, 3071).astype(np.int16)
     truth = {
         "kind": "abdomen",
-        "position": gravity_key(position),
+        "position": canonical(position),
         "gravity_lps": gravity.tolist(),
         "closed": False,
         "lumen_mask": lumen,
@@ -271,12 +243,3 @@ def abdomen_phantom(
         "seed": seed,
     }
     return Phantom(ct, geometry, truth)
-
-
-def gravity_key(position: str) -> str:
-    """Canonical position name (accepts DICOM Patient Position codes)."""
-    name = DICOM_POSITIONS.get(position.upper(), position.lower())
-    if name not in GRAVITY_LPS:
-        msg = f"unknown patient position {position!r}"
-        raise ValueError(msg)
-    return name

@@ -27,8 +27,8 @@ import numpy as np
 import vtk
 from vtk.util import numpy_support
 
+from ..stages.tcoords import mirrored_u, rotated_u
 from .render import resources_dir, v_repeats_of
-from .tcoords import mirrored_u, rotated_u
 
 __all__ = ["LPS_TO_GLTF", "describe", "write_glb", "write_obj"]
 
@@ -48,7 +48,7 @@ def _arrays(surface: vtk.vtkPolyData) -> dict[str, np.ndarray]:
         "uv": numpy_support.vtk_to_numpy(data.GetTCoords()).astype(float),
     }
     if data.GetArray("Tangents") is None or data.GetArray("Bitangents") is None:
-        from .tcoords import tangent_frames
+        from ..stages.tcoords import tangent_frames
 
         arrays["tangents"], arrays["bitangents"] = tangent_frames(
             arrays["points"], arrays["triangles"], arrays["normals"], arrays["uv"][:, 0], arrays["uv"][:, 1]

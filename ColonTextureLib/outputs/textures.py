@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from . import TEXTURE_NAMES
+
 __all__ = [
     "FEATHER",
     "TEXTURE_NAMES",
@@ -131,9 +133,6 @@ def strip_pair(tile: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     texture1 = tile[:, first].astype(float) * window[None, :, None]
     texture2 = tile[:, second].astype(float) * window[None, :, None]
     return np.rint(texture1).astype(np.uint8), np.rint(texture2).astype(np.uint8)
-
-
-TEXTURE_NAMES = ("checker", "mucosa", "strips", "noise")
 
 
 def generate() -> dict[str, np.ndarray]:

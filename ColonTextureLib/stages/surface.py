@@ -11,9 +11,10 @@ import numpy as np
 import vtk
 from vtk.util import numpy_support
 
-from .geometry import ImageGeometry
+from ..arrays import polydata_points
+from ..geometry import ImageGeometry
 
-__all__ = ["mesh_lumen", "numpy_to_vtk_image", "polydata_points", "polydata_triangles"]
+__all__ = ["mesh_lumen", "numpy_to_vtk_image"]
 
 
 def numpy_to_vtk_image(array: np.ndarray) -> vtk.vtkImageData:
@@ -23,23 +24,6 @@ def numpy_to_vtk_image(array: np.ndarray) -> vtk.vtkImageData:
     scalars = numpy_support.numpy_to_vtk(np.ascontiguousarray(array).ravel(), deep=True)
     image.GetPointData().SetScalars(scalars)
     return image
-
-
-def polydata_points(polydata: vtk.vtkPolyData) -> np.ndarray:
-    """Points of a polydata as an ``(N, 3)`` float array."""
-    return numpy_support.vtk_to_numpy(polydata.GetPoints().GetData()).astype(float)
-
-
-def polydata_triangles(polydata: vtk.vtkPolyData) -> np.ndarray:
-    """Triangles of an all-triangle polydata as an ``(M, 3)`` int array."""
-    polys = polydata.GetPolys()
-    if polys.GetNumberOfCells() == 0:
-        return np.zeros((0, 3), dtype=np.int64)
-    offsets = numpy_support.vtk_to_numpy(polys.GetOffsetsArray())
-    if not np.all(np.diff(offsets) == 3):
-        msg = "mesh must contain triangles only"
-        raise ValueError(msg)
-    return numpy_support.vtk_to_numpy(polys.GetConnectivityArray()).reshape(-1, 3).astype(np.int64)
 
 
 def _transform_points(polydata: vtk.vtkPolyData, geometry: ImageGeometry, shift_zyx) -> None:

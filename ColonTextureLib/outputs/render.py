@@ -24,6 +24,7 @@ import numpy as np
 import vtk
 from vtk.util import numpy_support
 
+from . import METHODS, TEXTURE_NAMES, VIEWS
 from .textures import read_png
 
 __all__ = [
@@ -41,9 +42,7 @@ __all__ = [
     "v_repeats_of",
 ]
 
-METHODS = ("two-texture", "single", "mirrored", "naive")
-TEXTURE_CHOICES = ("mucosa", "checker", "strips", "noise")
-VIEWS = ("outside", "endoscopic")
+TEXTURE_CHOICES = TEXTURE_NAMES
 
 
 class ShaderError(RuntimeError):
@@ -52,11 +51,11 @@ class ShaderError(RuntimeError):
 
 def resources_dir() -> Path:
     """The ``Resources`` folder (inside an installed package, or at the top of the source tree)."""
-    here = Path(__file__).resolve().parent
-    for candidate in (here / "Resources", here.parent / "Resources"):
+    package = Path(__file__).resolve().parent.parent
+    for candidate in (package / "Resources", package.parent / "Resources"):
         if (candidate / "Shaders").is_dir():
             return candidate
-    msg = f"ColonTexture's Resources folder (Shaders, Textures) was not found next to {here}"
+    msg = f"ColonTexture's Resources folder (Shaders, Textures) was not found next to {package}"
     raise FileNotFoundError(msg)
 
 
@@ -390,7 +389,8 @@ def render(
 
     Examples
     --------
-    >>> from ColonTextureLib import phantoms, pipeline
+    >>> from ColonTextureLib.synthetic import phantoms
+    >>> from ColonTextureLib import pipeline
     >>> tube = phantoms.tube_phantom(spacing=(1.5, 1.5, 1.5))
     >>> result = pipeline.texture_mask(tube.mask, tube.geometry)
     >>> render(result.surface, size=(64, 48)).shape

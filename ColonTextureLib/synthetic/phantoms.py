@@ -2,7 +2,7 @@
 
 Each phantom is a binary lumen mask on an (optionally anisotropic) grid plus its analytic
 truth: the centreline as dense LPS samples, the radius along it, and the endpoints. The
-abdominal CT phantom of the CT front end lives in :mod:`ColonTextureLib.ct_phantom`.
+abdominal CT phantom of the CT front end lives in :mod:`ColonTextureLib.synthetic.ct_phantom`.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .geometry import ImageGeometry
+from ..geometry import ImageGeometry
 
 __all__ = [
     "Phantom",

@@ -91,6 +91,12 @@ def folded_triangles(chart: np.ndarray, *, relative_tolerance: float = 1e-9) -> 
     return folded, degenerate, majority
 
 
+def folded_area_fraction(chart: np.ndarray, folded: np.ndarray) -> float:
+    """The folded triangles' share of the chart's area (a few large folds hide more texture than many small)."""
+    area = np.abs(_signed_areas(chart))
+    return float(area[folded].sum() / area.sum()) if area.size and area.sum() > 0 else 0.0
+
+
 def mesh_edges(triangles: np.ndarray) -> np.ndarray:
     """Unique undirected edges ``(E, 2)`` of a triangle mesh."""
     edges = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
@@ -225,7 +231,7 @@ def parameterisation_quality(
     u, v
         Per-vertex U in [0, 2) and V in [0, 1].
     centreline
-        The :class:`~ColonTextureLib.centreline.Centreline` (its length L scales V; its frame gives
+        The :class:`~ColonTextureLib.stages.centreline.Centreline` (its length L scales V; its frame gives
         each vertex's local radius for the tear test).
     """
     radius_in_plane, distance = local_radius(points, v, centreline)
@@ -240,6 +246,7 @@ def parameterisation_quality(
     report = {
         "folded_triangles": int(np.count_nonzero(folded)),
         "folded_fraction": float(np.mean(folded)) if folded.size else 0.0,
+        "folded_area_fraction": folded_area_fraction(chart, folded),
         "degenerate_triangles": int(np.count_nonzero(degenerate)),
         "chart_orientation": majority,
         "tears": int(np.count_nonzero(torn)),
@@ -247,3 +254,44 @@ def parameterisation_quality(
     }
     report.update(distortion_report(points, triangles, chart))
     return report
+
+
+def surface_topology(triangles: np.ndarray, vertex_count: int | None = None) -> dict:
+    """Components, Euler characteristic, genus, boundary and non-manifold edges of a triangle mesh.
+
+    Genus is ``(2 C - chi - B) / 2`` with C components and B boundary loops: 0 for a closed
+    tube, 1 for a torus (or a colon whose walls touch once), 0 for a tube open at both ends.
+    Vertices that no triangle uses are not counted.
+
+    Examples
+    --------
+    >>> tetrahedron = np.array([[0, 1, 2], [0, 3, 1], [1, 3, 2], [2, 3, 0]])
+    >>> surface_topology(tetrahedron)["genus"]
+    0.0
+    """
+    from scipy import sparse
+    from scipy.sparse.csgraph import connected_components
+
+    triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    used = np.unique(triangles)
+    count = int(vertex_count if vertex_count is not None else (used.max() + 1 if used.size else 0))
+    half = np.sort(triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    edges, multiplicity = np.unique(half, axis=0, return_counts=True)
+    graph = sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(count, count))
+    _, labels = connected_components(graph, directed=False)
+    components = int(np.unique(labels[used]).size)
+    boundary = edges[multiplicity == 1]
+    loops = 0
+    if boundary.size:
+        loop_graph = sparse.coo_matrix((np.ones(len(boundary)), (boundary[:, 0], boundary[:, 1])), shape=(count, count))
+        _, loop_labels = connected_components(loop_graph, directed=False)
+        loops = int(np.unique(loop_labels[np.unique(boundary)]).size)
+    euler = int(used.size - len(edges) + len(triangles))
+    return {
+        "components": components,
+        "euler_characteristic": euler,
+        "genus": float((2 * components - euler - loops) / 2.0),
+        "boundary_edges": int(np.count_nonzero(multiplicity == 1)),
+        "boundary_loops": loops,
+        "non_manifold_edges": int(np.count_nonzero(multiplicity > 2)),
+    }

@@ -21,7 +21,7 @@ import pyamg
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
-from .tcoords import u_from_frame
+from ..stages.tcoords import u_from_frame
 
 __all__ = ["HarmonicResult", "NotApplicableError", "closest_point_tcoords", "harmonic_tcoords"]
 

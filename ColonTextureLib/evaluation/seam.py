@@ -32,7 +32,7 @@ import vtk
 from scipy import ndimage
 from vtk.util import numpy_support
 
-from .render import make_actor, render_actors
+from ..outputs.render import make_actor, render_actors
 
 __all__ = ["SeamMeasure", "render_u_pass", "seam_experiment", "seam_view", "shift_u"]
 
@@ -202,8 +202,8 @@ def seam_experiment(
     dict
         ``{method: (images, SeamMeasure)}``, the images (first noise texture, one per position).
     """
-    from .render import METHODS
-    from .textures import noise
+    from ..outputs.render import METHODS
+    from ..outputs.textures import noise
 
     tiles = [noise(seed=value) for value in noise_seeds]
     moved = shift_u(surface, 0.5)

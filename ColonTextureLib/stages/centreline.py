@@ -16,8 +16,8 @@ import vtk
 from scipy.spatial import cKDTree
 from vtk.util import numpy_support
 
-from .errors import InputError
-from .geometry import ImageGeometry
+from ..errors import InputError
+from ..geometry import ImageGeometry
 
 __all__ = [
     "ANTERIOR_LPS",
@@ -140,12 +140,13 @@ def farthest_points(lumen: np.ndarray, distance: np.ndarray, geometry: ImageGeom
     """
     centre = np.unravel_index(int(np.argmax(distance)), distance.shape)
     speed = (np.asarray(lumen) != 0).astype(np.float32)  # unit speed: arrival time = geodesic distance
-    first = _farthest(arrival_times(speed, geometry, [centre]))
-    second = _farthest(arrival_times(speed, geometry, [first]))
+    first = farthest_reached(arrival_times(speed, geometry, [centre]))
+    second = farthest_reached(arrival_times(speed, geometry, [first]))
     return np.asarray(first), np.asarray(second)
 
 
-def _farthest(times: np.ndarray) -> tuple[int, ...]:
+def farthest_reached(times: np.ndarray) -> tuple[int, ...]:
+    """The voxel reached last (largest arrival time below :data:`UNREACHED`)."""
     reached = np.where(times < UNREACHED, times, -1.0)
     return np.unravel_index(int(np.argmax(reached)), times.shape)
 
@@ -200,7 +201,7 @@ def closed_loop_path(
     speed = speed_term(lumen, distance, speed_power)
     start = np.asarray(np.unravel_index(int(np.argmax(distance)), distance.shape))
     times = arrival_times(speed, geometry, [start])
-    approach = back_propagate(times, distance, _farthest(times), rule=rule, spacing_zyx=geometry.spacing_zyx)
+    approach = back_propagate(times, distance, farthest_reached(times), rule=rule, spacing_zyx=geometry.spacing_zyx)
     if len(approach) < 8:
         msg = "the lumen is too small to hold a closed centreline"
         raise InputError(msg)
@@ -426,10 +427,15 @@ class Centreline:
     def step(self) -> float:
         return self.length / (len(self.points) if self.closed else len(self.points) - 1)
 
+    def nearest_sample(self, points) -> np.ndarray:
+        """Index of the sample of ``f_c`` nearest to each of ``points``."""
+        _, nearest = self._tree.query(np.asarray(points, dtype=float).reshape(-1, 3), workers=-1)
+        return nearest
+
     def locate(self, points) -> np.ndarray:
         """Arc length (mm) of the closest point of ``f_c`` to each of ``points`` (eq. 7-8)."""
         points = np.asarray(points, dtype=float).reshape(-1, 3)
-        _, nearest = self._tree.query(points, workers=-1)
+        nearest = self.nearest_sample(points)
         count = len(self.points)
         best_s = self.arc_length[nearest].copy()
         best_d = np.full(len(points), np.inf)

@@ -23,9 +23,9 @@ import SimpleITK as sitk
 from scipy import ndimage, sparse
 from scipy.sparse.linalg import cg, spsolve_triangular
 
+from ..errors import InputError
+from ..geometry import ImageGeometry
 from .centreline import Centreline
-from .errors import InputError
-from .geometry import ImageGeometry
 
 __all__ = [
     "CENTRELINE_POTENTIAL",

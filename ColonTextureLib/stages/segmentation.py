@@ -17,44 +17,39 @@
 
 from __future__ import annotations
 
-import contextlib
-import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
 
-from .ct_phantom import gravity_for_position, gravity_key
-from .errors import InputError
-from .geometry import ImageGeometry, downsample_mask
+from ..arrays import boundary_voxels, fill_holes, looks_binary, nearest_voxel_within
+from ..errors import InputError
+from ..geometry import ImageGeometry, downsample_mask
+from ..parameters import param
+from ..position import canonical, gravity_lps
+from ..progress import StageTimer
 
 __all__ = ["SegmentationParameters", "SegmentationResult", "segment_colon", "stable_time_step"]
-
-
-def _param(default, help_text: str, unit: str = ""):
-    return field(default=default, metadata={"help": help_text, "unit": unit})
 
 
 @dataclass
 class SegmentationParameters:
     """The CT front end's parameters (all recorded in ``report.json``)."""
 
-    air_threshold_hu: float = _param(-800.0, "air: smoothed CT at or below this", "HU")
-    fluid_threshold_hu: float = _param(200.0, "tagged fluid: smoothed CT at or above this", "HU")
-    air_boundary_hu: float = _param(-500.0, "the air lumen grows into neighbours below this (partial volume)", "HU")
-    diffusion_iterations: int = _param(3, "curvature anisotropic diffusion iterations (0: none)")
-    diffusion_conductance: float = _param(1.5, "curvature anisotropic diffusion conductance")
-    interface_gap_mm: float = _param(5.0, "thickest air-fluid partial-volume layer the vertical filter merges", "mm")
-    body_threshold_hu: float = _param(-500.0, "outside air and body are told apart at this level", "HU")
-    lung_mean_hu: float = _param(-930.0, "air components whose mean is above this are lung, not bowel gas", "HU")
-    point_snap_mm: float = _param(10.0, "a point outside the lumen candidates snaps to one within this", "mm")
-    fluid_level_fraction: float = _param(0.5, "fluid joins the colon when this share of its top surface has air above")
-    bridge_radius_mm: float = _param(
-        3.0, "radius of the tube that joins colon parts split by a collapsed segment", "mm"
-    )
-    max_bridge_mm: float = _param(60.0, "longest gap between colon parts that is bridged", "mm")
+    air_threshold_hu: float = param(-800.0, "air: smoothed CT at or below this", "HU")
+    fluid_threshold_hu: float = param(200.0, "tagged fluid: smoothed CT at or above this", "HU")
+    air_boundary_hu: float = param(-500.0, "the air lumen grows into neighbours below this (partial volume)", "HU")
+    diffusion_iterations: int = param(3, "curvature anisotropic diffusion iterations (0: none)")
+    diffusion_conductance: float = param(1.5, "curvature anisotropic diffusion conductance")
+    interface_gap_mm: float = param(5.0, "thickest air-fluid partial-volume layer the vertical filter merges", "mm")
+    body_threshold_hu: float = param(-500.0, "outside air and body are told apart at this level", "HU")
+    lung_mean_hu: float = param(-930.0, "air components whose mean is above this are lung, not bowel gas", "HU")
+    point_snap_mm: float = param(10.0, "a point outside the lumen candidates snaps to one within this", "mm")
+    fluid_level_fraction: float = param(0.5, "fluid joins the colon when this share of its top surface has air above")
+    bridge_radius_mm: float = param(3.0, "radius of the tube that joins colon parts split by a collapsed segment", "mm")
+    max_bridge_mm: float = param(60.0, "longest gap between colon parts that is bridged", "mm")
 
     def __post_init__(self) -> None:
         if not self.air_threshold_hu < self.air_boundary_hu < self.fluid_threshold_hu:
@@ -91,8 +86,8 @@ def stable_time_step(spacing) -> float:
 
 def _check_ct(ct: np.ndarray) -> None:
     low, high = float(ct.min()), float(ct.max())
-    values = np.unique(ct[:: max(1, ct.shape[0] // 16)])
-    if values.size <= 2 and low >= 0:
+    if looks_binary(ct):
+        values = np.unique(ct[:: max(1, ct.shape[0] // 16)])
         msg = "the input holds only the values {} - it looks like a binary mask; add --mask".format(
             ", ".join(f"{v:g}" for v in values)
         )
@@ -174,18 +169,9 @@ def _snap(
     point, candidates: np.ndarray, geometry: ImageGeometry, snap_mm: float, name: str, body: np.ndarray
 ) -> tuple[int, ...]:
     point = np.asarray(point, dtype=float).reshape(3)
-    centre = np.rint(geometry.lps_to_zyx(point[None, :])[0]).astype(int)
-    shape = np.asarray(candidates.shape)
-    if np.all(centre >= 0) and np.all(centre < shape) and candidates[tuple(centre)]:
-        return tuple(centre)
-    reach = np.ceil(snap_mm / np.asarray(geometry.spacing_zyx)).astype(int) + 1
-    lower, upper = np.clip(centre - reach, 0, shape), np.clip(centre + reach + 1, 0, shape)
-    near = np.argwhere(candidates[lower[0] : upper[0], lower[1] : upper[1], lower[2] : upper[2]]) + lower
-    if near.size:
-        distance = np.linalg.norm(geometry.zyx_to_lps(near) - point, axis=1)
-        best = int(np.argmin(distance))
-        if distance[best] <= snap_mm:
-            return tuple(near[best])
+    found = nearest_voxel_within(point, candidates, geometry, snap_mm)
+    if found is not None:
+        return tuple(found[0])
     msg = (
         f"the {name} point ({point[0]:.1f}, {point[1]:.1f}, {point[2]:.1f}) LPS mm is not within {snap_mm:g} mm of "
         "air or tagged fluid; place it inside the colon lumen"
@@ -203,6 +189,7 @@ def segment_colon(
     position: str = "supine",
     parameters: SegmentationParameters | None = None,
     progress: Callable[[str, float], None] | None = None,
+    cancel: Callable[[], bool] | None = None,
 ) -> SegmentationResult:
     """Colon lumen mask (air + tagged fluid) from a CT in HU.
 
@@ -221,7 +208,9 @@ def segment_colon(
     parameters
         :class:`SegmentationParameters`.
     progress
-        ``progress("segment", fraction)``.
+        ``progress("segment", fraction)`` after each step (the caller's stage timer reports 0 and 1).
+    cancel
+        Checked before each step; True raises :class:`~ColonTextureLib.errors.CancelledError`.
 
     Returns
     -------
@@ -238,17 +227,9 @@ def segment_colon(
         msg = f"the CT must be a 3D volume, got shape {ct.shape}"
         raise InputError(msg)
     _check_ct(ct)
-    timings: dict[str, float] = {}
+    step = StageTimer(progress, cancel, parent="segment")
 
-    @contextlib.contextmanager
-    def step(name: str, fraction: float):
-        start = time.perf_counter()
-        yield
-        timings[name] = round(time.perf_counter() - start, 3)
-        if progress:
-            progress("segment", fraction)
-
-    gravity = gravity_for_position(position)
+    gravity = gravity_lps(position)
     axis, sign, alignment = _gravity_axis(geometry, gravity)
 
     with step("outside_and_lungs", 0.1):
@@ -307,20 +288,13 @@ def segment_colon(
         # the air lumen's own partial-volume skin
         skin = ndimage.binary_dilation(keep, iterations=2) & ~keep & (smooth < parameters.air_boundary_hu) & inside
         keep |= skin
-        keep = (
-            sitk.GetArrayFromImage(
-                sitk.BinaryFillhole(sitk.GetImageFromArray(keep.astype(np.uint8)), fullyConnected=False)
-            )
-            != 0
-        )
+        keep = fill_holes(keep)
 
     mask = np.zeros(ct.shape, dtype=np.uint8)
     mask[box] = keep
-    if progress:
-        progress("segment", 1.0)
     report = {
         "parameters": parameters.to_dict(),
-        "position": gravity_key(position),
+        "position": canonical(position),
         "gravity_lps": gravity.tolist(),
         "gravity_array_axis": "zyx"[axis],
         "gravity_axis_cosine": round(alignment, 4),
@@ -353,7 +327,7 @@ def segment_colon(
             }
             for a, b in bridges
         ],
-        "timings_s": timings,
+        "timings_s": step.timings,
     }
     return SegmentationResult(mask, report)
 
@@ -429,8 +403,7 @@ def _air_on_top(
 
 
 def _boundary_points(labels: np.ndarray, label: int, geometry: ImageGeometry) -> tuple[np.ndarray, np.ndarray]:
-    part = labels == label
-    voxels = np.argwhere(part & ~ndimage.binary_erosion(part))
+    voxels = boundary_voxels(labels == label)
     return voxels, geometry.zyx_to_lps(voxels)
 
 

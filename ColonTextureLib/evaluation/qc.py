@@ -10,15 +10,17 @@ files beside it.
 from __future__ import annotations
 
 import html
-import json
+import string
 from pathlib import Path
 
 import numpy as np
 import vtk
 from vtk.util import numpy_support
 
+from ..arrays import polydata_points, polydata_triangles
+from ..outputs.render import render_png, resources_dir
+from ..report import Report
 from . import quality
-from .render import render_png
 
 __all__ = ["CHECKS", "write_qc_report"]
 
@@ -41,14 +43,8 @@ _FIGURES = (
 
 
 def _arrays(surface: vtk.vtkPolyData):
-    points = numpy_support.vtk_to_numpy(surface.GetPoints().GetData()).astype(float)
-    triangles = numpy_support.vtk_to_numpy(surface.GetPolys().GetConnectivityArray()).reshape(-1, 3)
     uv = numpy_support.vtk_to_numpy(surface.GetPointData().GetTCoords()).astype(float)
-    return points, triangles, uv[:, 0], uv[:, 1]
-
-
-def _centreline_points(centreline: vtk.vtkPolyData) -> np.ndarray:
-    return numpy_support.vtk_to_numpy(centreline.GetPoints().GetData()).astype(float)
+    return polydata_points(surface), polydata_triangles(surface), uv[:, 0], uv[:, 1]
 
 
 def _figure_chart(points, triangles, u, v, length, mean_radius, closed, path: Path) -> None:
@@ -132,14 +128,14 @@ def _figure_centreline(points: np.ndarray, line: np.ndarray, lumen_lps: np.ndarr
     pyplot.close(figure)
 
 
-def _lumen_points(folder: Path, report: dict, lumen, lumen_geometry) -> np.ndarray | None:
+def _lumen_points(folder: Path, report: Report, lumen, lumen_geometry) -> np.ndarray | None:
     if lumen is None:
         candidates = [folder / "segmentation.nrrd"]
-        if report.get("input", {}).get("mode") == "mask" and report["input"].get("path"):
-            candidates.append(Path(report["input"]["path"]))
+        if report.input.mode == "mask" and report.input.path:
+            candidates.append(Path(report.input.path))
         for candidate in candidates:
             if candidate.is_file():
-                from .io import image_to_array, read_image
+                from ..io import image_to_array, read_image
 
                 lumen, lumen_geometry = image_to_array(read_image(candidate))
                 break
@@ -151,9 +147,9 @@ def _lumen_points(folder: Path, report: dict, lumen, lumen_geometry) -> np.ndarr
     return lumen_geometry.zyx_to_lps(voxels)
 
 
-def _verdicts(report: dict) -> list[tuple[str, str, str, bool]]:
+def _verdicts(report: Report) -> list[tuple[str, str, str, bool]]:
     rows = []
-    numbers = report.get("quality", {})
+    numbers = report.quality
     for key, label, limit, meaning in CHECKS:
         value = numbers.get(key)
         if value is None:
@@ -164,13 +160,17 @@ def _verdicts(report: dict) -> list[tuple[str, str, str, bool]]:
     return rows
 
 
-def write_qc_report(folder: str | Path, *, lumen=None, lumen_geometry=None, size=(640, 480)) -> Path:
+def write_qc_report(
+    folder: str | Path, *, report: Report | None = None, lumen=None, lumen_geometry=None, size=(640, 480)
+) -> list[Path]:
     """Write ``report.html`` and its figures into a run folder.
 
     Parameters
     ----------
     folder
-        A folder with ``colon.vtp``, ``centreline.vtp`` and ``report.json``.
+        A folder with ``colon.vtp`` and ``centreline.vtp``.
+    report
+        The run's report (default: the folder's ``report.json``).
     lumen, lumen_geometry
         Optional lumen mask for the projection (else ``segmentation.nrrd`` or the input mask
         named in the report, else a projection of the surface).
@@ -179,20 +179,20 @@ def write_qc_report(folder: str | Path, *, lumen=None, lumen_geometry=None, size
 
     Returns
     -------
-    Path
-        The HTML file.
+    list of Path
+        The HTML file, then its figures.
     """
-    from .io import read_polydata
+    from ..io import read_polydata
 
     folder = Path(folder)
     surface = read_polydata(folder / "colon.vtp")
     centreline = read_polydata(folder / "centreline.vtp")
-    report = json.loads((folder / "report.json").read_text())
+    report = report if report is not None else Report.read(folder)
     points, triangles, u, v = _arrays(surface)
-    line = _centreline_points(centreline)
-    length = float(report.get("centreline_length_mm") or np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1)))
-    mean_radius = float(report.get("quality", {}).get("mean_radius_mm") or 10.0)
-    closed = bool(report.get("closed", False))
+    line = polydata_points(centreline)
+    length = float(report.centreline_length_mm or np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1)))
+    mean_radius = float(report.quality.get("mean_radius_mm") or 10.0)
+    closed = report.closed
 
     render_png(surface, folder / _FIGURES[0], method="single", texture="checker", size=size)
     for name, position in zip(_FIGURES[1:3], (0.33, 0.66), strict=True):
@@ -218,53 +218,30 @@ def write_qc_report(folder: str | Path, *, lumen=None, lumen_geometry=None, size
         for label, value, meaning, ok in verdicts
     )
     numbers = {
-        "centreline length (mm)": report.get("centreline_length_mm"),
-        "triangles": report.get("counts", {}).get("triangles"),
-        "vertices": report.get("counts", {}).get("vertices"),
-        "lumen voxels": report.get("counts", {}).get("lumen_voxels"),
-        "mean radius (mm)": report.get("quality", {}).get("mean_radius_mm"),
-        "stretch L2 (mesh, 1 = ideal)": report.get("quality", {}).get("stretch_l2_mesh"),
+        "centreline length (mm)": report.centreline_length_mm,
+        "triangles": report.counts.get("triangles"),
+        "vertices": report.counts.get("vertices"),
+        "lumen voxels": report.counts.get("lumen_voxels"),
+        "mean radius (mm)": report.quality.get("mean_radius_mm"),
+        "stretch L2 (mesh, 1 = ideal)": report.quality.get("stretch_l2_mesh"),
         "conformality K median / p95": "{:.3f} / {:.3f}".format(
-            report.get("quality", {}).get("conformality", {}).get("median", float("nan")),
-            report.get("quality", {}).get("conformality", {}).get("p95", float("nan")),
+            report.quality.get("conformality", {}).get("median", float("nan")),
+            report.quality.get("conformality", {}).get("p95", float("nan")),
         ),
-        "vertices filled by nearest value": report.get("quality", {}).get("filled_by_nearest"),
-        "total time (s)": round(sum(report.get("timings_s", {}).values()), 1),
+        "vertices filled by nearest value": report.quality.get("filled_by_nearest"),
+        "total time (s)": round(sum(report.timings_s.values()), 1),
     }
     number_rows = "\n".join(
         f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(val))}</td></tr>" for k, val in numbers.items()
     )
-    source = html.escape(str(report.get("input", {}).get("path", "")))
-    page = f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>ColonTexture QC: {html.escape(folder.name)}</title>
-<style>
-body {{ font-family: sans-serif; margin: 1.5em; color: #222; max-width: 1300px; }}
-.verdict {{ font-size: 1.4em; padding: 0.4em 0.8em; border-radius: 6px; display: inline-block; }}
-.fit {{ background: #d7f5d7; }} .unfit {{ background: #ffe0d6; }}
-table {{ border-collapse: collapse; margin: 0.8em 0; }} td, th {{ border: 1px solid #ccc; padding: 0.25em 0.6em; }}
-tr.ok td:nth-child(3) {{ color: #17730f; font-weight: bold; }}
-tr.bad td:nth-child(3) {{ color: #b3261e; font-weight: bold; }}
-img {{ max-width: 100%; border: 1px solid #ddd; margin: 0.3em 0; }}
-.row {{ display: flex; gap: 0.6em; flex-wrap: wrap; }} .row img {{ max-width: 32%; }}
-</style></head><body>
-<h1>ColonTexture quality report</h1>
-<p>Case <b>{html.escape(folder.name)}</b> &middot; input {source}</p>
-<p class="verdict {"fit" if fit else "unfit"}">{"Fit for the simulator" if fit else "Check before use"}</p>
-<h2>Checks</h2><table><tr><th>check</th><th>value</th><th>result</th><th>meaning</th></tr>
-{rows}</table>
-<h2>The colon with a checkerboard</h2>
-<div class="row"><img src="{_FIGURES[0]}" alt="outside view"><img src="{_FIGURES[1]}" alt="endoscopic view at V = 0.33">
-<img src="{_FIGURES[2]}" alt="endoscopic view at V = 0.66"></div>
-<p>Outside (from anterior), and endoscopic views at V = 0.33 and 0.66: squares should look square and
-run on without jumps.</p>
-<h2>Flattened chart</h2><img src="{_FIGURES[3]}" alt="chart coloured by conformality">
-<h2>Distortion</h2><img src="{_FIGURES[4]}" alt="histograms of stretch and conformality">
-<h2>Centreline</h2><img src="{_FIGURES[5]}" alt="centreline over the lumen projection" style="max-width: 480px">
-<h2>Numbers</h2><table>{number_rows}</table>
-<p>All numbers are in <code>report.json</code>. Chart: (U &middot; &pi; &middot; r&#772;, V &middot; L); K is the ratio
-of the chart Jacobian's singular values.</p>
-</body></html>
-"""
+    page = string.Template((resources_dir() / "Templates" / "qc_report.html").read_text()).substitute(
+        case=html.escape(folder.name),
+        source=html.escape(str(report.input.path or "")),
+        verdict_class="fit" if fit else "unfit",
+        verdict="Fit for the simulator" if fit else "Check before use",
+        rows=rows,
+        number_rows=number_rows,
+    )
     target = folder / "report.html"
     target.write_text(page)
-    return target
+    return [target, *(folder / name for name in _FIGURES)]

@@ -1,0 +1,109 @@
+"""Small NumPy and VTK helpers that several stages share (one copy of each).
+
+Masks are ``[z, y, x]`` boolean (or 0/1) arrays; points are ``(N, 3)`` LPS mm.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import vtk
+from scipy import ndimage
+from vtk.util import numpy_support
+
+from .geometry import ImageGeometry
+
+__all__ = [
+    "add_point_array",
+    "boundary_voxels",
+    "crop",
+    "fill_holes",
+    "looks_binary",
+    "nearest_voxel_within",
+    "polydata_points",
+    "polydata_triangles",
+    "wrap",
+]
+
+
+def wrap(difference: np.ndarray, period: float) -> np.ndarray:
+    """A difference of circular values (U has period 2) wrapped into ``[-period/2, period/2)``."""
+    return np.mod(np.asarray(difference) + 0.5 * period, period) - 0.5 * period
+
+
+def looks_binary(array: np.ndarray) -> bool:
+    """A segmentation rather than a CT: at most two values, none negative (a sample of the slices)."""
+    values = np.unique(np.asarray(array)[:: max(1, array.shape[0] // 16)])
+    return values.size <= 2 and values.min() >= 0
+
+
+def boundary_voxels(mask: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` indices of the mask's voxels that have a face neighbour outside it."""
+    mask = np.asarray(mask) != 0
+    return np.argwhere(mask & ~ndimage.binary_erosion(mask))
+
+
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """The mask with enclosed cavities filled (ITK's face-connected hole filling; 4 x scipy's speed)."""
+    import SimpleITK as sitk
+
+    filled = sitk.BinaryFillhole(sitk.GetImageFromArray(np.asarray(mask).astype(np.uint8)), fullyConnected=False)
+    return sitk.GetArrayFromImage(filled) != 0
+
+
+def crop(array: np.ndarray, lower, upper) -> np.ndarray:
+    """``array[lower:upper]`` with zeros where the window leaves the array."""
+    lower, upper = np.asarray(lower), np.asarray(upper)
+    shape = np.asarray(array.shape)
+    source_lo, source_hi = np.maximum(lower, 0), np.minimum(upper, shape)
+    out = np.zeros(tuple(upper - lower), dtype=array.dtype)
+    target_lo = source_lo - lower
+    target_hi = target_lo + (source_hi - source_lo)
+    out[target_lo[0] : target_hi[0], target_lo[1] : target_hi[1], target_lo[2] : target_hi[2]] = array[
+        source_lo[0] : source_hi[0], source_lo[1] : source_hi[1], source_lo[2] : source_hi[2]
+    ]
+    return out
+
+
+def nearest_voxel_within(
+    point_lps, mask: np.ndarray, geometry: ImageGeometry, reach_mm: float
+) -> tuple[np.ndarray, float] | None:
+    """The mask voxel at ``point_lps`` (distance 0), else the nearest one within ``reach_mm``; None if none."""
+    point = np.asarray(point_lps, dtype=float).reshape(3)
+    voxel = np.rint(geometry.lps_to_zyx(point[None, :])[0]).astype(int)
+    shape = np.asarray(mask.shape)
+    if np.all((voxel >= 0) & (voxel < shape)) and mask[tuple(voxel)]:
+        return voxel, 0.0
+    reach = np.ceil(reach_mm / np.asarray(geometry.spacing_zyx)).astype(int) + 1
+    lower, upper = np.clip(voxel - reach, 0, shape), np.clip(voxel + reach + 1, 0, shape)
+    candidates = np.argwhere(mask[lower[0] : upper[0], lower[1] : upper[1], lower[2] : upper[2]]) + lower
+    if candidates.size:
+        distance = np.linalg.norm(geometry.zyx_to_lps(candidates) - point, axis=1)
+        best = int(np.argmin(distance))
+        if distance[best] <= reach_mm:
+            return candidates[best], float(distance[best])
+    return None
+
+
+def polydata_points(polydata: vtk.vtkPolyData) -> np.ndarray:
+    """Points of a polydata as an ``(N, 3)`` float array."""
+    return numpy_support.vtk_to_numpy(polydata.GetPoints().GetData()).astype(float)
+
+
+def polydata_triangles(polydata: vtk.vtkPolyData) -> np.ndarray:
+    """Triangles of an all-triangle polydata as an ``(M, 3)`` int array."""
+    polys = polydata.GetPolys()
+    if polys.GetNumberOfCells() == 0:
+        return np.zeros((0, 3), dtype=np.int64)
+    offsets = numpy_support.vtk_to_numpy(polys.GetOffsetsArray())
+    if not np.all(np.diff(offsets) == 3):
+        msg = "mesh must contain triangles only"
+        raise ValueError(msg)
+    return numpy_support.vtk_to_numpy(polys.GetConnectivityArray()).reshape(-1, 3).astype(np.int64)
+
+
+def add_point_array(polydata: vtk.vtkPolyData, name: str, values, *, dtype=np.float32, field: bool = False):
+    """Add (or replace) a named point array (or field-data array) and return it."""
+    array = numpy_support.numpy_to_vtk(np.ascontiguousarray(values, dtype=dtype), deep=True)
+    array.SetName(name)
+    (polydata.GetFieldData() if field else polydata.GetPointData()).AddArray(array)
+    return array

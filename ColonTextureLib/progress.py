@@ -1,0 +1,54 @@
+"""One stage timer for every stage and sub-step: times it, reports progress, honours cancel.
+
+``progress(stage, fraction)`` is called with 0 when a stage starts and 1 when it ends; a timer
+made for the sub-steps of one stage (``parent=``) reports the parent stage's fraction instead.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable, Iterator
+
+from .errors import CancelledError
+
+__all__ = ["Progress", "StageTimer"]
+
+Progress = Callable[[str, float], None]
+
+
+class StageTimer:
+    """``with timer("surface"): ...`` times the stage into ``timer.timings`` (s) and reports it.
+
+    Parameters
+    ----------
+    progress
+        ``progress(stage, fraction)`` or None.
+    cancel
+        Called before each stage and at :meth:`check`; True raises :class:`~ColonTextureLib.errors.CancelledError`.
+    parent
+        For the sub-steps of one stage: ``with timer("diffusion", 0.6)`` reports ``(parent, 0.6)`` when it ends.
+    """
+
+    def __init__(self, progress: Progress | None = None, cancel: Callable[[], bool] | None = None, *, parent=None):
+        self.progress = progress
+        self.cancel = cancel
+        self.parent = parent
+        self.timings: dict[str, float] = {}
+
+    def check(self) -> None:
+        """Raise :class:`CancelledError` if the cancel callback says so."""
+        if self.cancel is not None and self.cancel():
+            msg = "cancelled"
+            raise CancelledError(msg)
+
+    @contextlib.contextmanager
+    def __call__(self, name: str, fraction: float = 1.0) -> Iterator[None]:
+        self.check()
+        if self.progress and self.parent is None:
+            self.progress(name, 0.0)
+        start = time.perf_counter()
+        yield
+        self.timings[name] = round(time.perf_counter() - start, 3)
+        if self.progress:
+            self.progress(self.parent or name, fraction if self.parent else 1.0)

@@ -1,0 +1,199 @@
+"""``report.json``: one typed record of a run, built in one place, read back through the same type.
+
+The pipeline builds a :class:`Report` once, from what the stages return
+(:func:`ColonTextureLib.pipeline.run`); front ends never edit it. Writers that add files to a run
+folder (``run``, ``export``, ``report``) record them with :meth:`Report.with_outputs`, and readers
+(``batch``'s skip test, the QC page, ``render``/``export``) go through :meth:`Report.read`.
+
+Schema, version :data:`REPORT_VERSION` (keys in this order; all lengths in mm, times in s):
+
+- ``report_version``, ``colontexture_version``, ``created_utc``
+- ``input``: ``size`` (x, y, z voxels), ``spacing``, ``origin``, ``direction`` (LPS), ``mode``
+  (``mask``/``ct``), ``path``, ``sha256``, ``roi_lps``, and ``node`` for a Slicer node
+- ``parameters`` (every pipeline parameter), ``closed``, ``endpoints`` (per end: ``source``,
+  ``requested_lps``, ``snapped_mm``, ``used_lps``), ``components``, ``counts``
+- ``centreline_length_mm``, ``centreline_grid_factor``, ``centreline_extension``,
+  ``texture_v_repeats``, ``centreline_holonomy_deg``, ``laplace``, ``quality``, ``timings_s``
+- ``topology`` of ``colon.vtp``: ``components``, ``euler_characteristic``, ``genus``,
+  ``boundary_edges``, ``boundary_loops``, ``non_manifold_edges``
+- ``segmentation`` (CT input only: thresholds, position and where it came from, seeds, parameters)
+- ``request``: every input that changes the result (see
+  :meth:`ColonTextureLib.request.CaseRequest.fingerprint`); a run folder is up to date for a
+  request when they are equal
+- ``outputs``: the files the tool wrote, ``{name: {"sha256", "bytes", "by"}}`` (names relative to
+  the run folder, or absolute for files written elsewhere)
+
+Version 1 (no ``report_version``, ``topology``, ``request`` or ``outputs``) reads as version 1 with those empty.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import os
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from . import __version__
+from .errors import InputError
+
+__all__ = ["REPORT_NAME", "REPORT_VERSION", "InputRecord", "Report", "file_record", "json_default"]
+
+REPORT_VERSION = 2
+REPORT_NAME = "report.json"
+
+
+@dataclass(frozen=True)
+class InputRecord:
+    """The input image: its grid (LPS) and where it came from."""
+
+    size: list[int]
+    spacing: list[float]
+    origin: list[float]
+    direction: list[float]
+    mode: str = "mask"
+    path: str | None = None
+    sha256: str | None = None
+    roi_lps: list[float] | None = None
+    node: str | None = None  # the Slicer node it came from
+
+    def to_dict(self) -> dict:
+        values = dataclasses.asdict(self)
+        if values["node"] is None:
+            del values["node"]
+        return values
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+@dataclass(frozen=True)
+class Report(Mapping):
+    """A run's record. Reads like the JSON mapping it writes (``report["quality"]``), and is never edited."""
+
+    input: InputRecord
+    parameters: dict
+    closed: bool
+    endpoints: dict
+    components: dict
+    counts: dict
+    centreline_length_mm: float
+    centreline_grid_factor: int
+    centreline_extension: dict
+    texture_v_repeats: float
+    centreline_holonomy_deg: float
+    laplace: dict
+    quality: dict
+    timings_s: dict
+    topology: dict = field(default_factory=dict)
+    segmentation: dict | None = None
+    request: dict = field(default_factory=dict)
+    outputs: dict = field(default_factory=dict)
+    report_version: int = REPORT_VERSION
+    colontexture_version: str = __version__
+    created_utc: str = field(default_factory=_now)
+
+    _FIRST = ("report_version", "colontexture_version", "created_utc")
+
+    def to_dict(self) -> dict:
+        """The JSON form (sections in schema order; ``segmentation`` only for CT input)."""
+        values = {name: getattr(self, name) for name in self._FIRST}
+        for spec in dataclasses.fields(self):
+            if spec.name in self._FIRST or (spec.name == "segmentation" and self.segmentation is None):
+                continue
+            value = getattr(self, spec.name)
+            values[spec.name] = value.to_dict() if isinstance(value, InputRecord) else value
+        return json.loads(json.dumps(values, default=json_default))
+
+    # read-only mapping over the JSON form, so readers index it as they index report.json
+    def __getitem__(self, key: str):
+        return self.to_dict()[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.to_dict())
+
+    def __len__(self) -> int:
+        return len(self.to_dict())
+
+    @classmethod
+    def from_dict(cls, values: dict) -> Report:
+        known = {f.name for f in dataclasses.fields(cls)}
+        given = {k: v for k, v in values.items() if k in known}
+        given["input"] = InputRecord(**{k: v for k, v in values.get("input", {}).items() if k in _INPUT_FIELDS})
+        given.setdefault("report_version", 1)
+        return cls(**given)
+
+    @classmethod
+    def read(cls, folder_or_file: str | os.PathLike) -> Report:
+        """The report of a run folder (or a ``report.json`` path).
+
+        Raises
+        ------
+        InputError
+            When it is missing or not a report this tool wrote.
+        """
+        path = Path(folder_or_file)
+        if path.is_dir():
+            path = path / REPORT_NAME
+        try:
+            return cls.from_dict(json.loads(path.read_text()))
+        except FileNotFoundError:
+            msg = f"'{path.parent}' has no {REPORT_NAME}; give a folder written by 'colontexture run'"
+            raise InputError(msg) from None
+        except (OSError, ValueError, TypeError, KeyError) as error:
+            msg = f"'{path}' is not a ColonTexture report ({type(error).__name__}); run 'colontexture run' again"
+            raise InputError(msg) from error
+
+    def write(self, folder: str | os.PathLike) -> Path:
+        """Write ``folder/report.json`` atomically (a temporary file beside it, then a rename)."""
+        target = Path(folder) / REPORT_NAME
+        temporary = target.with_name(f".{REPORT_NAME}.partial-{os.getpid()}")
+        temporary.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        os.replace(temporary, target)
+        return target
+
+    def with_outputs(self, files: dict[str, Path], *, by: str, base: str | os.PathLike | None = None) -> Report:
+        """A copy that also names ``files`` (``{name: path}``) as outputs written ``by`` a command.
+
+        Names are relative to ``base`` (the run folder) when the file lies inside it.
+        """
+        outputs = dict(self.outputs)
+        for name, path in files.items():
+            key = name
+            if base is not None:
+                with_base = Path(path).absolute()
+                try:
+                    key = str(with_base.relative_to(Path(base).absolute()))
+                except ValueError:
+                    key = str(with_base)
+            outputs[key] = {**file_record(path), "by": by}
+        return dataclasses.replace(self, outputs=outputs)
+
+
+_INPUT_FIELDS = {f.name for f in dataclasses.fields(InputRecord)}
+
+
+def file_record(path: str | os.PathLike) -> dict:
+    """``{"sha256", "bytes"}`` of a file."""
+    from .io import input_sha256
+
+    return {"sha256": input_sha256(path), "bytes": Path(path).stat().st_size}
+
+
+def json_default(value):
+    """JSON form of NumPy scalars and arrays, paths and reports (``json.dumps(..., default=json_default)``)."""
+    import numpy as np
+
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, (Report, InputRecord)):
+        return value.to_dict()
+    msg = f"{type(value).__name__} is not JSON serialisable"
+    raise TypeError(msg)

@@ -1,0 +1,1 @@
+"""Analytic phantoms (torus, curved tubes, colon frame) and the synthetic CT colonography scan, with their truth."""

@@ -1,0 +1,124 @@
+"""The one entry point (CaseRequest -> run -> Report): report round trips, what a request fingerprints,
+cancellation, and the patient-position rules."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ColonTextureLib import position
+from ColonTextureLib.errors import CancelledError, InputError
+from ColonTextureLib.pipeline import STAGES, run
+from ColonTextureLib.report import REPORT_VERSION, Report
+from ColonTextureLib.request import CaseRequest
+from ColonTextureLib.runner import run_to_folder
+from ColonTextureLib.synthetic import phantoms
+
+
+@pytest.fixture(scope="module")
+def small_tube(tmp_path_factory):
+    tube = phantoms.tube_phantom(spacing=(1.5, 1.5, 1.5))
+    mask_path, _ = phantoms.write_phantom(tube, tmp_path_factory.mktemp("tube") / "tube.nrrd")
+    return tube, mask_path
+
+
+@pytest.fixture(scope="module")
+def tube_folder(small_tube, tmp_path_factory):
+    tube, mask_path = small_tube
+    folder = tmp_path_factory.mktemp("run") / "out"
+    request = CaseRequest(mask_path, mode="mask", rectum=tube.truth["rectum_lps"], caecum=tube.truth["caecum_lps"])
+    return request, folder, run_to_folder(request, folder)
+
+
+def test_the_report_is_written_last_and_reads_back_the_same(tube_folder):
+    request, folder, written = tube_folder
+    text = json.loads((folder / "report.json").read_text())
+    assert list(text)[:3] == ["report_version", "colontexture_version", "created_utc"]
+    assert text["report_version"] == REPORT_VERSION
+    again = Report.read(folder)
+    assert again == written and again.to_dict() == text
+    assert again.input.mode == "mask" and again.input.sha256 and again.input.path.endswith("tube.nrrd")
+    from ColonTextureLib.io import input_sha256
+
+    for name in ("colon.vtp", "centreline.vtp"):
+        assert again.outputs[name]["sha256"] == input_sha256(folder / name) and again.outputs[name]["by"] == "run"
+    assert again.request == json.loads(json.dumps(request.fingerprint(again.input.sha256, "mask")))
+    with pytest.raises(TypeError):
+        again["quality"] = {}  # a report is never edited after it is built
+
+
+def test_the_skip_test_sees_every_option_that_changes_the_result(tube_folder, small_tube):
+    from ColonTextureLib.batch import Case, _up_to_date, case_request
+
+    _, folder, _ = tube_folder
+    tube, mask_path = small_tube
+    base = {"id": "tube", "input": str(mask_path), "mode": "mask"}
+    points = {"rectum": list(tube.truth["rectum_lps"]), "caecum": list(tube.truth["caecum_lps"])}
+    assert _up_to_date(case_request(Case(**base, **points)), folder)
+    assert not _up_to_date(case_request(Case(**base, **points, parameters={"closed": True})), folder)
+    assert not _up_to_date(case_request(Case(**base, **points, parameters={"decimation": 0.5})), folder)
+    assert not _up_to_date(case_request(Case(**base, rectum=points["rectum"])), folder)  # caecum now automatic
+
+
+def test_a_later_command_records_its_outputs_in_the_report(tube_folder, tmp_path):
+    from ColonTextureLib.cli import main
+
+    _, folder, _ = tube_folder
+    glb = tmp_path / "colon.glb"
+    assert main(["export", str(folder), "--glb", str(glb)]) == 0
+    outputs = Report.read(folder).outputs
+    assert outputs[str(glb.absolute())]["by"] == "export" and outputs["colon.vtp"]["by"] == "run"
+
+
+def test_cancel_stops_at_the_next_check_and_returns_nothing(small_tube):
+    tube, _ = small_tube
+    seen = []
+
+    def progress(stage, fraction):
+        seen.append((stage, fraction))
+
+    request = CaseRequest(
+        tube.mask, tube.geometry, mode="mask", progress=progress, cancel=lambda: ("surface", 1.0) in seen
+    )
+    with pytest.raises(CancelledError, match="cancelled"):
+        run(request)
+    assert seen[-1] == ("surface", 1.0) and ("centreline", 0.0) not in seen  # stopped before the next stage
+    assert [stage for stage, fraction in seen if fraction == 1.0] == list(STAGES[:2])
+
+
+def test_requests_refuse_options_that_do_not_fit(small_tube):
+    tube, mask_path = small_tube
+    with pytest.raises(InputError, match="--closed needs a mask"):
+        CaseRequest(mask_path, mode="ct", closed=True)
+    with pytest.raises(InputError, match="--seed is for CT input"):
+        CaseRequest(mask_path, mode="mask", seeds=[(0, 0, 0)])
+    with pytest.raises(InputError, match="six finite numbers"):
+        CaseRequest(mask_path, roi=[0, 0, 0, 1, 1])
+    with pytest.raises(InputError, match="does not match geometry"):
+        run(CaseRequest(tube.mask[:-1], tube.geometry, mode="mask"))
+    # mode decided from the voxels: a mask file given as "any" runs as a mask and says so
+    report = run(CaseRequest(mask_path, mode=None, parameters=None)).report
+    assert report["input"]["mode"] == "mask" and report.request["mode"] == "mask"
+
+
+def test_patient_position_names_codes_and_where_it_came_from():
+    assert position.canonical("HFP") == "prone" and position.canonical(" Supine ") == "supine"
+    assert position.gravity_lps("FFDL").tolist() == [1.0, 0.0, 0.0]
+    assert position.choose("prone", "HFS") == ("prone", "--position")
+    assert position.choose(None, "HFDR") == ("right-decubitus", "DICOM Patient Position")
+    assert position.choose(None, "") == ("supine", "default (supine)")
+    with pytest.raises(InputError, match="unknown patient position 'sideways'"):
+        position.canonical("sideways")
+    assert np.allclose([np.linalg.norm(position.gravity_lps(p)) for p in position.POSITIONS], 1.0)
+
+
+def test_a_manifest_position_is_checked_before_any_case_runs(tmp_path, small_tube):
+    from ColonTextureLib.batch import read_cases
+
+    _, mask_path = small_tube
+    manifest = tmp_path / "m.csv"
+    manifest.write_text(f'id,input,parameters\na,{mask_path},"{{""position"": ""upside-down""}}"\n')
+    with pytest.raises(InputError, match=r"m.csv line 2: unknown patient position"):
+        read_cases(manifest)
