@@ -17,10 +17,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import pyamg
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
+from ..stages.correspondence import require_pyamg
 from ..stages.tcoords import u_from_frame
 
 __all__ = ["HarmonicResult", "NotApplicableError", "closest_point_tcoords", "harmonic_tcoords"]
@@ -148,7 +148,7 @@ def harmonic_tcoords(points: np.ndarray, triangles: np.ndarray, centreline) -> H
     free = np.setdiff1d(used, np.flatnonzero(fixed))
     system = laplacian[free][:, free].tocsr()
     rhs = -(laplacian[free][:, np.flatnonzero(fixed)] @ value[fixed])
-    solver = pyamg.smoothed_aggregation_solver(system, symmetry="symmetric")
+    solver = require_pyamg().smoothed_aggregation_solver(system, symmetry="symmetric")
     value[free] = solver.solve(rhs, tol=1e-10, accel="cg", maxiter=500)
     inside = np.zeros(count, dtype=bool)
     inside[used] = True

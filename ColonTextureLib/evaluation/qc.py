@@ -195,7 +195,7 @@ def write_qc_report(
     closed = report.closed
 
     render_png(surface, folder / _FIGURES[0], method="single", texture="checker", size=size)
-    for name, position in zip(_FIGURES[1:3], (0.33, 0.66), strict=True):
+    for name, position in zip(_FIGURES[1:3], (0.33, 0.66)):
         render_png(
             surface,
             folder / name,

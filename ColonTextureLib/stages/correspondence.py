@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import pyamg
 import SimpleITK as sitk
 from scipy import ndimage, sparse
 from scipy.sparse.linalg import cg, spsolve_triangular
@@ -45,6 +44,16 @@ CENTRELINE_POTENTIAL = 0.0  # V
 SURFACE_POTENTIAL = 10000.0  # V
 CASCADE_MIN_UNKNOWNS = 200_000  # below this, start from the distance-ratio guess instead of a coarser grid
 _OUTSIDE = -1  # code of voxels outside R that are not on S
+
+
+def require_pyamg():
+    """pyamg, which only the optional ``amg`` solver needs (not installed in Slicer by default)."""
+    try:
+        import pyamg
+    except ImportError as error:
+        msg = "the 'amg' Laplace solver needs pyamg (pip install pyamg); the default 'cg' solver does not"
+        raise InputError(msg) from error
+    return pyamg
 
 
 def voxelise_centreline(
@@ -182,7 +191,7 @@ def laplace_system(domain: Domain, geometry: ImageGeometry, *, dtype=np.float64)
     rhs = np.zeros(count, dtype=np.float64)
     diagonal = 0.0
     slots = (0, 1, 2, 4, 5, 6)  # slot 3 is the diagonal, keeping each row's columns sorted
-    for slot, stride, axis in zip(slots, _face_strides(domain.shape), axis_of, strict=True):
+    for slot, stride, axis in zip(slots, _face_strides(domain.shape), axis_of):
         weight = scale / h[axis] ** 2
         diagonal += weight
         neighbour = domain.code[unknown + stride]
@@ -247,7 +256,7 @@ def solve_laplace(
         initial = _initial_potential(domain, geometry, surface_distance)
     initial = initial.astype(dtype)
     if solver == "amg":
-        hierarchy = pyamg.smoothed_aggregation_solver(
+        hierarchy = require_pyamg().smoothed_aggregation_solver(
             matrix,
             symmetry="symmetric",
             max_coarse=500,

@@ -259,7 +259,7 @@ def segment_colon(
         where = [np.flatnonzero(gas.any(axis=tuple(a for a in range(3) if a != k))) for k in range(3)]
         lower = np.maximum([w[0] for w in where] - margin, 0)
         upper = np.minimum([w[-1] + 1 for w in where] + margin, ct.shape)
-        box = tuple(slice(lo, hi) for lo, hi in zip(lower, upper, strict=True))
+        box = tuple(slice(lo, hi) for lo, hi in zip(lower, upper))
         crop_geometry = geometry.crop(lower, upper)
 
     with step("diffusion", 0.6):
@@ -448,7 +448,7 @@ def _tube_between(start: np.ndarray, end: np.ndarray, radius_mm: float, geometry
     lower = np.maximum(np.minimum(start, end) - reach, 0)
     upper = np.minimum(np.maximum(start, end) + reach + 1, shape)
     grid = np.stack(
-        np.meshgrid(*[np.arange(lo, hi) for lo, hi in zip(lower, upper, strict=True)], indexing="ij"), axis=-1
+        np.meshgrid(*[np.arange(lo, hi) for lo, hi in zip(lower, upper)], indexing="ij"), axis=-1
     ).reshape(-1, 3)
     points = geometry.zyx_to_lps(grid)
     axis = b - a

@@ -120,7 +120,7 @@ def mesh_lumen(
         decimate.SetInputConnection(triangles.GetOutputPort())
         decimate.SetTargetReduction(float(decimation_target_reduction))
         decimate.VolumePreservationOn()
-        if decimation_regularization > 0:
+        if decimation_regularization > 0 and hasattr(decimate, "RegularizeOn"):  # VTK >= 9.3 (not Slicer 5.8's 9.2)
             decimate.RegularizeOn()
             decimate.SetRegularization(float(decimation_regularization))
         decimate.Update()
