@@ -7,7 +7,7 @@ project(ColonTexture)
 set(EXTENSION_HOMEPAGE "https://github.com/colontexture/ColonTexture")
 set(EXTENSION_CATEGORY "Surface Models")
 set(EXTENSION_CONTRIBUTORS "ColonTexture developers")
-set(EXTENSION_DESCRIPTION "Seam-free texture coordinates for colon surface models from CT colonography or a colon segmentation, for colonoscopy simulators: centreline, Laplace surface-centreline correspondences, U/V texture coordinates and two-texture rotated-U shading, with glTF and OBJ export.")
+set(EXTENSION_DESCRIPTION "Seam-free texture coordinates for colon surface models from CT colonography or a colon segmentation, for colonoscopy simulators: centreline, Laplace surface-centreline correspondences, U/V texture coordinates and two-texture rotated-U shading, with glTF and OBJ export. Supported Slicer releases: 5.8, 5.10 and 5.12.")
 set(EXTENSION_ICONURL "https://raw.githubusercontent.com/colontexture/ColonTexture/main/ColonTexture/Resources/Icons/ColonTexture.png")
 set(EXTENSION_SCREENSHOTURLS "https://raw.githubusercontent.com/colontexture/ColonTexture/main/docs/demo_two_texture.png https://raw.githubusercontent.com/colontexture/ColonTexture/main/docs/demo_endoscopic.png")
 set(EXTENSION_DEPENDS "NA") # Specified as a list or "NA" if no dependencies

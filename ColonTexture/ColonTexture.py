@@ -7,6 +7,7 @@ in batch without the GUI and raises on bad input.
 
 import logging
 import os
+import sys
 from typing import Annotated, Optional, Union
 
 import slicer
@@ -29,8 +30,14 @@ from slicer.ScriptedLoadableModule import (
 )
 from slicer.util import VTKObservationMixin
 
-from ColonTextureLib.outputs import USER_TEXTURES as TEXTURES  # numpy-free choice lists, no VTK import
-from ColonTextureLib.position import POSITIONS
+# A developer checkout added as a module path (ColonTexture/ in Additional module paths): the library
+# sits beside this folder, not on sys.path as in an installed extension.
+_CHECKOUT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if os.path.isdir(os.path.join(_CHECKOUT, "ColonTextureLib")) and _CHECKOUT not in sys.path:
+    sys.path.append(_CHECKOUT)
+
+from ColonTextureLib.outputs import USER_TEXTURES as TEXTURES  # noqa: E402 - numpy-free choice lists, no VTK
+from ColonTextureLib.position import POSITIONS  # noqa: E402
 
 #
 # ColonTexture
@@ -60,6 +67,55 @@ class ColonTexture(ScriptedLoadableModule):
             "Implements the method of the paper 'Texture coordinate generation of colonic surface meshes for "
             "surgical simulation'. Built on ITK, VTK and 3D Slicer."
         )
+        # the two-texture shading is kept on textured colons in every 3D view from start-up, module opened or not
+        slicer.app.connect("startupCompleted()", watchThreeDViews)
+        slicer.app.connect("startupCompleted()", registerSampleData)
+
+
+def watchThreeDViews(*args) -> None:
+    """Give every 3D view a ShadingKeeper (now and after each layout change, which may add views)."""
+    from ColonTextureLib import mrml
+
+    layoutManager = slicer.app.layoutManager()
+    if layoutManager is None:
+        return
+    for index in range(layoutManager.threeDViewCount):
+        view = layoutManager.threeDWidget(index).threeDView()
+        manager = view.displayableManagerByClassName("vtkMRMLModelDisplayableManager")
+        if manager is not None:
+            mrml.keep_shading(manager)
+            view.scheduleRender()
+    if not getattr(watchThreeDViews, "connected", False):
+        layoutManager.connect("layoutChanged(int)", watchThreeDViews)
+        watchThreeDViews.connected = True
+
+
+def registerSampleData(*args) -> None:
+    """A Sample Data entry that builds the synthetic CT colonography here (no download)."""
+    try:
+        import SampleData
+    except ImportError:
+        return
+
+    def build():
+        import numpy as np
+
+        from ColonTextureLib.synthetic import ct_phantom
+
+        phantom = ct_phantom.abdomen_phantom(size=(256, 256, 225), spacing=(1.4, 1.4, 2.0), seed=0)
+        ijkToRas = np.diag([-1.0, -1.0, 1.0, 1.0]) @ phantom.geometry.affine()
+        return slicer.util.addVolumeFromArray(phantom.mask, ijkToRAS=ijkToRas, name="ColonTextureCTC")
+
+    SampleData.SampleDataLogic.registerCustomSampleDataSource(
+        category="ColonTexture",
+        sampleName="ColonTexture synthetic CTC",
+        uris=[],
+        fileNames=[],
+        nodeNames=[],
+        loadFiles=[],
+        customDownloader=lambda *a, **k: [build()],
+        thumbnailFileName=os.path.join(os.path.dirname(__file__), "Resources", "Icons", "ColonTexture.png"),
+    )
 
 
 #
@@ -72,10 +128,12 @@ class ColonTextureParameterNode:
     """The module's state, saved with the scene.
 
     inputNode - CT volume, label map or colon segmentation.
+    segmentId - the colon segment of a segmentation ("": the one named like "colon", else the only one).
     pointsNode - rectum (1st point), caecum (2nd), seeds (further points).
     """
 
     inputNode: Union[vtkMRMLScalarVolumeNode, vtkMRMLSegmentationNode]
+    segmentId: str = ""
     pointsNode: vtkMRMLMarkupsFiducialNode
     position: Annotated[str, Choice(POSITIONS)] = "supine"
     decimation: Annotated[float, WithinRange(0.0, 0.95)] = 0.75
@@ -88,6 +146,7 @@ class ColonTextureParameterNode:
     texture: Annotated[str, Choice(TEXTURES)] = "mucosa"
     outputModel: vtkMRMLModelNode
     outputCentreline: vtkMRMLMarkupsCurveNode
+    outputSegmentation: vtkMRMLSegmentationNode
 
 
 #
@@ -121,6 +180,10 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
 
         self.ui.applyButton.connect("clicked(bool)", self.onApplyButton)
         self.ui.exportButton.connect("clicked(bool)", self.onExportButton)
+        self.ui.endpointsButton.connect("clicked(bool)", self.onEndpointsButton)
+        self.ui.inputSelector.connect("currentNodeChanged(vtkMRMLNode*)", self._showSegmentSelector)
+        self.ui.segmentSelector.connect("currentSegmentChanged(QString)", self._onSegmentChanged)
+        self._running = False
         self.ui.pointsSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.ui.pointsPlaceWidget.setCurrentNode)
         self.initializeParameterNode()
 
@@ -144,13 +207,8 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             self.initializeParameterNode()
 
     def onSceneEndImport(self, caller, event) -> None:
-        """Slicer does not save texture connections in scenes: reconnect them and the shading."""
-        from ColonTextureLib import mrml
-
-        mrml.reattach_textures(slicer.mrmlScene)
-        for model in slicer.util.getNodesByClass("vtkMRMLModelNode"):
-            if model.GetNodeReference(mrml.TEXTURE_REFERENCE) is not None:
-                self.applyShading(model, self._parameterNode.texture if self._parameterNode else "mucosa")
+        """Views made since start-up (a loaded layout) get their shading keeper too."""
+        watchThreeDViews()
 
     def initializeParameterNode(self) -> None:
         self.setParameterNode(self.logic.getParameterNode())
@@ -169,47 +227,75 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             self.addObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._checkCanApply)
             self._checkCanApply()
 
+    def _onSegmentChanged(self, segmentId) -> None:
+        if self._parameterNode:
+            self._parameterNode.segmentId = segmentId or ""
+
+    def _showSegmentSelector(self, node=None) -> None:
+        isSegmentation = bool(node is not None and node.IsA("vtkMRMLSegmentationNode"))
+        self.ui.segmentSelector.visible = isSegmentation
+        self.ui.segmentLabel.visible = isSegmentation
+        if isSegmentation:
+            self.ui.segmentSelector.setCurrentNode(node)
+            if self._parameterNode and self._parameterNode.segmentId:
+                self.ui.segmentSelector.setCurrentSegmentID(self._parameterNode.segmentId)
+
     def _checkCanApply(self, caller=None, event=None) -> None:
-        ready = bool(self._parameterNode and self._parameterNode.inputNode)
+        ready = bool(self._parameterNode and self._parameterNode.inputNode) and not self._running
         self.ui.applyButton.toolTip = _("Texture the colon") if ready else _("Select an input CT or segmentation")
         self.ui.applyButton.enabled = ready
         self.ui.exportButton.enabled = bool(self._parameterNode and self._parameterNode.outputModel)
 
     def onApplyButton(self) -> None:
-        """Run the pipeline with a progress dialog; errors are shown (and re-raised) by tryWithErrorDisplay."""
+        """Run the pipeline with a progress dialog (Cancel honoured at the next check); errors are shown."""
         node = self._parameterNode
+        from ColonTextureLib.errors import CancelledError
         from ColonTextureLib.pipeline import CT_STAGES
 
         stages = list(CT_STAGES)
-        dialog = slicer.util.createProgressDialog(labelText=_("Texturing the colon..."), maximum=len(stages))
+        dialog = slicer.util.createProgressDialog(labelText=_("Texturing the colon..."), maximum=100 * len(stages))
 
         def progress(stage, fraction):
             step = stages.index(stage) if stage in stages else 0
             dialog.labelText = _("Stage: {stage}").format(stage=stage)
-            dialog.value = step + (1 if fraction >= 1.0 else 0)
+            dialog.value = int(100 * (step + min(max(fraction, 0.0), 1.0)))
             slicer.app.processEvents()
 
+        def cancel():
+            slicer.app.processEvents()
+            return dialog.wasCanceled
+
+        self._running = True
+        self._checkCanApply()
         try:
             with slicer.util.tryWithErrorDisplay(_("Failed to texture the colon."), waitCursor=True):
-                outputs = self.logic.process(
-                    node.inputNode,
-                    node.pointsNode,
-                    outputModel=node.outputModel,
-                    outputCentreline=node.outputCentreline,
-                    position=node.position,
-                    decimation=node.decimation,
-                    interpolationCutoffMm=node.interpolationCutoffMm,
-                    smoothingIterations=node.smoothingIterations,
-                    laplaceTolerance=node.laplaceTolerance,
-                    airThresholdHu=node.airThresholdHu,
-                    fluidThresholdHu=node.fluidThresholdHu,
-                    extendEnds=node.extendEnds,
-                    texture=node.texture,
-                    progress=progress,
-                )
+                try:
+                    outputs = self.logic.process(
+                        node.inputNode,
+                        node.pointsNode,
+                        outputModel=node.outputModel,
+                        outputCentreline=node.outputCentreline,
+                        outputSegmentation=node.outputSegmentation,
+                        segmentId=node.segmentId,
+                        position=node.position,
+                        decimation=node.decimation,
+                        interpolationCutoffMm=node.interpolationCutoffMm,
+                        smoothingIterations=node.smoothingIterations,
+                        laplaceTolerance=node.laplaceTolerance,
+                        airThresholdHu=node.airThresholdHu,
+                        fluidThresholdHu=node.fluidThresholdHu,
+                        extendEnds=node.extendEnds,
+                        texture=node.texture,
+                        progress=progress,
+                        cancel=cancel,
+                    )
+                except CancelledError:
+                    self.ui.statusLabel.text = _("Cancelled; nothing was added to the scene.")
+                    return
                 node.outputModel = outputs["model"]
                 node.outputCentreline = outputs["curve"]
-                self.applyShading(outputs["model"], node.texture)
+                if outputs["segmentation"] is not None:
+                    node.outputSegmentation = outputs["segmentation"]
                 quality = outputs["report"]["quality"]
                 self.ui.statusLabel.text = _(
                     "Done: {triangles} triangles, centreline {length:.0f} mm, {folded} folded, {tears} tears."
@@ -221,22 +307,17 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
                 )
         finally:
             dialog.close()
+            self._running = False
+            self._checkCanApply()
+            watchThreeDViews()
 
-    def applyShading(self, modelNode, texture: str) -> None:
-        """Two-texture rotated-U shading (eq. 11-12) on the model's actor in every 3D view."""
-        from ColonTextureLib.outputs.render import apply_shading
-
-        displayNode = modelNode.GetDisplayNode()
-        layoutManager = slicer.app.layoutManager()
-        if displayNode is None or layoutManager is None:
-            return
-        for index in range(layoutManager.threeDViewCount):
-            view = layoutManager.threeDWidget(index).threeDView()
-            manager = view.displayableManagerByClassName("vtkMRMLModelDisplayableManager")
-            actor = manager.GetActorByID(displayNode.GetID()) if manager else None
-            if actor is not None:
-                apply_shading(actor, modelNode.GetPolyData(), method="two-texture", texture=texture)
-                view.scheduleRender()
+    def onEndpointsButton(self) -> None:
+        """Place the two geodesically farthest lumen points as rectum and caecum, for the user to check."""
+        with slicer.util.tryWithErrorDisplay(_("Failed to find the endpoints."), waitCursor=True):
+            node = self._parameterNode
+            node.pointsNode = self.logic.automaticEndpoints(
+                node.inputNode, node.pointsNode, segmentId=node.segmentId, position=node.position
+            )
 
     def onExportButton(self) -> None:
         with slicer.util.tryWithErrorDisplay(_("Failed to export."), waitCursor=True):
@@ -276,27 +357,37 @@ class ColonTextureLogic(ScriptedLoadableModuleLogic):
     def getParameterNode(self):
         return ColonTextureParameterNode(super().getParameterNode())
 
-    def ensureDependencies(self) -> None:
-        """Install the third-party packages the library needs, on first use (never at import)."""
-        import importlib
-        import importlib.util
+    def ensureDependencies(self, actions=()) -> list:
+        """Install, on first use, what ``actions`` need ("glb": pygltflib, "qc": matplotlib) and is missing.
 
-        path = self.resourcePath("requirements.txt")
-        packaging = importlib.import_module("slicer.packaging")
-        if hasattr(packaging, "pip_ensure"):
-            packaging.pip_ensure(packaging.load_requirements(path), requester="ColonTexture")
-            return
-        # Slicer releases before pip_ensure: install what does not import
-        with open(path) as handle:
-            requirements = [line.strip() for line in handle if line.strip() and not line.startswith("#")]
-        modules = {"pyamg": "pyamg", "pygltflib": "pygltflib", "matplotlib": "matplotlib", "tqdm": "tqdm"}
-        missing = [
-            r
-            for r in requirements
-            if importlib.util.find_spec(modules.get(r.split(">")[0].split("<")[0].split("=")[0], r)) is None
-        ]
-        if missing:
-            slicer.util.pip_install(" ".join(f'"{r}"' for r in missing))
+        Texturing itself needs nothing beyond Slicer's bundled packages. The install is constrained
+        to the versions of every package already in Slicer's Python, so nothing bundled (numpy,
+        scipy, VTK, SimpleITK, ...) is ever upgraded or downgraded. Uses ``slicer.util.pip_install``
+        with ``constraints=`` where ``slicer.packaging`` exists (5.12), else ``-c`` (5.8, 5.10).
+        Returns the requirements installed.
+        """
+        import importlib
+        import tempfile
+
+        from ColonTextureLib import slicer_deps
+
+        needed = slicer_deps.missing(slicer_deps.requirements_for(self.resourcePath("requirements.txt"), actions))
+        if not needed:
+            return []
+        with tempfile.TemporaryDirectory(prefix="ColonTexture-") as folder:
+            constraints = slicer_deps.write_constraints(
+                os.path.join(folder, "constraints.txt"), exclude=[r.name for r in needed]
+            )
+            try:
+                packaging = importlib.import_module("slicer.packaging")
+            except ImportError:  # Slicer 5.8 and 5.10: pip_install(list of pip arguments)
+                packaging = None
+            if packaging is not None and hasattr(packaging, "pip_install"):
+                slicer.util.pip_install([r.spec for r in needed], constraints=str(constraints))
+            else:
+                slicer.util.pip_install(slicer_deps.pip_arguments(needed, constraints))
+        importlib.invalidate_caches()
+        return needed
 
     def resourcePath(self, filename: str) -> str:
         return os.path.join(os.path.dirname(__file__), "Resources", filename)
@@ -307,6 +398,8 @@ class ColonTextureLogic(ScriptedLoadableModuleLogic):
         pointsNode=None,
         outputModel=None,
         outputCentreline=None,
+        outputSegmentation=None,
+        segmentId="",
         position="supine",
         decimation=0.75,
         interpolationCutoffMm=2.0,
@@ -317,12 +410,16 @@ class ColonTextureLogic(ScriptedLoadableModuleLogic):
         extendEnds=True,
         texture="mucosa",
         progress=None,
+        cancel=None,
     ) -> dict:
         """Texture the colon in ``inputNode``; fills (or makes) the output model and centreline curve.
 
+        For CT input the colon found goes into ``outputSegmentation`` (default: a new "Colon"
+        segmentation), which can be edited and given back as ``inputNode``. ``cancel()`` returning True
+        stops the run (``ColonTextureLib.errors.CancelledError``) with nothing added to the scene.
         Raises ``ColonTextureLib.InputError`` with a one-line message on bad input.
         """
-        self.ensureDependencies()
+        self.ensureDependencies()  # texturing needs nothing beyond Slicer's packages: installs nothing
         from ColonTextureLib import mrml
         from ColonTextureLib.pipeline import Parameters
         from ColonTextureLib.stages.segmentation import SegmentationParameters
@@ -347,30 +444,27 @@ class ColonTextureLogic(ScriptedLoadableModuleLogic):
             segmentation_parameters=segmentationParameters,
             model_node=outputModel,
             curve_node=outputCentreline,
+            segmentation_node=outputSegmentation,
+            segment_id=segmentId or None,
             texture=texture,
             progress=progress,
+            cancel=cancel,
+        )
+
+    def automaticEndpoints(self, inputNode, pointsNode=None, segmentId="", position="supine"):
+        """Put the two geodesically farthest lumen points into ``pointsNode`` (made if None) as rectum, caecum."""
+        from ColonTextureLib import mrml
+
+        return mrml.add_automatic_endpoints(
+            slicer.mrmlScene, inputNode, pointsNode, segment_id=segmentId or None, position=position
         )
 
     def export(self, modelNode, folder: str, formats, texture: str = "mucosa") -> list:
-        """Write ``colon.vtp`` (LPS, the CLI's format) and the simulator formats into ``folder``."""
-        self.ensureDependencies()
+        """Write what the command line writes: ``colon.vtp``, ``centreline.vtp`` (LPS), glb, obj, ``report.json``."""
+        self.ensureDependencies(["glb"] if "glb" in formats else [])
         from ColonTextureLib import mrml
-        from ColonTextureLib.io import write_polydata
-        from ColonTextureLib.outputs.export import write_glb, write_obj
 
-        if not folder:
-            msg = "choose an export folder"
-            raise ValueError(msg)
-        os.makedirs(folder, exist_ok=True)
-        polydata = mrml.model_to_lps(modelNode)
-        written = []
-        if "vtp" in formats:
-            written.append(str(write_polydata(polydata, os.path.join(folder, "colon.vtp"))))
-        if "glb" in formats:
-            written.append(str(write_glb(polydata, os.path.join(folder, "colon.glb"), texture=texture)))
-        if "obj" in formats:
-            written += [str(p) for p in write_obj(polydata, os.path.join(folder, "colon.obj"), texture=texture)]
-        return written
+        return [str(path) for path in mrml.export_run(modelNode, folder, formats, texture=texture)]
 
 
 #

@@ -4,9 +4,12 @@ Functions take MRML nodes from a ``vtkMRMLScene`` (Slicer's, or one built from t
 wheel) and return numpy arrays and :class:`~ColonTextureLib.geometry.ImageGeometry` in LPS, or
 add result nodes in RAS. :func:`texture_colon` is what the module's Logic runs.
 
-Slicer does not save a model display node's texture connection in scenes; the texture volume
-is referenced from the model (:data:`TEXTURE_REFERENCE`) and :func:`reattach_textures` reconnects
-it after a scene is loaded.
+Display: Slicer's model display node shows one texture; the two-texture shading is asked for
+by an attribute of the display node (:func:`set_shading`, saved with the scene) and put on
+Slicer's own actor, in each 3D view, by a :class:`ShadingKeeper` that looks before every render
+(so a new actor after a scene load or in a new view is shaded on its first frame). Slicer does
+not save a display node's texture connection either; the texture volume is referenced from the
+model (:data:`TEXTURE_REFERENCE`) and reconnected by the keeper or :func:`reattach_textures`.
 """
 
 from __future__ import annotations
@@ -23,22 +26,37 @@ from .request import CaseRequest
 from .stages.segmentation import SegmentationParameters
 
 __all__ = [
+    "CENTRELINE_REFERENCE",
     "LPS_TO_RAS",
+    "REPORT_ATTRIBUTE",
+    "SHADING_ATTRIBUTE",
     "TEXTURE_REFERENCE",
+    "ShadingKeeper",
+    "add_automatic_endpoints",
     "add_centreline_curve",
+    "add_colon_segmentation",
     "add_model",
     "add_texture_volume",
     "attach_texture",
+    "colon_segment_id",
+    "export_run",
     "input_to_image",
+    "keep_shading",
     "markups_points_lps",
     "model_to_lps",
     "reattach_textures",
+    "segmentation_to_mask",
+    "set_shading",
+    "shading_of",
     "texture_colon",
     "volume_to_image",
 ]
 
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0])  # its own inverse
 TEXTURE_REFERENCE = "colonTextureTexture"
+SHADING_ATTRIBUTE = "ColonTexture.Shading"  # on a model display node: "METHOD TEXTURE"
+REPORT_ATTRIBUTE = "ColonTexture.Report"  # on the colon model: the run's report.json (saved with the scene)
+CENTRELINE_REFERENCE = "colonTextureCentreline"  # colon model -> hidden model with the centreline polyline
 _VECTOR_ARRAYS = ("Normals", "Tangents", "Bitangents", "Heading", "Up")
 
 
@@ -85,15 +103,70 @@ def volume_to_image(volume_node) -> tuple[np.ndarray, ImageGeometry]:
     return _image_from_vtk(volume_node.GetImageData(), ijk_to_ras, volume_node.GetName())
 
 
-def segmentation_to_mask(segmentation_node, segment_id: str | None = None) -> tuple[np.ndarray, ImageGeometry]:
-    """Binary mask of one segment (default: the first) in LPS, from its binary labelmap."""
-    import slicer
+def colon_segment_id(segmentation_node, segment_id: str | None = None) -> str:
+    """The segment to texture: ``segment_id`` if given, else the one named like "colon", else the only one.
 
+    Parameters
+    ----------
+    segmentation_node
+        A ``vtkMRMLSegmentationNode``.
+    segment_id
+        A segment ID chosen by the user (``None`` or empty: choose automatically).
+
+    Returns
+    -------
+    str
+        The segment ID.
+
+    Raises
+    ------
+    InputError
+        No segments, an unknown ID, or several segments none (or more than one) of which is named like
+        "colon"; the message lists the segments.
+    """
     segmentation = segmentation_node.GetSegmentation()
-    if segmentation.GetNumberOfSegments() == 0:
+    ids = [segmentation.GetNthSegmentID(i) for i in range(segmentation.GetNumberOfSegments())]
+    names = {i: segmentation.GetSegment(i).GetName() for i in ids}
+    listed = ", ".join(f"'{names[i]}'" for i in ids)
+    if not ids:
         msg = f"segmentation '{segmentation_node.GetName()}' has no segments"
         raise InputError(msg)
-    segment_id = segment_id or segmentation.GetNthSegmentID(0)
+    if segment_id:
+        if segment_id not in names:
+            msg = f"segmentation '{segmentation_node.GetName()}' has no segment '{segment_id}' (it has {listed})"
+            raise InputError(msg)
+        return segment_id
+    colon = [i for i in ids if "colon" in (names[i] or "").lower()]
+    if len(colon) == 1:
+        return colon[0]
+    if len(ids) == 1:
+        return ids[0]
+    msg = (
+        f"segmentation '{segmentation_node.GetName()}' has {len(ids)} segments ({listed}) and "
+        f"{'several' if colon else 'none'} named like 'colon': choose the colon segment"
+    )
+    raise InputError(msg)
+
+
+def segmentation_to_mask(segmentation_node, segment_id: str | None = None) -> tuple[np.ndarray, ImageGeometry]:
+    """Binary mask of one segment in LPS, from its binary labelmap.
+
+    Parameters
+    ----------
+    segmentation_node
+        A ``vtkMRMLSegmentationNode``.
+    segment_id
+        The segment (default: :func:`colon_segment_id`'s choice).
+
+    Returns
+    -------
+    tuple
+        ``(mask [z, y, x] uint8, ImageGeometry)``.
+    """
+    import slicer
+
+    segment_id = colon_segment_id(segmentation_node, segment_id)
+    segmentation = segmentation_node.GetSegmentation()
     if not segmentation.ContainsRepresentation("Binary labelmap"):
         segmentation_node.CreateBinaryLabelmapRepresentation()
     labelmap = slicer.vtkOrientedImageData()
@@ -113,13 +186,16 @@ def segmentation_to_mask(segmentation_node, segment_id: str | None = None) -> tu
     return (array != 0).astype(np.uint8), geometry
 
 
-def input_to_image(node) -> tuple[np.ndarray, ImageGeometry, str]:
-    """The module's input: ``(array, geometry, mode)`` with mode ``"ct"`` (scalar volume) or ``"mask"``."""
+def input_to_image(node, segment_id: str | None = None) -> tuple[np.ndarray, ImageGeometry, str]:
+    """The module's input: ``(array, geometry, mode)`` with mode ``"ct"`` (scalar volume) or ``"mask"``.
+
+    ``segment_id`` picks the segment of a segmentation node (see :func:`colon_segment_id`).
+    """
     if node is None:
         msg = "select an input CT volume or a colon segmentation"
         raise InputError(msg)
     if node.IsA("vtkMRMLSegmentationNode"):
-        array, geometry = segmentation_to_mask(node)
+        array, geometry = segmentation_to_mask(node, segment_id)
         return array, geometry, "mask"
     array, geometry = volume_to_image(node)
     is_label = node.IsA("vtkMRMLLabelMapVolumeNode") or looks_binary(array)
@@ -168,6 +244,7 @@ def add_model(scene, polydata_lps: vtk.vtkPolyData, name: str, model_node=None):
     display = model_node.GetDisplayNode()
     display.SetScalarVisibility(False)
     display.SetBackfaceCulling(False)
+    display.SetColor(1.0, 1.0, 1.0)  # the texture's own colours
     return model_node
 
 
@@ -189,14 +266,34 @@ def add_centreline_curve(
     return curve_node
 
 
-def add_texture_volume(scene, rgb: np.ndarray, name: str):
-    """An RGB vector volume node holding a texture image (``(H, W, 3)`` uint8, row 0 at the top)."""
+def _rgb_image(rgb: np.ndarray) -> vtk.vtkImageData:
     image = vtk.vtkImageData()
     image.SetDimensions(rgb.shape[1], rgb.shape[0], 1)
     scalars = numpy_support.numpy_to_vtk(np.ascontiguousarray(rgb[::-1]).reshape(-1, rgb.shape[2]), deep=True)
     image.GetPointData().SetScalars(scalars)
-    volume = scene.AddNewNodeByClass("vtkMRMLVectorVolumeNode", name)
-    volume.SetAndObserveImageData(image)
+    return image
+
+
+def add_texture_volume(scene, rgb: np.ndarray, name: str, volume_node=None):
+    """An RGB vector volume node holding a texture image (``(H, W, 3)`` uint8, row 0 at the top).
+
+    Parameters
+    ----------
+    scene
+        The ``vtkMRMLScene``.
+    rgb
+        The image.
+    name
+        Name of a new node.
+    volume_node
+        An existing vector volume to refill instead (a re-run with another texture).
+
+    Returns
+    -------
+    vtkMRMLVectorVolumeNode
+    """
+    volume = volume_node if volume_node is not None else scene.AddNewNodeByClass("vtkMRMLVectorVolumeNode", name)
+    volume.SetAndObserveImageData(_rgb_image(rgb))
     return volume
 
 
@@ -218,6 +315,60 @@ def reattach_textures(scene) -> int:
     return count
 
 
+def add_colon_segmentation(scene, mask: np.ndarray, geometry: ImageGeometry, *, reference=None, segmentation_node=None):
+    """The CT's colon mask as a segmentation node (segment "colon") a user can edit and run again from.
+
+    Parameters
+    ----------
+    scene
+        The ``vtkMRMLScene``.
+    mask
+        ``[z, y, x]`` colon mask.
+    geometry
+        Its LPS grid.
+    reference
+        The CT volume node: the segmentation's reference geometry (Segment Editor edits on its grid).
+    segmentation_node
+        An existing segmentation node to refill (default: a new node "Colon").
+
+    Returns
+    -------
+    vtkMRMLSegmentationNode
+    """
+    import slicer
+
+    labelmap = scene.AddNewNodeByClass("vtkMRMLLabelMapVolumeNode", "ColonTexture labelmap (temporary)")
+    try:
+        image = vtk.vtkImageData()
+        image.SetDimensions(mask.shape[2], mask.shape[1], mask.shape[0])
+        flat = np.ascontiguousarray(mask != 0, dtype=np.uint8).ravel()
+        image.GetPointData().SetScalars(numpy_support.numpy_to_vtk(flat, deep=True))
+        labelmap.SetAndObserveImageData(image)
+        matrix = vtk.vtkMatrix4x4()
+        ijk_to_ras = np.diag([-1.0, -1.0, 1.0, 1.0]) @ geometry.affine()
+        for i in range(4):
+            for j in range(4):
+                matrix.SetElement(i, j, ijk_to_ras[i, j])
+        labelmap.SetIJKToRASMatrix(matrix)
+        if segmentation_node is None:
+            segmentation_node = scene.AddNewNodeByClass("vtkMRMLSegmentationNode", "Colon")
+        segmentation_node.GetSegmentation().RemoveAllSegments()
+        if reference is not None:
+            segmentation_node.SetReferenceImageGeometryParameterFromVolumeNode(reference)
+        if not slicer.vtkSlicerSegmentationsModuleLogic.ImportLabelmapToSegmentationNode(labelmap, segmentation_node):
+            msg = "could not turn the colon mask into a segmentation"
+            raise RuntimeError(msg)
+    finally:
+        scene.RemoveNode(labelmap)
+    segmentation = segmentation_node.GetSegmentation()
+    segment = segmentation.GetSegment(segmentation.GetNthSegmentID(0))
+    segment.SetName("colon")
+    segment.SetColor(0.85, 0.55, 0.45)
+    if segmentation_node.GetDisplayNode() is None:
+        segmentation_node.CreateDefaultDisplayNodes()
+    return segmentation_node
+
+
 def texture_colon(
     scene,
     input_node,
@@ -228,6 +379,8 @@ def texture_colon(
     segmentation_parameters=None,
     model_node=None,
     curve_node=None,
+    segmentation_node=None,
+    segment_id: str | None = None,
     texture: str = "checker",
     progress=None,
     cancel=None,
@@ -248,8 +401,14 @@ def texture_colon(
         Pipeline parameters (defaults if omitted).
     model_node, curve_node
         Existing output nodes to fill (new ones are made otherwise).
+    segmentation_node
+        CT input: an existing segmentation node to fill with the colon the pipeline found (default:
+        a new node "Colon"). It can be edited and given back as ``input_node``.
+    segment_id
+        Segmentation input: the segment to texture (default: :func:`colon_segment_id`'s choice).
     texture
-        Texture shown on the model display node: ``checker``, ``mucosa`` or ``strips`` (strip 1).
+        Texture on the model: ``checker``, ``mucosa`` or ``strips``; shown with the two-texture shading
+        (:func:`set_shading`) in every 3D view a :class:`ShadingKeeper` watches, plain (strip 1) elsewhere.
     progress
         ``progress(stage, fraction)``.
     cancel
@@ -259,13 +418,14 @@ def texture_colon(
     Returns
     -------
     dict
-        ``model``, ``curve``, ``texture`` nodes, the pipeline ``result`` and its ``report``.
+        ``model``, ``curve``, ``texture`` nodes, ``segmentation`` (CT input, else None), the pipeline
+        ``result`` and its ``report``.
     """
     from .outputs.render import resources_dir
     from .outputs.textures import read_png
     from .pipeline import run
 
-    array, geometry, mode = input_to_image(input_node)
+    array, geometry, mode = input_to_image(input_node, segment_id)
     points = markups_points_lps(points_node)
     name = input_node.GetName()
     result = run(
@@ -287,11 +447,305 @@ def texture_colon(
     model = add_model(scene, result.surface, f"{name} colon", model_node)
     curve = add_centreline_curve(scene, result.centreline_polydata, f"{name} centreline", curve_node=curve_node)
     image = read_png(resources_dir() / "Textures" / (f"{texture}.png" if texture != "strips" else "strips_strip1.png"))
-    texture_volume = model.GetNodeReference(TEXTURE_REFERENCE) or add_texture_volume(
-        scene, image, f"{name} colon texture"
+    texture_volume = add_texture_volume(
+        scene, image, f"{name} colon texture", model.GetNodeReference(TEXTURE_REFERENCE)
     )
     attach_texture(model, texture_volume)
-    return {"model": model, "curve": curve, "texture": texture_volume, "result": result, "report": result.report}
+    set_shading(model, texture)
+    _keep_run_record(scene, model, result, name)
+    segmentation = None
+    if result.segmentation is not None:
+        segmentation = add_colon_segmentation(
+            scene,
+            result.segmentation,
+            result.segmentation_geometry,
+            reference=input_node,
+            segmentation_node=segmentation_node,
+        )
+    return {
+        "model": model,
+        "curve": curve,
+        "texture": texture_volume,
+        "segmentation": segmentation,
+        "result": result,
+        "report": result.report,
+    }
+
+
+# --- display: the two-texture shading on Slicer's own actors, kept across scene loads and new views ----------
+
+
+def set_shading(model_node, texture: str = "mucosa", method: str = "two-texture") -> None:
+    """Ask for ``method`` shading with ``texture`` on the model (a display node attribute, saved with the scene).
+
+    Every :class:`ShadingKeeper` applies it to the actor of that display node in its view, now and
+    whenever Slicer makes a new actor (a scene load, a new 3D view, a layout change).
+
+    Parameters
+    ----------
+    model_node
+        A textured colon model (``TextureCoordinates``).
+    texture
+        A texture name (:data:`~ColonTextureLib.outputs.render.TEXTURE_CHOICES`).
+    method
+        A shading method (:data:`~ColonTextureLib.outputs.METHODS`).
+    """
+    from .outputs import METHODS, TEXTURE_NAMES
+
+    if method not in METHODS or texture not in TEXTURE_NAMES:
+        msg = f"shading needs a method in {METHODS} and a texture in {TEXTURE_NAMES}, got {method!r}, {texture!r}"
+        raise InputError(msg)
+    display = model_node.GetDisplayNode()
+    if display is None:
+        msg = f"'{model_node.GetName()}' has no display node"
+        raise InputError(msg)
+    display.SetAttribute(SHADING_ATTRIBUTE, f"{method} {texture}")  # a modified display node: views render
+
+
+def shading_of(display_node) -> tuple[str, str] | None:
+    """``(method, texture)`` a display node asks for (:func:`set_shading`), or None."""
+    value = display_node.GetAttribute(SHADING_ATTRIBUTE) if display_node is not None else None
+    if not value:
+        return None
+    method, _, texture = value.partition(" ")
+    return method, texture
+
+
+_SAMPLERS = ("texture1", "texture2", "colonTexture")  # the property textures apply_shading binds
+_MARKER = "colontextureCopied"  # on a backface property: its copied textures hold their references
+_SPARE_REFERENCES = 16  # per shading texture, against property copies between two renders
+
+
+class ShadingKeeper:
+    """Keeps the requested shading on the model actors of one 3D view.
+
+    It observes the view's renderer and, before every render, gives each model display node that
+    asks for shading (:func:`set_shading`) and has an actor in this view that shading, unless that
+    actor already has it. A new actor (scene load, new view) is therefore shaded on its first
+    frame, with or without the module open; a texture reference saved with the scene is
+    reconnected on the way (:func:`reattach_textures`).
+
+    Parameters
+    ----------
+    displayable_manager
+        The view's ``vtkMRMLModelDisplayableManager``.
+    """
+
+    def __init__(self, displayable_manager) -> None:
+        self.manager = displayable_manager
+        self.renderer = displayable_manager.GetRenderer()
+        self.applied = 0  # how many times shading was (re)applied, for tests and logs
+        self.retired: list = []  # textures replaced by a later shading, kept until close()
+        self._marker = vtk.vtkTexture()
+        self._signatures: dict[str, tuple] = {}
+        self._observer = self.renderer.AddObserver(vtk.vtkCommand.StartEvent, self._before_render)
+
+    def _before_render(self, caller=None, event=None) -> None:
+        try:
+            self.update()
+        except Exception:
+            import logging
+
+            logging.exception("ColonTexture: could not apply the two-texture shading")
+
+    def update(self) -> int:
+        """Shade the actors that need it now; returns how many were (re)shaded.
+
+        Runs at the start of every render of the view (the renderer's StartEvent), when the
+        displayable manager's actors are current. Textures an earlier shading bound are kept
+        alive (:attr:`retired`): freeing a texture in the middle of a render crashes VTK.
+        """
+        from .outputs.render import apply_shading, v_repeats_of
+
+        scene = self.manager.GetMRMLScene()
+        if scene is None:
+            return 0
+        count = 0
+        props = self.renderer.GetViewProps()
+        # the renderer's own props: the manager's ID -> actor map can hold an actor already deleted
+        for actor in [props.GetItemAsObject(i) for i in range(props.GetNumberOfItems())]:
+            if actor is None or not actor.IsA("vtkActor"):
+                continue
+            display = scene.GetNodeByID(self.manager.GetIDByActor(actor) or "")
+            if display is None or not display.IsA("vtkMRMLModelDisplayNode"):
+                continue
+            wanted = shading_of(display)
+            model = display.GetDisplayableNode()
+            if wanted is None or model is None or model.GetPolyData() is None:
+                continue
+            texture = model.GetNodeReference(TEXTURE_REFERENCE)
+            if texture is not None and display.GetTextureImageDataConnection() is None:
+                display.SetTextureImageDataConnection(texture.GetImageDataConnection())
+            polydata = model.GetPolyData()
+            if polydata.GetPointData().GetTCoords() is None:
+                continue
+            key = actor.GetAddressAsString("vtkObject")
+            signature = (*wanted, v_repeats_of(polydata))
+            bound = [actor.GetProperty().GetTexture(n) for n in _SAMPLERS]
+            if self._signatures.get(key) != signature or all(t is None for t in bound):
+                self.retired.extend(t for t in bound if t is not None)
+                apply_shading(actor, polydata, method=wanted[0], texture=wanted[1])
+                for name in _SAMPLERS:
+                    texture = actor.GetProperty().GetTexture(name)
+                    if texture is not None and texture not in bound:
+                        for _ in range(_SPARE_REFERENCES):
+                            texture.Register(None)
+                self._signatures[key] = signature
+                count += 1
+            self._legitimise_backface_copies(actor)
+        self.applied += count
+        return count
+
+    def _legitimise_backface_copies(self, actor) -> None:
+        """Work around VTK's ``vtkProperty::DeepCopy``, which copies named textures without a reference.
+
+        Slicer's model displayable manager deep-copies the actor's property into its backface
+        property on every display update; the copy's later removal then releases a reference it
+        never took, and the shading's textures are freed while in use (a crash). After each such
+        copy (detected by a marker texture the copy removes) the copied textures get the
+        reference the copy should have taken; spare references cover several copies between
+        two renders.
+        """
+        back = actor.GetBackfaceProperty()
+        if back is None or back.GetTexture(_MARKER) is not None:
+            return
+        for name in _SAMPLERS:
+            texture = back.GetTexture(name)
+            if texture is not None:
+                texture.Register(back)
+        back.SetTexture(_MARKER, self._marker)
+
+    def close(self) -> None:
+        """Stop watching the view."""
+        if self._observer is not None:
+            self.renderer.RemoveObserver(self._observer)
+            self._observer = None
+
+
+_KEEPERS: dict[str, ShadingKeeper] = {}
+
+
+def keep_shading(displayable_manager) -> ShadingKeeper:
+    """The one :class:`ShadingKeeper` of a view's model displayable manager (made on first call)."""
+    key = displayable_manager.GetAddressAsString("vtkObject")
+    keeper = _KEEPERS.get(key)
+    if keeper is None or keeper.manager is not displayable_manager:
+        keeper = _KEEPERS[key] = ShadingKeeper(displayable_manager)
+    return keeper
+
+
+def add_automatic_endpoints(scene, input_node, points_node=None, *, segment_id=None, position=None):
+    """Place the two geodesically farthest lumen points as control points 1 (rectum) and 2 (caecum).
+
+    The more inferior one is the rectum, as ``colontexture run`` decides without endpoints. The
+    user checks and moves them; further control points (seeds) are kept.
+
+    Parameters
+    ----------
+    scene
+        The ``vtkMRMLScene``.
+    input_node
+        A label map or segmentation (for a CT, the "Colon" segmentation a first run made).
+    points_node
+        Markups fiducial node to fill (default: a new "ColonPoints").
+    segment_id
+        The segment of a segmentation (see :func:`colon_segment_id`).
+    position
+        Unused (the lumen is given); accepted so the module passes its parameters alike.
+
+    Returns
+    -------
+    vtkMRMLMarkupsFiducialNode
+    """
+    from .stages.centreline import distance_map, farthest_points
+
+    array, geometry, mode = input_to_image(input_node, segment_id)
+    if mode != "mask":
+        msg = "automatic endpoints need the colon: run once, then choose the 'Colon' segmentation as input"
+        raise InputError(msg)
+    lumen = array != 0
+    if not lumen.any():
+        msg = f"'{input_node.GetName()}' is empty"
+        raise InputError(msg)
+    first, second = farthest_points(lumen, distance_map(lumen, geometry), geometry)
+    ends = geometry.zyx_to_lps(np.stack([first, second]).astype(float))
+    rectum, caecum = (ends[0], ends[1]) if ends[0][2] <= ends[1][2] else (ends[1], ends[0])
+    if points_node is None:
+        points_node = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", "ColonPoints")
+    seeds = markups_points_lps(points_node)[2:]
+    points_node.RemoveAllControlPoints()
+    for label, lps in (("rectum", rectum), ("caecum", caecum), *((f"seed {i + 1}", p) for i, p in enumerate(seeds))):
+        index = points_node.AddControlPoint(vtk.vtkVector3d(*(LPS_TO_RAS @ np.asarray(lps, float))))
+        points_node.SetNthControlPointLabel(index, label)
+    return points_node
+
+
+def _keep_run_record(scene, model, result, name: str) -> None:
+    """What export needs later, in the scene: the centreline polyline (LPS arrays) and the report."""
+    import json
+
+    from .report import json_default
+
+    line = model.GetNodeReference(CENTRELINE_REFERENCE)
+    line = add_model(scene, result.centreline_polydata, f"{name} centreline data", line)
+    line.GetDisplayNode().SetVisibility(False)
+    line.SetHideFromEditors(True)
+    model.SetNodeReferenceID(CENTRELINE_REFERENCE, line.GetID())
+    model.SetAttribute(REPORT_ATTRIBUTE, json.dumps(result.report.to_dict(), default=json_default))
+
+
+def export_run(model_node, folder, formats=("vtp", "glb", "obj"), *, texture: str = "mucosa") -> list:
+    """Write what ``colontexture run`` and ``export`` write, from a textured model in the scene.
+
+    Parameters
+    ----------
+    model_node
+        A model made by :func:`texture_colon` (this session's, or one loaded with a scene).
+    folder
+        Output folder (made if missing).
+    formats
+        Any of ``"vtp"`` (``colon.vtp`` and ``centreline.vtp``, LPS), ``"glb"``, ``"obj"``.
+    texture
+        Texture embedded in the glTF / OBJ.
+
+    Returns
+    -------
+    list of Path
+        The files written; ``report.json`` (the run's report, naming every file) is last.
+    """
+    import json
+    from pathlib import Path
+
+    from .io import write_polydata
+    from .report import Report
+
+    if not folder:
+        msg = "choose an export folder"
+        raise InputError(msg)
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    polydata = model_to_lps(model_node)
+    files: dict[str, Path] = {}
+    if "vtp" in formats:
+        files["colon.vtp"] = Path(write_polydata(polydata, folder / "colon.vtp"))
+        line = model_node.GetNodeReference(CENTRELINE_REFERENCE)
+        if line is not None and line.GetPolyData() is not None:
+            files["centreline.vtp"] = Path(write_polydata(_to_ras(line.GetPolyData()), folder / "centreline.vtp"))
+    if "glb" in formats:
+        from .outputs.export import write_glb
+
+        files["colon.glb"] = Path(write_glb(polydata, folder / "colon.glb", texture=texture))
+    if "obj" in formats:
+        from .outputs.export import write_obj
+
+        for path in write_obj(polydata, folder / "colon.obj", texture=texture):
+            files[Path(path).name] = Path(path)
+    record = model_node.GetAttribute(REPORT_ATTRIBUTE)
+    written = list(files.values())
+    if record:
+        report = Report.from_dict(json.loads(record)).with_outputs(files, by="slicer", base=folder)
+        written.append(Path(report.write(folder)))
+    return written
 
 
 def model_to_lps(model_node) -> vtk.vtkPolyData:

@@ -223,6 +223,133 @@ def test_input_errors_are_clear():
         mrml.input_to_image(None)
 
 
+def two_segments(world, tube, names=("other", "colon")):
+    """A segmentation as Segment Editor leaves it: a small ``other`` segment first, then the colon."""
+    segmentation = world.scene.AddNewNodeByClass("vtkMRMLSegmentationNode", "Segmentation")
+    other = np.zeros_like(tube.mask)
+    other[2:5, 2:5, 2:5] = 1  # 27 voxels
+    for name, mask in zip(names, (other, tube.mask)):
+        labelmap = add_volume(world.scene, mask.astype(np.uint8), tube.geometry, f"{name} labels")
+        before = segmentation.GetSegmentation().GetNumberOfSegments()
+        assert slicer.vtkSlicerSegmentationsModuleLogic.ImportLabelmapToSegmentationNode(labelmap, segmentation)
+        segment = segmentation.GetSegmentation().GetNthSegment(before)
+        segment.SetName(name)
+        world.scene.RemoveNode(labelmap)
+    return segmentation
+
+
+def test_the_colon_segment_is_chosen_by_name(tube):
+    world = Scene()
+    segmentation = two_segments(world, tube)
+    colon_id = segmentation.GetSegmentation().GetSegmentIdBySegmentName("colon")
+    assert mrml.colon_segment_id(segmentation) == colon_id
+    array, _, mode = mrml.input_to_image(segmentation)
+    assert mode == "mask" and int(array.sum()) == int((tube.mask > 0).sum())
+    other_id = segmentation.GetSegmentation().GetSegmentIdBySegmentName("other")
+    assert int(mrml.segmentation_to_mask(segmentation, other_id)[0].sum()) == 27
+    points = add_points(world.scene, [tube.truth["rectum_lps"], tube.truth["caecum_lps"]])
+    outputs = mrml.texture_colon(world.scene, segmentation, points, texture="checker")
+    assert outputs["report"]["quality"]["tears"] == 0
+    assert outputs["result"].surface.GetNumberOfPoints() > 1000
+
+
+def test_an_ambiguous_segmentation_is_refused_with_its_segments_listed(tube):
+    from ColonTextureLib.errors import InputError
+
+    world = Scene()
+    segmentation = two_segments(world, tube, names=("other", "lumen"))
+    with pytest.raises(InputError, match=r"2 segments \('other', 'lumen'\).*choose the colon segment") as error:
+        mrml.input_to_image(segmentation)
+    assert "\n" not in str(error.value)
+    with pytest.raises(InputError, match="no segment 'nope'"):
+        mrml.segmentation_to_mask(segmentation, "nope")
+
+
+def test_cancel_stops_the_run_and_leaves_nothing_in_the_scene(tube):
+    from ColonTextureLib.errors import CancelledError
+
+    world = Scene()
+    volume = add_volume(world.scene, tube.mask, tube.geometry, "tube")
+    seen = []
+    before = world.scene.GetNumberOfNodes()
+
+    def progress(stage, fraction):
+        seen.append((stage, fraction))
+
+    def cancel():
+        return any(stage == "centreline" for stage, _ in seen)  # the user pressed Cancel during the centreline
+
+    with pytest.raises(CancelledError, match="cancelled"):
+        mrml.texture_colon(world.scene, volume, None, progress=progress, cancel=cancel)
+    assert world.scene.GetNumberOfNodes() == before
+    for kind in ("vtkMRMLModelNode", "vtkMRMLMarkupsCurveNode", "vtkMRMLVectorVolumeNode", "vtkMRMLSegmentationNode"):
+        assert world.scene.GetNumberOfNodesByClass(kind) == 0, kind
+    from ColonTextureLib.pipeline import STAGES
+
+    stages = {stage for stage, _ in seen}
+    assert "centreline" in stages
+    assert stages <= set(STAGES[: STAGES.index("centreline") + 1])  # it stopped at the next check, not at the end
+
+
+def test_automatic_endpoints_are_the_two_ends_of_the_tube(tube):
+    world = Scene()
+    volume = add_volume(world.scene, tube.mask, tube.geometry, "tube")
+    points = mrml.add_automatic_endpoints(world.scene, volume)
+    rectum, caecum = mrml.markups_points_lps(points)
+    assert points.GetNthControlPointLabel(0) == "rectum" and points.GetNumberOfControlPoints() == 2
+    ends = sorted([tube.truth["rectum_lps"], tube.truth["caecum_lps"]], key=lambda p: p[2])
+    assert np.linalg.norm(rectum - ends[0]) < 25.0 and np.linalg.norm(caecum - ends[1]) < 25.0
+
+
+def test_export_writes_what_the_cli_writes(textured):
+    _, _, _, outputs, folder = textured
+    pytest.importorskip("pygltflib")
+    from ColonTextureLib.report import Report
+
+    out = folder / "export"
+    written = mrml.export_run(outputs["model"], out, ("vtp", "glb", "obj"), texture="checker")
+    names = {path.name for path in written}
+    assert {"colon.vtp", "centreline.vtp", "colon.glb", "colon.obj", "report.json"} <= names
+    assert written[-1].name == "report.json"
+    report = Report.read(out)
+    assert {"colon.vtp", "centreline.vtp", "colon.glb", "colon.obj"} <= set(report.outputs)
+    assert report["centreline_length_mm"] == pytest.approx(outputs["report"]["centreline_length_mm"])
+    reader = vtk.vtkXMLPolyDataReader()
+    reader.SetFileName(str(out / "centreline.vtp"))
+    reader.Update()
+    line = reader.GetOutput()
+    original = outputs["result"].centreline_polydata
+    assert np.allclose(
+        numpy_support.vtk_to_numpy(line.GetPoints().GetData()),
+        numpy_support.vtk_to_numpy(original.GetPoints().GetData()),
+        atol=1e-4,
+    )
+    for name in ("ArcLength", "V", "Heading", "Up"):
+        assert np.allclose(
+            numpy_support.vtk_to_numpy(line.GetPointData().GetArray(name)),
+            numpy_support.vtk_to_numpy(original.GetPointData().GetArray(name)),
+            atol=1e-5,
+        ), name
+
+
+def test_ct_input_gives_an_editable_colon_segmentation_to_run_again_from():
+    from ColonTextureLib.synthetic import ct_phantom
+
+    phantom = ct_phantom.abdomen_phantom(size=(128, 128, 113), spacing=(2.8, 2.8, 4.0), seed=1)
+    world = Scene()
+    ct = add_volume(world.scene, phantom.mask, phantom.geometry, "CT", kind="vtkMRMLScalarVolumeNode")
+    points = add_points(world.scene, [phantom.truth["rectum_lps"], phantom.truth["caecum_lps"]])
+    outputs = mrml.texture_colon(world.scene, ct, points, texture="mucosa")
+    segmentation = outputs["segmentation"]
+    assert segmentation is not None and segmentation.GetName() == "Colon"
+    assert segmentation.GetSegmentation().GetNumberOfSegments() == 1
+    mask, _ = mrml.segmentation_to_mask(segmentation)
+    assert int(mask.sum()) == int(outputs["result"].segmentation.sum())
+    again = mrml.texture_colon(world.scene, segmentation, points, texture="mucosa")
+    assert again["segmentation"] is None
+    assert again["result"].surface.GetNumberOfPoints() > 0.8 * outputs["result"].surface.GetNumberOfPoints()
+
+
 # --- the scripted module: byte-compiles, uses only names Slicer provides, matches its .ui -----------------
 # Names the module takes from Slicer, as defined in Slicer's Base/Python/slicer sources
 SLICER_NAMES = {
@@ -238,7 +365,6 @@ SLICER_NAMES = {
         "childWidgetVariables",
         "tryWithErrorDisplay",
         "createProgressDialog",
-        "getNodesByClass",
         "addVolumeFromArray",
         "pip_install",
     },
@@ -248,7 +374,6 @@ SLICER_NAMES = {
         "mrmlScene",
         "app",
         "util",
-        "packaging",
         "vtkMRMLMarkupsCurveNode",
         "vtkMRMLMarkupsFiducialNode",
         "vtkMRMLModelNode",
@@ -294,15 +419,20 @@ def test_module_matches_its_ui():
     wrapper = next(n for n in ast.walk(tree) if isinstance(n, ast.ClassDef) and n.name == "ColonTextureParameterNode")
     fields = {n.target.id for n in wrapper.body if isinstance(n, ast.AnnAssign)}
     assert bound <= fields, f"parameters bound in the .ui but not in the parameter node: {sorted(bound - fields)}"
-    assert {"inputNode", "pointsNode", "outputModel", "outputCentreline"} <= bound
+    assert {"inputNode", "pointsNode", "outputModel", "outputCentreline", "outputSegmentation"} <= bound
+    assert "segmentId" in fields and "segmentSelector" in widgets and "endpointsButton" in widgets
 
 
-def test_requirements_file_lists_what_the_library_needs_beyond_slicer():
-    lines = (REPO / "ColonTexture" / "Resources" / "requirements.txt").read_text().splitlines()
-    names = {re.split(r"[<>=]", line)[0].strip() for line in lines if line and not line.startswith("#")}
-    assert {"pyamg", "pygltflib"} <= names
+def test_requirements_file_lists_only_what_an_action_needs_beyond_slicer():
+    from ColonTextureLib import slicer_deps
+
+    path = REPO / "ColonTexture" / "Resources" / "requirements.txt"
+    assert slicer_deps.requirements_for(path, ()) == []  # texturing installs nothing
+    assert [r.name for r in slicer_deps.requirements_for(path, ["glb"])] == ["pygltflib"]
+    names = {r.name for r in slicer_deps.parse_requirements(path.read_text().splitlines())}
+    assert names.isdisjoint({"pyamg", "tqdm", "numpy", "scipy", "vtk", "SimpleITK"})
     source = MODULE.read_text()
-    assert "pip_ensure" in source
+    assert "write_constraints" in source and "constraints=" in source and "pip_arguments" in source
     # no pip call runs at import time: none outside function bodies
     tree = ast.parse(source)
     inside_functions = {id(n) for f in ast.walk(tree) if isinstance(f, ast.FunctionDef) for n in ast.walk(f)}
