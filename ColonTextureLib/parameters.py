@@ -63,6 +63,17 @@ class Parameters:
         choices=("linear", "idw"),
     )
     fill_holes: bool = param(True, "fill cavities enclosed by the lumen before meshing")
+    keep_handles: bool = param(
+        False, "keep the handles where distant stretches of colon touch (default: cut them, genus 0)"
+    )
+    contact_radius_factor: float = param(
+        3.0, "neighbouring voxels whose centreline points lie this many local radii apart are a contact"
+    )
+    contact_min_jump_mm: float = param(20.0, "... and at least this far apart along the centreline", "mm")
+    map_repair: bool = param(True, "re-solve U, V harmonically where the paper's map folds or tears")
+    repair_jump_limit: float = param(
+        3.0, "map repair: largest texture jump per mm of edge (|dV| L, |dU| pi r over the edge length)"
+    )
 
     def __post_init__(self) -> None:
         checks = [
@@ -81,6 +92,9 @@ class Parameters:
             (self.interpolation_power >= 0, "interpolation_power must be >= 0"),
             (self.decimation_regularization >= 0, "decimation_regularization must be >= 0"),
             (self.relaxation_iterations >= 0, "relaxation_iterations must be >= 0"),
+            (self.contact_radius_factor > 0, "contact_radius_factor must be > 0"),
+            (self.contact_min_jump_mm >= 0, "contact_min_jump_mm must be >= 0"),
+            (self.repair_jump_limit > 1, "repair_jump_limit must be > 1 (1 is an isometric map)"),
         ]
         checks += [
             (

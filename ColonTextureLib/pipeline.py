@@ -46,13 +46,15 @@ from .report import Report
 from .request import CaseRequest, LoadedCase, load
 from .stages import centreline as centreline_stage
 from .stages import correspondence as correspondence_stage
+from .stages import repair as repair_stage
 from .stages import surface as surface_stage
 from .stages import tcoords as tcoords_stage
+from .stages import topology as topology_stage
 from .stages.segmentation import SegmentationParameters, SegmentationResult, segment_colon
 
 __all__ = ["CT_STAGES", "STAGES", "CaseRequest", "Parameters", "Result", "run", "texture_ct", "texture_mask"]
 
-STAGES = ("prepare", "surface", "centreline", "laplace", "correspondence", "texture", "quality")
+STAGES = ("prepare", "centreline", "laplace", "correspondence", "handles", "surface", "texture", "repair", "quality")
 CT_STAGES = ("segment", *STAGES)
 CROP_MARGIN_VOXELS = 3  # empty voxels kept round the lumen (the Laplace boundary layer needs one)
 AUTO_COARSE_CENTRELINE_VOXELS = 4_000_000  # above this, the centreline is traced on a grid twice as coarse
@@ -242,6 +244,8 @@ class _Traced:
     grid_factor: int
     extension: dict
     surface_distance: np.ndarray | None  # the distance map on the lumen grid, when traced there
+    cuts: list  # the contacts the first path went through, cut before the last trace
+    end_voxels: list  # rectum and caecum voxels on the lumen grid (they must stay connected)
 
 
 @dataclass
@@ -254,6 +258,7 @@ class _Textured:
     v_repeats: float
     quality: dict
     topology: dict
+    repairs: dict
 
     @property
     def centreline(self) -> centreline_stage.Centreline:
@@ -262,23 +267,15 @@ class _Textured:
 
 def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseRequest, timer: StageTimer) -> _Textured:
     parameters, closed = request.parameters, request.closed
+    repair_handles = not parameters.keep_handles
     with timer("prepare"):
         prepared = _prepare(mask, geometry, request.rectum, request.caecum, parameters)
-        lumen, grid = prepared.lumen, prepared.geometry
-
-    with timer("surface"):
-        surface = surface_stage.mesh_lumen(
-            lumen,
-            grid,
-            smoothing_iterations=parameters.smoothing_iterations,
-            smoothing_passband=parameters.smoothing_passband,
-            decimation_target_reduction=parameters.decimation,
-            decimation_regularization=parameters.decimation_regularization,
-            relaxation_iterations=parameters.relaxation_iterations,
-        )
+        grid = prepared.geometry
+        uncut = prepared.lumen
 
     with timer("centreline"):
-        traced = _trace_centreline(prepared, closed, parameters)
+        traced = _trace_centreline(prepared, closed, parameters, cut_shortcuts=repair_handles)
+        lumen = prepared.lumen  # the shortcut cuts' lumen
 
     with timer("laplace"):
         centre_flat, centre_lps = correspondence_stage.voxelise_centreline(traced.centreline, lumen, grid)
@@ -293,23 +290,58 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
         traced.surface_distance = None
 
     with timer("correspondence"):
-        correspondence = correspondence_stage.eulerian_correspondence(domain, grid, laplace, centre_lps)
+        correspondence = correspondence_stage.eulerian_correspondence(
+            domain, grid, laplace, centre_lps, keep_nodes=repair_handles
+        )
+
+    with timer("handles"):
+        handles = _HandleRepair(list(traced.cuts), 0)
+        if repair_handles:
+            lumen, correspondence = _cut_contacts(
+                prepared, traced, domain, correspondence, centre_lps, handles, parameters
+            )
+            prepared.lumen = lumen
         del domain
 
+    with timer("surface"):
+        surface = surface_stage.mesh_lumen(
+            lumen,
+            grid,
+            smoothing_iterations=parameters.smoothing_iterations,
+            smoothing_passband=parameters.smoothing_passband,
+            decimation_target_reduction=parameters.decimation,
+            decimation_regularization=parameters.decimation_regularization,
+            relaxation_iterations=parameters.relaxation_iterations,
+        )
+        points, triangles = polydata_points(surface), polydata_triangles(surface)
+
     with timer("texture"):
-        points = polydata_points(surface)
         vertex = _vertex_tcoords(points, correspondence, traced.centreline, parameters, closed)
-        tcoords_stage.attach_tcoords(surface, vertex.u, vertex.v)
+        u, v = vertex.u, vertex.v
+
+    with timer("repair"):
+        map_repair = None
+        if parameters.map_repair:
+            u, v, map_repair = repair_stage.repair_map(
+                points, triangles, u, v, traced.centreline, jump_limit=parameters.repair_jump_limit
+            )
+        tcoords_stage.attach_tcoords(surface, u, v)
         tcoords_stage.attach_tangents(surface)
         v_repeats = _attach_field_data(surface, points, traced.centreline)
 
     with timer("quality"):
-        quality = quality_stage.parameterisation_quality(
-            points, polydata_triangles(surface), vertex.u, vertex.v, traced.centreline
-        )
+        quality = quality_stage.parameterisation_quality(points, triangles, u, v, traced.centreline)
         quality["filled_by_nearest"] = vertex.filled_by_nearest
         quality["unresolved_surface_voxels"] = correspondence.unresolved
-        topology = quality_stage.surface_topology(polydata_triangles(surface), surface.GetNumberOfPoints())
+        after = quality_stage.surface_topology(triangles, surface.GetNumberOfPoints())
+        before = after
+        if handles.cuts:  # the surface the mask had before the cuts (its marching-cubes mesh: same topology)
+            before = quality_stage.surface_topology(polydata_triangles(surface_stage.marching_cubes(uncut)))
+        topology = {**after, "before_repair": before, "target_genus": 1.0 if closed else 0.0}
+        repairs = {
+            "handles": _handle_report(handles, traced.centreline, repair_handles),
+            "map": map_repair if map_repair is not None else {"applied": False},
+        }
 
     counts = {
         "lumen_voxels": int(np.count_nonzero(lumen)),
@@ -318,7 +350,55 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
         "vertices": int(surface.GetNumberOfPoints()),
         "triangles": int(surface.GetNumberOfPolys()),
     }
-    return _Textured(prepared, surface, traced, counts, laplace, v_repeats, quality, topology)
+    return _Textured(prepared, surface, traced, counts, laplace, v_repeats, quality, topology, repairs)
+
+
+@dataclass
+class _HandleRepair:
+    cuts: list
+    detached_voxels: int
+
+
+def _cut_contacts(prepared, traced, domain, correspondence, centre_lps, handles: _HandleRepair, parameters):
+    """Cut where the correspondence jumps between distant stretches; the cut lumen's surface correspondence."""
+    centreline, grid = traced.centreline, prepared.geometry
+    known = np.isfinite(correspondence.centreline_lps).all(axis=1)
+    phi = correspondence.centreline_lps[known]
+    profile = topology_stage.radius_profile(
+        centreline.locate(phi), np.linalg.norm(correspondence.surface_lps[known] - phi, axis=1), centreline.length
+    )
+    n = domain.n_unknown
+    flat, s_mm = topology_stage.find_contacts(
+        domain.shape,
+        np.concatenate([domain.node_flat[:n], domain.centre_flat]),
+        np.concatenate([correspondence.node_phi[:n].astype(float), centre_lps]),
+        centreline,
+        profile,
+        radius_factor=parameters.contact_radius_factor,
+        min_jump_mm=parameters.contact_min_jump_mm,
+    )
+    if flat.size == 0:
+        correspondence.node_phi = None
+        return prepared.lumen, correspondence
+    cut = topology_stage.apply_cuts(prepared.lumen, flat, s_mm, grid, list(traced.end_voxels))
+    handles.cuts += cut.cuts
+    handles.detached_voxels += cut.detached_voxels
+    within = correspondence_stage.surface_correspondence_within(cut.lumen, domain, correspondence, centre_lps, grid)
+    return cut.lumen, within
+
+
+def _handle_report(handles: _HandleRepair, centreline, applied: bool) -> dict:
+    cuts = []
+    for cut in handles.cuts:
+        if "s_mm" in cut:
+            cut = {**cut, "v": [round(s / centreline.length, 4) for s in cut["s_mm"]]}
+        cuts.append(cut)
+    return {
+        "applied": applied,
+        "cuts": cuts,
+        "removed_voxels": int(sum(c.get("voxels", 0) for c in handles.cuts)),
+        "detached_voxels": handles.detached_voxels,
+    }
 
 
 def _build_report(
@@ -356,6 +436,7 @@ def _build_report(
         },
         quality=textured.quality,
         topology=textured.topology,
+        repairs=textured.repairs,
         timings_s=dict(timings),
         segmentation=segmentation,
         request=request.fingerprint(case.source.sha256, case.mode),
@@ -474,13 +555,34 @@ def _prepare(mask: np.ndarray, geometry: ImageGeometry, rectum, caecum, paramete
 # --- centreline (2.3) ----------------------------------------------------------------------------------
 
 
-def _trace_centreline(prepared: _Prepared, closed: bool, parameters: Parameters) -> _Traced:
-    """Fast marching, back propagation and the spline, with the ends extended to the end walls."""
-    lumen, grid = prepared.lumen, prepared.geometry
-    factor = parameters.centreline_grid or (2 if np.count_nonzero(lumen) > AUTO_COARSE_CENTRELINE_VOXELS else 1)
-    path_lps, voxels, distance, distance_grid = _centreline_path(
-        lumen, grid, prepared.voxels, prepared.endpoints, closed, parameters, factor
-    )
+MAX_SHORTCUT_ROUNDS = 3  # times the centreline is traced again after cutting a contact it went through
+
+
+def _trace_centreline(prepared: _Prepared, closed: bool, parameters: Parameters, *, cut_shortcuts: bool) -> _Traced:
+    """Fast marching, back propagation and the spline, with the ends extended to the end walls.
+
+    With ``cut_shortcuts`` (handle repair), a contact the voxel path went through is cut from
+    ``prepared.lumen`` and the path is traced again (:func:`~ColonTextureLib.stages.topology.shortcut_cuts`).
+    """
+    grid = prepared.geometry
+    cuts: list[dict] = []
+    for _ in range(MAX_SHORTCUT_ROUNDS + 1):
+        lumen = prepared.lumen
+        factor = parameters.centreline_grid or (2 if np.count_nonzero(lumen) > AUTO_COARSE_CENTRELINE_VOXELS else 1)
+        path_lps, voxels, distance, distance_grid = _centreline_path(
+            lumen, grid, prepared.voxels, prepared.endpoints, closed, parameters, factor
+        )
+        ends = [
+            _nearest_inside(lumen != 0, np.rint(grid.lps_to_zyx(p[None, :])[0]).astype(int)) for p in voxels.values()
+        ]
+        if not cut_shortcuts or closed:
+            break
+        necks = topology_stage.necks_along_path(distance, path_lps, distance_grid)
+        cut = topology_stage.shortcut_cuts(lumen, grid, necks, ends) if necks else None
+        if cut is None or not cut.cuts:
+            break
+        cuts += cut.cuts
+        prepared.lumen = cut.lumen
     extension = {"rectum_mm": 0.0, "caecum_mm": 0.0}
     if parameters.extend_ends and not closed:
         path_lps, head, tail = centreline_stage.extend_to_walls(path_lps, distance, distance_grid)
@@ -495,7 +597,20 @@ def _trace_centreline(prepared: _Prepared, closed: bool, parameters: Parameters)
         sample_spacing_mm=parameters.centreline_sample_spacing_mm,
         start_lps=voxels.get("rectum") if closed else None,
     )
-    return _Traced(centreline, factor, extension, distance if factor == 1 else None)
+    for cut in cuts:  # the stretches a shortcut cut separates: where its neck lies on the new centreline
+        cut["s_mm"] = _two_arcs_near(centreline, np.asarray(cut["position_lps"]), 2.0 * cut["neck_mm"] + 5.0)
+    return _Traced(centreline, factor, extension, distance if factor == 1 else None, cuts, ends)
+
+
+def _two_arcs_near(centreline: centreline_stage.Centreline, point: np.ndarray, reach_mm: float) -> list[float]:
+    """The arc lengths of the two stretches of the centreline nearest a point (the two sides of a contact)."""
+    near = np.flatnonzero(np.linalg.norm(centreline.points - point, axis=1) <= max(reach_mm, 3 * centreline.step))
+    s = centreline.arc_length[near] if near.size else centreline.locate(point[None, :])
+    s = np.sort(s)
+    if s.size < 2:
+        return [round(float(s[0]), 2)] * 2
+    gap = int(np.argmax(np.diff(s)))
+    return [round(float(np.median(s[: gap + 1])), 2), round(float(np.median(s[gap + 1 :])), 2)]
 
 
 def _centreline_path(

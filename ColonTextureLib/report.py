@@ -15,7 +15,13 @@ Schema, version :data:`REPORT_VERSION` (keys in this order; all lengths in mm, t
 - ``centreline_length_mm``, ``centreline_grid_factor``, ``centreline_extension``,
   ``texture_v_repeats``, ``centreline_holonomy_deg``, ``laplace``, ``quality``, ``timings_s``
 - ``topology`` of ``colon.vtp``: ``components``, ``euler_characteristic``, ``genus``,
-  ``boundary_edges``, ``boundary_loops``, ``non_manifold_edges``
+  ``boundary_edges``, ``boundary_loops``, ``non_manifold_edges``, the same ``before_repair`` (the
+  mask's surface before the handle cuts) and ``target_genus`` (0, or 1 for a closed loop)
+- ``repairs``: ``handles`` (``applied``, ``cuts``: each ``kind`` (``contact`` or ``shortcut``),
+  ``position_lps``, ``s_mm`` and ``v`` (the two places along the centreline it separates),
+  ``voxels``; ``removed_voxels``, ``detached_voxels``) and ``map`` (defect counts ``before`` and
+  ``after``, ``changed_vertices``, ``regions``, ``dv_mm``/``du_mm`` (how far the changed vertices
+  moved along V and around U), largest jumps per mm before and after)
 - ``segmentation`` (CT input only: thresholds, position and where it came from, seeds, parameters)
 - ``request``: every input that changes the result (see
   :meth:`ColonTextureLib.request.CaseRequest.fingerprint`); a run folder is up to date for a
@@ -23,7 +29,8 @@ Schema, version :data:`REPORT_VERSION` (keys in this order; all lengths in mm, t
 - ``outputs``: the files the tool wrote, ``{name: {"sha256", "bytes", "by"}}`` (names relative to
   the run folder, or absolute for files written elsewhere)
 
-Version 1 (no ``report_version``, ``topology``, ``request`` or ``outputs``) reads as version 1 with those empty.
+Version 1 (no ``report_version``, ``topology``, ``repairs``, ``request`` or ``outputs``) reads as
+version 1 with those empty.
 """
 
 from __future__ import annotations
@@ -89,6 +96,7 @@ class Report(Mapping):
     quality: dict
     timings_s: dict
     topology: dict = field(default_factory=dict)
+    repairs: dict = field(default_factory=dict)
     segmentation: dict | None = None
     request: dict = field(default_factory=dict)
     outputs: dict = field(default_factory=dict)

@@ -1,6 +1,7 @@
 """Per-stage time and peak memory of the mask pipeline (issue 2 performance targets).
 
-Cases: the torus at 0.5 mm, the real colon mask in ../shared/data/gca-edin-00090, and a
+Cases: the torus at 0.5 mm, the real colon mask in ../shared/data/gca-edin-00090 (with the handle
+repair, the default, and with --keep-handles: issue 11's time bound is 1.3 x), and a
 synthetic insufflated-colon lumen of about 8 million voxels at 0.8 x 0.8 x 0.7 mm. Each case runs
 in its own process; phantom generation and file reading are not counted in the pipeline time.
 
@@ -30,6 +31,14 @@ d = json.load(open('{SHARED}/data/gca-edin-00090/path.json')); pts = np.array(d[
 mask, g = io.image_to_array(io.read_image('{SHARED}/data/gca-edin-00090/mask.nrrd'))
 r = pipeline.texture_mask(mask, g, rectum=pts[0], caecum=pts[(lm['ICVc'] + lm['AO']) // 2])
 """,
+    "real colon mask --keep-handles": f"""
+import json, numpy as np
+from ColonTextureLib import io, pipeline
+d = json.load(open('{SHARED}/data/gca-edin-00090/path.json')); pts = np.array(d['points']); lm = d['landmarks']
+mask, g = io.image_to_array(io.read_image('{SHARED}/data/gca-edin-00090/mask.nrrd'))
+r = pipeline.texture_mask(mask, g, rectum=pts[0], caecum=pts[(lm['ICVc'] + lm['AO']) // 2],
+                          parameters=pipeline.Parameters(keep_handles=True))
+""",
     "8M-voxel lumen": """
 from ColonTextureLib.synthetic import phantoms
 from ColonTextureLib import pipeline
@@ -54,6 +63,12 @@ RESULT = {'voxels': r.report['counts']['lumen_voxels'], 'triangles': r.report['c
 """
 
 
+def pipeline_stages() -> tuple[str, ...]:
+    from ColonTextureLib.pipeline import STAGES
+
+    return STAGES
+
+
 def main(selected: list[str]) -> None:
     rows = []
     for name, code in CASES.items():
@@ -67,7 +82,7 @@ def main(selected: list[str]) -> None:
         print(f"{name}: {result['total_s']:.1f} s, peak {result['peak_rss_mb'] / 1024:.2f} GB", flush=True)
     columns = [("case", "case"), ("voxels", "lumen voxels"), ("triangles", "triangles")]
     columns += [
-        (f"{s}_s", s) for s in ("prepare", "surface", "centreline", "laplace", "correspondence", "texture", "quality")
+        (f"{s}_s", s) for s in pipeline_stages()
     ]
     columns += [
         ("total_s", "total s"),

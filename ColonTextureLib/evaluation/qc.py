@@ -160,6 +160,30 @@ def _verdicts(report: Report) -> list[tuple[str, str, str, bool]]:
     return rows
 
 
+def _repair_rows(report: Report) -> str:
+    """Table rows saying where the handle repair cut and what the map repair changed."""
+    topology, repairs = report.topology, report.repairs
+    rows = []
+    if topology:
+        before = topology.get("before_repair", topology)
+        rows.append(("genus (before → after repair)", f"{before.get('genus')} → {topology.get('genus')}"))
+    for cut in repairs.get("handles", {}).get("cuts", []):
+        if "position_lps" in cut:
+            where = ", ".join(f"{x:.1f}" for x in cut["position_lps"])
+            rows.append(
+                (f"{cut['kind']} cut at LPS ({where}) mm", f"separates V {cut['v'][0]:.3f} | {cut['v'][1]:.3f}, "
+                 f"{cut['voxels']} voxels")
+            )  # fmt: skip
+    mapped = repairs.get("map", {})
+    if mapped.get("before"):
+        rows.append(
+            ("map repair: folded / torn (before → after)",
+             f"{mapped['before']['folded']} / {mapped['before']['torn']} → {mapped['after']['folded']} / "
+             f"{mapped['after']['torn']}, {mapped['changed_vertices']} vertices moved")
+        )  # fmt: skip
+    return "\n".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(v))}</td></tr>" for k, v in rows)
+
+
 def write_qc_report(
     folder: str | Path, *, report: Report | None = None, lumen=None, lumen_geometry=None, size=(640, 480)
 ) -> list[Path]:
@@ -231,6 +255,7 @@ def write_qc_report(
         "vertices filled by nearest value": report.quality.get("filled_by_nearest"),
         "total time (s)": round(sum(report.timings_s.values()), 1),
     }
+    repair_rows = _repair_rows(report)
     number_rows = "\n".join(
         f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(val))}</td></tr>" for k, val in numbers.items()
     )
@@ -241,6 +266,7 @@ def write_qc_report(
         verdict="Fit for the simulator" if fit else "Check before use",
         rows=rows,
         number_rows=number_rows,
+        repair_rows=repair_rows,
     )
     target = folder / "report.html"
     target.write_text(page)

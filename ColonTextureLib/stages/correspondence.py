@@ -362,16 +362,25 @@ class Correspondence:
         ``phi_0(X_0)``: the corresponding centreline points (X_c, eq. 5); NaN where unresolved.
     unresolved
         Surface voxels with no upwind path to C.
+    node_phi
+        ``phi_0`` at every node of the :class:`Domain` (float32; only with ``keep_nodes``), so the
+        correspondence of any voxel of R or S can be looked up (handle repair needs it).
     """
 
     surface_flat: np.ndarray
     surface_lps: np.ndarray
     centreline_lps: np.ndarray
     unresolved: int
+    node_phi: np.ndarray | None = None
 
 
 def eulerian_correspondence(
-    domain: Domain, geometry: ImageGeometry, laplace: LaplaceSolution, centre_lps: np.ndarray
+    domain: Domain,
+    geometry: ImageGeometry,
+    laplace: LaplaceSolution,
+    centre_lps: np.ndarray,
+    *,
+    keep_nodes: bool = False,
 ) -> Correspondence:
     """Solve eq. 2-4 for ``phi_0`` over R \\ C and S, and return it at the surface voxels.
 
@@ -379,7 +388,8 @@ def eulerian_correspondence(
     axis (the one of lower potential) with weights ``bc|T_x|, ac|T_y|, ab|T_z|``. Since T is
     ``grad u`` normalised, these are proportional to ``|du/dx| / a`` etc. A neighbour is only
     used if its potential is strictly lower than p's, so ordering the voxels by potential
-    makes the system unit lower-triangular: one ordered pass solves it.
+    makes the system unit lower-triangular: one ordered pass solves it. ``keep_nodes`` keeps
+    ``phi_0`` at every node (:attr:`Correspondence.node_phi`).
     """
     code = domain.code
     nodes = domain.node_flat
@@ -453,15 +463,53 @@ def eulerian_correspondence(
     marked &= (code != _OUTSIDE) & (code < domain.n_unknown)
     inner = np.flatnonzero(marked)
     del marked
-    surface_flat = np.concatenate([inner, shell])
-    surface_code = code[surface_flat]
-    surface_phi = np.empty((surface_flat.size, 3))
-    on_centre = surface_code <= -2
-    surface_phi[on_centre] = centre_lps[-2 - surface_code[on_centre]]
-    surface_phi[~on_centre] = phi[surface_code[~on_centre]]
-    surface_lps = geometry.zyx_to_lps(np.stack(np.unravel_index(surface_flat, domain.shape), axis=1))
-    unresolved = int(np.count_nonzero(~np.isfinite(surface_phi).all(axis=1)))
-    return Correspondence(surface_flat, surface_lps, surface_phi, unresolved)
+    correspondence = _at_voxels(np.concatenate([inner, shell]), domain, phi, centre_lps, geometry)
+    if keep_nodes:
+        correspondence.node_phi = phi.astype(np.float32)
+    return correspondence
+
+
+def _at_voxels(flat: np.ndarray, domain: Domain, node_phi: np.ndarray, centre_lps: np.ndarray, geometry):
+    """The correspondence at voxels of R or S (flat indices), looked up in the nodes' ``phi_0``."""
+    voxel_code = domain.code[flat]
+    if np.any(voxel_code == _OUTSIDE):
+        msg = "a voxel outside R and S has no correspondence"
+        raise ValueError(msg)
+    voxel_phi = np.empty((flat.size, 3))
+    on_centre = voxel_code <= -2
+    voxel_phi[on_centre] = centre_lps[-2 - voxel_code[on_centre]]
+    voxel_phi[~on_centre] = node_phi[voxel_code[~on_centre]]
+    lps = geometry.zyx_to_lps(np.stack(np.unravel_index(flat, domain.shape), axis=1))
+    unresolved = int(np.count_nonzero(~np.isfinite(voxel_phi).all(axis=1)))
+    return Correspondence(flat, lps, voxel_phi, unresolved)
+
+
+def surface_correspondence_within(
+    lumen: np.ndarray,
+    domain: Domain,
+    correspondence: Correspondence,
+    centre_lps: np.ndarray,
+    geometry: ImageGeometry,
+) -> Correspondence:
+    """The correspondence at the surface voxels of ``lumen``, a part of the domain's lumen.
+
+    After handle repair removes voxels of R, the new surface voxels (the removed voxels next to
+    the lumen, and the lumen voxels next to them) all lie in R or S, so their ``phi_0`` is the
+    one already solved (needs ``keep_nodes``): no second Laplace solve.
+    """
+    if correspondence.node_phi is None:
+        msg = "the correspondence was solved without keep_nodes"
+        raise ValueError(msg)
+    inside = (np.asarray(lumen) != 0).reshape(-1)
+    voxels = np.flatnonzero(inside)
+    inner = np.zeros(inside.size, dtype=bool)
+    shell = np.zeros(inside.size, dtype=bool)
+    for stride in _face_strides(domain.shape):
+        outside = ~inside[voxels + stride]
+        inner[voxels[outside]] = True
+        shell[voxels[outside] + stride] = True
+    flat = np.concatenate([np.flatnonzero(inner), np.flatnonzero(shell)])
+    return _at_voxels(flat, domain, correspondence.node_phi, centre_lps, geometry)
 
 
 def _pit_upwind(

@@ -447,9 +447,9 @@ def _tube_between(start: np.ndarray, end: np.ndarray, radius_mm: float, geometry
     reach = np.ceil((radius_mm + 1.0) / np.asarray(geometry.spacing_zyx)).astype(int)
     lower = np.maximum(np.minimum(start, end) - reach, 0)
     upper = np.minimum(np.maximum(start, end) + reach + 1, shape)
-    grid = np.stack(
-        np.meshgrid(*[np.arange(lo, hi) for lo, hi in zip(lower, upper)], indexing="ij"), axis=-1
-    ).reshape(-1, 3)
+    grid = np.stack(np.meshgrid(*[np.arange(lo, hi) for lo, hi in zip(lower, upper)], indexing="ij"), axis=-1).reshape(
+        -1, 3
+    )
     points = geometry.zyx_to_lps(grid)
     axis = b - a
     t = np.clip(((points - a) @ axis) / max(float(axis @ axis), 1e-9), 0.0, 1.0)

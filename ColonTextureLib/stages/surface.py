@@ -14,7 +14,7 @@ from vtk.util import numpy_support
 from ..arrays import polydata_points
 from ..geometry import ImageGeometry
 
-__all__ = ["mesh_lumen", "numpy_to_vtk_image"]
+__all__ = ["marching_cubes", "mesh_lumen", "numpy_to_vtk_image"]
 
 
 def numpy_to_vtk_image(array: np.ndarray) -> vtk.vtkImageData:
@@ -32,6 +32,21 @@ def _transform_points(polydata: vtk.vtkPolyData, geometry: ImageGeometry, shift_
     zyx = ijk[:, ::-1] + np.asarray(shift_zyx, dtype=float)[None, :]
     lps = geometry.zyx_to_lps(zyx)
     polydata.GetPoints().SetData(numpy_support.numpy_to_vtk(lps, deep=True))
+
+
+def marching_cubes(mask: np.ndarray) -> vtk.vtkPolyData:
+    """The mask's iso-surface at 0.5 (flying edges) in index space, the grid padded so it closes at the border."""
+    padded = np.pad((np.asarray(mask) != 0).astype(np.uint8), 1)
+    contour = vtk.vtkFlyingEdges3D()
+    contour.SetInputData(numpy_to_vtk_image(padded))
+    contour.SetValue(0, 0.5)
+    contour.ComputeNormalsOff()
+    contour.ComputeGradientsOff()
+    contour.ComputeScalarsOff()
+    contour.Update()
+    surface = vtk.vtkPolyData()
+    surface.DeepCopy(contour.GetOutput())
+    return surface
 
 
 def mesh_lumen(
@@ -84,17 +99,7 @@ def mesh_lumen(
     if not 0.0 < smoothing_passband < 2.0:
         msg = f"smoothing_passband must be in (0, 2), got {smoothing_passband}"
         raise ValueError(msg)
-    # pad so the surface closes where the lumen touches the grid border
-    padded = np.pad((np.asarray(mask) != 0).astype(np.uint8), 1)
-    contour = vtk.vtkFlyingEdges3D()
-    contour.SetInputData(numpy_to_vtk_image(padded))
-    contour.SetValue(0, 0.5)
-    contour.ComputeNormalsOff()
-    contour.ComputeGradientsOff()
-    contour.ComputeScalarsOff()
-    contour.Update()
-    surface = vtk.vtkPolyData()
-    surface.DeepCopy(contour.GetOutput())
+    surface = marching_cubes(mask)
     if surface.GetNumberOfPoints() == 0:
         msg = "the lumen mask produced an empty surface"
         raise ValueError(msg)

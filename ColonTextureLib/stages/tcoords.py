@@ -255,7 +255,9 @@ def tangent_frames(
     Returns
     -------
     tangents, bitangents
-        ``(N, 3)`` arrays; zero where a vertex has no usable triangle.
+        ``(N, 3)`` unit arrays. A vertex with no usable triangle (all its chart triangles
+        degenerate) gets a unit tangent perpendicular to its normal and the bitangent
+        ``normal x tangent``, so engines never see a zero-length frame.
     """
     tu = u[triangles]
     tu = tu[:, :1] + _wrap(tu - tu[:, :1], 2.0)
@@ -282,7 +284,17 @@ def tangent_frames(
         norm = np.linalg.norm(total, axis=1, keepdims=True)
         return np.where(norm > 0, total / np.maximum(norm, 1e-300), 0.0)
 
-    return accumulate(along_u), accumulate(along_v)
+    tangents, bitangents = accumulate(along_u), accumulate(along_v)
+    lost = np.linalg.norm(tangents, axis=1) < 0.5
+    if lost.any():
+        axis = np.eye(3)[np.argmin(np.abs(normals[lost]), axis=1)]  # the axis least along the normal
+        fallback = np.cross(normals[lost], axis)
+        tangents[lost] = fallback / np.linalg.norm(fallback, axis=1, keepdims=True)
+    lost = np.linalg.norm(bitangents, axis=1) < 0.5
+    if lost.any():
+        fallback = np.cross(normals[lost], tangents[lost])
+        bitangents[lost] = fallback / np.maximum(np.linalg.norm(fallback, axis=1, keepdims=True), 1e-300)
+    return tangents, bitangents
 
 
 def attach_tangents(polydata) -> None:

@@ -418,3 +418,59 @@ def write_phantom(phantom: Phantom, path: str | Path) -> tuple[Path, Path]:
     truth["geometry"] = phantom.geometry.to_dict()
     truth_path.write_text(json.dumps(truth, indent=1))
     return path, truth_path
+
+
+def touching_limbs_phantom(
+    *,
+    spacing=DEFAULT_SPACING,
+    limb_gap_mm: float = 19.0,
+    height_mm: float = 80.0,
+    radius_mm: float = 8.0,
+    bulge_mm: float = 2.5,
+    patch_mm=(25.0, 45.0),
+    margin_mm: float = 5.0,
+) -> Phantom:
+    """A U-shaped colon-like tube whose two limbs touch over a patch: a handle in the mask.
+
+    Two straight vertical limbs ``limb_gap_mm`` apart (centre to centre) joined by a half circle
+    at the top; over ``patch_mm`` (heights along the limbs) both limbs swell by ``bulge_mm`` so
+    that they overlap by ``2 (radius + bulge) - gap`` there, as two stretches of a real colon
+    that touch in a segmentation. The rectum is the bottom of the first limb, the caecum the
+    bottom of the second; the truth curve is the U (the path through the limbs and the bend,
+    not through the contact).
+
+    Examples
+    --------
+    >>> p = touching_limbs_phantom(spacing=(1.5, 1.5, 1.5))
+    >>> round(p.truth["overlap_mm"], 1)
+    2.0
+    """
+    step = 0.05
+    half = 0.5 * limb_gap_mm
+    z = np.arange(0.0, height_mm, step)
+    first = np.stack([np.full(z.size, -half), np.zeros(z.size), z], axis=1)
+    angle = np.arange(np.pi, 0.0, -step / half)
+    bend = np.stack([half * np.cos(angle), np.zeros(angle.size), height_mm + half * np.sin(angle)], axis=1)
+    second = np.stack([np.full(z.size, half), np.zeros(z.size), z[::-1]], axis=1)
+    points = np.concatenate([first, bend, second])
+    height = points[:, 2]
+    edge = 0.75  # mm: how sharply the bulge rises
+    swell = 1.0 / (1.0 + np.exp(-(height - patch_mm[0]) / edge)) / (1.0 + np.exp((height - patch_mm[1]) / edge))
+    swell[first.shape[0] : first.shape[0] + bend.shape[0]] = 0.0
+    radius = radius_mm + bulge_mm * swell
+    geometry = _grid_around(points, float(radius.max()) + margin_mm, spacing)
+    mask = curve_tube_mask(points, radius, geometry)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    truth = {
+        "kind": "touching-limbs",
+        "closed": False,
+        "centreline_lps": points.tolist(),
+        "radius_mm": radius.tolist(),
+        "length_mm": float(arc[-1]),
+        "rectum_lps": points[0].tolist(),
+        "caecum_lps": points[-1].tolist(),
+        "limb_gap_mm": limb_gap_mm,
+        "patch_mm": list(patch_mm),
+        "overlap_mm": 2.0 * (radius_mm + bulge_mm) - limb_gap_mm,
+    }
+    return Phantom(mask, geometry, truth)

@@ -173,7 +173,9 @@ def test_progress_is_shown_on_a_terminal_and_silenced_by_quiet(ct_files, tmp_pat
     assert process.returncode == 0
     for stage in ("prepare", "surface", "centreline", "laplace", "quality"):
         assert stage in text
-    assert "[7/7]" in text and "00:0" in text  # stage counter and elapsed time
+    from ColonTextureLib.pipeline import STAGES
+
+    assert f"[{len(STAGES)}/{len(STAGES)}]" in text and "00:0" in text  # stage counter and elapsed time
     quiet = colontexture("run", mask, "--mask", "--out", tmp_path / "q", "--quiet")
     assert quiet.returncode == 0 and quiet.stderr == ""
 

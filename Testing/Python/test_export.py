@@ -159,3 +159,74 @@ def test_render_and_export_reject_a_folder_without_a_run(tmp_path):
     ):
         result = subprocess.run([str(EXECUTABLE), *command], capture_output=True, text=True)
         assert result.returncode == 2 and result.stderr.startswith("error:") and "colon.vtp" in result.stderr
+
+
+VALIDATOR = Path(__file__).resolve().parents[2] / ".venv" / "node" / "node_modules"
+VALIDATE_SCRIPT = Path(__file__).resolve().parents[1] / "tools" / "gltf_validate.mjs"
+
+
+def khronos_validate(path: Path) -> dict:
+    """The Khronos glTF Validator's report on a file (skips where node or the npm package is missing)."""
+    import os
+    import shutil
+
+    if shutil.which("node") is None:
+        pytest.skip("node is not installed, so the Khronos glTF Validator cannot run")
+    if not (VALIDATOR / "gltf-validator").is_dir():
+        pytest.skip(f"the gltf-validator npm package is not in {VALIDATOR} (bash scripts/setup installs it)")
+    result = subprocess.run(
+        ["node", str(VALIDATE_SCRIPT), str(path)],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={**os.environ, "NODE_PATH": str(VALIDATOR)},
+    )
+    return json.loads(result.stdout)
+
+
+def _validator_errors(report: dict) -> list:
+    return [m for m in report["issues"]["messages"] if m["severity"] == 0]
+
+
+def test_glb_passes_the_khronos_validator(run_folder, torus_result, tmp_path):
+    from ColonTextureLib.outputs.export import write_glb
+
+    tube_glb = tmp_path / "tube.glb"
+    subprocess.run([str(EXECUTABLE), "export", str(run_folder), "--glb", str(tube_glb)], check=True)
+    torus_glb = write_glb(torus_result.surface, tmp_path / "torus.glb")
+    for path in (tube_glb, torus_glb):
+        report = khronos_validate(path)
+        assert report["issues"]["numErrors"] == 0, _validator_errors(report)[:5]
+        assert report["issues"]["numWarnings"] == 0, report["issues"]["messages"][:5]
+
+
+@pytest.mark.real_data
+def test_real_colon_glb_passes_the_khronos_validator(real_colon, tmp_path):
+    points, landmarks = real_colon["points"], real_colon["landmarks"]
+    caecum = points[(landmarks["ICVc"] + landmarks["AO"]) // 2]
+    out = tmp_path / "run"
+    subprocess.run(
+        [str(EXECUTABLE), "run", str(real_colon["mask"]), "--mask", "--out", str(out), "--quiet",
+         "--rectum", *map(str, points[0]), "--caecum", *map(str, caecum)],
+        check=True,
+    )  # fmt: skip
+    subprocess.run([str(EXECUTABLE), "export", str(out), "--glb", str(tmp_path / "colon.glb")], check=True)
+    report = khronos_validate(tmp_path / "colon.glb")
+    print(f"\nKhronos glTF Validator on the real colon: {report['issues']['numErrors']} errors, "
+          f"{report['issues']['numWarnings']} warnings, {report['issues']['numInfos']} infos")  # fmt: skip
+    assert report["issues"]["numErrors"] == 0, _validator_errors(report)[:5]
+    assert report["issues"]["numWarnings"] == 0
+
+
+def test_tangent_frames_are_unit_even_without_usable_triangles():
+    from ColonTextureLib.stages.tcoords import tangent_frames
+
+    points = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], dtype=float)
+    triangles = np.array([[0, 1, 2]])
+    normals = np.tile([0.0, 0.0, 1.0], (3, 1))
+    u = np.zeros(3)  # a degenerate chart triangle: no dP/dU anywhere
+    tangents, bitangents = tangent_frames(points, triangles, normals, u, np.zeros(3))
+    assert np.allclose(np.linalg.norm(tangents, axis=1), 1.0)
+    assert np.allclose(np.linalg.norm(bitangents, axis=1), 1.0)
+    assert np.allclose(np.sum(tangents * normals, axis=1), 0.0)
+    assert np.allclose(np.sum(bitangents * tangents, axis=1), 0.0)

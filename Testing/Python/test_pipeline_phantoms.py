@@ -150,16 +150,16 @@ def test_real_colon_end_to_end(real_colon):
     assert np.all(np.isfinite(u)) and np.all(np.isfinite(v))
     assert distance.mean() < 3.0  # loose guard: the midline is followed, no loop is skipped
     assert back.mean() < 3.0
-    # the shared colon's walls touch in two places: two handles in the mesh, measured and reported
+    # the shared colon's walls touch in two places: two handles in the mask's surface, cut by the repair
     topology = result.report["topology"]
-    print(f"real colon topology: {topology}, folded chart area {100 * quality['folded_area_fraction']:.2f} %")
+    print(f"real colon topology: {topology}, folded chart area {100 * quality['folded_area_fraction']:.3f} %")
+    assert topology["before_repair"]["genus"] == 2.0
     assert topology["components"] == 1 and topology["boundary_edges"] == 0 and topology["non_manifold_edges"] == 0
-    assert topology["genus"] == 2.0
-    assert 0.0 < quality["folded_area_fraction"] < 0.05
+    assert topology["genus"] == 0.0
 
 
 def test_topology_of_the_phantoms(torus_result, tube_result):
-    assert torus_result.report["topology"] == {
+    torus = {
         "components": 1,
         "euler_characteristic": 0,
         "genus": 1.0,
@@ -167,5 +167,7 @@ def test_topology_of_the_phantoms(torus_result, tube_result):
         "boundary_loops": 0,
         "non_manifold_edges": 0,
     }
+    assert torus_result.report["topology"] == {**torus, "before_repair": torus, "target_genus": 1.0}
+    assert torus_result.report["repairs"]["handles"]["cuts"] == []  # a closed loop keeps its one handle
     tube = tube_result.report["topology"]
     assert tube["genus"] == 0.0 and tube["euler_characteristic"] == 2

@@ -93,6 +93,7 @@ def test_qc_report(qc_case):
         image = read_png(out / name)
         assert image.size > 0 and image.std() > 5, f"{name} is blank"
     assert "Fit for the simulator" in page or "Check before use" in page
+    assert "genus (before → after repair)</td><td>0.0 → 0.0" in page  # the repairs are shown
     # the standalone command regenerates it from the run folder alone
     (out / "report.html").unlink()
     subprocess.run([str(EXECUTABLE), "report", str(out)], check=True, capture_output=True)

@@ -80,11 +80,11 @@ def test_cancel_stops_at_the_next_check_and_returns_nothing(small_tube):
         seen.append((stage, fraction))
 
     request = CaseRequest(
-        tube.mask, tube.geometry, mode="mask", progress=progress, cancel=lambda: ("surface", 1.0) in seen
+        tube.mask, tube.geometry, mode="mask", progress=progress, cancel=lambda: ("centreline", 1.0) in seen
     )
     with pytest.raises(CancelledError, match="cancelled"):
         run(request)
-    assert seen[-1] == ("surface", 1.0) and ("centreline", 0.0) not in seen  # stopped before the next stage
+    assert seen[-1] == ("centreline", 1.0) and ("laplace", 0.0) not in seen  # stopped before the next stage
     assert [stage for stage, fraction in seen if fraction == 1.0] == list(STAGES[:2])
 
 

@@ -1,0 +1,331 @@
+"""Handle repair: make the colon surface a closed genus-0 tube before it is meshed and textured.
+
+Where two distant stretches of colon touch in the segmentation, the lumen has a handle, and no
+map onto a cylinder can be continuous on it (V jumps by hundreds of millimetres across a few
+edges). The paper is silent on this; the repair here cuts the thin layer of lumen voxels where
+the walls touch:
+
+1. **Contacts seen by the correspondence** (:func:`find_contacts`): two 26-neighbouring lumen
+   voxels whose Laplace correspondences (eq. 4, solved at every voxel of R) lie far apart along
+   the centreline, farther than ``max(radius_factor * local radius, min_jump_mm)``, belong to
+   two stretches that touch. Both voxels are removed, which separates the stretches even in
+   26-connectivity, so marching cubes cannot join them. The surface voxels of the cut lumen keep
+   the correspondence already solved (no second Laplace solve).
+2. **Contacts the centreline went through** (:func:`shortcut_cuts`): fast marching can take a
+   short cut through a contact (then the correspondence sees no jump there, and the stretch
+   bypassed looks like a pouch). Where the voxel centreline passes a neck much thinner than the
+   lumen around it, the neck is removed for a trial; if rectum and caecum stay connected, the
+   neck was a contact, not a collapsed segment: it stays cut and the centreline is traced again.
+
+A cut never disconnects the rectum from the caecum (:func:`apply_cuts` refuses such a cut) and
+every cut is recorded (LPS position, the two V values it separates, voxels removed). A closed
+loop (the torus) keeps its one handle: the target genus is 1 there.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage, sparse
+from scipy.sparse.csgraph import connected_components
+
+from ..geometry import ImageGeometry
+
+__all__ = ["CutResult", "Neck", "apply_cuts", "find_contacts", "necks_along_path", "radius_profile", "shortcut_cuts"]
+
+# the 13 offsets that visit every pair of 26-neighbours once
+_FORWARD_OFFSETS = np.array(
+    [(dz, dy, dx) for dz in (-1, 0, 1) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dz, dy, dx) > (0, 0, 0)]
+)
+
+
+def _steps(shape) -> tuple[np.ndarray, np.ndarray]:
+    """Flat offsets of the 13 forward 26-neighbours, and of all 26."""
+    forward = _FORWARD_OFFSETS @ np.array([shape[1] * shape[2], shape[2], 1])
+    return forward, np.concatenate([forward, -forward])
+
+
+@dataclass
+class CutResult:
+    """A lumen with cuts, and the record of each cut."""
+
+    lumen: np.ndarray  # uint8, the component holding the endpoints
+    cuts: list[dict] = field(default_factory=list)  # position_lps, s_mm (the two arc lengths), voxels, kind
+    detached_voxels: int = 0  # lumen voxels a cut separated from the endpoints' component (dropped)
+
+
+def radius_profile(s_mm: np.ndarray, radius_mm: np.ndarray, length_mm: float, *, bin_mm: float = 5.0) -> np.ndarray:
+    """Local lumen radius along the centreline: the median of ``radius_mm`` in bins of ``bin_mm`` of arc length.
+
+    Parameters
+    ----------
+    s_mm, radius_mm
+        Arc length of each surface voxel's correspondence and its distance from it.
+    length_mm
+        Centreline length.
+    bin_mm
+        Bin width along the centreline.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(K, 2)`` rows ``(bin centre, radius)``; empty bins take their neighbours' value.
+    """
+    edges = np.arange(0.0, length_mm + bin_mm, bin_mm)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    which = np.clip(np.searchsorted(edges, s_mm, side="right") - 1, 0, centres.size - 1)
+    radius = np.full(centres.size, np.nan)
+    order = np.argsort(which, kind="stable")
+    bounds = np.searchsorted(which[order], np.arange(centres.size + 1))
+    values = np.asarray(radius_mm)[order]
+    for k in range(centres.size):
+        if bounds[k + 1] > bounds[k]:
+            radius[k] = np.median(values[bounds[k] : bounds[k + 1]])
+    good = np.isfinite(radius)
+    radius = np.interp(centres, centres[good], radius[good]) if good.any() else np.ones_like(centres)
+    return np.stack([centres, radius], axis=1)
+
+
+def find_contacts(
+    shape,
+    voxel_flat: np.ndarray,
+    voxel_phi: np.ndarray,
+    centreline,
+    profile: np.ndarray,
+    *,
+    radius_factor: float = 3.0,
+    min_jump_mm: float = 20.0,
+    prefilter_mm: float = 2.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lumen voxels whose 26-neighbours correspond to centreline points far apart along the centreline.
+
+    Parameters
+    ----------
+    shape
+        Grid shape ``[z, y, x]`` (the lumen must not touch its border).
+    voxel_flat, voxel_phi
+        Flat indices of the lumen voxels and their correspondences ``phi_0`` (``(N, 3)`` LPS mm).
+    centreline
+        The :class:`~ColonTextureLib.stages.centreline.Centreline`.
+    profile
+        Local radius along the centreline (:func:`radius_profile`).
+    radius_factor, min_jump_mm
+        A pair is a contact when its arc lengths differ by more than
+        ``max(radius_factor * r, min_jump_mm)``, ``r`` the larger local radius of the two.
+    prefilter_mm
+        Pairs whose correspondences are closer than this in space are not located on the
+        centreline (neighbours within one stretch map a fraction of a millimetre apart).
+
+    Returns
+    -------
+    flat, s_mm
+        Sorted flat indices of the voxels to remove, and their correspondences' arc lengths.
+    """
+    lookup = np.full(int(np.prod(shape)), -1, dtype=np.int64)
+    lookup[voxel_flat] = np.arange(voxel_flat.size)
+    forward, _ = _steps(shape)
+    firsts, seconds = [], []
+    for step in forward:
+        other = lookup[voxel_flat + step]
+        a = np.flatnonzero(other >= 0)
+        b = other[a]
+        apart = np.linalg.norm(voxel_phi[a] - voxel_phi[b], axis=1) > prefilter_mm
+        firsts.append(a[apart])
+        seconds.append(b[apart])
+    a, b = np.concatenate(firsts), np.concatenate(seconds)
+    s = np.full(voxel_flat.size, np.nan)
+    involved = np.unique(np.concatenate([a, b]))
+    finite = involved[np.isfinite(voxel_phi[involved]).all(axis=1)]
+    s[finite] = centreline.locate(voxel_phi[finite])
+    jump = np.abs(s[a] - s[b])
+    if centreline.closed:
+        jump = np.minimum(jump, centreline.length - jump)
+    local = np.maximum(np.interp(s[a], profile[:, 0], profile[:, 1]), np.interp(s[b], profile[:, 0], profile[:, 1]))
+    contact = (jump > min_jump_mm) & (jump > radius_factor * local)
+    chosen = np.unique(np.concatenate([a[contact], b[contact]]))
+    order = np.argsort(voxel_flat[chosen])
+    return voxel_flat[chosen][order], s[chosen][order]
+
+
+def _two_sides(s_mm: np.ndarray) -> list[float]:
+    """The two arc lengths a cut separates: medians either side of the largest gap."""
+    s = np.sort(s_mm[np.isfinite(s_mm)])
+    if s.size < 2:
+        return [float("nan"), float("nan")]
+    gap = int(np.argmax(np.diff(s)))
+    return [round(float(np.median(s[: gap + 1])), 2), round(float(np.median(s[gap + 1 :])), 2)]
+
+
+def apply_cuts(
+    lumen: np.ndarray,
+    flat: np.ndarray,
+    s_mm: np.ndarray,
+    geometry: ImageGeometry,
+    keep_connected: list,
+    *,
+    kind: str = "contact",
+) -> CutResult:
+    """Remove marked voxels, one cut (26-connected group) at a time where needed, never disconnecting the ends.
+
+    All cuts are tried at once; if the voxels in ``keep_connected`` (rectum and caecum) end up in
+    different components (6-connected, as the pipeline labels the lumen), each cut is tried
+    alone and those that disconnect them are refused. The component holding the ends is kept.
+
+    Parameters
+    ----------
+    lumen
+        ``[z, y, x]`` lumen mask.
+    flat, s_mm
+        Sorted flat indices of the voxels to remove and their arc lengths (NaN where unknown).
+    geometry
+        Grid of ``lumen``.
+    keep_connected
+        ``zyx`` voxels that must stay in one component (may be empty).
+    kind
+        Recorded with each cut (``contact`` or ``shortcut``).
+    """
+    inside = np.asarray(lumen) != 0
+    shape = inside.shape
+    flat = np.asarray(flat, dtype=np.int64)
+    if flat.size == 0:
+        return CutResult(inside.astype(np.uint8))
+    _, steps = _steps(shape)
+    neighbour = flat[:, None] + steps[None, :]
+    position = np.minimum(np.searchsorted(flat, neighbour), flat.size - 1)
+    hit = flat[position] == neighbour
+    rows = np.repeat(np.arange(flat.size), steps.size)[hit.reshape(-1)]
+    graph = sparse.coo_matrix(
+        (np.ones(rows.size), (rows, position.reshape(-1)[hit.reshape(-1)])), shape=(flat.size,) * 2
+    )
+    count, group = connected_components(graph, directed=False)
+    ends = [tuple(int(c) for c in v) for v in keep_connected]
+
+    def without(accepted: np.ndarray) -> np.ndarray:
+        out = inside.copy().reshape(-1)
+        out[flat[accepted[group]]] = False
+        return out.reshape(shape)
+
+    def labelled(mask: np.ndarray) -> tuple[np.ndarray, bool]:
+        labels, _ = ndimage.label(mask)
+        ids = {int(labels[e]) for e in ends}
+        return labels, len(ids) > 1 or 0 in ids
+
+    accepted = np.ones(count, dtype=bool)
+    labels, broken = labelled(without(accepted))
+    if broken:
+        for k in range(count):
+            alone = np.zeros(count, dtype=bool)
+            alone[k] = True
+            accepted[k] = not labelled(without(alone))[1]
+        labels, _ = labelled(without(accepted))
+    cut = without(accepted)
+    if ends:
+        keep = labels == labels[ends[0]]
+    else:
+        sizes = np.bincount(labels.reshape(-1))
+        sizes[0] = 0
+        keep = labels == int(np.argmax(sizes))
+    cuts = []
+    for k in np.flatnonzero(accepted):
+        members = group == k
+        zyx = np.stack(np.unravel_index(flat[members], shape), axis=1)
+        centre = geometry.zyx_to_lps(zyx.mean(axis=0)[None, :])[0]
+        cuts.append(
+            {
+                "kind": kind,
+                "position_lps": [round(float(x), 2) for x in centre],
+                "s_mm": _two_sides(np.asarray(s_mm)[members]),
+                "voxels": int(members.sum()),
+            }
+        )
+    refused = int(count - accepted.sum())
+    if refused:
+        cuts.append({"kind": kind, "refused": refused, "reason": "it would disconnect the rectum from the caecum"})
+    return CutResult(keep.astype(np.uint8), cuts, int(np.count_nonzero(cut & ~keep)))
+
+
+@dataclass
+class Neck:
+    """A thin place the voxel centreline passes through."""
+
+    point_lps: np.ndarray
+    tangent: np.ndarray  # unit direction of the path there
+    depth_mm: float  # the distance map there (half the neck's width)
+    reach_mm: float  # how far across the path a cut may reach (the lumen's radius round it)
+    s_mm: float
+
+
+def necks_along_path(
+    distance: np.ndarray,
+    path_lps: np.ndarray,
+    geometry: ImageGeometry,
+    *,
+    neck_fraction: float = 0.5,
+    window_mm: float = 30.0,
+    end_margin_mm: float = 15.0,
+) -> list[Neck]:
+    """Thin places on a voxel centreline: the distance map below ``neck_fraction`` of its median within
+    ``window_mm`` either side (away from the ends); one per run, at its thinnest point."""
+    path_lps = np.asarray(path_lps, dtype=float)
+    depth = distance[tuple(np.rint(geometry.lps_to_zyx(path_lps)).astype(int).T)]
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path_lps, axis=0), axis=1))])
+    lo = np.searchsorted(arc, arc - window_mm)
+    hi = np.searchsorted(arc, arc + window_mm, side="right")
+    around = np.array([np.median(depth[a:b]) for a, b in zip(lo, hi)])
+    neck = (depth < neck_fraction * around) & (arc > end_margin_mm) & (arc < arc[-1] - end_margin_mm)
+    runs, count = ndimage.label(neck)
+    necks = []
+    for k in range(1, count + 1):
+        run = np.flatnonzero(runs == k)
+        i = run[np.argmin(depth[run])]
+        before, after = path_lps[max(i - 3, 0)], path_lps[min(i + 3, len(path_lps) - 1)]
+        tangent = (after - before) / max(float(np.linalg.norm(after - before)), 1e-9)
+        necks.append(Neck(path_lps[i], tangent, float(depth[i]), 1.5 * float(around[i]), float(arc[i])))
+    return necks
+
+
+def shortcut_cuts(lumen: np.ndarray, geometry: ImageGeometry, necks: list[Neck], ends: list) -> CutResult:
+    """Cut the necks (:func:`necks_along_path`) that are contacts, not collapsed segments.
+
+    The cut is the neck's cross-section: the lumen voxels within a voxel of the plane through the
+    neck across the path, connected (in that layer) to the neck's point and within its reach. It
+    is removed for a trial: if the ends stay connected, the path took a short cut through a
+    contact and the cut is kept; a collapsed segment (the only way through) is left alone.
+    """
+    result = CutResult((np.asarray(lumen) != 0).astype(np.uint8))
+    spacing = np.asarray(geometry.spacing_zyx)
+    thickness = float(spacing.max())
+    for neck in necks:
+        centre = np.rint(geometry.lps_to_zyx(neck.point_lps[None, :])[0]).astype(int)
+        reach = np.ceil(neck.reach_mm / spacing).astype(int) + 1
+        lower = np.maximum(centre - reach, 0)
+        upper = np.minimum(centre + reach + 1, result.lumen.shape)
+        box = tuple(slice(a, b) for a, b in zip(lower, upper))
+        grid = np.stack(np.meshgrid(*[np.arange(a, b) for a, b in zip(lower, upper)], indexing="ij"), axis=-1)
+        offset = geometry.zyx_to_lps(grid.reshape(-1, 3)).reshape(grid.shape) - neck.point_lps
+        across = np.abs(offset @ neck.tangent) <= thickness
+        layer = across & (np.linalg.norm(offset, axis=-1) <= neck.reach_mm) & (result.lumen[box] != 0)
+        parts, _ = ndimage.label(layer, structure=np.ones((3, 3, 3)))
+        here = parts[tuple(centre - lower)]
+        if here == 0:
+            continue
+        section = parts == here
+        trial = result.lumen.copy()
+        trial[box][section] = 0
+        labelled, _ = ndimage.label(trial)
+        ids = {int(labelled[tuple(e)]) for e in ends}
+        if len(ids) != 1 or 0 in ids:
+            continue  # a collapsed segment: the only way through
+        keep = labelled == next(iter(ids))
+        result.detached_voxels += int(np.count_nonzero((labelled > 0) & ~keep))
+        result.cuts.append(
+            {
+                "kind": "shortcut",
+                "position_lps": [round(float(x), 2) for x in neck.point_lps],
+                "voxels": int(np.count_nonzero(section)),
+                "neck_mm": round(2.0 * neck.depth_mm, 2),
+            }
+        )
+        result.lumen = keep.astype(np.uint8)
+    return result
