@@ -286,6 +286,7 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
             tolerance=parameters.laplace_tolerance,
             solver=parameters.laplace_solver,
             surface_distance=traced.surface_distance,
+            report=timer.within("laplace"),
         )
         traced.surface_distance = None
 

@@ -42,6 +42,17 @@ class StageTimer:
             msg = "cancelled"
             raise CancelledError(msg)
 
+    def within(self, stage: str, start: float = 0.0, end: float = 1.0) -> Callable[[float], None]:
+        """A callback for the inside of a long stage: ``report(f)`` says ``f`` (0..1) of it is done
+        (mapped onto ``start..end`` of the stage) and raises :class:`CancelledError` if cancel says so."""
+
+        def report(fraction: float) -> None:
+            self.check()
+            if self.progress:
+                self.progress(self.parent or stage, start + (end - start) * min(max(fraction, 0.0), 0.999))
+
+        return report
+
     @contextlib.contextmanager
     def __call__(self, name: str, fraction: float = 1.0) -> Iterator[None]:
         self.check()

@@ -34,7 +34,7 @@ from vtk.util import numpy_support
 
 from ..outputs.render import make_actor, render_actors
 
-__all__ = ["SeamMeasure", "render_u_pass", "seam_experiment", "seam_view", "shift_u"]
+__all__ = ["BandMeter", "SeamMeasure", "render_u_pass", "seam_experiment", "seam_view", "shift_u"]
 
 
 def seam_view(surface: vtk.vtkPolyData, u0: float = 0.0, v0: float = 0.5, *, field_mm: float = 40.0):
@@ -128,7 +128,7 @@ class SeamMeasure:
     contrast: float
 
 
-class _BandMeter:
+class BandMeter:
     """Per-pixel intensity change along increasing U for one view, from its U pass."""
 
     def __init__(self, u: np.ndarray, foreground: np.ndarray, *, reach: float = 0.4, band: float = 0.02) -> None:
@@ -211,7 +211,7 @@ def seam_experiment(
     rng = np.random.default_rng(seed)
     for v0 in positions:
         camera = seam_view(surface, 0.0, v0)
-        meter = _BandMeter(*render_u_pass(surface, size=size, camera=camera))
+        meter = BandMeter(*render_u_pass(surface, size=size, camera=camera))
         centres = rng.uniform(exclude, 0.4, size=random_bands) * rng.choice([-1.0, 1.0], size=random_bands)
         views.append((camera, meter, [meter.in_band(c) for c in centres]))
     results = {}

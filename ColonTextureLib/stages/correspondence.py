@@ -15,6 +15,7 @@ lower-triangular system and solved by one compiled triangular solve.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +43,7 @@ __all__ = [
 
 CENTRELINE_POTENTIAL = 0.0  # V
 SURFACE_POTENTIAL = 10000.0  # V
+REPORT_EVERY = 25  # Laplace iterations between progress reports (and cancel checks)
 CASCADE_MIN_UNKNOWNS = 200_000  # below this, start from the distance-ratio guess instead of a coarser grid
 _OUTSIDE = -1  # code of voxels outside R that are not on S
 
@@ -218,6 +220,7 @@ def solve_laplace(
     max_iterations: int = 5000,
     surface_distance: np.ndarray | None = None,
     dtype=np.float32,
+    report: Callable[[float], None] | None = None,
 ) -> LaplaceSolution:
     """Solve Laplace's equation on R \\ C with u = 0 V on C and u = 10000 V outside R.
 
@@ -243,6 +246,9 @@ def solve_laplace(
         the initial guess on small problems.
     dtype
         Floating type of the iteration (float32 halves the memory traffic).
+    report
+        Called every :data:`REPORT_EVERY` iterations with a rough fraction done; it may raise
+        (:class:`~ColonTextureLib.errors.CancelledError`) to stop the solve.
 
     Returns
     -------
@@ -255,6 +261,13 @@ def solve_laplace(
     else:
         initial = _initial_potential(domain, geometry, surface_distance)
     initial = initial.astype(dtype)
+    counter = [0]
+
+    def count(_) -> None:
+        counter[0] += 1
+        if report is not None and counter[0] % REPORT_EVERY == 0:
+            report(counter[0] / (counter[0] + 100.0))  # iterations to go are unknown: approach 1
+
     if solver == "amg":
         hierarchy = require_pyamg().smoothed_aggregation_solver(
             matrix,
@@ -265,15 +278,11 @@ def solve_laplace(
         )
         residuals: list[float] = []
         potential = hierarchy.solve(
-            rhs, x0=initial, tol=tolerance, maxiter=max_iterations, accel="cg", residuals=residuals
-        )
+            rhs, x0=initial, tol=tolerance, maxiter=max_iterations, accel="cg", residuals=residuals,
+            callback=lambda _: count(None),
+        )  # fmt: skip
         iterations = len(residuals) - 1
     elif solver == "cg":
-        counter = [0]
-
-        def count(_):
-            counter[0] += 1
-
         potential, _ = cg(matrix, rhs, x0=initial, rtol=tolerance, maxiter=max_iterations, callback=count)
         iterations = counter[0]
     else:

@@ -25,7 +25,7 @@ import SimpleITK as sitk
 from scipy import ndimage
 
 from ..arrays import boundary_voxels, fill_holes, looks_binary, nearest_voxel_within
-from ..errors import InputError
+from ..errors import CancelledError, InputError
 from ..geometry import ImageGeometry, downsample_mask
 from ..parameters import param
 from ..position import canonical, gravity_lps
@@ -98,6 +98,30 @@ def _check_ct(ct: np.ndarray) -> None:
             "(air is about -1000 HU); check the rescale or pass a mask with --mask"
         )
         raise InputError(msg)
+
+
+def _diffuse(image: sitk.Image, geometry: ImageGeometry, parameters: SegmentationParameters, report) -> sitk.Image:
+    """ITK's curvature anisotropic diffusion, reporting (and honouring cancel) after every iteration."""
+    diffusion = sitk.CurvatureAnisotropicDiffusionImageFilter()
+    diffusion.SetTimeStep(stable_time_step(geometry.spacing))
+    diffusion.SetConductanceParameter(parameters.diffusion_conductance)
+    diffusion.SetNumberOfIterations(parameters.diffusion_iterations)
+    stopped: list[BaseException] = []
+
+    def iteration() -> None:
+        try:
+            report(diffusion.GetProgress())
+        except CancelledError as error:
+            stopped.append(error)
+            diffusion.Abort()
+
+    diffusion.AddCommand(sitk.sitkIterationEvent, iteration)
+    try:
+        return diffusion.Execute(image)
+    except RuntimeError:
+        if stopped:
+            raise stopped[0] from None
+        raise
 
 
 def _outside_and_body(ct: np.ndarray, geometry: ImageGeometry, threshold: float) -> tuple[np.ndarray, np.ndarray]:
@@ -265,12 +289,7 @@ def segment_colon(
     with step("diffusion", 0.6):
         image = crop_geometry.to_sitk(ct[box].astype(np.float32))
         if parameters.diffusion_iterations > 0:
-            image = sitk.CurvatureAnisotropicDiffusion(
-                image,
-                timeStep=stable_time_step(geometry.spacing),
-                conductanceParameter=parameters.diffusion_conductance,
-                numberOfIterations=parameters.diffusion_iterations,
-            )
+            image = _diffuse(image, geometry, parameters, step.within("segment", 0.15, 0.6))
         smooth = sitk.GetArrayFromImage(image)
         del image
 

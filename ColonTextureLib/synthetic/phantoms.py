@@ -474,3 +474,43 @@ def touching_limbs_phantom(
         "overlap_mm": 2.0 * (radius_mm + bulge_mm) - limb_gap_mm,
     }
     return Phantom(mask, geometry, truth)
+
+
+def haustra_phantom(
+    *,
+    spacing=DEFAULT_SPACING,
+    fold_depth: float = 0.7,
+    fold_period_mm: float = 25.0,
+    fold_width: float = 0.06,
+    radius_range_mm=(14.0, 20.0),
+    margin_mm: float = 5.0,
+) -> Phantom:
+    """The curved colon-like tube with deep haustra-like folds: sharp ring ridges every ``fold_period_mm``.
+
+    Each fold narrows the lumen to ``1 - fold_depth`` of its radius over a Gaussian of relative
+    width ``fold_width`` of the period, so the wall between two folds is a deep pouch, where
+    Laplace streamlines of neighbouring wall points part most easily.
+
+    Examples
+    --------
+    >>> p = haustra_phantom(spacing=(2.0, 2.0, 2.0))
+    >>> p.truth["kind"]
+    'haustra'
+    """
+    points, radius = tube_centreline(radius_range_mm=radius_range_mm)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    phase = np.mod(arc, fold_period_mm) / fold_period_mm
+    radius = radius * (1.0 - fold_depth * np.exp(-0.5 * ((phase - 0.5) / fold_width) ** 2))
+    geometry = _grid_around(points, float(radius.max()) + margin_mm, spacing)
+    truth = {
+        "kind": "haustra",
+        "closed": False,
+        "centreline_lps": points.tolist(),
+        "radius_mm": radius.tolist(),
+        "length_mm": float(arc[-1]),
+        "rectum_lps": points[0].tolist(),
+        "caecum_lps": points[-1].tolist(),
+        "fold_depth": fold_depth,
+        "fold_period_mm": fold_period_mm,
+    }
+    return Phantom(curve_tube_mask(points, radius, geometry), geometry, truth)

@@ -122,3 +122,32 @@ def test_a_manifest_position_is_checked_before_any_case_runs(tmp_path, small_tub
     manifest.write_text(f'id,input,parameters\na,{mask_path},"{{""position"": ""upside-down""}}"\n')
     with pytest.raises(InputError, match=r"m.csv line 2: unknown patient position"):
         read_cases(manifest)
+
+
+def test_long_stages_report_progress_inside_and_cancel_there(small_tube):
+    from ColonTextureLib.synthetic.ct_phantom import abdomen_phantom
+
+    tube, _ = small_tube
+    seen = []
+    inside = lambda stage: [f for s, f in seen if s == stage and 0.0 < f < 1.0]  # noqa: E731
+    run(CaseRequest(tube.mask, tube.geometry, mode="mask", progress=lambda s, f: seen.append((s, f))))
+    assert inside("laplace"), "the Laplace solve reports its iterations"
+    # cancel inside the Laplace solve: the stage never ends
+    seen.clear()
+    request = CaseRequest(
+        tube.mask, tube.geometry, mode="mask", progress=lambda s, f: seen.append((s, f)),
+        cancel=lambda: bool(inside("laplace")),
+    )  # fmt: skip
+    with pytest.raises(CancelledError):
+        run(request)
+    assert ("laplace", 1.0) not in seen and ("laplace", 0.0) in seen
+    # and inside the CT's curvature anisotropic diffusion, after its first iteration
+    ct = abdomen_phantom(size=(120, 120, 112), spacing=(3.0, 3.0, 4.0))  # the default field of view, coarse
+    seen.clear()
+    request = CaseRequest(
+        ct.mask, ct.geometry, mode="ct", rectum=ct.truth["rectum_lps"], caecum=ct.truth["caecum_lps"],
+        progress=lambda s, f: seen.append((s, f)), cancel=lambda: any(0.15 < f < 0.6 for s, f in seen),
+    )  # fmt: skip
+    with pytest.raises(CancelledError):
+        run(request)
+    assert [s for s, _ in seen] == ["segment"] * len(seen) and ("segment", 1.0) not in seen

@@ -80,7 +80,7 @@ def unlit(model) -> None:
 def seam_contrast(view: View, model, shifted, surface_ras, v0: float = 0.5) -> float:
     """The seam measure's paired contrast for the model as Slicer's view shows it."""
     camera = seam.seam_view(surface_ras, 0.0, v0)
-    meter = seam._BandMeter(*seam.render_u_pass(surface_ras, size=SIZE, camera=camera))
+    meter = seam.BandMeter(*seam.render_u_pass(surface_ras, size=SIZE, camera=camera))
     band = meter.in_band(0.0)
     assert band.sum() > 200, "the seam band is not in view"
     changes = []

@@ -152,3 +152,17 @@ def test_real_colon_is_made_genus_0_and_continuous(real_colon):
     assert shift.mean() < 1.0
     assert q["stretch_l2"]["median"] <= q0["stretch_l2"]["median"] + 1e-3
     assert q["stretch_l2"]["p95"] <= q0["stretch_l2"]["p95"] + 1e-3
+
+
+def test_deep_haustra_do_not_tear():
+    haustra = phantoms.haustra_phantom(spacing=(0.7, 0.7, 1.0))
+    result = _run(haustra)
+    q, mapped = result.report["quality"], result.report["repairs"]["map"]
+    print(
+        f"\nhaustra (folds narrowing the lumen to 30 %): {q['folded_triangles']} folded "
+        f"({100 * q['folded_fraction']:.3f} %), {q['tears']} tears; map repair {mapped['before']} -> {mapped['after']}"
+    )
+    assert result.report["topology"]["genus"] == 0.0 and result.report["repairs"]["handles"]["cuts"] == []
+    assert q["tears"] == 0
+    assert q["folded_fraction"] <= 0.0005  # 0.05 %
+    assert mapped["after"]["steep"] <= mapped["before"]["steep"]
