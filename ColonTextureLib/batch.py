@@ -315,7 +315,6 @@ def run_batch(
     """Run every case of a manifest (or folder) and write the summary; returns the case records."""
     try:
         import dask
-        from dask.distributed import Client, LocalCluster, as_completed
     except ImportError as error:
         msg = "batch processing needs Dask: pip install 'colontexture[batch]'"
         raise InputError(msg) from error
@@ -330,66 +329,83 @@ def run_batch(
             "distributed.worker.daemon": False,
             "distributed.logging.distributed": "error",
         }
-    ):
-        if scheduler:
-            cluster, threads = None, None
-            client = Client(scheduler)
-        else:
-            count, memory = local_workers(cases, workers)
-            threads = max(1, (os.cpu_count() or 1) // count)
-            cluster = LocalCluster(
-                n_workers=count,
-                threads_per_worker=1,
-                processes=True,
-                memory_limit=memory,
-                dashboard_address=None,
-                silence_logs=50,
-            )
-            client = Client(cluster)
-        info = {
-            "scheduler": scheduler or "local",
-            "workers": len(client.scheduler_info(n_workers=-1)["workers"]) if scheduler else count,
-            "memory_limit_per_worker_bytes": None if scheduler else memory,
-        }
-        if scheduler and not info["workers"]:
-            sys.stderr.write(f"note: {scheduler} has no workers yet; the cases wait until workers join\n")
-        try:
-            token = uuid.uuid4().hex[:8]  # two batches on one scheduler must not share task keys
-            futures = {
-                client.submit(run_case, case, str(root), force, threads, key=f"colontexture-{case.id}-{token}"): case
-                for case in cases
-            }
-            bar = None
-            if progress:
-                from tqdm import tqdm
-
-                bar = tqdm(total=len(futures), desc="cases", unit="case", file=sys.stderr)
-            records = []
-            for future in as_completed(futures):
-                case = futures[future]
-                try:
-                    record = future.result()
-                except Exception as error:  # the case's worker died twice (killed, out of memory)
-                    record = {
-                        "id": case.id,
-                        "input": case.input,
-                        "output": str(root / case.id),
-                        "status": "failed",
-                        "error": f"worker lost twice ({type(error).__name__}): killed or out of memory",
-                        "attempts": 2,
-                        "seconds": None,
-                        "mode": case.mode or "",
-                    }
-                records.append(record)
-                if bar:
-                    bar.update(1)
-                    bar.set_postfix(failed=sum(r["status"] == "failed" for r in records))
-            if bar:
-                bar.close()
-        finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
+    ), _cluster(cases, workers, scheduler) as (client, threads, info):  # fmt: skip
+        records = _run_cases(client, cases, root, force, threads, progress)
     shutil.rmtree(root / ATTEMPTS, ignore_errors=True)
     summarise(records, root, info)
+    return records
+
+
+@contextlib.contextmanager
+def _cluster(cases: list[Case], workers: int | None, scheduler: str | None):
+    """A Dask client: on ``scheduler``, or on a local cluster sized for the largest case; with the
+    ITK thread cap per case and the cluster's description for the summary."""
+    from dask.distributed import Client, LocalCluster
+
+    cluster, threads, memory = None, None, None
+    if scheduler:
+        client = Client(scheduler)
+    else:
+        count, memory = local_workers(cases, workers)
+        threads = max(1, (os.cpu_count() or 1) // count)
+        cluster = LocalCluster(
+            n_workers=count,
+            threads_per_worker=1,
+            processes=True,
+            memory_limit=memory,
+            dashboard_address=None,
+            silence_logs=50,
+        )
+        client = Client(cluster)
+    info = {
+        "scheduler": scheduler or "local",
+        "workers": len(client.scheduler_info(n_workers=-1)["workers"]) if scheduler else count,
+        "memory_limit_per_worker_bytes": memory,
+    }
+    if scheduler and not info["workers"]:
+        sys.stderr.write(f"note: {scheduler} has no workers yet; the cases wait until workers join\n")
+    try:
+        yield client, threads, info
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _run_cases(client, cases: list[Case], root: Path, force: bool, threads, progress: bool) -> list[dict]:
+    """Submit every case and collect its record as it finishes (a case whose worker died twice is failed)."""
+    from dask.distributed import as_completed
+
+    token = uuid.uuid4().hex[:8]  # two batches on one scheduler must not share task keys
+    futures = {
+        client.submit(run_case, case, str(root), force, threads, key=f"colontexture-{case.id}-{token}"): case
+        for case in cases
+    }
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(futures), desc="cases", unit="case", file=sys.stderr)
+    records = []
+    for future in as_completed(futures):
+        case = futures[future]
+        try:
+            record = future.result()
+        except Exception as error:  # the case's worker died twice (killed, out of memory)
+            record = {
+                "id": case.id,
+                "input": case.input,
+                "output": str(root / case.id),
+                "status": "failed",
+                "error": f"worker lost twice ({type(error).__name__}): killed or out of memory",
+                "attempts": 2,
+                "seconds": None,
+                "mode": case.mode or "",
+            }
+        records.append(record)
+        if bar:
+            bar.update(1)
+            bar.set_postfix(failed=sum(r["status"] == "failed" for r in records))
+    if bar:
+        bar.close()
     return records

@@ -77,103 +77,124 @@ def write_glb(
     """
     import pygltflib as gl
 
-    arrays = _arrays(surface)
     repeats = v_repeats_of(surface) if v_repeats is None else float(v_repeats)
-    u, v = arrays["uv"][:, 0], arrays["uv"][:, 1]
-    position = (arrays["points"] @ LPS_TO_GLTF.T).astype(np.float32)
-    rotation = LPS_TO_GLTF / 1e-3
-    normal = (arrays["normals"] @ rotation.T).astype(np.float32)
-    # glTF tangents follow TEXCOORD_0.s = U1, which runs backwards where U >= 1
-    direction = np.where(u < 1.0, 1.0, -1.0)[:, None]
-    tangent_lps = arrays["tangents"] * direction
-    handedness = np.sign(np.sum(np.cross(arrays["normals"], tangent_lps) * arrays["bitangents"], axis=1))
-    handedness[handedness == 0] = 1.0
-    tangent = np.concatenate([tangent_lps @ rotation.T, handedness[:, None]], axis=1).astype(np.float32)
-    texcoord0 = np.stack([mirrored_u(u), v * repeats], axis=1).astype(np.float32)
-    texcoord1 = np.stack([rotated_u(u), v * repeats], axis=1).astype(np.float32)
-    indices = arrays["triangles"].astype(np.uint32).reshape(-1)
+    vertex, indices = _gltf_vertex_data(_arrays(surface), repeats)
     images = [(resources_dir() / "Textures" / f"{texture}_strip{k}.png").read_bytes() for k in (1, 2)]
-
-    chunks: list[bytes] = []
-    views: list[gl.BufferView] = []
-    offset = 0
-
-    def add(data: bytes, target=None) -> int:
-        nonlocal offset
-        padding = (-len(data)) % 4
-        chunks.append(data + b"\0" * padding)
-        views.append(gl.BufferView(buffer=0, byteOffset=offset, byteLength=len(data), target=target))
-        offset += len(data) + padding
-        return len(views) - 1
-
-    accessors = []
-
-    def attribute(values: np.ndarray, kind: str, bounds: bool = False) -> int:
-        view = add(values.tobytes(), gl.ARRAY_BUFFER)
-        accessor = gl.Accessor(bufferView=view, componentType=gl.FLOAT, count=len(values), type=kind)
-        if bounds:
-            accessor.min = values.min(axis=0).tolist()
-            accessor.max = values.max(axis=0).tolist()
-        accessors.append(accessor)
-        return len(accessors) - 1
-
+    binary = _GlbBuffer()
     attributes = gl.Attributes(
-        POSITION=attribute(position, gl.VEC3, bounds=True),
-        NORMAL=attribute(normal, gl.VEC3),
-        TANGENT=attribute(tangent, gl.VEC4),
-        TEXCOORD_0=attribute(texcoord0, gl.VEC2),
-        TEXCOORD_1=attribute(texcoord1, gl.VEC2),
+        POSITION=binary.attribute(vertex["position"], gl.VEC3, bounds=True),
+        NORMAL=binary.attribute(vertex["normal"], gl.VEC3),
+        TANGENT=binary.attribute(vertex["tangent"], gl.VEC4),
+        TEXCOORD_0=binary.attribute(vertex["texcoord0"], gl.VEC2),
+        TEXCOORD_1=binary.attribute(vertex["texcoord1"], gl.VEC2),
     )
-    index_view = add(indices.tobytes(), gl.ELEMENT_ARRAY_BUFFER)
-    accessors.append(
-        gl.Accessor(bufferView=index_view, componentType=gl.UNSIGNED_INT, count=len(indices), type=gl.SCALAR)
-    )
-    image_views = [add(data) for data in images]
+    index_accessor = binary.indices(indices)
+    image_views = [binary.add(data) for data in images]
+    primitive = gl.Primitive(attributes=attributes, indices=index_accessor, material=0, mode=gl.TRIANGLES)
     gltf = gl.GLTF2(
         asset=gl.Asset(version="2.0", generator="ColonTexture"),
         scene=0,
         scenes=[gl.Scene(nodes=[0])],
         nodes=[gl.Node(mesh=0, name="colon")],
-        meshes=[
-            gl.Mesh(
-                name="colon",
-                primitives=[
-                    gl.Primitive(attributes=attributes, indices=len(accessors) - 1, material=0, mode=gl.TRIANGLES)
-                ],
-            )
-        ],
-        accessors=accessors,
-        bufferViews=views,
-        buffers=[gl.Buffer(byteLength=offset)],
+        meshes=[gl.Mesh(name="colon", primitives=[primitive])],
+        accessors=binary.accessors,
+        bufferViews=binary.views,
+        buffers=[gl.Buffer(byteLength=binary.offset)],
         images=[
             gl.Image(bufferView=view, mimeType="image/png", name=f"{texture}_strip{k + 1}")
             for k, view in enumerate(image_views)
         ],
         samplers=[gl.Sampler(magFilter=gl.LINEAR, minFilter=gl.LINEAR_MIPMAP_LINEAR, wrapS=gl.REPEAT, wrapT=gl.REPEAT)],
         textures=[gl.Texture(source=0, sampler=0), gl.Texture(source=1, sampler=0)],
-        materials=[
-            gl.Material(
-                name="colon-two-texture",
-                pbrMetallicRoughness=gl.PbrMetallicRoughness(
-                    baseColorTexture=gl.TextureInfo(index=0, texCoord=0), metallicFactor=0.0, roughnessFactor=0.6
-                ),
-                doubleSided=True,
-                extras={
-                    "colontexture": {
-                        "method": "colour = texture1(TEXCOORD_0) + texture2(TEXCOORD_1) (rotated U, eq. 11-12)",
-                        "texture1": {"index": 0, "texCoord": 0},
-                        "texture2": {"index": 1, "texCoord": 1},
-                        "v_repeats": repeats,
-                        "units": "metres; +X patient left, +Y superior, +Z anterior",
-                    }
-                },
-            )
-        ],
+        materials=[_two_texture_material(repeats)],
     )
-    gltf.set_binary_blob(b"".join(chunks))
+    gltf.set_binary_blob(binary.blob())
     path = Path(path)
     gltf.save_binary(str(path))
     return path
+
+
+def _gltf_vertex_data(arrays: dict, repeats: float) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Per-vertex glTF attributes (metres, glTF axes) and the triangle indices."""
+    u, v = arrays["uv"][:, 0], arrays["uv"][:, 1]
+    rotation = LPS_TO_GLTF / 1e-3
+    # glTF tangents follow TEXCOORD_0.s = U1, which runs backwards where U >= 1
+    direction = np.where(u < 1.0, 1.0, -1.0)[:, None]
+    tangent_lps = arrays["tangents"] * direction
+    handedness = np.sign(np.sum(np.cross(arrays["normals"], tangent_lps) * arrays["bitangents"], axis=1))
+    handedness[handedness == 0] = 1.0
+    vertex = {
+        "position": (arrays["points"] @ LPS_TO_GLTF.T).astype(np.float32),
+        "normal": (arrays["normals"] @ rotation.T).astype(np.float32),
+        "tangent": np.concatenate([tangent_lps @ rotation.T, handedness[:, None]], axis=1).astype(np.float32),
+        "texcoord0": np.stack([mirrored_u(u), v * repeats], axis=1).astype(np.float32),
+        "texcoord1": np.stack([rotated_u(u), v * repeats], axis=1).astype(np.float32),
+    }
+    return vertex, arrays["triangles"].astype(np.uint32).reshape(-1)
+
+
+class _GlbBuffer:
+    """The one binary buffer of a .glb: 4-byte aligned views and their accessors."""
+
+    def __init__(self) -> None:
+        self.chunks: list[bytes] = []
+        self.views: list = []
+        self.accessors: list = []
+        self.offset = 0
+
+    def add(self, data: bytes, target=None) -> int:
+        import pygltflib as gl
+
+        padding = (-len(data)) % 4
+        self.chunks.append(data + b"\0" * padding)
+        self.views.append(gl.BufferView(buffer=0, byteOffset=self.offset, byteLength=len(data), target=target))
+        self.offset += len(data) + padding
+        return len(self.views) - 1
+
+    def attribute(self, values: np.ndarray, kind: str, *, bounds: bool = False) -> int:
+        import pygltflib as gl
+
+        view = self.add(values.tobytes(), gl.ARRAY_BUFFER)
+        accessor = gl.Accessor(bufferView=view, componentType=gl.FLOAT, count=len(values), type=kind)
+        if bounds:
+            accessor.min = values.min(axis=0).tolist()
+            accessor.max = values.max(axis=0).tolist()
+        self.accessors.append(accessor)
+        return len(self.accessors) - 1
+
+    def indices(self, indices: np.ndarray) -> int:
+        import pygltflib as gl
+
+        view = self.add(indices.tobytes(), gl.ELEMENT_ARRAY_BUFFER)
+        self.accessors.append(
+            gl.Accessor(bufferView=view, componentType=gl.UNSIGNED_INT, count=len(indices), type=gl.SCALAR)
+        )
+        return len(self.accessors) - 1
+
+    def blob(self) -> bytes:
+        return b"".join(self.chunks)
+
+
+def _two_texture_material(repeats: float):
+    """The material: strip 1 on TEXCOORD_0 as base colour; strip 2 and the shading rule in ``extras``."""
+    import pygltflib as gl
+
+    return gl.Material(
+        name="colon-two-texture",
+        pbrMetallicRoughness=gl.PbrMetallicRoughness(
+            baseColorTexture=gl.TextureInfo(index=0, texCoord=0), metallicFactor=0.0, roughnessFactor=0.6
+        ),
+        doubleSided=True,
+        extras={
+            "colontexture": {
+                "method": "colour = texture1(TEXCOORD_0) + texture2(TEXCOORD_1) (rotated U, eq. 11-12)",
+                "texture1": {"index": 0, "texCoord": 0},
+                "texture2": {"index": 1, "texCoord": 1},
+                "v_repeats": repeats,
+                "units": "metres; +X patient left, +Y superior, +Z anterior",
+            }
+        },
+    )
 
 
 def write_obj(

@@ -258,19 +258,7 @@ def segment_colon(
 
     with step("outside_and_lungs", 0.1):
         outside, body = _outside_and_body(ct, geometry, parameters.body_threshold_hu)
-        air_raw = (ct <= parameters.air_threshold_hu) & body
-        labels, count = ndimage.label(air_raw)
-        sums = ndimage.sum_labels(ct.astype(np.float64), labels, index=np.arange(1, count + 1)) if count else []
-        sizes = np.bincount(labels.reshape(-1), minlength=count + 1)[1:]
-        means = np.asarray(sums) / np.maximum(sizes, 1)
-        lung_labels = (
-            np.flatnonzero((means > parameters.lung_mean_hu) & (sizes * geometry.voxel_volume_mm3 > 50_000)) + 1
-        )
-        lung = np.isin(labels, lung_labels) if lung_labels.size else np.zeros(ct.shape, dtype=bool)
-        if lung.any():
-            lung = ndimage.binary_dilation(lung, iterations=2)
-        gas = air_raw & ~lung
-        del labels, air_raw
+        gas, lung, lung_count = _bowel_gas(ct, geometry, body, parameters)
     for name, point in [("rectum", rectum), ("caecum", caecum)] + [(f"seed {k + 1}", p) for k, p in enumerate(seeds)]:
         if point is not None:
             _check_point(point, geometry, body, name)
@@ -279,10 +267,7 @@ def segment_colon(
         raise InputError(msg)
 
     with step("crop", 0.15):
-        margin = np.ceil(30.0 / np.asarray(geometry.spacing_zyx)).astype(int)
-        where = [np.flatnonzero(gas.any(axis=tuple(a for a in range(3) if a != k))) for k in range(3)]
-        lower = np.maximum([w[0] for w in where] - margin, 0)
-        upper = np.minimum([w[-1] + 1 for w in where] + margin, ct.shape)
+        lower, upper = _gas_box(gas, geometry, margin_mm=DIFFUSION_MARGIN_MM)
         box = tuple(slice(lo, hi) for lo, hi in zip(lower, upper))
         crop_geometry = geometry.crop(lower, upper)
 
@@ -301,16 +286,29 @@ def segment_colon(
         layer = vertical_filter(air, fluid, axis, sign, gap) & inside
 
     with step("select", 0.85):
-        keep, chosen_count, bridges, fluid_kept, fluid_rejected = _select_colon(
-            air, fluid, layer, axis, sign, gap, crop_geometry, body[box], rectum, caecum, seeds, parameters
+        points = [(name, p) for name, p in (("rectum", rectum), ("caecum", caecum)) if p is not None]
+        points += [(f"seed {k + 1}", p) for k, p in enumerate(seeds)]
+        selection = _select_colon(
+            air, fluid, layer, _Gravity(axis, sign, gap), crop_geometry, body[box], points, parameters
         )
         # the air lumen's own partial-volume skin
-        skin = ndimage.binary_dilation(keep, iterations=2) & ~keep & (smooth < parameters.air_boundary_hu) & inside
-        keep |= skin
+        keep = selection.mask
+        keep |= ndimage.binary_dilation(keep, iterations=2) & ~keep & (smooth < parameters.air_boundary_hu) & inside
         keep = fill_holes(keep)
 
     mask = np.zeros(ct.shape, dtype=np.uint8)
     mask[box] = keep
+    counts = {
+        "air_voxels": int(air.sum()),
+        "fluid_voxels": int(fluid.sum()),
+        "interface_voxels": int(layer.sum()),
+        "selected_air_components": selection.air_components,
+        "fluid_regions_kept": selection.fluid_kept,
+        "fluid_regions_rejected": selection.fluid_rejected,
+        "lung_components": lung_count,
+        "outside_air_voxels": int(outside.sum()),
+        "colon_voxels": int(mask.sum()),
+    }
     report = {
         "parameters": parameters.to_dict(),
         "position": canonical(position),
@@ -319,51 +317,73 @@ def segment_colon(
         "gravity_axis_cosine": round(alignment, 4),
         "diffusion_time_step": stable_time_step(geometry.spacing),
         "diffusion_box_zyx": [list(map(int, lower)), list(map(int, upper))],
-        "counts": {
-            "air_voxels": int(air.sum()),
-            "fluid_voxels": int(fluid.sum()),
-            "interface_voxels": int(layer.sum()),
-            "selected_air_components": chosen_count,
-            "fluid_regions_kept": fluid_kept,
-            "fluid_regions_rejected": fluid_rejected,
-            "lung_components": int(lung_labels.size),
-            "outside_air_voxels": int(outside.sum()),
-            "colon_voxels": int(mask.sum()),
-        },
-        "bridges": [
-            {
-                "from_lps": crop_geometry.zyx_to_lps(a[None])[0].round(2).tolist(),
-                "to_lps": crop_geometry.zyx_to_lps(b[None])[0].round(2).tolist(),
-                "length_mm": round(
-                    float(
-                        np.linalg.norm(
-                            crop_geometry.zyx_to_lps(np.stack([a, b]))[1]
-                            - crop_geometry.zyx_to_lps(np.stack([a, b]))[0]
-                        )
-                    ),
-                    2,
-                ),
-            }
-            for a, b in bridges
-        ],
+        "counts": counts,
+        "bridges": [_bridge_record(a, b, crop_geometry) for a, b in selection.bridges],
         "timings_s": step.timings,
     }
     return SegmentationResult(mask, report)
 
 
-def _select_colon(air, fluid, layer, axis, sign, gap, geometry, body, rectum, caecum, seeds, parameters):
-    """The colon: air components (with the merged layer) holding the points, or the largest; plus the
-    fluid regions that sit under them like pools; joined across collapsed segments.
+DIFFUSION_MARGIN_MM = 30.0  # the diffusion runs on the box round the bowel gas plus this
+LUNG_MIN_VOLUME_MM3 = 50_000.0  # a gas component this large whose mean is above lung_mean_hu is lung
 
-    Returns the mask, the number of air components chosen, the bridges, and the fluid regions kept and
-    rejected.
-    """
+
+def _bowel_gas(ct: np.ndarray, geometry: ImageGeometry, body: np.ndarray, parameters: SegmentationParameters):
+    """Air inside the body that is not lung: ``(gas, lung, lung components)``."""
+    air_raw = (ct <= parameters.air_threshold_hu) & body
+    labels, count = ndimage.label(air_raw)
+    sums = ndimage.sum_labels(ct.astype(np.float64), labels, index=np.arange(1, count + 1)) if count else []
+    sizes = np.bincount(labels.reshape(-1), minlength=count + 1)[1:]
+    means = np.asarray(sums) / np.maximum(sizes, 1)
+    is_lung = (means > parameters.lung_mean_hu) & (sizes * geometry.voxel_volume_mm3 > LUNG_MIN_VOLUME_MM3)
+    lung_labels = np.flatnonzero(is_lung) + 1
+    lung = np.isin(labels, lung_labels) if lung_labels.size else np.zeros(ct.shape, dtype=bool)
+    if lung.any():
+        lung = ndimage.binary_dilation(lung, iterations=2)
+    return air_raw & ~lung, lung, int(lung_labels.size)
+
+
+def _gas_box(gas: np.ndarray, geometry: ImageGeometry, *, margin_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper (exclusive) voxel corners of the box round the gas, widened by ``margin_mm``."""
+    margin = np.ceil(margin_mm / np.asarray(geometry.spacing_zyx)).astype(int)
+    where = [np.flatnonzero(gas.any(axis=tuple(a for a in range(3) if a != k))) for k in range(3)]
+    lower = np.maximum([w[0] for w in where] - margin, 0)
+    upper = np.minimum([w[-1] + 1 for w in where] + margin, gas.shape)
+    return lower, upper
+
+
+def _bridge_record(start: np.ndarray, end: np.ndarray, geometry: ImageGeometry) -> dict:
+    a, b = geometry.zyx_to_lps(np.stack([start, end]))
+    return {
+        "from_lps": a.round(2).tolist(),
+        "to_lps": b.round(2).tolist(),
+        "length_mm": round(float(np.linalg.norm(b - a)), 2),
+    }
+
+
+@dataclass
+class _Gravity:
+    axis: int  # array axis closest to gravity (0 = z, 1 = y, 2 = x)
+    sign: int  # gravity points along sign * axis
+    gap: int  # the vertical filter's reach in voxels
+
+
+@dataclass
+class _Selection:
+    mask: np.ndarray
+    air_components: int
+    bridges: list
+    fluid_kept: int
+    fluid_rejected: int
+
+
+def _select_colon(air, fluid, layer, gravity: _Gravity, geometry, body, points, parameters) -> _Selection:
+    """The colon: air components (with the merged layer) holding the points, or the largest; plus the
+    fluid regions that sit under them like pools; joined across collapsed segments."""
     gaseous = air | layer
     air_labels, _ = ndimage.label(gaseous)
     fluid_labels, fluid_count = ndimage.label(fluid)
     candidates = gaseous | fluid
-    points = [(name, p) for name, p in (("rectum", rectum), ("caecum", caecum)) if p is not None]
-    points += [(f"seed {k + 1}", p) for k, p in enumerate(seeds)]
     chosen_air, chosen_fluid, voxels = set(), set(), []
     for name, point in points:
         voxel = _snap(point, candidates, geometry, parameters.point_snap_mm, name, body)
@@ -387,7 +407,7 @@ def _select_colon(air, fluid, layer, axis, sign, gap, geometry, body, rectum, ca
     # fluid regions: touching the chosen air, with air resting on most of their top surface
     touching = np.unique(fluid_labels[ndimage.binary_dilation(colon_air) & fluid])
     touching = touching[touching > 0]
-    ratio = _air_on_top(fluid_labels, fluid_count, colon_air, axis, sign, max(gap, 1))
+    ratio = _air_on_top(fluid_labels, fluid_count, colon_air, gravity.axis, gravity.sign, max(gravity.gap, 1))
     kept = {int(t) for t in touching if ratio[t] >= parameters.fluid_level_fraction} | chosen_fluid
     keep = colon_air | np.isin(fluid_labels, sorted(kept))
     del fluid_labels
@@ -399,7 +419,8 @@ def _select_colon(air, fluid, layer, axis, sign, gap, geometry, body, rectum, ca
     if voxels:
         labels, _ = ndimage.label(keep)
         keep = np.isin(labels, sorted({int(labels[v]) for v in voxels if labels[v]}))
-    return keep, len(chosen_air), bridges, len(kept), int(touching.size - len(kept & set(touching.tolist())))
+    rejected = int(touching.size - len(kept & set(touching.tolist())))
+    return _Selection(keep, len(chosen_air), bridges, len(kept), rejected)
 
 
 def _air_on_top(

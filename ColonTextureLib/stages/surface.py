@@ -107,50 +107,55 @@ def mesh_lumen(
     _transform_points(surface, geometry, (-1.0, -1.0, -1.0))
 
     if smoothing_iterations > 0:
-        smoother = vtk.vtkWindowedSincPolyDataFilter()
-        smoother.SetInputData(surface)
-        smoother.SetNumberOfIterations(int(smoothing_iterations))
-        smoother.SetPassBand(float(smoothing_passband))
-        smoother.BoundarySmoothingOff()
-        smoother.FeatureEdgeSmoothingOff()
-        smoother.NonManifoldSmoothingOn()
-        smoother.NormalizeCoordinatesOn()
-        smoother.Update()
-        surface = smoother.GetOutput()
-
+        surface = _windowed_sinc(surface, smoothing_iterations, smoothing_passband)
     if decimation_target_reduction > 0:
-        triangles = vtk.vtkTriangleFilter()
-        triangles.SetInputData(surface)
-        decimate = vtk.vtkQuadricDecimation()
-        decimate.SetInputConnection(triangles.GetOutputPort())
-        decimate.SetTargetReduction(float(decimation_target_reduction))
-        decimate.VolumePreservationOn()
-        if decimation_regularization > 0 and hasattr(decimate, "RegularizeOn"):  # VTK >= 9.3 (not Slicer 5.8's 9.2)
-            decimate.RegularizeOn()
-            decimate.SetRegularization(float(decimation_regularization))
-        decimate.Update()
-        surface = decimate.GetOutput()
-
+        surface = _decimate(surface, decimation_target_reduction, decimation_regularization)
     if relaxation_iterations > 0:
-        relax = vtk.vtkWindowedSincPolyDataFilter()
-        relax.SetInputData(surface)
-        relax.SetNumberOfIterations(int(relaxation_iterations))
-        relax.SetPassBand(0.1)
-        relax.BoundarySmoothingOff()
-        relax.FeatureEdgeSmoothingOff()
-        relax.NonManifoldSmoothingOn()
-        relax.NormalizeCoordinatesOn()
-        relax.Update()
-        surface = relax.GetOutput()
+        surface = _windowed_sinc(surface, relaxation_iterations, RELAXATION_PASSBAND)
+    return _largest_with_inward_normals(surface)
 
+
+RELAXATION_PASSBAND = 0.1  # light: it evens out triangle shapes after decimation, no more
+
+
+def _windowed_sinc(surface: vtk.vtkPolyData, iterations: int, passband: float) -> vtk.vtkPolyData:
+    """Windowed-sinc smoothing (Taubin's non-shrinking low-pass filter), non-manifold points included."""
+    smoother = vtk.vtkWindowedSincPolyDataFilter()
+    smoother.SetInputData(surface)
+    smoother.SetNumberOfIterations(int(iterations))
+    smoother.SetPassBand(float(passband))
+    smoother.BoundarySmoothingOff()
+    smoother.FeatureEdgeSmoothingOff()
+    smoother.NonManifoldSmoothingOn()
+    smoother.NormalizeCoordinatesOn()
+    smoother.Update()
+    return smoother.GetOutput()
+
+
+def _decimate(surface: vtk.vtkPolyData, reduction: float, regularization: float) -> vtk.vtkPolyData:
+    """Quadric decimation keeping the volume; regularised against needle triangles where VTK can."""
+    triangles = vtk.vtkTriangleFilter()
+    triangles.SetInputData(surface)
+    decimate = vtk.vtkQuadricDecimation()
+    decimate.SetInputConnection(triangles.GetOutputPort())
+    decimate.SetTargetReduction(float(reduction))
+    decimate.VolumePreservationOn()
+    if regularization > 0 and hasattr(decimate, "RegularizeOn"):  # VTK >= 9.3 (not Slicer 5.8's 9.2)
+        decimate.RegularizeOn()
+        decimate.SetRegularization(float(regularization))
+    decimate.Update()
+    return decimate.GetOutput()
+
+
+def _largest_with_inward_normals(surface: vtk.vtkPolyData) -> vtk.vtkPolyData:
+    """The largest connected surface (cavities of the mask would add inner shells), with point normals
+    made consistent and then flipped: the camera sits inside the lumen."""
     clean = vtk.vtkCleanPolyData()
     clean.SetInputData(surface)
     clean.PointMergingOn()
-    # keep the largest connected surface: internal cavities of the mask would add inner shells
     connectivity = vtk.vtkPolyDataConnectivityFilter()
     connectivity.SetInputConnection(clean.GetOutputPort())
     connectivity.SetExtractionModeToLargestRegion()
-    # outward-consistent normals, then flipped: the camera sits inside the lumen
     normals = vtk.vtkPolyDataNormals()
     normals.SetInputConnection(connectivity.GetOutputPort())
     normals.ComputePointNormalsOn()
@@ -159,10 +164,9 @@ def mesh_lumen(
     normals.ConsistencyOn()
     normals.AutoOrientNormalsOn()
     normals.FlipNormalsOn()
-    normals.Update()
-    clean2 = vtk.vtkCleanPolyData()
-    clean2.SetInputConnection(normals.GetOutputPort())
-    clean2.Update()
+    clean_again = vtk.vtkCleanPolyData()
+    clean_again.SetInputConnection(normals.GetOutputPort())
+    clean_again.Update()
     result = vtk.vtkPolyData()
-    result.DeepCopy(clean2.GetOutput())
+    result.DeepCopy(clean_again.GetOutput())
     return result
