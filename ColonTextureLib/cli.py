@@ -318,8 +318,14 @@ def _record_outputs(folder: Path, files: dict, *, by: str) -> None:
     is left as it is)."""
     from .report import Report
 
-    if (folder / "report.json").is_file():
-        Report.read(folder).with_outputs(files, by=by, base=folder).write(folder)
+    if not (folder / "report.json").is_file():
+        return
+    try:
+        report = Report.read(folder)
+        if report.report_version >= 2:
+            report.with_outputs(files, by=by, base=folder).write(folder)
+    except (InputError, OSError) as error:  # a read-only or older run folder: the export itself succeeded
+        sys.stderr.write(f"note: the files were written, but {folder}/report.json could not name them ({error})\n")
 
 
 class _StageProgress:

@@ -106,6 +106,9 @@ def run(request: CaseRequest) -> Result:
     CancelledError
         When ``request.cancel`` returned True at a check.
     """
+    if not isinstance(request, CaseRequest):
+        msg = f"run() takes a CaseRequest, e.g. CaseRequest('colon.nrrd', mode='mask'), got {type(request).__name__}"
+        raise TypeError(msg)
     timer = StageTimer(request.progress, request.cancel)
     case = load(request)
     segmented = None
@@ -567,7 +570,7 @@ def _trace_centreline(prepared: _Prepared, closed: bool, parameters: Parameters,
     """
     grid = prepared.geometry
     cuts: list[dict] = []
-    for _ in range(MAX_SHORTCUT_ROUNDS + 1):
+    for attempt in range(MAX_SHORTCUT_ROUNDS + 1):
         lumen = prepared.lumen
         factor = parameters.centreline_grid or (2 if np.count_nonzero(lumen) > AUTO_COARSE_CENTRELINE_VOXELS else 1)
         path_lps, voxels, distance, distance_grid = _centreline_path(
@@ -576,8 +579,8 @@ def _trace_centreline(prepared: _Prepared, closed: bool, parameters: Parameters,
         ends = [
             _nearest_inside(lumen != 0, np.rint(grid.lps_to_zyx(p[None, :])[0]).astype(int)) for p in voxels.values()
         ]
-        if not cut_shortcuts or closed:
-            break
+        if not cut_shortcuts or closed or attempt == MAX_SHORTCUT_ROUNDS:
+            break  # (the last path is always traced on the lumen as it now is)
         necks = topology_stage.necks_along_path(distance, path_lps, distance_grid)
         cut = topology_stage.shortcut_cuts(lumen, grid, necks, ends) if necks else None
         if cut is None or not cut.cuts:
@@ -607,11 +610,7 @@ def _two_arcs_near(centreline: centreline_stage.Centreline, point: np.ndarray, r
     """The arc lengths of the two stretches of the centreline nearest a point (the two sides of a contact)."""
     near = np.flatnonzero(np.linalg.norm(centreline.points - point, axis=1) <= max(reach_mm, 3 * centreline.step))
     s = centreline.arc_length[near] if near.size else centreline.locate(point[None, :])
-    s = np.sort(s)
-    if s.size < 2:
-        return [round(float(s[0]), 2)] * 2
-    gap = int(np.argmax(np.diff(s)))
-    return [round(float(np.median(s[: gap + 1])), 2), round(float(np.median(s[gap + 1 :])), 2)]
+    return topology_stage.two_sides(np.repeat(s, 2) if s.size == 1 else s)
 
 
 def _centreline_path(

@@ -11,9 +11,11 @@ Schema, version :data:`REPORT_VERSION` (keys in this order; all lengths in mm, t
 - ``input``: ``size`` (x, y, z voxels), ``spacing``, ``origin``, ``direction`` (LPS), ``mode``
   (``mask``/``ct``), ``path``, ``sha256``, ``roi_lps``, and ``node`` for a Slicer node
 - ``parameters`` (every pipeline parameter), ``closed``, ``endpoints`` (per end: ``source``,
-  ``requested_lps``, ``snapped_mm``, ``used_lps``), ``components``, ``counts``
+  ``requested_lps``, ``snapped_mm``, ``used_lps``), ``components``, ``counts`` (of the lumen as
+  meshed: after the handle cuts)
 - ``centreline_length_mm``, ``centreline_grid_factor``, ``centreline_extension``,
-  ``texture_v_repeats``, ``centreline_holonomy_deg``, ``laplace``, ``quality``, ``timings_s``
+  ``texture_v_repeats``, ``centreline_holonomy_deg``, ``laplace``, ``quality`` (of the map written,
+  after the map repair; the paper's map's counts are ``repairs.map.before``), ``timings_s``
 - ``topology`` of ``colon.vtp``: ``components``, ``euler_characteristic``, ``genus``,
   ``boundary_edges``, ``boundary_loops``, ``non_manifold_edges``, the same ``before_repair`` (the
   mask's surface before the handle cuts) and ``target_genus`` (0, or 1 for a closed loop)
@@ -144,14 +146,21 @@ class Report(Mapping):
             When it is missing or not a report this tool wrote.
         """
         path = Path(folder_or_file)
+        if not path.exists():
+            msg = f"'{path}' does not exist; give a folder written by 'colontexture run'"
+            raise InputError(msg)
         if path.is_dir():
             path = path / REPORT_NAME
         try:
-            return cls.from_dict(json.loads(path.read_text()))
+            values = json.loads(path.read_text())
+            if not isinstance(values, dict):
+                msg = f"holds a JSON {type(values).__name__}, not an object"
+                raise TypeError(msg)
+            return cls.from_dict(values)
         except FileNotFoundError:
             msg = f"'{path.parent}' has no {REPORT_NAME}; give a folder written by 'colontexture run'"
             raise InputError(msg) from None
-        except (OSError, ValueError, TypeError, KeyError) as error:
+        except (OSError, ValueError, TypeError, KeyError, AttributeError) as error:
             msg = f"'{path}' is not a ColonTexture report ({type(error).__name__}); run 'colontexture run' again"
             raise InputError(msg) from error
 

@@ -67,6 +67,12 @@ def run_to_folder(request: CaseRequest, out_dir: str | os.PathLike, *, report_ht
     from .io import atomic_output_dir
     from .pipeline import run
 
+    if not isinstance(request, CaseRequest):
+        msg = (
+            "run_to_folder() takes a CaseRequest, e.g. run_to_folder(CaseRequest('colon.nrrd', mode='mask'), 'out'), "
+            f"got {type(request).__name__}"
+        )
+        raise TypeError(msg)
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         msg = f"--out '{out_dir}' exists and is not a folder"

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..arrays import wrap
+
 __all__ = [
     "TEAR_FACTOR",
     "TEAR_SLACK_MM",
@@ -38,7 +40,7 @@ TEAR_SLACK_MM = 1.0  # ... plus 1 mm
 
 def circular_difference(a: np.ndarray, b: np.ndarray, period: float) -> np.ndarray:
     """``a - b`` wrapped into ``[-period/2, period/2)``."""
-    return np.mod(np.asarray(a) - np.asarray(b) + 0.5 * period, period) - 0.5 * period
+    return wrap(np.asarray(a) - np.asarray(b), period)
 
 
 def chart_coordinates(

@@ -32,6 +32,7 @@ import vtk
 from scipy import ndimage
 from vtk.util import numpy_support
 
+from ..arrays import wrap
 from ..outputs.render import make_actor, render_actors
 
 __all__ = ["BandMeter", "SeamMeasure", "render_u_pass", "seam_experiment", "seam_view", "shift_u"]
@@ -47,7 +48,7 @@ def seam_view(surface: vtk.vtkPolyData, u0: float = 0.0, v0: float = 0.5, *, fie
     points = numpy_support.vtk_to_numpy(surface.GetPoints().GetData()).astype(float)
     dv = np.mod(tcoords[:, 1] - v0 + 0.5, 1.0) - 0.5
     window = np.abs(dv) < 0.03
-    near = window & (np.abs(_wrap(tcoords[:, 0] - u0)) < 0.05)
+    near = window & (np.abs(wrap(tcoords[:, 0] - u0, 2.0)) < 0.05)
     if not near.any():
         msg = f"no vertex has U near {u0} at V near {v0}"
         raise ValueError(msg)
@@ -94,11 +95,6 @@ def render_u_pass(surface: vtk.vtkPolyData, *, size, camera) -> tuple[np.ndarray
     return u, foreground
 
 
-def _wrap(difference: np.ndarray) -> np.ndarray:
-    """U differences wrapped into [-1, 1)."""
-    return np.mod(difference + 1.0, 2.0) - 1.0
-
-
 def _contrast(ratio: float) -> float:
     return float(max(ratio, 1.0 / ratio))
 
@@ -132,11 +128,11 @@ class BandMeter:
     """Per-pixel intensity change along increasing U for one view, from its U pass."""
 
     def __init__(self, u: np.ndarray, foreground: np.ndarray, *, reach: float = 0.4, band: float = 0.02) -> None:
-        du_x = _wrap(np.roll(u, -1, axis=1) - np.roll(u, 1, axis=1)) / 2.0
-        du_y = _wrap(np.roll(u, -1, axis=0) - np.roll(u, 1, axis=0)) / 2.0
+        du_x = wrap(np.roll(u, -1, axis=1) - np.roll(u, 1, axis=1), 2.0) / 2.0
+        du_y = wrap(np.roll(u, -1, axis=0) - np.roll(u, 1, axis=0), 2.0) / 2.0
         norm = np.hypot(du_x, du_y)
         # well-resolved interior pixels: off the silhouette, U changing smoothly, facing the camera
-        valid = ndimage.binary_erosion(foreground, iterations=3) & (norm > 1e-5) & (np.abs(_wrap(u)) < reach + band)
+        valid = ndimage.binary_erosion(foreground, iterations=3) & (norm > 1e-5) & (np.abs(wrap(u, 2.0)) < reach + band)
         if valid.any():
             valid &= norm < 4.0 * np.median(norm[valid])
         self.rows, self.cols = np.nonzero(valid)
@@ -153,7 +149,7 @@ class BandMeter:
         return np.abs(ahead - behind) / (2.0 * self.rate)  # intensity change per unit U
 
     def in_band(self, centre: float) -> np.ndarray:
-        return np.abs(_wrap(self.u - centre)) < self.band
+        return np.abs(wrap(self.u - centre, 2.0)) < self.band
 
 
 def shift_u(surface: vtk.vtkPolyData, shift: float) -> vtk.vtkPolyData:

@@ -27,6 +27,7 @@ import numpy as np
 import vtk
 from vtk.util import numpy_support
 
+from ..arrays import wrap
 from ..stages.tcoords import mirrored_u, rotated_u
 from .render import resources_dir, v_repeats_of
 
@@ -210,7 +211,7 @@ def write_obj(
     triangles = arrays["triangles"]
     u = arrays["uv"][:, 0][triangles]
     # unwrap each triangle's corners to within half a turn of its first corner
-    u = u[:, :1] + np.mod(u - u[:, :1] + 1.0, 2.0) - 1.0
+    u = u[:, :1] + wrap(u - u[:, :1], 2.0)
     s = 0.5 * u
     t = arrays["uv"][:, 1][triangles] * repeats
     texture_file = path.with_name(f"{path.stem}_{texture}.png")

@@ -237,6 +237,7 @@ def repair_map(
     du = np.abs(wrap(new_u - u, 2.0)) * np.pi * final["radius"]
     changed = (dv > 1e-6) | (du > 1e-6)
     stats = {
+        "applied": True,
         "jump_limit": jump_limit,
         "before": first["counts"],
         "after": final["counts"],

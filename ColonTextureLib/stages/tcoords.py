@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..arrays import wrap
 from .centreline import Centreline
 
 __all__ = [
@@ -191,7 +192,7 @@ def _local_linear(
     Periodic values are unwrapped about ``centre`` (their circular mean) first. A small ridge on
     ``g`` keeps the fit well-posed where the voxels are nearly coplanar.
     """
-    local = values if period is None else centre[:, None] + _wrap(values - centre[:, None], period)
+    local = values if period is None else centre[:, None] + wrap(values - centre[:, None], period)
     design = np.concatenate([np.ones((*offsets.shape[:2], 1)), offsets], axis=2)
     weighted = design * weights[..., None]
     normal = np.einsum("mki,mkj->mij", weighted, design)
@@ -204,10 +205,6 @@ def _local_linear(
     upper = np.where(weights[fit] > 0, local[fit], -np.inf).max(axis=1)
     result[fit] = np.clip(solved, lower, upper)
     return result if period is None else np.mod(result, period)
-
-
-def _wrap(difference: np.ndarray, period: float) -> np.ndarray:
-    return np.mod(difference + 0.5 * period, period) - 0.5 * period
 
 
 def mirrored_u(u: np.ndarray) -> np.ndarray:
@@ -260,7 +257,7 @@ def tangent_frames(
         ``normal x tangent``, so engines never see a zero-length frame.
     """
     tu = u[triangles]
-    tu = tu[:, :1] + _wrap(tu - tu[:, :1], 2.0)
+    tu = tu[:, :1] + wrap(tu - tu[:, :1], 2.0)
     tv = v[triangles]
     p0, p1, p2 = (points[triangles[:, k]] for k in range(3))
     e1, e2 = p1 - p0, p2 - p0

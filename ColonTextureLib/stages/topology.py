@@ -32,7 +32,16 @@ from scipy.sparse.csgraph import connected_components
 
 from ..geometry import ImageGeometry
 
-__all__ = ["CutResult", "Neck", "apply_cuts", "find_contacts", "necks_along_path", "radius_profile", "shortcut_cuts"]
+__all__ = [
+    "CutResult",
+    "Neck",
+    "apply_cuts",
+    "find_contacts",
+    "necks_along_path",
+    "radius_profile",
+    "shortcut_cuts",
+    "two_sides",
+]
 
 # the 13 offsets that visit every pair of 26-neighbours once
 _FORWARD_OFFSETS = np.array(
@@ -148,7 +157,7 @@ def find_contacts(
     return voxel_flat[chosen][order], s[chosen][order]
 
 
-def _two_sides(s_mm: np.ndarray) -> list[float]:
+def two_sides(s_mm: np.ndarray) -> list[float]:
     """The two arc lengths a cut separates: medians either side of the largest gap."""
     s = np.sort(s_mm[np.isfinite(s_mm)])
     if s.size < 2:
@@ -169,8 +178,9 @@ def apply_cuts(
     """Remove marked voxels, one cut (26-connected group) at a time where needed, never disconnecting the ends.
 
     All cuts are tried at once; if the voxels in ``keep_connected`` (rectum and caecum) end up in
-    different components (6-connected, as the pipeline labels the lumen), each cut is tried
-    alone and those that disconnect them are refused. The component holding the ends is kept.
+    different components (6-connected, as the pipeline labels the lumen), the cuts are added one
+    at a time and each that would disconnect them, with those already made, is refused. The
+    component holding the ends is kept.
 
     Parameters
     ----------
@@ -213,11 +223,13 @@ def apply_cuts(
 
     accepted = np.ones(count, dtype=bool)
     labels, broken = labelled(without(accepted))
-    if broken:
+    if broken:  # add the cuts one at a time, each against those already made (two can split where one does not)
+        accepted[:] = False
         for k in range(count):
-            alone = np.zeros(count, dtype=bool)
-            alone[k] = True
-            accepted[k] = not labelled(without(alone))[1]
+            trial = accepted.copy()
+            trial[k] = True
+            if not labelled(without(trial))[1]:
+                accepted = trial
         labels, _ = labelled(without(accepted))
     cut = without(accepted)
     if ends:
@@ -235,7 +247,7 @@ def apply_cuts(
             {
                 "kind": kind,
                 "position_lps": [round(float(x), 2) for x in centre],
-                "s_mm": _two_sides(np.asarray(s_mm)[members]),
+                "s_mm": two_sides(np.asarray(s_mm)[members]),
                 "voxels": int(members.sum()),
             }
         )

@@ -151,3 +151,29 @@ def test_long_stages_report_progress_inside_and_cancel_there(small_tube):
     with pytest.raises(CancelledError):
         run(request)
     assert [s for s, _ in seen] == ["segment"] * len(seen) and ("segment", 1.0) not in seen
+
+
+def test_reports_and_entry_points_refuse_what_they_cannot_read(tmp_path):
+    (tmp_path / "list").mkdir()
+    (tmp_path / "list" / "report.json").write_text("[]")
+    with pytest.raises(InputError, match="does not exist"):
+        Report.read(tmp_path / "nowhere")
+    with pytest.raises(InputError, match="not a ColonTexture report"):
+        Report.read(tmp_path / "list")
+    with pytest.raises(TypeError, match="takes a CaseRequest"):
+        run_to_folder("colon.nrrd", tmp_path / "out")
+    with pytest.raises(TypeError, match="takes a CaseRequest"):
+        run("colon.nrrd")
+
+
+def test_export_succeeds_where_the_report_cannot_be_rewritten(tube_folder, tmp_path):
+    import shutil
+
+    from ColonTextureLib.cli import main
+
+    _, folder, _ = tube_folder
+    copy = tmp_path / "run"
+    shutil.copytree(folder, copy)
+    (copy / "report.json").write_text('{"not": "a report"}')
+    assert main(["export", str(copy), "--glb", str(tmp_path / "c.glb")]) == 0
+    assert (tmp_path / "c.glb").stat().st_size > 0

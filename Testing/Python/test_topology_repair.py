@@ -166,3 +166,18 @@ def test_deep_haustra_do_not_tear():
     assert q["tears"] == 0
     assert q["folded_fraction"] <= 0.0005  # 0.05 %
     assert mapped["after"]["steep"] <= mapped["before"]["steep"]
+
+
+def test_cuts_that_together_would_disconnect_the_ends_are_not_both_made():
+    from ColonTextureLib.geometry import ImageGeometry
+    from ColonTextureLib.stages import topology
+
+    lumen = np.zeros((5, 9, 14), dtype=np.uint8)  # two parallel routes from x = 1 to x = 12
+    lumen[2, 2, 1:13] = lumen[2, 6, 1:13] = 1
+    lumen[2, 2:7, 1] = lumen[2, 2:7, 12] = 1
+    ends = [np.array([2, 4, 1]), np.array([2, 4, 12])]
+    flat = np.sort(np.ravel_multi_index(([2, 2], [2, 6], [6, 6]), lumen.shape))  # one cut on each route
+    cut = topology.apply_cuts(lumen, flat, np.array([10.0, 80.0]), ImageGeometry(lumen.shape), ends)
+    made = [c for c in cut.cuts if "voxels" in c]
+    assert len(made) == 1 and cut.cuts[-1]["refused"] == 1
+    assert cut.lumen[tuple(ends[0])] and cut.lumen[tuple(ends[1])] and cut.detached_voxels == 0
