@@ -120,6 +120,22 @@ def curve_tube_mask(
     return mask
 
 
+def _open_tube(points: np.ndarray, radius: np.ndarray, geometry: ImageGeometry, kind: str, **extra) -> Phantom:
+    """The phantom of an open tube round ``points`` with its truth (curve, radius, length, ends)."""
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    truth = {
+        "kind": kind,
+        "closed": False,
+        "centreline_lps": points.tolist(),
+        "radius_mm": radius.tolist(),
+        "length_mm": float(arc[-1]),
+        "rectum_lps": points[0].tolist(),
+        "caecum_lps": points[-1].tolist(),
+        **extra,
+    }
+    return Phantom(curve_tube_mask(points, radius, geometry), geometry, truth)
+
+
 def torus_phantom(
     *,
     spacing=DEFAULT_SPACING,
@@ -262,18 +278,7 @@ def tube_phantom(
     points, radius = tube_centreline(radius_range_mm=radius_range_mm, **curve)
     points = points + np.asarray(centre_lps, dtype=float)
     geometry = _grid_around(points, float(radius.max()) + margin_mm, spacing, direction)
-    mask = curve_tube_mask(points, radius, geometry)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-    truth = {
-        "kind": "tube",
-        "closed": False,
-        "centreline_lps": points.tolist(),
-        "radius_mm": radius.tolist(),
-        "length_mm": float(arc[-1]),
-        "rectum_lps": points[0].tolist(),
-        "caecum_lps": points[-1].tolist(),
-    }
-    return Phantom(mask, geometry, truth)
+    return _open_tube(points, radius, geometry, "tube")
 
 
 # An anatomically ordered colon frame in LPS mm (x: patient left, y: posterior, z: superior)
@@ -387,18 +392,7 @@ def colon_frame_phantom(
     """
     points, radius = colon_frame_centreline(scale, radius_scale)
     geometry = _grid_around(points, float(radius.max()) + margin_mm, spacing)
-    mask = curve_tube_mask(points, radius, geometry)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-    truth = {
-        "kind": "colon-frame",
-        "closed": False,
-        "centreline_lps": points.tolist(),
-        "radius_mm": radius.tolist(),
-        "length_mm": float(arc[-1]),
-        "rectum_lps": points[0].tolist(),
-        "caecum_lps": points[-1].tolist(),
-    }
-    return Phantom(mask, geometry, truth)
+    return _open_tube(points, radius, geometry, "colon-frame")
 
 
 def write_phantom(phantom: Phantom, path: str | Path) -> tuple[Path, Path]:
@@ -459,21 +453,10 @@ def touching_limbs_phantom(
     swell[first.shape[0] : first.shape[0] + bend.shape[0]] = 0.0
     radius = radius_mm + bulge_mm * swell
     geometry = _grid_around(points, float(radius.max()) + margin_mm, spacing)
-    mask = curve_tube_mask(points, radius, geometry)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-    truth = {
-        "kind": "touching-limbs",
-        "closed": False,
-        "centreline_lps": points.tolist(),
-        "radius_mm": radius.tolist(),
-        "length_mm": float(arc[-1]),
-        "rectum_lps": points[0].tolist(),
-        "caecum_lps": points[-1].tolist(),
-        "limb_gap_mm": limb_gap_mm,
-        "patch_mm": list(patch_mm),
-        "overlap_mm": 2.0 * (radius_mm + bulge_mm) - limb_gap_mm,
-    }
-    return Phantom(mask, geometry, truth)
+    overlap = 2.0 * (radius_mm + bulge_mm) - limb_gap_mm
+    return _open_tube(
+        points, radius, geometry, "touching-limbs", limb_gap_mm=limb_gap_mm, patch_mm=list(patch_mm), overlap_mm=overlap
+    )
 
 
 def haustra_phantom(
@@ -502,15 +485,4 @@ def haustra_phantom(
     phase = np.mod(arc, fold_period_mm) / fold_period_mm
     radius = radius * (1.0 - fold_depth * np.exp(-0.5 * ((phase - 0.5) / fold_width) ** 2))
     geometry = _grid_around(points, float(radius.max()) + margin_mm, spacing)
-    truth = {
-        "kind": "haustra",
-        "closed": False,
-        "centreline_lps": points.tolist(),
-        "radius_mm": radius.tolist(),
-        "length_mm": float(arc[-1]),
-        "rectum_lps": points[0].tolist(),
-        "caecum_lps": points[-1].tolist(),
-        "fold_depth": fold_depth,
-        "fold_period_mm": fold_period_mm,
-    }
-    return Phantom(curve_tube_mask(points, radius, geometry), geometry, truth)
+    return _open_tube(points, radius, geometry, "haustra", fold_depth=fold_depth, fold_period_mm=fold_period_mm)

@@ -63,6 +63,17 @@ def real_colon():
     return {"mask": REAL_COLON / "mask.nrrd", "points": np.asarray(path["points"]), "landmarks": path["landmarks"]}
 
 
+@pytest.fixture(scope="session")
+def real_colon_result(real_colon):
+    """The shared real colon through the default pipeline, with the reference endpoints."""
+    from ColonTextureLib import io, pipeline
+
+    points, landmarks = real_colon["points"], real_colon["landmarks"]
+    mask, geometry = io.image_to_array(io.read_image(real_colon["mask"]))
+    caecum = points[(landmarks["ICVc"] + landmarks["AO"]) // 2]
+    return pipeline.texture_mask(mask, geometry, rectum=points[0], caecum=caecum)
+
+
 def tcoords_of(polydata) -> tuple[np.ndarray, np.ndarray]:
     from vtk.util import numpy_support
 

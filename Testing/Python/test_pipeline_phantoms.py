@@ -128,13 +128,9 @@ def test_normals_point_into_the_lumen(tube_result, tube_phantom):
 
 
 @pytest.mark.real_data
-def test_real_colon_end_to_end(real_colon):
-    from ColonTextureLib import io
-
+def test_real_colon_end_to_end(real_colon, real_colon_result):
     points, landmarks = real_colon["points"], real_colon["landmarks"]
-    caecum = points[(landmarks["ICVc"] + landmarks["AO"]) // 2]
-    mask, geometry = io.image_to_array(io.read_image(real_colon["mask"]))
-    result = pipeline.texture_mask(mask, geometry, rectum=points[0], caecum=caecum)
+    result = real_colon_result
     reference = points[: landmarks["AO"]]
     distance, _ = cKDTree(reference).query(result.centreline.points)
     back, _ = cKDTree(result.centreline.points).query(reference)

@@ -116,13 +116,13 @@ def test_map_repair_removes_injected_folds_and_tears_and_keeps_the_rest(tube_res
 
 
 @pytest.mark.real_data
-def test_real_colon_is_made_genus_0_and_continuous(real_colon):
+def test_real_colon_is_made_genus_0_and_continuous(real_colon, real_colon_result):
     from ColonTextureLib import io
 
     points, landmarks = real_colon["points"], real_colon["landmarks"]
     caecum = points[(landmarks["ICVc"] + landmarks["AO"]) // 2]
     mask, geometry = io.image_to_array(io.read_image(real_colon["mask"]))
-    repaired = pipeline.texture_mask(mask, geometry, rectum=points[0], caecum=caecum)
+    repaired = real_colon_result
     kept = pipeline.texture_mask(
         mask, geometry, rectum=points[0], caecum=caecum, parameters=pipeline.Parameters(keep_handles=True)
     )
