@@ -297,8 +297,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if args.glb is None and args.obj is None:
         msg = "say what to write: --glb FILE and/or --obj FILE"
         raise InputError(msg)
-    if args.repeats is not None and args.repeats <= 0:
-        msg = "--repeats must be positive"
+    if args.repeats is not None and not (np.isfinite(args.repeats) and args.repeats > 0):
+        msg = f"--repeats must be a positive finite number, got {args.repeats}"
         raise InputError(msg)
     surface, _ = _read_run(args.dir)
     written = {}
@@ -481,6 +481,7 @@ def _write_abdomen(args: argparse.Namespace) -> int:
 
 
 DEMO_SIZE, DEMO_SPACING = (288, 288, 256), (1.25, 1.25, 1.75)  # the default field of view, coarser
+DEMO_FILES = ("ct.nrrd", "colon.png", "colon_two_texture.png", "endoscopic.png")
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -490,7 +491,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .outputs.render import render_png
     from .pipeline import run
     from .request import CaseRequest
-    from .runner import write_run
+    from .runner import RUN_FILES, check_targets, write_run
     from .synthetic.ct_phantom import abdomen_phantom
 
     start = time.perf_counter()
@@ -511,6 +512,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             progress=_progress(not args.quiet),
         )
     )
+    check_targets(args.out, [*RUN_FILES, "segmentation.nrrd", *DEMO_FILES])
     with atomic_output_dir(args.out) as staging:
         files = {"ct.nrrd": staging / "ct.nrrd"}
         sitk.WriteImage(phantom.geometry.to_sitk(phantom.mask), str(files["ct.nrrd"]), True)

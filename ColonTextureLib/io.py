@@ -188,17 +188,18 @@ def write_polydata(polydata: vtk.vtkPolyData, path: str | os.PathLike) -> Path:
     if writer_type is None:
         msg = f"cannot write '{path.suffix}' meshes (use one of {', '.join(_WRITERS)})"
         raise ValueError(msg)
-    writer = writer_type()
-    writer.SetFileName(str(path))
-    writer.SetInputData(polydata)
-    if isinstance(writer, vtk.vtkXMLPolyDataWriter):
-        writer.SetDataModeToBinary()
-        writer.SetCompressorTypeToZLib()
-    elif isinstance(writer, (vtk.vtkPolyDataWriter, vtk.vtkSTLWriter, vtk.vtkPLYWriter)):
-        writer.SetFileTypeToBinary()
-    if not writer.Write():
-        msg = f"could not write '{path}'"
-        raise OSError(msg)
+    with atomic_file(path) as temporary:
+        writer = writer_type()
+        writer.SetFileName(str(temporary))
+        writer.SetInputData(polydata)
+        if isinstance(writer, vtk.vtkXMLPolyDataWriter):
+            writer.SetDataModeToBinary()
+            writer.SetCompressorTypeToZLib()
+        elif isinstance(writer, (vtk.vtkPolyDataWriter, vtk.vtkSTLWriter, vtk.vtkPLYWriter)):
+            writer.SetFileTypeToBinary()
+        if not writer.Write():
+            msg = f"could not write '{path}'"
+            raise OSError(msg)
     return path
 
 
@@ -227,6 +228,25 @@ def write_json(value, path: str | os.PathLike) -> Path:
 
 
 @contextlib.contextmanager
+def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` (same suffix); on success it replaces ``path``, on
+    failure it is removed, so an existing file is never left truncated or half written."""
+    path = Path(path)
+    if path.is_dir():
+        msg = f"'{path}' is a folder; give a file name"
+        raise InputError(msg)
+    temporary = path.with_name(f".{path.stem}.partial-{os.getpid()}{''.join(path.suffixes[-1:])}")
+    try:
+        yield temporary
+        if not temporary.is_file():
+            msg = f"could not write '{path}'; check that its folder exists and is writable"
+            raise InputError(msg)
+        os.replace(temporary, path)
+    finally:
+        temporary.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
 def atomic_output_dir(out_dir: str | os.PathLike) -> Iterator[Path]:
     """Yield a staging folder; on success move its files into ``out_dir``, on failure delete it.
 
@@ -252,8 +272,9 @@ def atomic_output_dir(out_dir: str | os.PathLike) -> Iterator[Path]:
         # report.json last: it names the set, so a reader never sees it beside older files
         for item in sorted(staging.iterdir(), key=lambda item: item.name == REPORT_NAME):
             target = out_dir / item.name
-            if target.is_dir() and not target.is_symlink():
-                shutil.rmtree(target)
+            if target.is_dir() and not target.is_symlink():  # never delete a folder the tool did not write
+                msg = f"'{target}' is a folder where the run would write a file; move it or choose another --out"
+                raise InputError(msg)
             os.replace(item, target)
     finally:
         shutil.rmtree(staging, ignore_errors=True)

@@ -13,10 +13,46 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .report import Report
+from .report import REPORT_NAME, Report
 from .request import CaseRequest
 
-__all__ = ["run_to_folder", "write_run"]
+__all__ = ["RUN_FILES", "check_targets", "run_to_folder", "write_run"]
+
+RUN_FILES = ("colon.vtp", "centreline.vtp", REPORT_NAME)  # every run writes these
+CT_FILES = ("segmentation.nrrd",)
+VERSION_1_FILES = (*RUN_FILES, *CT_FILES)  # what a run wrote before reports named their outputs
+
+
+def check_targets(out_dir: str | os.PathLike, names) -> None:
+    """Refuse to replace anything in ``out_dir`` that this tool did not write.
+
+    A target taken by a folder, or by a file that the folder's ``report.json`` does not name as
+    one of the tool's outputs, stops the run before any work (the user's files stay as they are).
+
+    Raises
+    ------
+    InputError
+        Naming the file or folder in the way.
+    """
+    out_dir = Path(out_dir)
+    if not out_dir.is_dir():
+        return
+    try:
+        report = Report.read(out_dir)
+        owned = {REPORT_NAME, *report.outputs, *(VERSION_1_FILES if report.report_version < 2 else ())}
+    except InputError:
+        owned = set()
+    for name in names:
+        target = out_dir / name
+        if target.is_dir() and not target.is_symlink():
+            msg = f"'{target}' is a folder, where the run would write its {name}; move it or choose another --out"
+            raise InputError(msg)
+        if (target.exists() or target.is_symlink()) and name not in owned:
+            msg = (
+                f"'{target}' exists and was not written by colontexture (no report.json in '{out_dir}' names it); "
+                "move it or choose another --out"
+            )
+            raise InputError(msg)
 
 
 def write_run(result, folder: Path, *, report_html: bool = False, extra: dict[str, Path] | None = None) -> Report:
@@ -77,6 +113,10 @@ def run_to_folder(request: CaseRequest, out_dir: str | os.PathLike, *, report_ht
     if out_dir.exists() and not out_dir.is_dir():
         msg = f"--out '{out_dir}' exists and is not a folder"
         raise InputError(msg)
+    from .evaluation.qc import QC_FILES
+
+    extra = (CT_FILES if request.mode != "mask" else ()) + (QC_FILES if report_html else ())
+    check_targets(out_dir, [*RUN_FILES, *extra])
     result = run(request)
     with atomic_output_dir(out_dir) as staging:
         return write_run(result, staging, report_html=report_html)

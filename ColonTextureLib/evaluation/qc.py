@@ -22,7 +22,7 @@ from ..outputs.render import render_png, resources_dir
 from ..report import Report
 from . import quality
 
-__all__ = ["CHECKS", "write_qc_report"]
+__all__ = ["CHECKS", "QC_FILES", "write_qc_report"]
 
 # (report key, label, limit, how to compare): what "fit for the simulator" means here
 CHECKS = (
@@ -40,6 +40,7 @@ _FIGURES = (
     "qc_histograms.png",
     "qc_centreline.png",
 )
+QC_FILES = ("report.html", *_FIGURES)  # what write_qc_report writes into a run folder
 
 
 def _arrays(surface: vtk.vtkPolyData):

@@ -28,6 +28,7 @@ import vtk
 from vtk.util import numpy_support
 
 from ..arrays import wrap
+from ..io import atomic_file
 from ..stages.tcoords import mirrored_u, rotated_u
 from .render import resources_dir, v_repeats_of
 
@@ -111,7 +112,8 @@ def write_glb(
     )
     gltf.set_binary_blob(binary.blob())
     path = Path(path)
-    gltf.save_binary(str(path))
+    with atomic_file(path) as temporary:
+        gltf.save_binary(str(temporary))
     return path
 
 
@@ -215,7 +217,8 @@ def write_obj(
     s = 0.5 * u
     t = arrays["uv"][:, 1][triangles] * repeats
     texture_file = path.with_name(f"{path.stem}_{texture}.png")
-    shutil.copyfile(resources_dir() / "Textures" / f"{texture}.png", texture_file)
+    with atomic_file(texture_file) as temporary:
+        shutil.copyfile(resources_dir() / "Textures" / f"{texture}.png", temporary)
     mtl = path.with_suffix(".mtl")
     material = [
         "# ColonTexture",
@@ -226,9 +229,10 @@ def write_obj(
         "Ns 20",
         f"map_Kd {texture_file.name}",
     ]
-    mtl.write_text("\n".join(material) + "\n")
+    with atomic_file(mtl) as temporary:
+        temporary.write_text("\n".join(material) + "\n")
     corner_uv = np.stack([s.reshape(-1), t.reshape(-1)], axis=1)
-    with open(path, "w") as handle:
+    with atomic_file(path) as temporary, open(temporary, "w") as handle:
         handle.write(
             "# ColonTexture colon surface, LPS millimetres; UVs per face corner, seam-free with a repeating texture\n"
         )

@@ -157,10 +157,13 @@ def write_png(image: np.ndarray, path: str | Path) -> Path:
     data.SetDimensions(image.shape[1], image.shape[0], 1)
     scalars = numpy_support.numpy_to_vtk(image.reshape(-1, image.shape[2]), deep=True)
     data.GetPointData().SetScalars(scalars)
-    writer = vtk.vtkPNGWriter()
-    writer.SetFileName(str(path))
-    writer.SetInputData(data)
-    writer.Write()
+    from ..io import atomic_file
+
+    with atomic_file(path) as temporary:  # VTK reports a failed write only on its error stream
+        writer = vtk.vtkPNGWriter()
+        writer.SetFileName(str(temporary))
+        writer.SetInputData(data)
+        writer.Write()
     return path
 
 

@@ -177,3 +177,37 @@ def test_export_succeeds_where_the_report_cannot_be_rewritten(tube_folder, tmp_p
     (copy / "report.json").write_text('{"not": "a report"}')
     assert main(["export", str(copy), "--glb", str(tmp_path / "c.glb")]) == 0
     assert (tmp_path / "c.glb").stat().st_size > 0
+
+
+def test_a_run_never_replaces_what_it_did_not_write(small_tube, tmp_path):
+    from ColonTextureLib.cli import main
+
+    _, mask_path = small_tube
+    out = tmp_path / "out"
+    (out / "colon.vtp").mkdir(parents=True)
+    (out / "colon.vtp" / "notes.txt").write_text("mine")
+    args = ["run", str(mask_path), "--mask", "--out", str(out), "--quiet"]
+    assert main(args) == 2 and (out / "colon.vtp" / "notes.txt").read_text() == "mine"
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "centreline.vtp").write_text("a file of the user's")
+    assert main([*args[:-3], "--out", str(other), "--quiet"]) == 2
+    assert (other / "centreline.vtp").read_text() == "a file of the user's"
+    # the tool's own earlier outputs (named in its report.json) are replaced
+    again = tmp_path / "again"
+    assert main([*args[:-3], "--out", str(again), "--quiet"]) == 0
+    assert main([*args[:-3], "--out", str(again), "--quiet", "--decimation", "0.5"]) == 0
+    assert Report.read(again).parameters["decimation"] == 0.5
+
+
+def test_export_validates_before_touching_a_good_file(tube_folder, tmp_path):
+    from ColonTextureLib.cli import main
+
+    _, folder, _ = tube_folder
+    glb = tmp_path / "y.glb"
+    assert main(["export", str(folder), "--glb", str(glb)]) == 0
+    good = glb.read_bytes()
+    for bad in ("nan", "inf", "-1"):
+        assert main(["export", str(folder), "--glb", str(glb), "--repeats", bad]) == 2
+        assert glb.read_bytes() == good
+    assert not list(tmp_path.glob(".*partial*"))
