@@ -35,6 +35,7 @@ from .errors import InputError
 
 __all__ = ["Case", "case_request", "local_workers", "read_cases", "run_batch", "run_case", "summarise"]
 
+MANIFEST_COLUMNS = ("id", "input", "mode", "rectum", "caecum", "seeds", "parameters")
 ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # a case id is a folder name under ROOT
 RESERVED_IDS = ("summary.csv", "summary.json")
 ATTEMPTS = ".attempts"  # bookkeeping folder inside ROOT while a batch runs
@@ -105,10 +106,21 @@ def read_cases(source: str | os.PathLike) -> list[Case]:
             msg = f"'{source}' holds no image files or DICOM folders"
             raise InputError(msg)
         return cases
-    with open(source, newline="") as handle:
-        rows = list(csv.DictReader(handle))
+    try:
+        with open(source, newline="", encoding="utf-8-sig") as handle:  # Excel writes a byte-order mark
+            rows = list(csv.DictReader(handle))
+    except UnicodeDecodeError as error:
+        msg = f"'{source}' is not UTF-8 text (byte {error.start}); save the manifest as UTF-8 CSV"
+        raise InputError(msg) from error
     if not rows or "id" not in rows[0] or "input" not in rows[0]:
         msg = f"'{source}' must be a CSV with at least the columns id and input"
+        raise InputError(msg)
+    unknown = sorted(set(rows[0]) - set(MANIFEST_COLUMNS) - {None})
+    if unknown:
+        msg = (
+            f"'{source}' has unknown column(s) {', '.join(unknown)}; the columns are {', '.join(MANIFEST_COLUMNS)} "
+            "(position, closed and roi go in the parameters JSON)"
+        )
         raise InputError(msg)
     cases, seen = [], set()
     for number, row in enumerate(rows, start=2):
@@ -150,6 +162,18 @@ def read_cases(source: str | os.PathLike) -> list[Case]:
     return cases
 
 
+def _boolean(value, name: str) -> bool:
+    """A manifest boolean: true/false (JSON), or the words true/false, yes/no, 1/0."""
+    if isinstance(value, bool):
+        return value
+    words = {"true": True, "yes": True, "1": True, "false": False, "no": False, "0": False}
+    text = str(value).strip().lower()
+    if text not in words:
+        msg = f"{name} must be true or false, got {value!r}"
+        raise InputError(msg)
+    return words[text]
+
+
 def case_request(case: Case):
     """The :class:`~ColonTextureLib.request.CaseRequest` of a manifest row (what ``colontexture run`` would get)."""
     from .parameters import Parameters
@@ -170,7 +194,7 @@ def case_request(case: Case):
         caecum=case.caecum,
         seeds=case.seeds,
         position=case.parameters.get("position"),
-        closed=bool(case.parameters.get("closed", False)),
+        closed=_boolean(case.parameters.get("closed", False), "closed"),
         roi=case.parameters.get("roi"),
         parameters=Parameters(**{k: v for k, v in case.parameters.items() if k in pipeline_names}),
         segmentation_parameters=SegmentationParameters(

@@ -108,6 +108,50 @@ def _first_line(error: Exception) -> str:
     return (useful or lines or ["unknown error"])[-1][:300]
 
 
+def _existing_input(path: str | os.PathLike) -> Path:
+    """An input path that exists and is a regular file or a folder (a FIFO or device would hang a reader)."""
+    path = Path(path)
+    if not path.exists():
+        msg = f"'{path}' does not exist"
+        raise InputError(msg)
+    if not (path.is_file() or path.is_dir()):
+        msg = f"'{path}' is not a regular file or a folder (a pipe or device?); give an image file or a DICOM folder"
+        raise InputError(msg)
+    return path
+
+
+NIFTI_HEADER_BYTES = 348
+
+
+def _check_nifti_payload(path: Path) -> None:
+    """Refuse a truncated NIfTI-1 file: SimpleITK fills the missing voxels with zeros and says nothing."""
+    import gzip
+    import struct
+
+    opener = gzip.open if path.name.lower().endswith(".gz") else open
+    try:
+        with opener(path, "rb") as handle:
+            header = handle.read(NIFTI_HEADER_BYTES)
+            if len(header) < NIFTI_HEADER_BYTES:
+                msg = f"'{path}' is truncated: its NIfTI header is incomplete"
+                raise InputError(msg)
+            order = "<" if struct.unpack("<i", header[:4])[0] == NIFTI_HEADER_BYTES else ">"
+            dims = struct.unpack(order + "8h", header[40:56])
+            bitpix = struct.unpack(order + "h", header[72:74])[0]
+            offset = int(struct.unpack(order + "f", header[108:112])[0])
+            count = int(np.prod([max(d, 1) for d in dims[1 : 1 + max(0, min(dims[0], 7))]]))
+            need = offset + count * bitpix // 8
+            have = NIFTI_HEADER_BYTES
+            for block in iter(lambda: handle.read(1 << 22), b""):
+                have += len(block)
+    except (OSError, EOFError, struct.error) as error:  # a truncated .gz stream ends early
+        msg = f"'{path}' is truncated or damaged ({type(error).__name__}); export it again"
+        raise InputError(msg) from error
+    if have < need:
+        msg = f"'{path}' is truncated: its header promises {need} bytes of image, the file holds {have}"
+        raise InputError(msg)
+
+
 def read_image(path: str | os.PathLike) -> sitk.Image:
     """Read a 3D scalar image (any SimpleITK format) or a DICOM series folder.
 
@@ -122,13 +166,12 @@ def read_image(path: str | os.PathLike) -> sitk.Image:
     Traceback (most recent call last):
     InputError: '/no/such/file.nrrd' does not exist
     """
-    path = Path(path)
-    if not path.exists():
-        msg = f"'{path}' does not exist"
-        raise InputError(msg)
+    path = _existing_input(path)
     if path.is_dir():
         image = _dicom_series(path)
     else:
+        if path.name.lower().endswith((".nii", ".nii.gz")):
+            _check_nifti_payload(path)
         try:
             image = sitk.ReadImage(str(path))
         except RuntimeError as error:
@@ -150,7 +193,11 @@ def image_to_array(image: sitk.Image) -> tuple[np.ndarray, ImageGeometry]:
         bad = int(np.count_nonzero(~np.isfinite(array)))
         msg = f"the image has {bad} non-finite (NaN or infinite) voxels; fix or mask them"
         raise InputError(msg)
-    return array, ImageGeometry.from_sitk(image)
+    try:
+        return array, ImageGeometry.from_sitk(image)
+    except ValueError as error:  # a non-orthonormal direction, a NaN origin, a zero spacing
+        msg = f"the image's geometry is not usable: {error}"
+        raise InputError(msg) from error
 
 
 def input_sha256(path: str | os.PathLike) -> str:
@@ -282,10 +329,7 @@ def atomic_output_dir(out_dir: str | os.PathLike) -> Iterator[Path]:
 
 def image_information(path: str | os.PathLike) -> dict:
     """Size, spacing and the DICOM patient position of an image, from its header alone (no pixels read)."""
-    path = Path(path)
-    if not path.exists():
-        msg = f"'{path}' does not exist"
-        raise InputError(msg)
+    path = _existing_input(path)
     reader = sitk.ImageFileReader()
     if path.is_dir():
         series = sitk.ImageSeriesReader.GetGDCMSeriesIDs(str(path))

@@ -202,6 +202,19 @@ def _read(request: CaseRequest):
     return image, sha256, position.image_position_code(image) or code
 
 
+PLAUSIBLE_SPACING_MM = (0.05, 20.0)  # CT voxels: finer is microscopy or metres read as millimetres
+
+
+def _check_spacing(geometry: ImageGeometry) -> None:
+    low, high = PLAUSIBLE_SPACING_MM
+    spacing = np.asarray(geometry.spacing)
+    if spacing.min() < low or spacing.max() > high:
+        shown = " x ".join(f"{s:g}" for s in spacing)
+        hint = " (metres? the file must give millimetres)" if spacing.max() < low else ""
+        msg = f"the voxel spacing {shown} mm is outside {low:g}-{high:g} mm, implausible for a CT{hint}"
+        raise InputError(msg)
+
+
 def load(request: CaseRequest) -> LoadedCase:
     """Read (or take) the request's voxels, decide the mode and the patient position.
 
@@ -228,6 +241,7 @@ def load(request: CaseRequest) -> LoadedCase:
             raise TypeError(msg)
         image, sha256, code = _read(request)
         array, geometry = image_to_array(image)
+    _check_spacing(geometry)
     mode = request.mode or ("mask" if looks_binary(array) else "ct")
     request.check_mode(mode)
     chosen, source = position.choose(request.position, code)
