@@ -17,6 +17,8 @@ from pathlib import Path
 sys.path.insert(0, os.path.dirname(__file__))
 from common import run_child, table
 
+from ColonTextureLib.pipeline import STAGES
+
 CACHE = Path(tempfile.gettempdir()) / "colontexture-benchmark-abdomen.nrrd"
 
 GENERATE = f"""
@@ -66,7 +68,7 @@ def main() -> None:
     ]
     stages += [(k, k[4:-2].replace("_", " ")) for k in result if k.startswith("seg_")]
     stages += [
-        (f"{s}_s", s) for s in ("prepare", "surface", "centreline", "laplace", "correspondence", "texture", "quality")
+        (f"{s}_s", s) for s in STAGES
     ]
     stages += [("lumen_voxels", "lumen voxels"), ("triangles", "triangles"), ("folded", "folded"), ("tears", "tears")]
     print(table([result], stages))
