@@ -249,6 +249,7 @@ class _Traced:
     surface_distance: np.ndarray | None  # the distance map on the lumen grid, when traced there
     cuts: list  # the contacts the first path went through, cut before the last trace
     end_voxels: list  # rectum and caecum voxels on the lumen grid (they must stay connected)
+    detached_voxels: int = 0  # lumen the shortcut cuts separated from the ends (dropped)
 
 
 @dataclass
@@ -299,7 +300,7 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
         )
 
     with timer("handles"):
-        handles = _HandleRepair(list(traced.cuts), 0)
+        handles = _HandleRepair(list(traced.cuts), traced.detached_voxels)
         if repair_handles:
             lumen, correspondence = _cut_contacts(
                 prepared, traced, domain, correspondence, centre_lps, handles, parameters
@@ -570,6 +571,7 @@ def _trace_centreline(prepared: _Prepared, closed: bool, parameters: Parameters,
     """
     grid = prepared.geometry
     cuts: list[dict] = []
+    detached = 0
     for attempt in range(MAX_SHORTCUT_ROUNDS + 1):
         lumen = prepared.lumen
         factor = parameters.centreline_grid or (2 if np.count_nonzero(lumen) > AUTO_COARSE_CENTRELINE_VOXELS else 1)
@@ -586,6 +588,7 @@ def _trace_centreline(prepared: _Prepared, closed: bool, parameters: Parameters,
         if cut is None or not cut.cuts:
             break
         cuts += cut.cuts
+        detached += cut.detached_voxels
         prepared.lumen = cut.lumen
     extension = {"rectum_mm": 0.0, "caecum_mm": 0.0}
     if parameters.extend_ends and not closed:
@@ -603,7 +606,7 @@ def _trace_centreline(prepared: _Prepared, closed: bool, parameters: Parameters,
     )
     for cut in cuts:  # the stretches a shortcut cut separates: where its neck lies on the new centreline
         cut["s_mm"] = _two_arcs_near(centreline, np.asarray(cut["position_lps"]), 2.0 * cut["neck_mm"] + 5.0)
-    return _Traced(centreline, factor, extension, distance if factor == 1 else None, cuts, ends)
+    return _Traced(centreline, factor, extension, distance if factor == 1 else None, cuts, ends, detached)
 
 
 def _two_arcs_near(centreline: centreline_stage.Centreline, point: np.ndarray, reach_mm: float) -> list[float]:

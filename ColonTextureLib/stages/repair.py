@@ -53,10 +53,8 @@ def defects(points, triangles, edges, u, v, centreline, *, jump_limit: float) ->
     torn = quality.tear_edges(points, edges, u, v, radius, length_mm=centreline.length, closed=closed)
     along, around = edge_jumps(points, edges, u, v, radius, length_mm=centreline.length, closed=closed)
     steep = (along > jump_limit) | (around > jump_limit)
-    bad = np.zeros(len(points), dtype=bool)
-    bad[triangles[folded | degenerate].reshape(-1)] = True
-    bad[edges[torn | steep].reshape(-1)] = True
     broken_triangles, broken_edges = folded | degenerate, torn
+    bad = _touched(len(points), triangles, edges, broken_triangles, broken_edges | steep)
     counts = {
         "folded": int(folded.sum()),
         "degenerate": int(degenerate.sum()),
@@ -74,6 +72,14 @@ def defects(points, triangles, edges, u, v, centreline, *, jump_limit: float) ->
         "radius": radius,
         "counts": counts,
     }
+
+
+def _touched(count: int, triangles, edges, bad_triangles, bad_edges) -> np.ndarray:
+    """Vertices of the given triangles and edges."""
+    touched = np.zeros(count, dtype=bool)
+    touched[triangles[bad_triangles].reshape(-1)] = True
+    touched[edges[bad_edges].reshape(-1)] = True
+    return touched
 
 
 def mean_value_weights(points: np.ndarray, triangles: np.ndarray) -> sparse.csr_matrix:
@@ -209,7 +215,8 @@ def repair_map(
     first = defects(points, triangles, edges, u, v, centreline, jump_limit=jump_limit)
     current = first
     new_u, new_v = u, v
-    seeds = defects(points, triangles, edges, u, v, centreline, jump_limit=detect_limit)["vertices"]
+    steeper = np.maximum(first["along"], first["around"]) > detect_limit
+    seeds = _touched(n, triangles, edges, first["broken_triangles"], first["broken_edges"] | steeper)
     region = _grow(seeds, adjacency, rings)
     history = []
     for round_index in range(max_rounds):
@@ -232,7 +239,7 @@ def repair_map(
         if not current["vertices"].any():
             break
         region = _grow(current["vertices"], adjacency, rings + grow_per_round * (round_index + 1))
-    final = defects(points, triangles, edges, new_u, new_v, centreline, jump_limit=jump_limit)
+    final = current  # the defects of the map kept
     dv = np.abs(wrap(new_v - v, 1.0) if closed else new_v - v) * centreline.length
     du = np.abs(wrap(new_u - u, 2.0)) * np.pi * final["radius"]
     changed = (dv > 1e-6) | (du > 1e-6)
