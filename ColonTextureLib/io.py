@@ -51,6 +51,7 @@ def _dicom_series(folder: Path) -> sitk.Image:
         msg = f"'{folder}' holds {len(series)} DICOM series ({shown}); put one series per folder"
         raise InputError(msg)
     files = reader.GetGDCMSeriesFileNames(str(folder), series[0])
+    _check_dicom_files(folder, files)
     if len(files) < 2:
         msg = f"the DICOM series in '{folder}' has {len(files)} slice; a 3D volume needs at least 2"
         raise InputError(msg)
@@ -67,6 +68,39 @@ def _dicom_series(folder: Path) -> sitk.Image:
     if position:
         image.SetMetaData("0018|5100", position)
     return image
+
+
+NOT_DICOM_SUFFIXES = (".txt", ".md", ".json", ".xml", ".csv", ".html", ".pdf", ".png", ".jpg", ".jpeg", ".log", ".ini")
+NOT_DICOM_NAMES = ("dicomdir", "thumbs.db", "desktop.ini")
+
+
+def _check_dicom_files(folder: Path, files) -> None:
+    """Refuse a series folder holding files GDCM could not read as slices (it leaves them out silently).
+
+    Hidden files, ``DICOMDIR`` and files with a non-image suffix (notes, exports) are ignored.
+
+    Raises
+    ------
+    InputError
+        Naming the unreadable files.
+    """
+    used = {Path(name).name for name in files}
+    unreadable = sorted(
+        item.name
+        for item in folder.iterdir()
+        if item.is_file()
+        and item.name not in used
+        and not item.name.startswith(".")
+        and item.name.lower() not in NOT_DICOM_NAMES
+        and not item.name.lower().endswith(NOT_DICOM_SUFFIXES)
+    )
+    if unreadable:
+        shown = ", ".join(unreadable[:5]) + (f" and {len(unreadable) - 5} more" if len(unreadable) > 5 else "")
+        msg = (
+            f"the DICOM series in '{folder}' has {len(unreadable)} unreadable file(s) ({shown}): damaged or "
+            "truncated slices, or files of another kind; export the complete series again (or move them out)"
+        )
+        raise InputError(msg)
 
 
 def _check_dicom_spacing(files) -> None:

@@ -90,3 +90,38 @@ def test_manifests_are_read_strictly(tmp_path):
     assert case_request(Case(**base, parameters={"closed": "Yes"})).closed is True
     with pytest.raises(InputError, match="closed must be true or false"):
         case_request(Case(**base, parameters={"closed": "maybe"}))
+
+
+def _dicom_series(folder, slices: int = 8):
+    """A small synthetic DICOM series (24 x 24 x ``slices``, 1.5 mm), one file per slice."""
+    import numpy as np
+
+    folder.mkdir()
+    writer = sitk.ImageFileWriter()
+    writer.KeepOriginalImageUIDOn()
+    rng = np.random.default_rng(0)
+    for k in range(slices):
+        image = sitk.GetImageFromArray(rng.integers(-1000, 100, (24, 24)).astype(np.int16))
+        image.SetSpacing((1.5, 1.5))
+        tags = {
+            "0008|0060": "CT", "0020|000d": "1.2.3", "0020|000e": "1.2.3.4", "0020|0032": f"0\\0\\{1.5 * k}",
+            "0020|0037": "1\\0\\0\\0\\1\\0", "0020|0013": str(k + 1), "0008|0018": f"1.2.3.4.{k + 1}",
+        }  # fmt: skip
+        for tag, value in tags.items():
+            image.SetMetaData(tag, value)
+        writer.SetFileName(str(folder / f"slice{k:03d}.dcm"))
+        writer.Execute(image)
+    return sorted(folder.iterdir())
+
+
+@pytest.mark.parametrize("which", ["last", "middle"])
+def test_a_dicom_series_with_a_corrupt_slice_is_refused_by_name(tmp_path, capsys, which):
+    from ColonTextureLib.io import read_image
+
+    files = _dicom_series(tmp_path / "series")
+    (tmp_path / "series" / "README.txt").write_text("notes beside the series are ignored")
+    assert read_image(tmp_path / "series").GetSize() == (24, 24, 8)
+    broken = files[-1] if which == "last" else files[len(files) // 2]
+    data = broken.read_bytes()
+    broken.write_bytes(data[: len(data) - 100])  # a slice cut short: GDCM leaves it out of the series
+    _refused(capsys, ["run", str(tmp_path / "series")], broken.name, tmp_path / "out")
