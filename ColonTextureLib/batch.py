@@ -206,13 +206,11 @@ def case_request(case: Case):
 def _up_to_date(request, folder: Path) -> bool:
     """Whether ``folder`` holds a complete run of this very request (same input checksum, every option)."""
     from .io import input_sha256
-    from .report import Report
+    from .runner import read_complete_run
 
     try:
-        report = Report.read(folder)
-    except InputError:
-        return False
-    if not report.outputs or not all((folder / name).is_file() for name in report.outputs):
+        report = read_complete_run(folder)
+    except InputError:  # missing, or incomplete (an interrupted run): absent
         return False
     wanted = json.loads(json.dumps(request.fingerprint(input_sha256(request.path), report.input.mode)))
     return report.request == wanted
@@ -238,8 +236,6 @@ def run_case(case: Case, root: str, force: bool = False, threads: int | None = N
     marker.parent.mkdir(parents=True, exist_ok=True)
     attempts = json.loads(marker.read_text())["attempts"] + 1 if marker.is_file() else 1
     marker.write_text(json.dumps({"attempts": attempts, "pid": os.getpid()}))
-    for stale in Path(root).glob(f".{case.id}.partial-*"):  # left by an attempt whose worker was killed
-        shutil.rmtree(stale, ignore_errors=True)
     record = {
         "id": case.id,
         "input": case.input,

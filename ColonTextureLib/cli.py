@@ -7,15 +7,19 @@ Exit status: 0 on success, 2 on bad input or arguments (one ``error: ...`` line 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import os
+import signal
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from . import __version__
-from .errors import InputError
+from .errors import CancelledError, InputError
 from .outputs import METHODS, USER_TEXTURES, VIEWS
 from .position import POSITIONS
 
@@ -26,6 +30,14 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str):
         sys.stderr.write(f"error: {message} (see '{self.prog} --help')\n")
         raise SystemExit(2)
+
+
+def _path(text: str) -> Path:
+    """A file or folder argument; an empty one (``--out ""``) is refused rather than read as the current folder."""
+    if not text.strip():
+        msg = "an empty path; give a file or folder name"
+        raise argparse.ArgumentTypeError(msg)
+    return Path(text)
 
 
 def _point(name: str):
@@ -99,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Texture a colon: writes colon.vtp, centreline.vtp and report.json to DIR.",
     )
     run.add_argument("input", help="image file readable by SimpleITK (.nrrd, .nii.gz, .mha, ...) or a DICOM folder")
-    run.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
+    run.add_argument("--out", required=True, type=_path, metavar="DIR", help="output folder")
     run.add_argument("--mask", action="store_true", help="the input is a binary colon mask (nonzero = lumen)")
     run.add_argument("--rectum", **_point("rectum"))
     run.add_argument("--caecum", **_point("caecum"))
@@ -133,7 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     phantom = commands.add_parser("phantom", help="write an analytic phantom mask and its truth JSON")
     phantom.add_argument("kind", choices=("torus", "tube", "abdomen"))
-    phantom.add_argument("--out", required=True, type=Path, metavar="FILE", help="mask file (.nrrd, .nii.gz, .mha)")
+    phantom.add_argument("--out", required=True, type=_path, metavar="FILE", help="mask file (.nrrd, .nii.gz, .mha)")
     phantom.add_argument(
         "--spacing",
         nargs=3,
@@ -171,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo = commands.add_parser("demo", help="build a synthetic CT colonography scan, run the whole pipeline, render it")
     demo.add_argument(
         "--out",
-        type=Path,
+        type=_path,
         default=Path("colontexture-demo"),
         metavar="DIR",
         help="output folder (default ./colontexture-demo)",
@@ -182,8 +194,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="render a run's colon.vtp off screen to a PNG",
         description="Render DIR/colon.vtp with the two-texture shading (or another method).",
     )
-    render.add_argument("dir", type=Path, help="a folder written by 'colontexture run'")
-    render.add_argument("--png", required=True, type=Path, metavar="FILE", help="output PNG")
+    render.add_argument("dir", type=_path, help="a folder written by 'colontexture run'")
+    render.add_argument("--png", required=True, type=_path, metavar="FILE", help="output PNG")
     render.add_argument(
         "--method",
         default="two-texture",
@@ -196,7 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--size", nargs=2, type=int, default=(800, 600), metavar=("W", "H"))
 
     report = commands.add_parser("report", help="write the visual quality report DIR/report.html of a run")
-    report.add_argument("dir", type=Path, help="a folder written by 'colontexture run'")
+    report.add_argument("dir", type=_path, help="a folder written by 'colontexture run'")
 
     batch = commands.add_parser(
         "batch",
@@ -209,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     batch.add_argument("manifest", help="manifest CSV, or a folder of inputs (one case per file or DICOM folder)")
-    batch.add_argument("--out", required=True, type=Path, metavar="ROOT", help="output root folder")
+    batch.add_argument("--out", required=True, type=_path, metavar="ROOT", help="output root folder")
     batch.add_argument(
         "--workers",
         type=int,
@@ -227,21 +239,25 @@ def build_parser() -> argparse.ArgumentParser:
     batch.add_argument("--quiet", action="store_true", help="no progress bar")
 
     export = commands.add_parser("export", help="write simulator files (glTF binary, OBJ) from a run's colon.vtp")
-    export.add_argument("dir", type=Path, help="a folder written by 'colontexture run'")
-    export.add_argument("--glb", type=Path, metavar="FILE", help="glTF 2.0 binary with both texture-coordinate sets")
-    export.add_argument("--obj", type=Path, metavar="FILE", help="OBJ + MTL with one UV set (repeating texture)")
+    export.add_argument("dir", type=_path, help="a folder written by 'colontexture run'")
+    export.add_argument("--glb", type=_path, metavar="FILE", help="glTF 2.0 binary with both texture-coordinate sets")
+    export.add_argument("--obj", type=_path, metavar="FILE", help="OBJ + MTL with one UV set (repeating texture)")
     export.add_argument("--texture", default="mucosa", choices=USER_TEXTURES)
     export.add_argument("--repeats", type=float, default=None, help="texture repeats along V (default: from the mesh)")
+    for command in commands.choices.values():
+        command.add_argument(
+            "--verbose", action="store_true", help="also print what the libraries (VTK, ITK, GDCM) said on the way"
+        )
     return parser
 
 
 def _read_run(folder: Path, *, centreline: bool = False):
+    """A complete run folder's surface (and centreline); an incomplete one is refused."""
     from .io import read_polydata
+    from .runner import read_complete_run
 
+    read_complete_run(folder)
     colon = folder / "colon.vtp"
-    if not colon.is_file():
-        msg = f"'{folder}' has no colon.vtp; give a folder written by 'colontexture run'"
-        raise InputError(msg)
     surface = read_polydata(colon)
     if surface.GetPointData().GetTCoords() is None:
         msg = f"'{colon}' has no texture coordinates"
@@ -256,6 +272,7 @@ def _read_run(folder: Path, *, centreline: bool = False):
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
+    from .io import check_output_file
     from .outputs.render import render_png
 
     if not 0.0 <= args.v <= 1.0:
@@ -264,6 +281,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     if min(args.size) < 16 or max(args.size) > 8192:
         msg = f"--size must be between 16 and 8192 pixels, got {args.size}"
         raise InputError(msg)
+    check_output_file(args.png, "--png")
     surface, line = _read_run(args.dir, centreline=args.view == "endoscopic")
     args.png.parent.mkdir(parents=True, exist_ok=True)
     render_png(
@@ -292,6 +310,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
+    from .io import check_output_file
     from .outputs.export import write_glb, write_obj
 
     if args.glb is None and args.obj is None:
@@ -300,6 +319,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if args.repeats is not None and not (np.isfinite(args.repeats) and args.repeats > 0):
         msg = f"--repeats must be a positive finite number, got {args.repeats}"
         raise InputError(msg)
+    for flag, path in (("--glb", args.glb), ("--obj", args.obj)):
+        if path is not None:
+            check_output_file(path, flag)
     surface, _ = _read_run(args.dir)
     written = {}
     if args.glb is not None:
@@ -413,6 +435,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         parameters=_parameters_from(args),
         segmentation_parameters=_segmentation_parameters_from(args),
         progress=_progress(not args.quiet),
+        cancel=_signalled,
     )
     report = run_to_folder(request, args.out, report_html=args.report_html)
     if not args.quiet:
@@ -491,10 +514,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .outputs.render import render_png
     from .pipeline import run
     from .request import CaseRequest
-    from .runner import RUN_FILES, check_targets, write_run
+    from .runner import RUN_FILES, prepare_output_folder, previous_outputs, write_run
     from .synthetic.ct_phantom import abdomen_phantom
 
     start = time.perf_counter()
+    prepare_output_folder(args.out, [*RUN_FILES, "segmentation.nrrd", *DEMO_FILES])
     if not args.quiet:
         sys.stderr.write(
             f"building a synthetic CT colonography scan ({DEMO_SIZE[0]} x {DEMO_SIZE[1]} x {DEMO_SIZE[2]}, "
@@ -510,10 +534,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             caecum=phantom.truth["caecum_lps"],
             description="built-in synthetic CT colonography scan",
             progress=_progress(not args.quiet),
+            cancel=_signalled,
         )
     )
-    check_targets(args.out, [*RUN_FILES, "segmentation.nrrd", *DEMO_FILES])
-    with atomic_output_dir(args.out) as staging:
+    with atomic_output_dir(args.out, previous=previous_outputs) as staging:
         files = {"ct.nrrd": staging / "ct.nrrd"}
         sitk.WriteImage(phantom.geometry.to_sitk(phantom.mask), str(files["ct.nrrd"]), True)
         for name, options in (
@@ -581,22 +605,95 @@ def main(argv: list[str] | None = None) -> int:
         "report": _cmd_report,
         "batch": _cmd_batch,
     }
+    _SIGNALLED.clear()
+    handled = (signal.SIGINT, signal.SIGTERM)
+    previous = {signum: signal.signal(signum, _interrupt) for signum in handled} if _main_thread() else {}
     try:
-        return handlers[args.command](args)
+        with _library_output_captured(verbose=getattr(args, "verbose", False)):
+            return handlers[args.command](args)
     except InputError as error:
         _clear_progress()
         sys.stderr.write(f"error: {error}\n")
         return 2
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, CancelledError) as interruption:
         _clear_progress()
-        sys.stderr.write("error: interrupted\n")
-        return 130
+        signum = _SIGNALLED[0] if _SIGNALLED else signal.SIGINT
+        if isinstance(interruption, CancelledError) and not _SIGNALLED:
+            sys.stderr.write(f"error: unexpected failure (cancelled: {interruption}); please report it\n")
+            return 1
+        sys.stderr.write(f"error: {'terminated' if signum == signal.SIGTERM else 'interrupted'}\n")
+        return 128 + signum
     except Exception as error:
         _clear_progress()
         sys.stderr.write(f"error: unexpected failure ({type(error).__name__}: {error}); please report it\n")
         return 1
     finally:
         _PROGRESS.clear()
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+@contextlib.contextmanager
+def _library_output_captured(*, verbose: bool) -> Iterator[None]:
+    """Keep what the libraries print (VTK, ITK, GDCM and MetaIO on the native stderr, Python warnings)
+    off the terminal, so an error stays one line; ``verbose`` prints it after the command.
+
+    The native stderr (file descriptor 2) goes to a temporary file; Python's ``sys.stderr``, when it
+    is that descriptor, is moved to a copy of the real one, so the command's own lines still show.
+    """
+    import tempfile
+    import warnings
+
+    notes: list[str] = []
+    sys.stderr.flush()
+    saved = os.dup(2)
+    original = sys.stderr
+    with tempfile.TemporaryFile() as capture, warnings.catch_warnings():
+        os.dup2(capture.fileno(), 2)
+        try:
+            if original.fileno() == 2:
+                sys.stderr = open(os.dup(saved), "w", buffering=1, errors="backslashreplace")  # noqa: SIM115
+        except (AttributeError, OSError, ValueError):  # (a test's captured stream has no descriptor)
+            pass
+        warnings.showwarning = lambda message, category, *rest, **kw: notes.append(f"{category.__name__}: {message}")
+        try:
+            yield
+        finally:
+            if sys.stderr is not original:
+                sys.stderr.close()
+                sys.stderr = original
+            os.dup2(saved, 2)
+            os.close(saved)
+            capture.seek(0)
+            native = capture.read().decode(errors="replace").strip()
+            if verbose and (native or notes):
+                details = "\n".join([*notes, native]).strip()
+                sys.stderr.write(f"library output (--verbose):\n{details}\n")
+
+
+_SIGNALLED: list[int] = []  # SIGINT or SIGTERM received during this command
+
+
+def _interrupt(signum, frame) -> None:
+    """SIGINT and SIGTERM: stop and clean up (staging folders go), as Ctrl-C does.
+
+    The interruption is raised where the program is; where that is inside a library's callback
+    (VTK and ITK swallow exceptions there), the run's cancel check (:func:`_signalled`) stops it
+    at the next check.
+    """
+    _SIGNALLED.append(signum)
+    raise KeyboardInterrupt
+
+
+def _signalled() -> bool:
+    """The cancel callback of the command's runs: True once SIGINT or SIGTERM arrived."""
+    return bool(_SIGNALLED)
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
 
 
 def _clear_progress() -> None:

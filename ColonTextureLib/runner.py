@@ -12,11 +12,19 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import CancelledError, InputError
 from .report import REPORT_NAME, Report
 from .request import CaseRequest
 
-__all__ = ["RUN_FILES", "check_targets", "run_to_folder", "write_run"]
+__all__ = [
+    "RUN_FILES",
+    "check_targets",
+    "prepare_output_folder",
+    "previous_outputs",
+    "read_complete_run",
+    "run_to_folder",
+    "write_run",
+]
 
 RUN_FILES = ("colon.vtp", "centreline.vtp", REPORT_NAME)  # every run writes these
 CT_FILES = ("segmentation.nrrd",)
@@ -37,11 +45,7 @@ def check_targets(out_dir: str | os.PathLike, names) -> None:
     out_dir = Path(out_dir)
     if not out_dir.is_dir():
         return
-    try:
-        report = Report.read(out_dir)
-        owned = {REPORT_NAME, *report.outputs, *(VERSION_1_FILES if report.report_version < 2 else ())}
-    except InputError:
-        owned = set()
+    owned = {REPORT_NAME, *previous_outputs(out_dir, check=False)}
     for name in names:
         target = out_dir / name
         if target.is_dir() and not target.is_symlink():
@@ -53,6 +57,86 @@ def check_targets(out_dir: str | os.PathLike, names) -> None:
                 "move it or choose another --out"
             )
             raise InputError(msg)
+
+
+def prepare_output_folder(out_dir: str | os.PathLike, names) -> Path:
+    """Everything checked about ``out_dir`` before a run computes (its absolute path).
+
+    The folder must be writable with names that fit (:func:`~ColonTextureLib.io.check_output_folder`);
+    what killed runs left there is cleaned up (:func:`~ColonTextureLib.io.recover_output_dir`); and
+    no target ``names`` may be taken by something the tool did not write (:func:`check_targets`).
+    """
+    from .io import check_output_folder, recover_output_dir
+
+    out_dir = check_output_folder(out_dir)
+    recover_output_dir(out_dir)
+    check_targets(out_dir, names)
+    return out_dir
+
+
+def previous_outputs(out_dir: str | os.PathLike, *, check: bool = True) -> dict[str, str | None]:
+    """The output set a run in ``out_dir`` recorded: ``{name inside out_dir: sha256 or None}``.
+
+    From ``out_dir/report.json`` (a version-1 report, which named no outputs, owns the files every
+    run then wrote); files written outside ``out_dir`` are not part of it. With ``check`` the
+    recorded checksums are returned (a file changed since is then not the tool's to remove).
+    """
+    out_dir = Path(out_dir)
+    try:
+        report = Report.read(out_dir)
+    except InputError:
+        return {}
+    if report.report_version < 2:
+        return dict.fromkeys(name for name in VERSION_1_FILES if name != REPORT_NAME)
+    owned = {}
+    for name, record in report.outputs.items():
+        relative = Path(name)
+        if relative.is_absolute() or ".." in relative.parts:
+            continue
+        owned[name] = record.get("sha256") if check and isinstance(record, dict) else None
+    return owned
+
+
+SET_WRITERS = ("run", "slicer")  # the commands that write a whole set (later ones only add files)
+
+
+def read_complete_run(folder: str | os.PathLike) -> Report:
+    """The report of a complete run folder; a folder whose set is incomplete reads as absent.
+
+    Complete: ``report.json`` reads, and every file of the set it names (written by ``run`` or
+    the Slicer export) is there with the recorded size and sha256 (``run`` writes ``report.json``
+    last, so a run cut short never names a set it did not finish). Stale staging folders of killed
+    runs are cleaned up (or finished) first, where the folder is writable.
+
+    Raises
+    ------
+    InputError
+        When the folder holds no complete run, saying what is wrong.
+    """
+    from .io import input_sha256, recover_output_dir
+
+    folder = Path(folder)
+    if not (folder / "colon.vtp").is_file():
+        msg = f"'{folder}' has no colon.vtp; give a folder written by 'colontexture run'"
+        raise InputError(msg)
+    recover_output_dir(folder)
+    report = Report.read(folder)
+    own = {  # (none in a version-1 report, or one written by hand with the API: nothing to check against)
+        name: record
+        for name, record in report.outputs.items()
+        if isinstance(record, dict) and record.get("by") in SET_WRITERS and not Path(name).is_absolute()
+    }
+    for name, record in own.items():
+        path = folder / name
+        if not (
+            path.is_file() and path.stat().st_size == record.get("bytes") and input_sha256(path) == record.get("sha256")
+        ):
+            msg = (
+                f"'{folder}' holds an incomplete run: {name} is missing or not the file its report.json names "
+                "(an interrupted or changed run); run 'colontexture run' again"
+            )
+            raise InputError(msg)
+    return report
 
 
 def write_run(result, folder: Path, *, report_html: bool = False, extra: dict[str, Path] | None = None) -> Report:
@@ -91,7 +175,9 @@ def run_to_folder(request: CaseRequest, out_dir: str | os.PathLike, *, report_ht
     request
         The case (its ``input`` a file, DICOM folder or image).
     out_dir
-        Output folder (created, or its outputs replaced, only when everything succeeded).
+        Output folder (created, or its output set replaced, only when everything succeeded: the
+        files of the previous set that this run does not write again are removed, every other
+        file is kept).
     report_html
         Also write the visual QC report.
 
@@ -109,14 +195,14 @@ def run_to_folder(request: CaseRequest, out_dir: str | os.PathLike, *, report_ht
             f"got {type(request).__name__}"
         )
         raise TypeError(msg)
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        msg = f"--out '{out_dir}' exists and is not a folder"
-        raise InputError(msg)
     from .evaluation.qc import QC_FILES
 
     extra = (CT_FILES if request.mode != "mask" else ()) + (QC_FILES if report_html else ())
-    check_targets(out_dir, [*RUN_FILES, *extra])
+    out_dir = prepare_output_folder(out_dir, [*RUN_FILES, *extra])
     result = run(request)
-    with atomic_output_dir(out_dir) as staging:
-        return write_run(result, staging, report_html=report_html)
+    with atomic_output_dir(out_dir, previous=previous_outputs) as staging:
+        report = write_run(result, staging, report_html=report_html)
+        if request.cancel is not None and request.cancel():  # (asked while writing: keep the old set)
+            msg = "cancelled"
+            raise CancelledError(msg)
+        return report

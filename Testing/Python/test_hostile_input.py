@@ -94,9 +94,12 @@ def test_manifests_are_read_strictly(tmp_path):
 
 def _dicom_series(folder, slices: int = 8):
     """A small synthetic DICOM series (24 x 24 x ``slices``, 1.5 mm), one file per slice."""
+    import locale
+
     import numpy as np
 
     folder.mkdir()
+    before = locale.setlocale(locale.LC_ALL)  # GDCM's writer leaves the process in the C locale
     writer = sitk.ImageFileWriter()
     writer.KeepOriginalImageUIDOn()
     rng = np.random.default_rng(0)
@@ -111,6 +114,7 @@ def _dicom_series(folder, slices: int = 8):
             image.SetMetaData(tag, value)
         writer.SetFileName(str(folder / f"slice{k:03d}.dcm"))
         writer.Execute(image)
+    locale.setlocale(locale.LC_ALL, before)
     return sorted(folder.iterdir())
 
 
@@ -125,3 +129,197 @@ def test_a_dicom_series_with_a_corrupt_slice_is_refused_by_name(tmp_path, capsys
     data = broken.read_bytes()
     broken.write_bytes(data[: len(data) - 100])  # a slice cut short: GDCM leaves it out of the series
     _refused(capsys, ["run", str(tmp_path / "series")], broken.name, tmp_path / "out")
+
+
+# --- output folders: the run owns its set, checks before computing, readers see only complete sets ---
+@pytest.fixture(scope="module")
+def tube_mask(tmp_path_factory):
+    tube = phantoms.tube_phantom(spacing=(1.5, 1.5, 1.5))
+    mask_path, _ = phantoms.write_phantom(tube, tmp_path_factory.mktemp("tube") / "tube.nrrd")
+    return mask_path
+
+
+@pytest.fixture(scope="module")
+def tube_run(tube_mask, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "out"
+    assert main(["run", str(tube_mask), "--mask", "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+def _visible(folder) -> set[str]:
+    return {p.name for p in folder.iterdir() if not p.name.startswith(".")}
+
+
+def _one_error_line(capsys, fragment: str) -> None:
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and fragment in lines[0], lines
+
+
+def test_a_rerun_owns_its_output_set(tube_mask, tmp_path, capsys):
+    from ColonTextureLib.evaluation.qc import QC_FILES
+    from ColonTextureLib.report import Report
+
+    out = tmp_path / "out"
+    run = ["run", str(tube_mask), "--mask", "--out", str(out), "--quiet"]
+    assert main([*run, "--report-html"]) == 0
+    assert main(["export", str(out), "--glb", str(out / "colon.glb")]) == 0
+    (out / "notes.txt").write_text("the user's own file")
+    assert set(QC_FILES) | {"colon.glb", "notes.txt"} <= _visible(out)
+    # a CT run's folder names segmentation.nrrd in its set: a mask run there must not leave it behind
+    (out / "segmentation.nrrd").write_bytes(b"a CT run's colon mask")
+    report = Report.read(out)
+    report.with_outputs({"segmentation.nrrd": out / "segmentation.nrrd"}, by="run", base=out).write(out)
+    assert main([*run, "--decimation", "0.5"]) == 0
+    again = Report.read(out)
+    assert _visible(out) == {*again.outputs, "report.json", "notes.txt"} == {
+        "colon.vtp", "centreline.vtp", "report.json", "notes.txt",
+    }  # fmt: skip
+    assert (out / "notes.txt").read_text() == "the user's own file"
+    # a set's file the user has changed since is no longer the tool's to remove
+    assert main([*run, "--report-html"]) == 0
+    (out / "report.html").write_text("my edited QC page")
+    assert main(run) == 0
+    assert (out / "report.html").read_text() == "my edited QC page" and not (out / "qc_chart.png").exists()
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize("where", ["folder", "proc", "under a file"])
+def test_render_refuses_a_png_it_cannot_write(tube_run, tmp_path, capsys, monkeypatch, where):
+    from ColonTextureLib.outputs import render
+
+    monkeypatch.setattr(render, "render_png", lambda *a, **k: pytest.fail("rendered before checking the PNG path"))
+    (tmp_path / "file").write_text("")
+    png = {"folder": tmp_path, "proc": "/proc/colon.png", "under a file": tmp_path / "file" / "x.png"}[where]
+    assert main(["render", str(tube_run), "--png", str(png), "--size", "32", "32"]) == 2
+    _one_error_line(capsys, "--png")
+
+
+def test_render_checks_that_it_really_wrote(tube_run, tmp_path, capsys, monkeypatch):
+    import vtk
+
+    monkeypatch.setattr(vtk, "vtkPNGWriter", _SilentWriter)  # a writer that fails quietly
+    assert main(["render", str(tube_run), "--png", str(tmp_path / "x.png"), "--size", "32", "32"]) == 2
+    _one_error_line(capsys, "could not write")
+    assert not list(tmp_path.iterdir())
+
+
+class _SilentWriter:
+    """Stands in for a VTK writer whose write fails with nothing but a log line: an empty file (a full disk)."""
+
+    def SetFileName(self, name: str) -> None:
+        self.name = name
+
+    def Write(self) -> int:
+        open(self.name, "wb").close()
+        return 1
+
+    def __getattr__(self, name):
+        return lambda *args: None
+
+
+def test_the_output_folder_is_checked_before_computing(tube_mask, tmp_path, capsys, monkeypatch):
+    from ColonTextureLib import pipeline
+
+    monkeypatch.setattr(pipeline, "run", lambda request: pytest.fail("computed before checking --out"))
+    (tmp_path / "file").write_text("")
+    for out, fragment in (
+        (tmp_path / ("x" * 256), "too long"),  # past the file system's 255
+        ("/proc/colontexture-out", "cannot write"),
+        (tmp_path / "file" / "out", "is a file"),
+    ):
+        assert main(["run", str(tube_mask), "--mask", "--out", str(out), "--quiet"]) == 2
+        _one_error_line(capsys, fragment)
+    with pytest.raises(SystemExit, match="2"):  # a bad command line (argparse) exits 2 too
+        main(["run", str(tube_mask), "--mask", "--out", "", "--quiet"])
+    _one_error_line(capsys, "empty")
+
+
+def test_long_names_and_a_read_only_parent_are_fine(tube_mask, tmp_path, monkeypatch):
+    from ColonTextureLib import runner
+
+    long = tmp_path / ("y" * 250)  # the hidden staging name once passed 255 here
+    assert main(["run", str(tube_mask), "--mask", "--out", str(long), "--quiet"]) == 0
+    staged_in = []
+    write_run = runner.write_run
+    monkeypatch.setattr(runner, "write_run", lambda result, folder, **k: staged_in.append(folder) or write_run(
+        result, folder, **k))  # fmt: skip
+    parent = tmp_path / "read-only"
+    (parent / "out").mkdir(parents=True)
+    parent.chmod(0o555)  # (root writes anyway; the staging place is checked below)
+    try:
+        assert main(["run", str(tube_mask), "--mask", "--out", str(parent / "out"), "--quiet"]) == 0
+    finally:
+        parent.chmod(0o755)
+    assert staged_in[0].parent == parent / "out"  # an existing folder stages inside itself
+    assert _visible(parent / "out") == {"colon.vtp", "centreline.vtp", "report.json"}
+    assert not list((parent / "out").glob(".*")) and not list(parent.glob(".*"))
+
+
+def test_readers_treat_an_incomplete_set_as_absent(tube_run, tube_mask, tmp_path, capsys):
+    import shutil
+
+    from ColonTextureLib.batch import Case, _up_to_date, case_request
+
+    request = case_request(Case(id="tube", input=str(tube_mask), mode="mask"))
+    damages = {
+        "no report": lambda f: (f / "report.json").unlink(),
+        "cut report": lambda f: (f / "report.json").write_text((f / "report.json").read_text()[:300]),
+        "changed mesh": lambda f: (f / "colon.vtp").write_bytes((f / "colon.vtp").read_bytes()[:-1000]),
+        "missing centreline": lambda f: (f / "centreline.vtp").unlink(),
+    }
+    for name, damage in damages.items():
+        folder = tmp_path / name.replace(" ", "_")
+        shutil.copytree(tube_run, folder)
+        assert _up_to_date(request, folder)
+        damage(folder)
+        assert not _up_to_date(request, folder), name
+        for command in (
+            ["render", str(folder), "--png", str(tmp_path / "x.png"), "--size", "32", "32"],
+            ["export", str(folder), "--glb", str(tmp_path / "x.glb")],
+            ["report", str(folder)],
+        ):
+            assert main(command) == 2, (name, command)
+            _one_error_line(capsys, str(folder))
+        assert not (tmp_path / "x.png").exists() and not (tmp_path / "x.glb").exists()
+
+
+def test_stale_staging_folders_are_cleaned_or_finished(tube_run, tube_mask, tmp_path):
+    import fcntl
+    import json
+    import shutil
+    import time
+
+    from ColonTextureLib.io import COMMIT_NAME, LOCK_NAME, STAGING_PREFIX
+    from ColonTextureLib.report import Report
+    from ColonTextureLib.runner import read_complete_run
+
+    out = tmp_path / "out"
+    shutil.copytree(tube_run, out)
+    dead = out / f"{STAGING_PREFIX}deadbeef"  # a run killed while writing: its lock is free
+    dead.mkdir()
+    (dead / LOCK_NAME).write_text("")
+    (dead / "colon.vtp").write_bytes(b"half a mesh")
+    alive = out / f"{STAGING_PREFIX}alive123"  # a run writing now: its lock is held
+    alive.mkdir()
+    held = open(alive / LOCK_NAME, "w")  # noqa: SIM115
+    fcntl.flock(held, fcntl.LOCK_EX)
+    legacy = tmp_path / ".out.partial-abc123"  # what older versions left beside the folder
+    legacy.mkdir()
+    old = time.time() - 3600
+    os.utime(legacy, (old, old))
+    try:
+        assert main(["run", str(tube_mask), "--mask", "--out", str(out), "--quiet", "--decimation", "0.6"]) == 0
+        assert not dead.exists() and not legacy.exists() and alive.is_dir()
+    finally:
+        held.close()
+    # a run killed half-way through installing a complete set: the next reader finishes the install
+    new = tmp_path / "new"
+    assert main(["run", str(tube_mask), "--mask", "--out", str(new), "--quiet", "--decimation", "0.4"]) == 0
+    cut = out / f"{STAGING_PREFIX}cutshort"
+    shutil.copytree(new, cut)
+    (cut / LOCK_NAME).write_text("")
+    names = ["centreline.vtp", "colon.vtp", "report.json"]
+    (cut / COMMIT_NAME).write_text(json.dumps({"target": str(out), "install": names, "remove": []}))
+    os.replace(cut / "centreline.vtp", out / "centreline.vtp")  # the first file went in, then the kill
+    assert read_complete_run(out) == Report.read(new)
+    assert not cut.exists() and not alive.exists()  # (its lock is free now)

@@ -166,16 +166,16 @@ def test_reports_and_entry_points_refuse_what_they_cannot_read(tmp_path):
         run("colon.nrrd")
 
 
-def test_export_succeeds_where_the_report_cannot_be_rewritten(tube_folder, tmp_path):
-    import shutil
-
+def test_export_succeeds_where_the_report_cannot_be_rewritten(tube_folder, tmp_path, monkeypatch):
     from ColonTextureLib.cli import main
 
     _, folder, _ = tube_folder
-    copy = tmp_path / "run"
-    shutil.copytree(folder, copy)
-    (copy / "report.json").write_text('{"not": "a report"}')
-    assert main(["export", str(copy), "--glb", str(tmp_path / "c.glb")]) == 0
+
+    def read_only(self, folder):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(Report, "write", read_only)  # a run folder on a read-only disk
+    assert main(["export", str(folder), "--glb", str(tmp_path / "c.glb")]) == 0
     assert (tmp_path / "c.glb").stat().st_size > 0
 
 

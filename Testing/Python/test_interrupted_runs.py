@@ -1,0 +1,118 @@
+"""Runs killed on the way (issue 17): SIGTERM and SIGKILL during the computation and during the write.
+
+After any kill the output folder holds either the old complete set or the new complete set, never
+a mix, as its readers see it; what the kill left behind is cleaned up by the next run. The kill
+"during the write" lands while the QC page is rendered into the staging folder (about 2 s with
+``--report-html``): the test sends the signal as soon as that folder appears. The kill "during
+the computation" is sent when the progress lines on a terminal say the centreline is done.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import pty
+import select
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from ColonTextureLib.io import STAGING_PREFIX
+from ColonTextureLib.report import Report
+from ColonTextureLib.runner import read_complete_run
+from ColonTextureLib.synthetic import phantoms
+
+EXECUTABLE = Path(sys.executable).parent / "colontexture"
+TIMEOUT_S = 120.0
+
+
+@pytest.fixture(scope="module")
+def old_run(tmp_path_factory):
+    """A small tube and a complete run of it (the old set a killed run must not spoil)."""
+    folder = tmp_path_factory.mktemp("killed")
+    tube = phantoms.tube_phantom(spacing=(1.5, 1.5, 1.5))
+    mask, _ = phantoms.write_phantom(tube, folder / "tube.nrrd")
+    out = folder / "old"
+    subprocess.run([str(EXECUTABLE), "run", str(mask), "--mask", "--out", str(out), "--quiet"], check=True)
+    return mask, out
+
+
+def _staging(folder: Path) -> list[Path]:
+    return [p for p in folder.iterdir() if p.name.startswith(STAGING_PREFIX)] if folder.is_dir() else []
+
+
+def _run_and_kill(command: list[str], out: Path, phase: str, signum: int) -> int:
+    """Start ``command``, send ``signum`` at ``phase`` ("compute" or "write"), return its exit status."""
+    leader, follower = pty.openpty()  # a terminal of no width: one line per finished stage
+    environment = {k: v for k, v in os.environ.items() if k not in ("COLUMNS", "LINES")}
+    process = subprocess.Popen(
+        command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=follower, env=environment
+    )
+    os.close(follower)
+    seen, deadline = b"", time.monotonic() + TIMEOUT_S
+    try:
+        while process.poll() is None and time.monotonic() < deadline:
+            if select.select([leader], [], [], 0.002)[0]:
+                with contextlib.suppress(OSError):  # (the run has ended: the loop says so)
+                    seen += os.read(leader, 4096)
+            if (phase == "compute" and b"centreline" in seen) or (phase == "write" and _staging(out)):
+                assert phase == "write" or not _staging(out)
+                process.send_signal(signum)
+                break
+        else:
+            pytest.fail(f"the run ended before the {phase} phase: {seen.decode(errors='replace')[-500:]}")
+        return process.wait(timeout=TIMEOUT_S)
+    finally:
+        os.close(leader)
+        if process.poll() is None:
+            process.kill()
+
+
+def _files(folder: Path) -> set[str]:
+    return {p.name for p in folder.iterdir() if not p.name.startswith(".")}
+
+
+@pytest.mark.parametrize("phase", ["compute", "write"])
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
+def test_a_killed_run_leaves_the_old_set_or_the_new_one(old_run, tmp_path, phase, signum):
+    mask, old = old_run
+    out = tmp_path / "out"
+    shutil.copytree(old, out)
+    before = Report.read(out)
+    command = [str(EXECUTABLE), "run", str(mask), "--mask", "--out", str(out), "--report-html", "--decimation", "0.5"]
+    status = _run_and_kill(command, out, phase, signum)
+    assert status == (128 + signal.SIGTERM if signum == signal.SIGTERM else -signal.SIGKILL)
+    if signum == signal.SIGTERM:  # handled like Ctrl-C: the run cleans up its own staging folder
+        assert not _staging(out)
+    # what a reader sees: one complete set, the old one or the new one, and nothing of the other
+    seen = read_complete_run(out)
+    assert seen in (before, Report.read(out))
+    assert _files(out) == {*seen.outputs, "report.json"}
+    if seen.created_utc == before.created_utc:
+        assert seen == before and not (out / "report.html").exists()
+    else:
+        assert seen.parameters["decimation"] == 0.5 and (out / "report.html").is_file()
+    assert not _staging(out) and not list(out.glob(".colontexture-*"))  # the reader cleaned up too
+    assert not list(tmp_path.glob(".*"))
+    # the next run into the folder completes and leaves nothing behind
+    subprocess.run([*command[:-2], "--decimation", "0.6", "--quiet"], check=True)
+    again = read_complete_run(out)
+    assert again.parameters["decimation"] == 0.6 and _files(out) == {*again.outputs, "report.json"}
+    assert not list(out.glob(".*")) and not list(tmp_path.glob(".*"))
+
+
+def test_a_kill_during_the_write_is_cleaned_up_by_the_next_run(old_run, tmp_path):
+    mask, old = old_run
+    out = tmp_path / "out"
+    shutil.copytree(old, out)
+    command = [str(EXECUTABLE), "run", str(mask), "--mask", "--out", str(out), "--report-html"]
+    assert _run_and_kill(command, out, "write", signal.SIGKILL) == -signal.SIGKILL
+    assert _staging(out), "SIGKILL cannot clean up: its staging folder stays until the next run"
+    subprocess.run([*command, "--quiet"], check=True)
+    assert not list(out.glob(".*")) and (out / "report.html").is_file()
+    assert _files(out) == {*read_complete_run(out).outputs, "report.json"}
