@@ -191,6 +191,35 @@ def _check_nifti_payload(path: Path) -> None:
         raise InputError(msg)
 
 
+METAIMAGE_VECTORS = ("offset", "origin", "position", "elementspacing", "transformmatrix", "rotation", "orientation")
+
+
+def _check_metaimage_header(path: Path) -> None:
+    """Refuse a MetaImage header whose origin, spacing or directions are not finite numbers
+    (MetaIO reads ``nan`` as 0 and says nothing)."""
+    with open(path, "rb") as handle:
+        head = handle.read(1 << 16).split(b"\n")
+    for raw in head:
+        key, equals, value = raw.decode("latin-1").partition("=")
+        key = key.strip().lower()
+        if key == "elementdatafile":
+            return
+        if equals and key in METAIMAGE_VECTORS:
+            try:
+                numbers = [float(x) for x in value.split()]
+            except ValueError:
+                numbers = [float("nan")]
+            if not numbers or not np.all(np.isfinite(numbers)):
+                shown = _metaimage_key(key)
+                msg = f"the header of '{path}' gives {shown} as '{value.strip()}', not finite numbers; fix it"
+                raise InputError(msg)
+
+
+def _metaimage_key(key: str) -> str:
+    """A MetaImage header key as a reader would say it."""
+    return {"offset": "the origin (Offset)", "position": "the origin (Position)"}.get(key, f"'{key}'")
+
+
 def read_image(path: str | os.PathLike) -> sitk.Image:
     """Read a 3D scalar image (any SimpleITK format) or a DICOM series folder.
 
@@ -211,6 +240,8 @@ def read_image(path: str | os.PathLike) -> sitk.Image:
     else:
         if path.name.lower().endswith((".nii", ".nii.gz")):
             _check_nifti_payload(path)
+        if path.name.lower().endswith((".mha", ".mhd")):
+            _check_metaimage_header(path)
         try:
             image = sitk.ReadImage(str(path))
         except RuntimeError as error:

@@ -76,25 +76,28 @@ class Parameters:
     )
 
     def __post_init__(self) -> None:
-        checks = [
-            (self.smoothing_iterations >= 0, "smoothing_iterations must be >= 0"),
+        checks = [  # ranges a colon can use: beyond them a run fails late or never ends
+            (0 <= self.smoothing_iterations <= 1000, "smoothing_iterations must be in 0-1000"),
             (0.0 < self.smoothing_passband < 2.0, "smoothing_passband must be in (0, 2)"),
             (0.0 <= self.decimation < 1.0, "decimation must be in [0, 1)"),
-            (self.speed_power > 0, "speed_power must be > 0"),
+            (0 <= self.decimation_regularization <= 10, "decimation_regularization must be in 0-10"),
+            (0 <= self.relaxation_iterations <= 1000, "relaxation_iterations must be in 0-1000"),
             (self.centreline_grid in (0, 1, 2, 3, 4), "centreline_grid must be 0 (auto) or 1 to 4"),
-            (self.centreline_smoothing_mm >= 0, "centreline_smoothing_mm must be >= 0"),
-            (self.spline_control_spacing_mm > 0, "spline_control_spacing_mm must be > 0"),
-            (self.centreline_sample_spacing_mm > 0, "centreline_sample_spacing_mm must be > 0"),
-            (self.endpoint_snap_mm >= 0, "endpoint_snap_mm must be >= 0"),
-            (0.0 < self.laplace_tolerance < 1.0, "laplace_tolerance must be in (0, 1)"),
-            (self.interpolation_cutoff_mm > 0, "interpolation_cutoff_mm must be > 0"),
-            (self.interpolation_neighbours >= 1, "interpolation_neighbours must be >= 1"),
-            (self.interpolation_power >= 0, "interpolation_power must be >= 0"),
-            (self.decimation_regularization >= 0, "decimation_regularization must be >= 0"),
-            (self.relaxation_iterations >= 0, "relaxation_iterations must be >= 0"),
-            (self.contact_radius_factor > 0, "contact_radius_factor must be > 0"),
-            (self.contact_min_jump_mm >= 0, "contact_min_jump_mm must be >= 0"),
-            (self.repair_jump_limit > 1, "repair_jump_limit must be > 1 (1 is an isometric map)"),
+            (0 < self.speed_power <= 10, "speed_power must be in (0, 10]"),
+            (0 <= self.centreline_smoothing_mm <= 200, "centreline_smoothing_mm must be in 0-200 mm"),
+            (0.5 <= self.spline_control_spacing_mm <= 100, "spline_control_spacing_mm must be in 0.5-100 mm"),
+            (0.01 <= self.centreline_sample_spacing_mm <= 10, "centreline_sample_spacing_mm must be in 0.01-10 mm"),
+            (0 <= self.endpoint_snap_mm <= 100, "endpoint_snap_mm must be in 0-100 mm"),
+            (
+                1e-10 <= self.laplace_tolerance < 1.0,
+                "laplace_tolerance must be in [1e-10, 1) (smaller is below what double precision reaches)",
+            ),
+            (0 < self.interpolation_cutoff_mm <= 50, "interpolation_cutoff_mm must be in (0, 50] mm"),
+            (1 <= self.interpolation_neighbours <= 1000, "interpolation_neighbours must be in 1-1000"),
+            (0 <= self.interpolation_power <= 10, "interpolation_power must be in 0-10"),
+            (0 < self.contact_radius_factor <= 100, "contact_radius_factor must be in (0, 100]"),
+            (0 <= self.contact_min_jump_mm <= 10_000, "contact_min_jump_mm must be in 0-10000 mm"),
+            (1 < self.repair_jump_limit <= 1000, "repair_jump_limit must be in (1, 1000] (1 is an isometric map)"),
         ]
         checks += [
             (

@@ -323,3 +323,38 @@ def test_stale_staging_folders_are_cleaned_or_finished(tube_run, tube_mask, tmp_
     os.replace(cut / "centreline.vtp", out / "centreline.vtp")  # the first file went in, then the kill
     assert read_complete_run(out) == Report.read(new)
     assert not cut.exists() and not alive.exists()  # (its lock is free now)
+
+
+@pytest.mark.parametrize(
+    ("flag", "value"),
+    [
+        ("--laplace-tolerance", "1e-12"),  # never reached: the run once failed after minutes
+        ("--centreline-sample-spacing-mm", "1e-7"),
+        ("--interpolation-cutoff-mm", "1e6"),
+        ("--smoothing-iterations", "100000"),
+        ("--decimation", "nan"),
+    ],
+)
+def test_every_parameter_is_range_checked_up_front(tube_mask, tmp_path, capsys, monkeypatch, flag, value):
+    from ColonTextureLib import pipeline
+
+    monkeypatch.setattr(pipeline, "run", lambda request: pytest.fail("computed with an unusable parameter"))
+    _refused(capsys, ["run", str(tube_mask), "--mask", flag, value], flag[2:].replace("-", "_"), tmp_path / "out")
+
+
+def test_a_nan_origin_is_refused(tube_image, tmp_path, capsys):
+    header = tmp_path / "nan.mhd"
+    sitk.WriteImage(tube_image, str(header))
+    text = header.read_text()
+    header.write_text("\n".join("Offset = nan 0 0" if line.startswith("Offset") else line for line in text.split("\n")))
+    assert sitk.ReadImage(str(header)).GetOrigin() == (0.0, 0.0, 0.0)  # what MetaIO makes of it, silently
+    _refused(capsys, ["run", str(header), "--mask"], "origin", tmp_path / "out")
+
+
+def test_library_chatter_stays_off_the_terminal(tmp_path, capfd):
+    (tmp_path / "run").mkdir()
+    assert main(["run", str(tmp_path / "run"), "--mask", "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capfd.readouterr().err  # ITK and GDCM talk on the native stderr about a folder without DICOM
+    assert err.count("\n") == 1 and err.startswith("error:") and "without a DICOM series" in err, err
+    assert main(["run", str(tmp_path / "run"), "--mask", "--out", str(tmp_path / "o"), "--verbose"]) == 2
+    assert capfd.readouterr().err.splitlines()[-1].startswith("error:")
