@@ -103,8 +103,9 @@ SET_WRITERS = ("run", "slicer")  # the commands that write a whole set (later on
 def read_complete_run(folder: str | os.PathLike) -> Report:
     """The report of a complete run folder; a folder whose set is incomplete reads as absent.
 
-    Complete: ``report.json`` reads, and every file of the set it names (written by ``run`` or
-    the Slicer export) is there with the recorded size and sha256 (``run`` writes ``report.json``
+    Complete: ``report.json`` reads, and the set's data files it names (``colon.vtp``,
+    ``centreline.vtp``, ``segmentation.nrrd``, written by ``run`` or the Slicer export; the QC page
+    can be made again) are there with the recorded size and sha256 (``run`` writes ``report.json``
     last, so a run cut short never names a set it did not finish). Stale staging folders of killed
     runs are cleaned up (or finished) first, where the folder is writable.
 
@@ -124,7 +125,7 @@ def read_complete_run(folder: str | os.PathLike) -> Report:
     own = {  # (none in a version-1 report, or one written by hand with the API: nothing to check against)
         name: record
         for name, record in report.outputs.items()
-        if isinstance(record, dict) and record.get("by") in SET_WRITERS and not Path(name).is_absolute()
+        if isinstance(record, dict) and record.get("by") in SET_WRITERS and name in VERSION_1_FILES
     }
     for name, record in own.items():
         path = folder / name
