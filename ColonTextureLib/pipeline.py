@@ -590,6 +590,8 @@ def _trace_centreline(prepared: _Prepared, closed: bool, parameters: Parameters,
         cuts += cut.cuts
         detached += cut.detached_voxels
         prepared.lumen = cut.lumen
+    if not closed:  # onto the distance ridge: the minimal path cuts the inside of bends
+        path_lps = centreline_stage.recentre(path_lps, distance, distance_grid)
     extension = {"rectum_mm": 0.0, "caecum_mm": 0.0}
     if parameters.extend_ends and not closed:
         path_lps, head, tail = centreline_stage.extend_to_walls(path_lps, distance, distance_grid)

@@ -3,7 +3,7 @@
 Runs the mask pipeline three ways (both repairs off, as the previous release did; map repair
 only, i.e. ``--keep-handles``; the default with both), prints the table the README quotes and
 writes before/after images into docs/: the flattened chart (folded triangles in red) and an
-endoscopic view with a checkerboard where the previous release tore most.
+endoscopic view with a checkerboard where the unrepaired map tore most.
 
     .venv/bin/python benchmarks/real_colon_repair.py
 """
@@ -30,7 +30,7 @@ from ColonTextureLib.stages import repair
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 VARIANTS = {
-    "no repair (previous release)": {"keep_handles": True, "map_repair": False},
+    "no repair (the paper's map)": {"keep_handles": True, "map_repair": False},
     "--keep-handles (map repair only)": {"keep_handles": True},
     "default (handle + map repair)": {},
 }
@@ -45,7 +45,7 @@ def main() -> None:
     points, landmarks = np.asarray(path["points"]), path["landmarks"]
     mask, geometry = io.image_to_array(io.read_image(folder / "mask.nrrd"))
     rows = []
-    view_v = None  # where the previous release tore most (its camera looks there, and the repaired one too)
+    view_v = None  # where the unrepaired map tore most (its camera looks there, and the repaired one too)
     for name, parameters in VARIANTS.items():
         start = time.perf_counter()
         result = pipeline.texture_mask(
@@ -84,7 +84,7 @@ def main() -> None:
             torn = quality.tear_edges(pts, edges_all, u, v, radius, length_mm=result.centreline.length)
             counts, bins = np.histogram(v[edges_all[torn, 0]], bins=50, range=(0.0, 0.9))  # not the caecal pole
             view_v = float(max(bins[np.argmax(counts)] - 0.01, 0.0))
-            print(f"endoscopic views at V = {view_v:.2f}, where the previous release tore most")
+            print(f"endoscopic views at V = {view_v:.2f}, where the unrepaired map tore most")
         if name.startswith(("no repair", "default")):
             tag = "before" if name.startswith("no repair") else "after"
             _figure_chart(

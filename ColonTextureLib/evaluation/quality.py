@@ -29,6 +29,7 @@ __all__ = [
     "local_radius",
     "mesh_edges",
     "parameterisation_quality",
+    "signed_areas",
     "summary",
     "tear_edges",
     "triangle_distortion",
@@ -68,7 +69,7 @@ def chart_coordinates(
     return np.stack([tu * np.pi * radius_mm, tv * length_mm], axis=-1)
 
 
-def _signed_areas(chart: np.ndarray) -> np.ndarray:
+def signed_areas(chart: np.ndarray) -> np.ndarray:
     e1 = chart[:, 1] - chart[:, 0]
     e2 = chart[:, 2] - chart[:, 0]
     return 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
@@ -83,7 +84,7 @@ def folded_triangles(chart: np.ndarray, *, relative_tolerance: float = 1e-9) -> 
         Boolean masks (folded: non-degenerate with the minority sign; degenerate: chart area
         within ``relative_tolerance`` of the mean absolute area) and the majority sign (+1/-1).
     """
-    area = _signed_areas(chart)
+    area = signed_areas(chart)
     scale = float(np.mean(np.abs(area))) if area.size else 0.0
     degenerate = np.abs(area) <= relative_tolerance * max(scale, 1e-300)
     positive = int(np.count_nonzero((area > 0) & ~degenerate))
@@ -95,7 +96,7 @@ def folded_triangles(chart: np.ndarray, *, relative_tolerance: float = 1e-9) -> 
 
 def folded_area_fraction(chart: np.ndarray, folded: np.ndarray) -> float:
     """The folded triangles' share of the chart's area (a few large folds hide more texture than many small)."""
-    area = np.abs(_signed_areas(chart))
+    area = np.abs(signed_areas(chart))
     return float(area[folded].sum() / area.sum()) if area.size and area.sum() > 0 else 0.0
 
 

@@ -2,8 +2,9 @@
 
 Fast marching (ITK) on the lumen with the Euclidean distance map (squared) as the speed term, back
 propagation from the caecum choosing the largest-distance voxel on each front, a moving
-average, a Catmull-Rom spline ``f_c`` reparameterised by arc length so that ``V = s / L`` lies
-in [0, 1], and a rotation-minimising (twist-free) up-vector transported along it.
+average (twiced, so that it does not cut the inside of bends), a Catmull-Rom spline ``f_c``
+reparameterised by arc length so that ``V = s / L`` lies in [0, 1], and a rotation-minimising
+(twist-free) up-vector transported along it.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import SimpleITK as sitk
 import vtk
+from scipy import ndimage
 from scipy.spatial import cKDTree
 from vtk.util import numpy_support
 
@@ -32,6 +34,7 @@ __all__ = [
     "farthest_points",
     "moving_average",
     "open_path",
+    "recentre",
     "rotation_minimising_up",
     "speed_term",
 ]
@@ -234,6 +237,65 @@ def closed_loop_path(
         msg = "--closed was given but the lumen is not a loop (one cross-section cuts it in two)"
         raise InputError(msg)
     return back_propagate(times_blocked, distance, sides[1], rule=rule, spacing_zyx=geometry.spacing_zyx)
+
+
+def recentre(
+    path_lps: np.ndarray,
+    distance: np.ndarray,
+    geometry: ImageGeometry,
+    *,
+    iterations: int = 8,
+    heading_window_mm: float = 10.0,
+) -> np.ndarray:
+    """Move each point of a voxel path onto the ridge of the distance map, within its normal plane.
+
+    A minimal path of cost ``1 / D^p`` cuts the inside of bends (on a half-turn of radius 9.5 mm
+    in an 8 mm tube it runs 0.15 mm inside, 0.5 mm short over the turn); the ridge of ``D`` is
+    the medial axis. Each iteration steps one voxel times the central-difference gradient of the
+    trilinearly interpolated ``D`` (step one voxel), projected on the plane normal to the
+    smoothed heading: a point on the ridge stays, one beside it moves onto it.
+
+    Parameters
+    ----------
+    path_lps
+        ``(N, 3)`` points (LPS mm), in order.
+    distance
+        The Euclidean distance map (mm) on ``geometry``'s grid.
+    geometry
+        The grid of ``distance``.
+    iterations
+        Gradient steps.
+    heading_window_mm
+        Moving-average window of the path used for the headings.
+
+    Returns
+    -------
+    numpy.ndarray
+        The recentred path; its end points stay put.
+    """
+    points = np.asarray(path_lps, dtype=float)
+    if len(points) < 3:
+        return points.copy()
+    step = min(geometry.spacing)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    window = max(round(heading_window_mm / max(arc[-1] / max(len(points) - 1, 1), 1e-9)), 1)
+    heading = np.gradient(moving_average(points, window, closed=False), axis=0)
+    heading /= np.maximum(np.linalg.norm(heading, axis=1, keepdims=True), 1e-12)
+    offsets = step * np.eye(3)
+
+    def sample(positions: np.ndarray) -> np.ndarray:
+        return ndimage.map_coordinates(distance, geometry.lps_to_zyx(positions).T, order=1, mode="nearest")
+
+    moved = points.copy()
+    for _ in range(iterations):
+        gradient = np.stack(
+            [(sample(moved + offsets[k]) - sample(moved - offsets[k])) / (2.0 * step) for k in range(3)], axis=1
+        )
+        gradient -= np.sum(gradient * heading, axis=1, keepdims=True) * heading
+        length = np.linalg.norm(gradient, axis=1, keepdims=True)
+        moved += step * gradient / np.maximum(length, 1.0)  # at most one voxel a step
+        moved[[0, -1]] = points[[0, -1]]
+    return moved
 
 
 def extend_to_walls(
@@ -556,7 +618,12 @@ def build_centreline(
         raise InputError(msg)
     resample_step = 0.5
     uniform = _resample_polyline(path_lps, resample_step, closed=closed)
-    smoothed = moving_average(uniform, round(smoothing_window_mm / resample_step), closed=closed)
+    window = round(smoothing_window_mm / resample_step)
+    smoothed = moving_average(uniform, window, closed=closed)
+    # twicing: add back the smoothed residual, which cancels the moving average's pull towards the
+    # inside of bends (a 10 mm window shortens a half-turn of radius 9.5 mm by 1.7 mm) and keeps
+    # the voxel staircase smoothed away
+    smoothed = smoothed + moving_average(uniform - smoothed, window, closed=closed)
     control = _resample_polyline(smoothed, control_spacing_mm, closed=closed)
     if closed:
         control = _orient_loop(control)

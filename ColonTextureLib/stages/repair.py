@@ -14,19 +14,25 @@ the region's circular mean where its boundary does not wind round the colon, els
 region's solve is kept only where it leaves fewer folded, degenerate and torn elements (then fewer
 steep edges) round it than before, so the repair never makes the map worse anywhere (a region
 round a cap's pole, where U is undefined, would otherwise fold more).
+
+What the harmonic fill cannot remove is a V slope the geometry forces: on the inside of a bend
+tighter than the lumen a short stretch of wall faces a long stretch of centreline. Later passes
+replace V there by the closest map whose slope is within ``slope_limit`` (:func:`limit_slope`)
+and fill again. Last, a pole that fell inside a triangle (U winds round it: a fold no solve can
+remove) is given a vertex of its own by moving single vertices within their fans.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from scipy import sparse
-from scipy.sparse.csgraph import connected_components
+from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.sparse.linalg import spsolve
 
 from ..arrays import wrap
 from ..evaluation import quality
 
-__all__ = ["defects", "edge_jumps", "mean_value_weights", "repair_map"]
+__all__ = ["defects", "edge_jumps", "limit_slope", "mean_value_weights", "repair_map"]
 
 
 def edge_jumps(points, edges, u, v, radius_mm, *, length_mm: float, closed: bool = False):
@@ -72,6 +78,59 @@ def defects(points, triangles, edges, u, v, centreline, *, jump_limit: float) ->
         "radius": radius,
         "counts": counts,
     }
+
+
+def limit_slope(
+    points: np.ndarray, edges: np.ndarray, v: np.ndarray, *, slope_limit: float, length_mm: float
+) -> np.ndarray:
+    """The V closest to ``v`` (in the max norm) whose jump per mm of edge ``|dV| L / |e|`` is at most ``slope_limit``.
+
+    It is the mean of the two envelopes ``min_y (v_y + c d(x, y))`` and ``max_y (v_y - c d(x, y))``
+    (``c = slope_limit / L``, ``d`` the edge-length distance on the mesh), each ``c``-Lipschitz and
+    computed by one multi-source Dijkstra pass. V is unchanged wherever no vertex within reach rises
+    or falls faster than the limit; a stretch of wall that faces a longer stretch of centreline (the
+    inner side of a bend tighter than the lumen) gets a V ramp spread over it instead of a jump.
+
+    Parameters
+    ----------
+    points, edges
+        The mesh's vertices (mm) and unique edges ``(E, 2)``.
+    v
+        Per-vertex V in [0, 1].
+    slope_limit
+        Largest ``|dV| L`` per mm of edge (1 is the slope of an isometric map).
+    length_mm
+        The centreline length L.
+
+    Returns
+    -------
+    numpy.ndarray
+        The limited V, within ``[v.min(), v.max()]``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> points = np.c_[np.arange(11.0), np.zeros(11), np.zeros(11)]  # a path of 1 mm edges
+    >>> edges = np.c_[np.arange(10), np.arange(1, 11)]
+    >>> v = np.where(points[:, 0] < 5.5, 0.0, 0.1)  # a 10 mm jump of V (L = 100 mm) across one edge
+    >>> limit_slope(points, edges, v, slope_limit=2.0, length_mm=100.0).round(3)
+    array([0.  , 0.  , 0.01, 0.02, 0.03, 0.04, 0.06, 0.07, 0.08, 0.09, 0.1 ])
+    """
+    n = len(v)
+    step = (
+        slope_limit / length_mm * np.maximum(np.linalg.norm(points[edges[:, 0]] - points[edges[:, 1]], axis=1), 1e-12)
+    )
+    rows = np.r_[edges[:, 0], edges[:, 1], np.full(n, n)]
+    cols = np.r_[edges[:, 1], edges[:, 0], np.arange(n)]
+
+    def lower_envelope(values: np.ndarray) -> np.ndarray:
+        # a source vertex n reaches every vertex at the cost of its value (shifted positive: Dijkstra
+        # reads a stored zero as a missing edge)
+        base = values.min() - 1.0
+        graph = sparse.csr_matrix((np.r_[step, step, values - base], (rows, cols)), shape=(n + 1, n + 1))
+        return dijkstra(graph, directed=True, indices=n)[:n] + base
+
+    return 0.5 * (lower_envelope(v) - lower_envelope(-v))
 
 
 def _touched(count: int, triangles, edges, bad_triangles, bad_edges) -> np.ndarray:
@@ -164,6 +223,132 @@ def _better_parts(region, adjacency, triangles, edges, current: dict, trial: dic
     return region & (part >= 0) & kept[np.maximum(part, 0)]
 
 
+def _harmonic_rounds(points, triangles, edges, adjacency, weights, centreline, u, v, current, *, settings):
+    """Harmonic re-solves of the defective regions, grown round by round, each region kept only where better."""
+    closed = bool(centreline.closed)
+    jump_limit, rings = settings["jump_limit"], settings["rings"]
+    steeper = np.maximum(current["along"], current["around"]) > settings["detect_limit"]
+    seeds = _touched(len(points), triangles, edges, current["broken_triangles"], current["broken_edges"] | steeper)
+    region = _grow(seeds, adjacency, rings)
+    history = []
+    for round_index in range(settings["max_rounds"]):
+        if not region.any():
+            break
+        solved_u = _solve_u(region, weights, adjacency, u)
+        if closed:
+            turn = _harmonic(region, weights, np.stack([np.cos(2 * np.pi * v), np.sin(2 * np.pi * v)], axis=1))
+            solved_v = np.mod(np.arctan2(turn[:, 1], turn[:, 0]) / (2 * np.pi), 1.0)
+        else:
+            solved_v = np.clip(_harmonic(region, weights, v[:, None])[:, 0], 0.0, 1.0)
+        trial = defects(points, triangles, edges, solved_u, solved_v, centreline, jump_limit=jump_limit)
+        # each region on its own: its solve is kept only where it leaves fewer defects round it (a
+        # region round a cap's pole, where U is undefined, can fold more than the paper's map did)
+        better = _better_parts(region, adjacency, triangles, edges, current, trial)
+        u = np.where(better, solved_u, u)
+        v = np.where(better, solved_v, v)
+        current = defects(points, triangles, edges, u, v, centreline, jump_limit=jump_limit)
+        history.append({"region_vertices": int(region.sum()), "kept_vertices": int(better.sum()), **current["counts"]})
+        if not current["vertices"].any():
+            break
+        region = _grow(current["vertices"], adjacency, rings + settings["grow_per_round"] * (round_index + 1))
+    return u, v, current, history
+
+
+def _limit_steep_parts(points, edges, adjacency, v, steep, slope_limit, length_mm, spread_limit_mm):
+    """:func:`limit_slope` kept only on the connected stretches of changed wall that hold a steep edge
+    and move V by at most ``spread_limit_mm`` (a jump of hundreds of millimetres is a handle or a
+    contact: spreading it would smear a long stretch of the map)."""
+    limited = limit_slope(points, edges, v, slope_limit=slope_limit, length_mm=length_mm)
+    shift = np.abs(limited - v) * length_mm
+    changed = shift > 1e-9
+    index = np.flatnonzero(changed)
+    if index.size == 0:
+        return v
+    _, label = connected_components(adjacency[index][:, index], directed=False)
+    part = np.full(len(v), -1)
+    part[index] = label
+    wanted = np.unique(part[edges[steep]][part[edges[steep]] >= 0])
+    largest = np.zeros(label.max() + 1)
+    np.maximum.at(largest, label, shift[index])
+    wanted = wanted[largest[wanted] <= spread_limit_mm]
+    keep = changed & np.isin(part, wanted)
+    return np.where(keep, limited, v)
+
+
+def _settle_vertices(points, triangles, edges, u, v, centreline, state, *, jump_limit, sweeps: int = 3):
+    """Move single vertices of the folded and degenerate triangles left to the best place in their fan.
+
+    A vertex's (U, V) decides the chart orientation of its incident triangles only, so each is
+    tried at 72 angles round the colon (a cap's pole, where U is undefined, needs any of them) and
+    25 values of V across its neighbours' range; the place that leaves the fewest broken (then
+    steep) elements among its triangles and edges is kept, the nearest such place on ties.
+    """
+    closed = bool(centreline.closed)
+    mean_radius = float(np.mean(quality.local_radius(points, v, centreline)[1]))
+    length = centreline.length
+    chart = quality.chart_coordinates(triangles, u, v, radius_mm=mean_radius, length_mm=length, closed=closed)
+    _, _, majority = quality.folded_triangles(chart)
+    tolerance = 1e-9 * float(np.mean(np.abs(quality.signed_areas(chart))))  # as folded_triangles' degenerate
+    u, v = u.copy(), v.copy()
+    incident = sparse.csr_matrix(
+        (np.ones(triangles.size), (triangles.reshape(-1), np.repeat(np.arange(len(triangles)), 3))),
+        shape=(len(points), len(triangles)),
+    )
+    angles = np.linspace(0.0, 2.0, 72, endpoint=False)
+    radius = state["radius"]
+    for _ in range(sweeps):
+        moved = False
+        for vertex in np.unique(triangles[state["broken_triangles"]]):
+            fan = triangles[incident[vertex].indices]
+            ring = np.unique(fan[fan != vertex])
+            low, high = v[ring].min(), v[ring].max()
+            spread = max(high - low, 1e-6)
+            values_v = np.unique(np.clip(np.r_[np.linspace(low - spread, high + spread, 25), v[vertex]], 0.0, 1.0))
+            values_u = np.r_[u[vertex], angles]
+            cand_u, cand_v = np.meshgrid(values_u, values_v, indexing="ij")
+            cand_u, cand_v = cand_u.reshape(-1), cand_v.reshape(-1)
+            # chart corners of the fan for every candidate: the vertex's own corner replaced
+            corner_u = np.broadcast_to(u[fan], (cand_u.size, *fan.shape)).copy()
+            corner_v = np.broadcast_to(v[fan], (cand_u.size, *fan.shape)).copy()
+            own = fan == vertex
+            corner_u[:, own] = cand_u[:, None]
+            corner_v[:, own] = cand_v[:, None]
+            corner_u = corner_u[..., :1] + wrap(corner_u - corner_u[..., :1], 2.0)
+            if closed:
+                corner_v = corner_v[..., :1] + wrap(corner_v - corner_v[..., :1], 1.0)
+            cu, cv = corner_u * np.pi * mean_radius, corner_v * length
+            area = 0.5 * (
+                (cu[..., 1] - cu[..., 0]) * (cv[..., 2] - cv[..., 0])
+                - (cv[..., 1] - cv[..., 0]) * (cu[..., 2] - cu[..., 0])
+            )
+            broken = (area * majority <= tolerance).sum(axis=1)  # folded or degenerate
+            # the vertex's own edges: torn or steep
+            step = np.maximum(np.linalg.norm(points[ring] - points[vertex], axis=1), 1e-9)
+            dv = np.abs(wrap(cand_v[:, None] - v[ring], 1.0) if closed else cand_v[:, None] - v[ring]) * length
+            du = np.abs(wrap(cand_u[:, None] - u[ring], 2.0)) * np.pi * 0.5 * (radius[vertex] + radius[ring])
+            limit = quality.TEAR_FACTOR * step + quality.TEAR_SLACK_MM
+            broken = broken + ((du > limit) | (dv > limit)).sum(axis=1)
+            steep = ((du / step > jump_limit) | (dv / step > jump_limit)).sum(axis=1)
+            shift = np.hypot(wrap(cand_u - u[vertex], 2.0) * np.pi * radius[vertex], (cand_v - v[vertex]) * length)
+            best = np.lexsort((shift, steep, broken))[0]
+            now = int(np.searchsorted(values_v, v[vertex]))  # values_u[0] is the vertex's own U
+            if (broken[best], steep[best]) < (broken[now], steep[now]):
+                u[vertex], v[vertex] = cand_u[best], cand_v[best]
+                moved = True
+        state = defects(points, triangles, edges, u, v, centreline, jump_limit=jump_limit)
+        if not moved or not state["broken_triangles"].any():
+            break
+    return u, v, state
+
+
+SPREAD_LIMIT_MM = 40.0  # the inside of the shared colon's tightest bends needs 22 mm
+
+
+def _score(state: dict) -> tuple[int, int]:
+    counts = state["counts"]
+    return counts["folded"] + counts["degenerate"] + counts["torn"], counts["steep"]
+
+
 def repair_map(
     points: np.ndarray,
     triangles: np.ndarray,
@@ -173,11 +358,21 @@ def repair_map(
     *,
     jump_limit: float = 3.0,
     detect_limit: float | None = None,
+    slope_limit: float | None = None,
+    spread_limit_mm: float = SPREAD_LIMIT_MM,
+    passes: int = 3,
     rings: int = 2,
     grow_per_round: int = 1,
     max_rounds: int = 8,
 ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Re-solve U, V over the defective regions of a mesh.
+
+    The first pass re-solves the defective regions harmonically, round by round; each later pass
+    first limits the slope of V where edges are still steep (:func:`limit_slope`, open colons
+    only: a closed loop's V is circular) and then solves again. A pass is kept only if it leaves
+    fewer folded, degenerate and torn elements (then fewer steep edges) than the map before it.
+    Last, single vertices of the triangles still folded are moved within their fans (a cap's
+    pole, where U is undefined, mostly).
 
     Parameters
     ----------
@@ -192,8 +387,16 @@ def repair_map(
     detect_limit
         Edges steeper than this seed a region (default ``0.8 * jump_limit``: the solved region's
         rim keeps a margin).
+    slope_limit
+        Largest V jump per mm of edge left by the slope limit (default ``2/3 * jump_limit``: the
+        harmonic solves that follow may steepen V a little at their rims).
+    spread_limit_mm
+        A stretch of wall whose slope limit would move V further than this (mm) is left to the
+        harmonic solves: its jump is a handle or contact, not the inside of a bend.
+    passes
+        Slope limit + harmonic rounds, repeated while they improve the map.
     rings, grow_per_round, max_rounds
-        Region growth before the first solve and after each, and the number of solves.
+        Region growth before the first solve and after each, and the number of solves per pass.
 
     Returns
     -------
@@ -204,7 +407,14 @@ def repair_map(
 
     """
     closed = bool(centreline.closed)
-    detect_limit = 0.8 * jump_limit if detect_limit is None else detect_limit
+    settings = {
+        "jump_limit": jump_limit,
+        "detect_limit": 0.8 * jump_limit if detect_limit is None else detect_limit,
+        "rings": rings,
+        "grow_per_round": grow_per_round,
+        "max_rounds": max_rounds,
+    }
+    slope_limit = 2.0 / 3.0 * jump_limit if slope_limit is None else slope_limit
     u, v = np.asarray(u, dtype=float), np.asarray(v, dtype=float)
     edges = quality.mesh_edges(triangles)
     n = len(points)
@@ -213,32 +423,31 @@ def repair_map(
     ).tocsr()
     weights = mean_value_weights(points, triangles)
     first = defects(points, triangles, edges, u, v, centreline, jump_limit=jump_limit)
-    current = first
-    new_u, new_v = u, v
-    steeper = np.maximum(first["along"], first["around"]) > detect_limit
-    seeds = _touched(n, triangles, edges, first["broken_triangles"], first["broken_edges"] | steeper)
-    region = _grow(seeds, adjacency, rings)
+    current, new_u, new_v = first, u, v
     history = []
-    for round_index in range(max_rounds):
-        if not region.any():
-            break
-        solved_u = _solve_u(region, weights, adjacency, new_u)
-        if closed:
-            turn = _harmonic(region, weights, np.stack([np.cos(2 * np.pi * new_v), np.sin(2 * np.pi * new_v)], axis=1))
-            solved_v = np.mod(np.arctan2(turn[:, 1], turn[:, 0]) / (2 * np.pi), 1.0)
-        else:
-            solved_v = np.clip(_harmonic(region, weights, new_v[:, None])[:, 0], 0.0, 1.0)
-        trial = defects(points, triangles, edges, solved_u, solved_v, centreline, jump_limit=jump_limit)
-        # each region on its own: its solve is kept only where it leaves fewer defects round it (a
-        # region round a cap's pole, where U is undefined, can fold more than the paper's map did)
-        better = _better_parts(region, adjacency, triangles, edges, current, trial)
-        new_u = np.where(better, solved_u, new_u)
-        new_v = np.where(better, solved_v, new_v)
-        current = defects(points, triangles, edges, new_u, new_v, centreline, jump_limit=jump_limit)
-        history.append({"region_vertices": int(region.sum()), "kept_vertices": int(better.sum()), **current["counts"]})
+    for pass_index in range(passes):
         if not current["vertices"].any():
             break
-        region = _grow(current["vertices"], adjacency, rings + grow_per_round * (round_index + 1))
+        trial_v = new_v
+        # the first pass re-solves the defects harmonically from their rims (a defect is mostly an
+        # island of wrong values: spreading it would move the right values round it); later passes
+        # spread the V slope that stays too steep (the inside of bends tighter than the lumen)
+        if not closed and pass_index > 0:
+            trial_v = _limit_steep_parts(
+                points, edges, adjacency, new_v, current["steep"], slope_limit, centreline.length, spread_limit_mm
+            )
+        limited = defects(points, triangles, edges, new_u, trial_v, centreline, jump_limit=jump_limit)
+        trial_u, trial_v, trial, rounds = _harmonic_rounds(
+            points, triangles, edges, adjacency, weights, centreline, new_u, trial_v, limited, settings=settings
+        )
+        history += [{"pass": pass_index, **entry} for entry in rounds]
+        if _score(trial) >= _score(current):
+            break
+        current, new_u, new_v = trial, trial_u, trial_v
+    if current["broken_triangles"].any():
+        new_u, new_v, current = _settle_vertices(
+            points, triangles, edges, new_u, new_v, centreline, current, jump_limit=jump_limit
+        )
     final = current  # the defects of the map kept
     dv = np.abs(wrap(new_v - v, 1.0) if closed else new_v - v) * centreline.length
     du = np.abs(wrap(new_u - u, 2.0)) * np.pi * final["radius"]
@@ -246,6 +455,7 @@ def repair_map(
     stats = {
         "applied": True,
         "jump_limit": jump_limit,
+        "slope_limit": None if closed else slope_limit,
         "before": first["counts"],
         "after": final["counts"],
         "rounds": history,

@@ -104,3 +104,50 @@ def test_extension_reaches_the_end_wall():
     extended, head, tail = cl.extend_to_walls(path, d, g)
     assert extended[0, 0] < 4 and extended[-1, 0] > 75  # within a voxel or two of the walls at x=2, x=77
     assert head > 9 and tail > 9
+
+
+def _half_turn(radius_mm: float, straight_mm: float, step: float = 0.05) -> np.ndarray:
+    """Two straight limbs joined by a half circle of ``radius_mm`` (the turn centred at z = 0)."""
+    z = np.arange(-straight_mm, 0.0, step)
+    angle = np.arange(np.pi, 0.0, -step / radius_mm)
+    return np.concatenate(
+        [
+            np.stack([np.full(z.size, -radius_mm), np.zeros(z.size), z], axis=1),
+            np.stack([radius_mm * np.cos(angle), np.zeros(angle.size), radius_mm * np.sin(angle)], axis=1),
+            np.stack([np.full(z.size, radius_mm), np.zeros(z.size), z[::-1]], axis=1),
+        ]
+    )
+
+
+def test_twiced_moving_average_keeps_the_length_of_a_tight_turn():
+    # a 10 mm window on a half-turn of radius 9.5 mm: a plain moving average runs inside the turn
+    path = _half_turn(9.5, 40.0)[::10]  # 0.5 mm steps
+    truth = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+    centreline = cl.build_centreline(path, smoothing_window_mm=10.0)
+    plain = cl.moving_average(path, 20, closed=False)
+    plain_length = float(np.sum(np.linalg.norm(np.diff(plain, axis=0), axis=1)))
+    assert truth - plain_length > 1.0  # what the paper's moving average alone loses
+    assert abs(centreline.length - truth) < 0.2
+
+
+def test_recentre_moves_a_path_cutting_a_turn_onto_the_medial_axis():
+    # a voxelised U-tube (radius 8 mm, turn radius 9.5 mm) under anisotropic spacing; the path is
+    # pulled 1 mm inside the turn, as a minimal path is; recentring puts it back on the axis
+    from ColonTextureLib.synthetic import phantoms
+
+    curve = _half_turn(9.5, 30.0)
+    geometry = phantoms._grid_around(curve, 10.0, (0.7, 0.7, 1.0))
+    mask = phantoms.curve_tube_mask(curve, np.full(len(curve), 8.0), geometry)
+    distance = cl.distance_map(mask, geometry)
+    path = curve[::20].copy()
+    in_turn = path[:, 2] > 0
+    radial = np.hypot(path[in_turn, 0], path[in_turn, 2])
+    path[in_turn] *= ((radial - 1.0) / radial)[:, None]
+    path[~in_turn, 0] -= np.sign(path[~in_turn, 0]) * 1.0
+    moved = cl.recentre(path, distance, geometry)
+    off_axis = np.hypot(np.abs(moved[:, 0]) - 9.5, moved[:, 1])
+    turn_radius = np.hypot(moved[in_turn, 0], moved[in_turn, 2])
+    limbs = ~in_turn & (moved[:, 2] < -3.0) & (moved[:, 2] > -25.0)
+    assert np.median(off_axis[limbs]) < 0.15
+    assert abs(np.median(turn_radius) - 9.5) < 0.25
+    assert np.allclose(moved[[0, -1]], path[[0, -1]])  # the ends stay put

@@ -70,17 +70,17 @@ def test_touching_limbs_are_cut_apart(limbs):
     )
     assert topology["before_repair"]["genus"] == 1.0 and topology["genus"] == 0.0
     assert topology["components"] == 1 and topology["boundary_edges"] == 0
-    assert quality_numbers["tears"] == 0
-    assert quality_numbers["folded_fraction"] < 0.005
+    assert quality_numbers["tears"] == 0 and quality_numbers["folded_triangles"] == 0
+    assert quality_numbers["degenerate_triangles"] == 0
     # the centreline follows the U, not the contact: its length is the U's (plus the two end caps)
     assert report["centreline_length_mm"] > limbs.truth["length_mm"]
     kinds = {cut["kind"] for cut in cuts}
     assert "shortcut" in kinds
     shortcut = next(cut for cut in cuts if cut["kind"] == "shortcut")
     assert shortcut["v"][0] < 0.3 and shortcut["v"][1] > 0.7  # it separates the two limbs, far apart along V
-    assert np.percentile(error[on_limbs], 95) < 0.012  # of the U's length (190 mm): about 2 mm
-    assert error[on_limbs].max() < 0.02  # the issue asks 0.01; measured 0.018 (open)
-    assert error[on_limbs & near_cut].max() < 0.015
+    assert np.percentile(error[on_limbs], 95) < 0.007  # of the U's length (190 mm)
+    assert error[on_limbs].max() < 0.01  # the issue's bound (about 1.9 mm)
+    assert error[on_limbs & near_cut].max() < 0.01
 
 
 def test_without_handle_repair_the_limbs_short_circuit(limbs):
@@ -152,6 +152,47 @@ def test_real_colon_is_made_genus_0_and_continuous(real_colon, real_colon_result
     assert shift.mean() < 1.0
     assert q["stretch_l2"]["median"] <= q0["stretch_l2"]["median"] + 1e-3
     assert q["stretch_l2"]["p95"] <= q0["stretch_l2"]["p95"] + 1e-3
+    # no jump smeared over a few edges either: at most 3 mm of texture per mm of wall, everywhere
+    jumps = repaired.report["repairs"]["map"]["max_jump_per_mm_after"]
+    assert jumps["along"] <= 3.0 and jumps["around"] <= 3.0
+
+
+def test_slope_limit_is_the_closest_map_within_the_limit(tube_result):
+    # a 12 mm step of V across the tube's wall at mid-length (anisotropic voxels, a real mesh)
+    points, triangles = points_of(tube_result.surface), polydata_triangles(tube_result.surface)
+    edges = quality.mesh_edges(triangles)
+    _, v = tcoords_of(tube_result.surface)
+    length = tube_result.centreline.length
+    stepped = v + np.where(v > 0.5, 12.0 / length, 0.0)
+    limited = repair.limit_slope(points, edges, stepped, slope_limit=2.0, length_mm=length)
+    along, _ = repair.edge_jumps(points, edges, np.zeros(len(v)), limited, np.ones(len(v)), length_mm=length)
+    assert along.max() <= 2.0 + 1e-9
+    before, _ = repair.edge_jumps(points, edges, np.zeros(len(v)), stepped, np.ones(len(v)), length_mm=length)
+    assert before.max() > 5.0
+    # the max-norm projection moves each side by at most half of what the step exceeds the limit
+    # by; beyond the ramp (12 mm of wall either side; V changes up to twice as fast as the wall on
+    # the inside of the tube's bends) nothing moves
+    assert np.abs(limited - stepped).max() * length <= 6.0 + 1e-6
+    body = (v * length > 30.0) & ((1.0 - v) * length > 30.0)  # (the caps' poles are steeper than 2)
+    far = body & (np.abs(v - 0.5) * length > 40.0)
+    assert np.abs(limited[far] - stepped[far]).max() * length < 1e-9
+
+
+def test_a_pole_inside_a_triangle_is_moved_onto_a_vertex(tube_result):
+    # the end cap's fan: rotate U of the vertices nearest the rectum pole so that U winds round a
+    # triangle (a fold no harmonic solve can remove); the repair gives the pole a vertex of its own
+    points, triangles = points_of(tube_result.surface), polydata_triangles(tube_result.surface)
+    u, v = tcoords_of(tube_result.surface)
+    centreline = tube_result.centreline
+    pole = int(np.argmin(v))
+    broken_u = u.copy()
+    broken_u[pole] = np.mod(u[pole] + 1.0, 2.0)  # half a turn: its fan folds
+    before = quality.parameterisation_quality(points, triangles, broken_u, v, centreline)
+    new_u, new_v, _ = repair.repair_map(points, triangles, broken_u, v, centreline)
+    after = quality.parameterisation_quality(points, triangles, new_u, new_v, centreline)
+    assert before["folded_triangles"] + before["degenerate_triangles"] > after["folded_triangles"]
+    assert after["folded_triangles"] <= tube_result.report["quality"]["folded_triangles"]
+    assert after["tears"] == 0
 
 
 def test_deep_haustra_do_not_tear():
