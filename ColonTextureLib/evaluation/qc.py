@@ -260,7 +260,7 @@ def write_qc_report(
     number_rows = "\n".join(
         f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(val))}</td></tr>" for k, val in numbers.items()
     )
-    page = string.Template((resources_dir() / "Templates" / "qc_report.html").read_text()).substitute(
+    page = string.Template((resources_dir() / "Templates" / "qc_report.html").read_text(encoding="utf-8")).substitute(
         case=html.escape(folder.name),
         source=html.escape(str(report.input.path or "")),
         verdict_class="fit" if fit else "unfit",
@@ -270,5 +270,5 @@ def write_qc_report(
         repair_rows=repair_rows,
     )
     target = folder / "report.html"
-    target.write_text(page)
+    target.write_text(page, encoding="utf-8")
     return [target, *(folder / name for name in _FIGURES)]

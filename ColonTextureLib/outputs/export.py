@@ -230,9 +230,9 @@ def write_obj(
         f"map_Kd {texture_file.name}",
     ]
     with atomic_file(mtl) as temporary:
-        temporary.write_text("\n".join(material) + "\n")
+        temporary.write_text("\n".join(material) + "\n", encoding="utf-8")
     corner_uv = np.stack([s.reshape(-1), t.reshape(-1)], axis=1)
-    with atomic_file(path) as temporary, open(temporary, "w") as handle:
+    with atomic_file(path) as temporary, open(temporary, "w", encoding="utf-8") as handle:
         handle.write(
             "# ColonTexture colon surface, LPS millimetres; UVs per face corner, seam-free with a repeating texture\n"
         )

@@ -61,7 +61,7 @@ def resources_dir() -> Path:
 
 def shader_source(name: str) -> str:
     """Text of ``Resources/Shaders/<name>`` (e.g. ``two_texture.frag``)."""
-    return (resources_dir() / "Shaders" / name).read_text()
+    return (resources_dir() / "Shaders" / name).read_text(encoding="utf-8")
 
 
 def _block(name: str, stage: str) -> str:

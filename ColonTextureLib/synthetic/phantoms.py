@@ -410,7 +410,7 @@ def write_phantom(phantom: Phantom, path: str | Path) -> tuple[Path, Path]:
     truth_path = path.with_name(name + ".json")
     truth = dict(phantom.truth)
     truth["geometry"] = phantom.geometry.to_dict()
-    truth_path.write_text(json.dumps(truth, indent=1))
+    truth_path.write_text(json.dumps(truth, indent=1), encoding="utf-8")
     return path, truth_path
 
 
