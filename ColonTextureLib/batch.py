@@ -12,7 +12,7 @@ Manifest (CSV, header row): ``id, input, mode, rectum, caecum, seeds, parameters
 ``ct``, ``mask`` or empty (decided from the voxels), points are ``X Y Z`` in LPS mm, ``seeds`` is
 several points separated by ``;`` and ``parameters`` a JSON object of pipeline and CT
 segmentation parameter overrides (e.g. ``{"decimation": 0.5, "air_threshold_hu": -850}``), plus
-``position``, ``closed`` and ``roi`` keys.
+``position``, ``closed``, ``roi`` and ``label`` keys.
 """
 
 from __future__ import annotations
@@ -31,13 +31,14 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import InputError
+from .errors import InputError, out_of_memory_message
 
 __all__ = ["Case", "case_request", "local_workers", "read_cases", "run_batch", "run_case", "summarise"]
 
 MANIFEST_COLUMNS = ("id", "input", "mode", "rectum", "caecum", "seeds", "parameters")
 ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # a case id is a folder name under ROOT
 RESERVED_IDS = ("summary.csv", "summary.json")
+SCHEDULER_TIMEOUT_S = 30.0  # how long to try to reach a --scheduler before giving up
 ATTEMPTS = ".attempts"  # bookkeeping folder inside ROOT while a batch runs
 IMAGE_SUFFIXES = (".nrrd", ".nhdr", ".nii", ".nii.gz", ".mha", ".mhd", ".dcm")
 SUMMARY_COLUMNS = (
@@ -119,7 +120,7 @@ def read_cases(source: str | os.PathLike) -> list[Case]:
     if unknown:
         msg = (
             f"'{source}' has unknown column(s) {', '.join(unknown)}; the columns are {', '.join(MANIFEST_COLUMNS)} "
-            "(position, closed and roi go in the parameters JSON)"
+            "(position, closed, roi and label go in the parameters JSON)"
         )
         raise InputError(msg)
     cases, seen = [], set()
@@ -182,7 +183,7 @@ def case_request(case: Case):
 
     pipeline_names = {f.name for f in dataclasses.fields(Parameters)}
     segmentation_names = {f.name for f in dataclasses.fields(SegmentationParameters)}
-    extra = {"position", "closed", "roi"}
+    extra = {"position", "closed", "roi", "label"}
     unknown = set(case.parameters) - pipeline_names - segmentation_names - extra
     if unknown:
         msg = f"unknown parameter(s) {', '.join(sorted(unknown))}"
@@ -196,6 +197,7 @@ def case_request(case: Case):
         position=case.parameters.get("position"),
         closed=_boolean(case.parameters.get("closed", False), "closed"),
         roi=case.parameters.get("roi"),
+        label=case.parameters.get("label"),
         parameters=Parameters(**{k: v for k, v in case.parameters.items() if k in pipeline_names}),
         segmentation_parameters=SegmentationParameters(
             **{k: v for k, v in case.parameters.items() if k in segmentation_names}
@@ -234,8 +236,8 @@ def run_case(case: Case, root: str, force: bool = False, threads: int | None = N
     # the attempt count survives a worker that dies: Dask runs the case again in a fresh process
     marker = Path(root) / ATTEMPTS / f"{case.id}.json"
     marker.parent.mkdir(parents=True, exist_ok=True)
-    attempts = json.loads(marker.read_text())["attempts"] + 1 if marker.is_file() else 1
-    marker.write_text(json.dumps({"attempts": attempts, "pid": os.getpid()}))
+    attempts = json.loads(marker.read_text(encoding="utf-8"))["attempts"] + 1 if marker.is_file() else 1
+    marker.write_text(json.dumps({"attempts": attempts, "pid": os.getpid()}), encoding="utf-8")
     record = {
         "id": case.id,
         "input": case.input,
@@ -256,8 +258,8 @@ def run_case(case: Case, root: str, force: bool = False, threads: int | None = N
         record.update(_quality(report))
     except InputError as error:
         record.update(status="failed", error=str(error))
-    except MemoryError:
-        record.update(status="failed", error="out of memory; process it alone or with an --roi")
+    except MemoryError as error:
+        record.update(status="failed", error=f"{out_of_memory_message(error)} (or alone)")
     except Exception as error:
         record.update(status="failed", error=f"{type(error).__name__}: {error}".splitlines()[0][:500])
     record["seconds"] = round(time.perf_counter() - start, 2)
@@ -282,7 +284,7 @@ def summarise(records: list[dict], root: Path, cluster: dict | None = None) -> t
     records = sorted(records, key=lambda r: r["id"])
     csv_path, json_path = root / "summary.csv", root / "summary.json"
     temporary = root / ".summary.csv.partial"
-    with open(temporary, "w", newline="") as handle:
+    with open(temporary, "w", newline="", encoding="utf-8") as handle:
         writer = csv.DictWriter(handle, fieldnames=SUMMARY_COLUMNS, extrasaction="ignore")
         writer.writeheader()
         for record in records:
@@ -290,7 +292,9 @@ def summarise(records: list[dict], root: Path, cluster: dict | None = None) -> t
     os.replace(temporary, csv_path)
     counts = {status: sum(r["status"] == status for r in records) for status in ("done", "skipped", "failed")}
     temporary = root / ".summary.json.partial"
-    temporary.write_text(json.dumps({"counts": counts, "cluster": cluster or {}, "cases": records}, indent=2) + "\n")
+    temporary.write_text(
+        json.dumps({"counts": counts, "cluster": cluster or {}, "cases": records}, indent=2) + "\n", encoding="utf-8"
+    )
     os.replace(temporary, json_path)
     return csv_path, json_path
 
@@ -364,7 +368,15 @@ def _cluster(cases: list[Case], workers: int | None, scheduler: str | None):
 
     cluster, threads, memory = None, None, None
     if scheduler:
-        client = Client(scheduler)
+        try:
+            client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
+        except (OSError, TimeoutError, ValueError) as error:  # (refused, unreachable, or not an address)
+            msg = (
+                f"cannot reach the Dask scheduler at {scheduler} (no answer within {SCHEDULER_TIMEOUT_S:g} s: "
+                f"{type(error).__name__}); check the address (tcp://HOST:PORT) and that the scheduler runs, "
+                "or leave --scheduler out to use a local cluster"
+            )
+            raise InputError(msg) from None
     else:
         count, memory = local_workers(cases, workers)
         threads = max(1, (os.cpu_count() or 1) // count)

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .errors import CancelledError, InputError
+from .errors import CancelledError, InputError, out_of_memory_message
 from .outputs import METHODS, USER_TEXTURES, VIEWS
 from .position import POSITIONS
 
@@ -138,6 +138,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="process only this LPS box (mm)",
     )
     run.add_argument("--closed", action="store_true", help="the lumen is a closed loop (torus phantom)")
+    run.add_argument(
+        "--label",
+        type=int,
+        default=None,
+        metavar="N",
+        help="with --mask: the label value of the lumen in a label map (default: every nonzero voxel)",
+    )
     run.add_argument("--quiet", action="store_true", help="no progress output")
     run.add_argument("--report-html", action="store_true", help="also write the visual QC report DIR/report.html")
     _add_parameters(run)
@@ -300,11 +307,12 @@ def _cmd_render(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     from .evaluation.qc import write_qc_report
     from .report import Report
+    from .runner import record_outputs
 
     _read_run(args.dir, centreline=True)
     report = Report.read(args.dir)
     files = write_qc_report(args.dir, report=report)
-    report.with_outputs({path.name: path for path in files}, by="report", base=args.dir).write(args.dir)
+    record_outputs(args.dir, {path.name: path for path in files}, by="report")
     sys.stderr.write(f"wrote {files[0]}\n")
     return 0
 
@@ -338,14 +346,10 @@ def _cmd_export(args: argparse.Namespace) -> int:
 def _record_outputs(folder: Path, files: dict, *, by: str) -> None:
     """Name files a later command wrote in the run's report (a run folder from before reports named outputs
     is left as it is)."""
-    from .report import Report
+    from .runner import record_outputs
 
-    if not (folder / "report.json").is_file():
-        return
     try:
-        report = Report.read(folder)
-        if report.report_version >= 2:
-            report.with_outputs(files, by=by, base=folder).write(folder)
+        record_outputs(folder, files, by=by)
     except (InputError, OSError) as error:  # a read-only or older run folder: the export itself succeeded
         sys.stderr.write(f"note: the files were written, but {folder}/report.json could not name them ({error})\n")
 
@@ -432,15 +436,23 @@ def _cmd_run(args: argparse.Namespace) -> int:
         position=args.position,
         closed=args.closed,
         roi=args.roi,
+        label=args.label,
         parameters=_parameters_from(args),
         segmentation_parameters=_segmentation_parameters_from(args),
         progress=_progress(not args.quiet),
         cancel=_signalled,
     )
     report = run_to_folder(request, args.out, report_html=args.report_html)
+    _print_warnings(report)
     if not args.quiet:
         _summary_line(f"{args.out}/colon.vtp", report, time.perf_counter() - start)
     return 0
+
+
+def _print_warnings(report) -> None:
+    """A run's warnings (also in its report.json), one ``warning:`` line each, even with --quiet."""
+    for line in report.warnings:
+        sys.stderr.write(f"warning: {line}\n")
 
 
 def _summary_line(what: str, report, seconds: float) -> None:
@@ -498,7 +510,7 @@ def _write_abdomen(args: argparse.Namespace) -> int:
     info = {k: v for k, v in phantom.truth.items() if k not in ("lumen_mask", "fluid_mask")}
     info["geometry"] = phantom.geometry.to_dict()
     json_path = args.out.with_name(stem + ".json")
-    json_path.write_text(json.dumps(info, indent=1))
+    json_path.write_text(json.dumps(info, indent=1), encoding="utf-8")
     sys.stderr.write(f"wrote {args.out} (CT), {truth_path} (truth lumen) and {json_path} (endpoints)\n")
     return 0
 
@@ -551,6 +563,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         ):  # fmt: skip
             files[name] = render_png(result.surface, staging / name, **options)
         report = write_run(result, staging, extra=files)
+    _print_warnings(report)
     if not args.quiet:
         sys.stderr.write(
             f"wrote {args.out}/: ct.nrrd, segmentation.nrrd, colon.vtp, centreline.vtp, report.json, "
@@ -614,6 +627,10 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as error:
         _clear_progress()
         sys.stderr.write(f"error: {error}\n")
+        return 2
+    except MemoryError as error:
+        _clear_progress()
+        sys.stderr.write(f"error: {out_of_memory_message(error)}\n")
         return 2
     except (KeyboardInterrupt, CancelledError) as interruption:
         _clear_progress()

@@ -9,6 +9,7 @@ a run killed on the way leaves a staging folder that the next run cleans up or f
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -33,6 +34,7 @@ __all__ = [
     "check_output_file",
     "check_output_folder",
     "crop_to_roi",
+    "folder_lock",
     "image_information",
     "image_to_array",
     "input_sha256",
@@ -151,12 +153,28 @@ def _existing_input(path: str | os.PathLike) -> Path:
     """An input path that exists and is a regular file or a folder (a FIFO or device would hang a reader)."""
     path = Path(path)
     if not path.exists():
+        if path.is_symlink():
+            what = "a broken symbolic link (what it points to does not exist)"
+            if _is_link_loop(path):
+                what = "a symbolic link loop (it points, in the end, to itself)"
+            msg = f"'{path}' is {what}; give the image file or DICOM folder itself"
+            raise InputError(msg)
         msg = f"'{path}' does not exist"
         raise InputError(msg)
     if not (path.is_file() or path.is_dir()):
         msg = f"'{path}' is not a regular file or a folder (a pipe or device?); give an image file or a DICOM folder"
         raise InputError(msg)
     return path
+
+
+def _is_link_loop(path: Path) -> bool:
+    try:
+        path.resolve(strict=True)
+    except RuntimeError:  # (Python before 3.13 says a loop so)
+        return True
+    except OSError as error:
+        return error.errno == errno.ELOOP
+    return False
 
 
 NIFTI_HEADER_BYTES = 348
@@ -186,23 +204,37 @@ def _check_nifti_payload(path: Path) -> None:
     except (OSError, EOFError, struct.error) as error:  # a truncated .gz stream ends early
         msg = f"'{path}' is truncated or damaged ({type(error).__name__}); export it again"
         raise InputError(msg) from error
+    _check_payload(path, need, have)
+
+
+def _check_payload(path: Path, need: int, have: int) -> None:
+    """Refuse a file holding fewer bytes than its header promises."""
     if have < need:
-        msg = f"'{path}' is truncated: its header promises {need} bytes of image, the file holds {have}"
+        msg = f"'{path}' is truncated: its header promises {need} bytes of image, the file holds {have}; export again"
         raise InputError(msg)
 
 
 METAIMAGE_VECTORS = ("offset", "origin", "position", "elementspacing", "transformmatrix", "rotation", "orientation")
 
 
+METAIMAGE_BYTES = {"char": 1, "uchar": 1, "short": 2, "ushort": 2, "int": 4, "uint": 4, "long": 8, "ulong": 8,
+                   "longlong": 8, "ulonglong": 8, "float": 4, "double": 8}  # fmt: skip
+
+
 def _check_metaimage_header(path: Path) -> None:
     """Refuse a MetaImage header whose origin, spacing or directions are not finite numbers
-    (MetaIO reads ``nan`` as 0 and says nothing)."""
+    (MetaIO reads ``nan`` as 0 and says nothing), and a ``.mha`` whose uncompressed voxels are cut
+    short (MetaIO then says "No such file or directory")."""
     with open(path, "rb") as handle:
         head = handle.read(1 << 16).split(b"\n")
+    fields, offset = {}, 0
     for raw in head:
+        offset += len(raw) + 1
         key, equals, value = raw.decode("latin-1").partition("=")
         key = key.strip().lower()
+        fields[key] = value.strip()
         if key == "elementdatafile":
+            _check_metaimage_payload(path, fields, offset)
             return
         if equals and key in METAIMAGE_VECTORS:
             try:
@@ -213,6 +245,20 @@ def _check_metaimage_header(path: Path) -> None:
                 shown = _metaimage_key(key)
                 msg = f"the header of '{path}' gives {shown} as '{value.strip()}', not finite numbers; fix it"
                 raise InputError(msg)
+
+
+def _check_metaimage_payload(path: Path, fields: dict, offset: int) -> None:
+    """The voxels of a MetaImage with local, uncompressed data must all be there."""
+    element = fields.get("elementtype", "").lower().removeprefix("met_")
+    if fields.get("elementdatafile", "").upper() != "LOCAL" or fields.get("compresseddata", "").lower() == "true":
+        return
+    try:
+        size = [int(x) for x in fields.get("dimsize", "").split()]
+        channels = int(fields.get("elementnumberofchannels", "1") or 1)
+    except ValueError:
+        return  # (MetaIO says what is wrong with the header)
+    if size and element in METAIMAGE_BYTES:
+        _check_payload(path, int(np.prod(size)) * channels * METAIMAGE_BYTES[element], path.stat().st_size - offset)
 
 
 def _metaimage_key(key: str) -> str:
@@ -245,15 +291,34 @@ def read_image(path: str | os.PathLike) -> sitk.Image:
         try:
             image = sitk.ReadImage(str(path))
         except RuntimeError as error:
-            msg = f"cannot read '{path}' as an image: {_first_line(error)}"
-            raise InputError(msg) from error
-    if image.GetDimension() != 3 or min(image.GetSize()) < 2:
-        msg = f"'{path}' is a {image.GetDimension()}D image of size {image.GetSize()}; a 3D volume is needed"
+            raise _read_error(path, error) from error
+    size = image.GetSize()
+    if image.GetDimension() == 3 and min(size) == 1:
+        axis = "xyz"[size.index(1)]
+        msg = (
+            f"'{path}' has one slice along {axis} (size {' x '.join(map(str, size))}); a 3D volume of several "
+            "slices is needed (for a DICOM series give the folder, not one file)"
+        )
+        raise InputError(msg)
+    if image.GetDimension() != 3:
+        msg = f"'{path}' is a {image.GetDimension()}D image of size {size}; a 3D volume is needed"
         raise InputError(msg)
     if image.GetNumberOfComponentsPerPixel() != 1:
         msg = f"'{path}' has {image.GetNumberOfComponentsPerPixel()} components per voxel; a scalar volume is needed"
         raise InputError(msg)
     return image
+
+
+def _read_error(path: Path, error: RuntimeError) -> InputError:
+    """What a reader's failure means, in the user's terms."""
+    text = str(error)
+    if "determinant is 0" in text:
+        msg = f"the direction matrix in '{path}' is singular (two axes point the same way); fix its header's directions"
+    elif "No such file or directory" in text and path.is_file():  # (MetaIO's word for voxels cut short)
+        msg = f"'{path}' cannot be read: truncated or damaged (its voxel data are incomplete); export it again"
+    else:
+        msg = f"cannot read '{path}' as an image: {_first_line(error)}"
+    return InputError(msg)
 
 
 def image_to_array(image: sitk.Image) -> tuple[np.ndarray, ImageGeometry]:
@@ -340,7 +405,7 @@ def read_polydata(path: str | os.PathLike) -> vtk.vtkPolyData:
 
 def write_json(value, path: str | os.PathLike) -> Path:
     path = Path(path)
-    path.write_text(json.dumps(value, indent=2, sort_keys=False, default=json_default) + "\n")
+    path.write_text(json.dumps(value, indent=2, sort_keys=False, default=json_default) + "\n", encoding="utf-8")
     return path
 
 
@@ -454,6 +519,12 @@ def _flock(path: Path, *, blocking: bool = True) -> Iterator[bool]:
         os.close(handle)
 
 
+def folder_lock(folder: str | os.PathLike):
+    """The lock (an exclusive ``flock`` on the folder) a run holds while it installs its set in ``folder``;
+    whoever rewrites the folder's ``report.json`` takes it too."""
+    return _flock(Path(folder))
+
+
 def _staging_is_stale(staging: Path) -> bool:
     """Whether a staging folder's run is over (its lock is free, or it never took one long ago)."""
     lock = staging / LOCK_NAME
@@ -483,7 +554,7 @@ def _recover(staging: Path) -> None:
     """Finish a stale staging folder that was committed; delete one that was not."""
     journal = None
     with contextlib.suppress(OSError, ValueError):
-        journal = json.loads((staging / COMMIT_NAME).read_text())
+        journal = json.loads((staging / COMMIT_NAME).read_text(encoding="utf-8"))
     if isinstance(journal, dict) and {"target", "install", "remove"} <= set(journal):
         _install(staging, journal)
     else:
@@ -616,7 +687,7 @@ def _commit(staging: Path, out_dir: Path, previous) -> None:
                 raise InputError(msg)
         journal = {"target": str(out_dir), "install": names, "remove": sorted(set(stale) - set(names))}
         partial = staging / f"{COMMIT_NAME}.partial"
-        partial.write_text(json.dumps(journal))
+        partial.write_text(json.dumps(journal), encoding="utf-8")
         os.replace(partial, staging / COMMIT_NAME)
         _install(staging, journal)
 
@@ -638,8 +709,7 @@ def image_information(path: str | os.PathLike) -> dict:
     try:
         reader.ReadImageInformation()
     except RuntimeError as error:
-        msg = f"cannot read '{path}' as an image: {_first_line(error)}"
-        raise InputError(msg) from error
+        raise _read_error(path, error) from error
     size = list(reader.GetSize())
     if count is not None:
         size = [*size[:2], count]
@@ -650,7 +720,7 @@ def image_information(path: str | os.PathLike) -> dict:
 def available_memory_bytes() -> int | None:
     """Memory the system can still give this process (Linux MemAvailable), or None if unknown."""
     try:
-        with open("/proc/meminfo") as handle:
+        with open("/proc/meminfo", encoding="ascii") as handle:
             for line in handle:
                 if line.startswith("MemAvailable:"):
                     return int(line.split()[1]) * 1024
@@ -680,6 +750,7 @@ def crop_to_roi(image: sitk.Image, roi_lps) -> sitk.Image:
     lower = np.clip(np.floor(index.min(axis=0)).astype(int), 0, np.asarray(image.GetSize()) - 1)
     upper = np.clip(np.ceil(index.max(axis=0)).astype(int) + 1, 1, np.asarray(image.GetSize()))
     if np.any(upper - lower < 2):
-        msg = f"--roi {list(roi.ravel())} does not overlap the image"
+        shown = " ".join(f"{x:g}" for x in roi.ravel())
+        msg = f"--roi {shown} does not overlap the image"
         raise InputError(msg)
     return sitk.RegionOfInterest(image, [int(n) for n in upper - lower], [int(i) for i in lower])

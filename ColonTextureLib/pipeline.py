@@ -21,7 +21,7 @@ Examples
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import vtk
@@ -239,6 +239,7 @@ class _Prepared:
     voxels: dict  # given endpoints: name -> voxel on the cropped grid
     endpoints: dict  # the report's endpoints section
     components: dict  # the report's components section
+    warnings: list = field(default_factory=list)  # what looked wrong about the mask (report.json: warnings)
 
 
 @dataclass
@@ -273,7 +274,7 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
     parameters, closed = request.parameters, request.closed
     repair_handles = not parameters.keep_handles
     with timer("prepare"):
-        prepared = _prepare(mask, geometry, request.rectum, request.caecum, parameters)
+        prepared = _prepare(mask, geometry, request.rectum, request.caecum, parameters, label=request.label)
         grid = prepared.geometry
         uncut = prepared.lumen
 
@@ -444,6 +445,7 @@ def _build_report(
         repairs=textured.repairs,
         timings_s=dict(timings),
         segmentation=segmentation,
+        warnings=[*textured.prepared.warnings, *_centreline_warnings(textured, request.closed)],
         request=request.fingerprint(case.source.sha256, case.mode),
     )
 
@@ -481,7 +483,7 @@ def _component_gap(labels: np.ndarray, a: int, b: int, geometry: ImageGeometry) 
     return float(distance[best]), 0.5 * (first[best] + second[index[best]])
 
 
-def _check_mask_values(mask: np.ndarray) -> np.ndarray:
+def _check_mask_values(mask: np.ndarray, label: int | None = None) -> np.ndarray:
     if mask.ndim != 3 or min(mask.shape) < 2:
         msg = f"the mask must be a 3D volume, got shape {mask.shape}"
         raise InputError(msg)
@@ -495,8 +497,12 @@ def _check_mask_values(mask: np.ndarray) -> np.ndarray:
             "run without --mask to segment the CT"
         )
         raise InputError(msg)
-    lumen = mask != 0
+    lumen = mask != 0 if label is None else mask == label
     count = int(np.count_nonzero(lumen))
+    if count == 0 and label is not None:
+        shown = ", ".join(f"{v:g}" for v in _label_values(mask)[:10]) or "none"
+        msg = f"the mask has no voxel of label {label} (its nonzero values: {shown}); give one of them to --label"
+        raise InputError(msg)
     if count == 0:
         msg = "the mask is empty (no nonzero voxel): nothing to texture"
         raise InputError(msg)
@@ -504,6 +510,35 @@ def _check_mask_values(mask: np.ndarray) -> np.ndarray:
         msg = "the mask is nonzero everywhere, so it has no lumen boundary (inverted mask?)"
         raise InputError(msg)
     return lumen
+
+
+def _label_values(mask: np.ndarray) -> list:
+    """The distinct nonzero values of a mask (a label map holds several)."""
+    if mask.dtype == bool:
+        return [1] if mask.any() else []
+    if np.issubdtype(mask.dtype, np.integer) and mask.min() >= 0 and mask.max() < 1 << 16:
+        return [int(v) for v in np.flatnonzero(np.bincount(mask.reshape(-1)))[1:] if v]  # (linear, not a sort)
+    return [v.item() for v in np.unique(mask) if v != 0]
+
+
+def _mask_warnings(mask: np.ndarray, label: int | None, sizes: np.ndarray, keep: int) -> list[str]:
+    """Warnings about a mask that textures, but maybe not as meant."""
+    warnings = []
+    values = _label_values(mask) if label is None else []
+    if len(values) > 1:
+        shown = ", ".join(f"{v:g}" for v in values[:8]) + (", ..." if len(values) > 8 else "")
+        warnings.append(
+            f"the mask holds {len(values)} label values ({shown}); all nonzero voxels were taken as the lumen: "
+            "give --label N to texture one label"
+        )
+    total = int(sizes.sum())
+    if sizes[keep - 1] < 0.5 * total:
+        warnings.append(
+            f"the part of the lumen textured holds only {100 * sizes[keep - 1] / total:.0f} % of the mask's "
+            f"{total} lumen voxels ({len(sizes)} separate parts, the rest discarded); check the segmentation, "
+            "or put --rectum and --caecum in the part to texture"
+        )
+    return warnings
 
 
 def _endpoint_voxels(lumen, geometry, rectum, caecum, snap_mm) -> tuple[dict, dict]:
@@ -519,9 +554,15 @@ def _endpoint_voxels(lumen, geometry, rectum, caecum, snap_mm) -> tuple[dict, di
     return voxels, endpoints
 
 
-def _prepare(mask: np.ndarray, geometry: ImageGeometry, rectum, caecum, parameters: Parameters) -> _Prepared:
-    """The lumen component holding the endpoints (or the largest), cropped with a margin, holes filled."""
-    lumen = _check_mask_values(np.asarray(mask))
+def _prepare(
+    mask: np.ndarray, geometry: ImageGeometry, rectum, caecum, parameters: Parameters, *, label: int | None = None
+) -> _Prepared:
+    """The lumen component holding the endpoints (or the largest), cropped with a margin, holes filled.
+
+    ``label`` selects one value of a label map as the lumen (None: every nonzero voxel).
+    """
+    mask = np.asarray(mask)
+    lumen = _check_mask_values(mask, label)
     labels, count = ndimage.label(lumen)
     chosen, endpoints = _endpoint_voxels(lumen, geometry, rectum, caecum, parameters.endpoint_snap_mm)
     component_of = {name: int(labels[tuple(v)]) for name, v in chosen.items()}
@@ -535,6 +576,7 @@ def _prepare(mask: np.ndarray, geometry: ImageGeometry, rectum, caecum, paramete
         raise InputError(msg)
     sizes = np.bincount(labels.reshape(-1))[1:]
     keep = next(iter(component_of.values())) if component_of else int(np.argmax(sizes)) + 1
+    warnings = _mask_warnings(mask, label, sizes, keep)
     component = labels == keep
     del labels
     nonzero = [np.nonzero(component.any(axis=tuple(a for a in range(3) if a != k)))[0] for k in range(3)]
@@ -554,7 +596,7 @@ def _prepare(mask: np.ndarray, geometry: ImageGeometry, rectum, caecum, paramete
         "holes_filled_voxels": filled,
     }
     voxels = {name: v - lower for name, v in chosen.items()}
-    return _Prepared(cropped.astype(np.uint8), geometry.crop(lower, upper), voxels, endpoints, components)
+    return _Prepared(cropped.astype(np.uint8), geometry.crop(lower, upper), voxels, endpoints, components, warnings)
 
 
 # --- centreline (2.3) ----------------------------------------------------------------------------------
@@ -653,6 +695,12 @@ def _centreline_path(
         )
     else:
         voxels = _open_endpoints(work, distance, work_grid, voxels, endpoints)
+        if np.array_equal(voxels["rectum"], voxels["caecum"]):
+            msg = (
+                "the rectum and caecum points are the same place (the same lumen voxel); place them at the colon's "
+                "two ends, or leave them out to find the ends automatically"
+            )
+            raise InputError(msg)
         path = centreline_stage.open_path(
             work,
             distance,
@@ -700,6 +748,39 @@ def _open_endpoints(
     endpoints["rectum"] = {"source": "automatic (more inferior of the two geodesically farthest points)"}
     endpoints["caecum"] = {"source": "automatic (other geodesically farthest point)"}
     return {"rectum": rectum, "caecum": caecum}
+
+
+BEYOND_ENDS_WARNING = 0.25  # of the surface beyond the centreline's ends (a whole tube: its two end caps, ~5 %)
+LOOP_END_FRACTION = 0.15  # a handle cut joining the first and the last this much of the centreline closes a loop
+
+
+def _centreline_warnings(textured: _Textured, closed: bool) -> list[str]:
+    """Warnings about a centreline that does not follow the whole lumen (endpoints too close, a loop run open)."""
+    centreline = textured.centreline
+    if closed:
+        return []
+    points = polydata_points(textured.surface)
+    nearest = centreline.nearest_sample(points)
+    beyond = float(np.mean((nearest == 0) | (nearest == len(centreline.points) - 1)))
+    warnings = []
+    joins_ends = [
+        cut
+        for cut in textured.repairs["handles"]["cuts"]
+        if len(cut.get("v", [])) == 2 and min(cut["v"]) < LOOP_END_FRACTION and max(cut["v"]) > 1 - LOOP_END_FRACTION
+    ]
+    if joins_ends and textured.topology["before_repair"].get("genus") == 1:
+        warnings.append(
+            "the lumen looks like a closed loop (one handle, joining the centreline's two ends, was cut to open it); "
+            "if it is one, run with --closed"
+        )
+    elif beyond > BEYOND_ENDS_WARNING:
+        ends = [np.asarray(textured.prepared.endpoints[name].get("used_lps", np.nan)) for name in ("rectum", "caecum")]
+        warnings.append(
+            f"the centreline is {centreline.length:.0f} mm long but {100 * beyond:.0f} % of the surface lies beyond "
+            f"its ends (rectum and caecum {np.linalg.norm(ends[0] - ends[1]):.0f} mm apart): it follows only part "
+            "of the lumen; place --rectum and --caecum at the colon's two ends"
+        )
+    return warnings
 
 
 def _attach_field_data(surface: vtk.vtkPolyData, points: np.ndarray, centreline: centreline_stage.Centreline) -> float:

@@ -25,6 +25,9 @@ Schema, version :data:`REPORT_VERSION` (keys in this order; all lengths in mm, t
   ``after``, ``changed_vertices``, ``regions``, ``dv_mm``/``du_mm`` (how far the changed vertices
   moved along V and around U), largest jumps per mm before and after)
 - ``segmentation`` (CT input only: thresholds, position and where it came from, seeds, parameters)
+- ``warnings``: one line each about input that textured but maybe not as meant (a kept part holding
+  less than half the lumen, several label values without a label chosen, a loop run open, a
+  centreline that follows only part of the lumen); empty when nothing looked wrong
 - ``request``: every input that changes the result (see
   :meth:`ColonTextureLib.request.CaseRequest.fingerprint`); a run folder is up to date for a
   request when they are equal
@@ -32,7 +35,7 @@ Schema, version :data:`REPORT_VERSION` (keys in this order; all lengths in mm, t
   the run folder, or absolute for files written elsewhere)
 
 Version 1 (no ``report_version``, ``topology``, ``repairs``, ``request`` or ``outputs``) reads as
-version 1 with those empty.
+version 1 with those empty; a report without ``warnings`` (written before they were) reads with none.
 """
 
 from __future__ import annotations
@@ -100,6 +103,7 @@ class Report(Mapping):
     topology: dict = field(default_factory=dict)
     repairs: dict = field(default_factory=dict)
     segmentation: dict | None = None
+    warnings: list = field(default_factory=list)
     request: dict = field(default_factory=dict)
     outputs: dict = field(default_factory=dict)
     report_version: int = REPORT_VERSION
@@ -152,7 +156,7 @@ class Report(Mapping):
         if path.is_dir():
             path = path / REPORT_NAME
         try:
-            values = json.loads(path.read_text())
+            values = json.loads(path.read_text(encoding="utf-8"))
             if not isinstance(values, dict):
                 msg = f"holds a JSON {type(values).__name__}, not an object"
                 raise TypeError(msg)
@@ -168,7 +172,7 @@ class Report(Mapping):
         """Write ``folder/report.json`` atomically (a temporary file beside it, then a rename)."""
         target = Path(folder) / REPORT_NAME
         temporary = target.with_name(f".{REPORT_NAME}.partial-{os.getpid()}")
-        temporary.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        temporary.write_text(json.dumps(self.to_dict(), indent=2) + "\n", encoding="utf-8")
         os.replace(temporary, target)
         return target
 

@@ -54,6 +54,18 @@ def _point(value, name: str) -> list[float] | None:
     return point
 
 
+def _label(value) -> int:
+    """A label value: a whole number (a manifest may give it as text)."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = float("nan")
+    if isinstance(value, bool) or not np.isfinite(number) or number != int(number):
+        msg = f"--label must be a whole number (the label value of the lumen), got {value!r}"
+        raise InputError(msg)
+    return int(number)
+
+
 @dataclass
 class CaseRequest:
     """What to texture and how.
@@ -82,6 +94,9 @@ class CaseRequest:
         Name of the Slicer node the input came from (recorded in the report).
     description
         Where an in-memory input came from, for the report's ``input.path``.
+    label
+        Mask input: the one label value that is the lumen (a label map of several organs); None:
+        every nonzero voxel.
     progress
         ``progress(stage, fraction)``, called with 0 and 1 round each stage.
     cancel
@@ -102,6 +117,7 @@ class CaseRequest:
     segmentation_parameters: SegmentationParameters = field(default_factory=SegmentationParameters)
     node: str | None = None
     description: str | None = None
+    label: int | None = None
     progress: Progress | None = field(default=None, repr=False, compare=False)
     cancel: Callable[[], bool] | None = field(default=None, repr=False, compare=False)
 
@@ -117,10 +133,20 @@ class CaseRequest:
             self.position = position.canonical(self.position)
         if self.roi is not None:
             roi = [float(x) for x in np.asarray(self.roi, dtype=float).reshape(-1)]
+            shown = " ".join(f"{x:g}" for x in roi)
             if len(roi) != 6 or not np.all(np.isfinite(roi)):
-                msg = f"--roi needs six finite numbers X0 Y0 Z0 X1 Y1 Z1 (LPS mm), got {roi}"
+                msg = f"--roi needs six finite numbers X0 Y0 Z0 X1 Y1 Z1 (LPS mm), got {shown}"
+                raise InputError(msg)
+            flat = [axis for axis, low, high in zip("XYZ", roi[:3], roi[3:]) if low == high]
+            if flat:
+                msg = (
+                    f"the --roi box {shown} has zero volume ({', '.join(flat)} from = to); give two opposite "
+                    "corners X0 Y0 Z0 X1 Y1 Z1 (LPS mm)"
+                )
                 raise InputError(msg)
             self.roi = roi
+        if self.label is not None:
+            self.label = _label(self.label)
         self.parameters = self.parameters or Parameters()
         self.segmentation_parameters = self.segmentation_parameters or SegmentationParameters()
         self.check_mode(self.mode)
@@ -132,6 +158,9 @@ class CaseRequest:
             raise InputError(msg)
         if mode == "ct" and self.closed:
             msg = "--closed needs a mask (--mask); CT input is an open colon"
+            raise InputError(msg)
+        if mode == "ct" and self.label is not None:
+            msg = "--label picks a label of a mask (--mask); CT input is segmented, not labelled"
             raise InputError(msg)
 
     @property
@@ -147,6 +176,7 @@ class CaseRequest:
         report's ``request`` equals this.
         """
         mode = self.mode or mode
+        chosen = {"label": self.label} if self.label is not None else {}  # (absent: reports from before --label)
         return {
             "colontexture_version": __version__,
             "input_sha256": input_sha256,
@@ -159,6 +189,7 @@ class CaseRequest:
             "roi": self.roi,
             "parameters": self.parameters.to_dict(),
             "segmentation_parameters": self.segmentation_parameters.to_dict() if mode == "ct" else None,
+            **chosen,
         }
 
 
@@ -244,6 +275,12 @@ def load(request: CaseRequest) -> LoadedCase:
     _check_spacing(geometry)
     mode = request.mode or ("mask" if looks_binary(array) else "ct")
     request.check_mode(mode)
+    if mode == "ct" and array.size and array.min() == array.max():
+        msg = (
+            f"the image holds one value ({array.flat[0]:g}) in every voxel: no contrast, nothing to segment; "
+            "give the CT scan itself (or, for a segmentation, --mask)"
+        )
+        raise InputError(msg)
     chosen, source = position.choose(request.position, code)
     record = InputRecord(
         size=list(geometry.shape[::-1]),

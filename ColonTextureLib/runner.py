@@ -22,6 +22,7 @@ __all__ = [
     "prepare_output_folder",
     "previous_outputs",
     "read_complete_run",
+    "record_outputs",
     "run_to_folder",
     "write_run",
 ]
@@ -137,6 +138,28 @@ def read_complete_run(folder: str | os.PathLike) -> Report:
                 "(an interrupted or changed run); run 'colontexture run' again"
             )
             raise InputError(msg)
+    return report
+
+
+def record_outputs(folder: str | os.PathLike, files: dict, *, by: str) -> Report | None:
+    """Name ``files`` (``{name: path}``) that a later command (``export``, ``report``) wrote in a run
+    folder's ``report.json``; returns the report written.
+
+    Holds the lock a run's install holds (a ``flock`` on the folder), and reads the report under
+    it, so a run installing its set meanwhile is neither mixed with nor undone. A folder without a
+    ``report.json``, or with a version-1 report (which named no outputs), is left as it is (None).
+    """
+    from .io import folder_lock
+
+    folder = Path(folder)
+    if not (folder / REPORT_NAME).is_file():
+        return None
+    with folder_lock(folder):
+        report = Report.read(folder)
+        if report.report_version < 2:
+            return None
+        report = report.with_outputs(files, by=by, base=folder)
+        report.write(folder)
     return report
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gzip
+import json
 import os
 
 import pytest
@@ -358,3 +359,107 @@ def test_library_chatter_stays_off_the_terminal(tmp_path, capfd):
     assert err.count("\n") == 1 and err.startswith("error:") and "without a DICOM series" in err, err
     assert main(["run", str(tmp_path / "run"), "--mask", "--out", str(tmp_path / "o"), "--verbose"]) == 2
     assert capfd.readouterr().err.splitlines()[-1].startswith("error:")
+
+
+# --- misleading wordings: each says what is really wrong ---
+def _header_edited(source, target, key: bytes, value: bytes):
+    header, _, body = source.read_bytes().partition(b"\n\n")
+    lines = [key + b": " + value if line.startswith(key) else line for line in header.split(b"\n")]
+    target.write_bytes(b"\n".join(lines) + b"\n\n" + body)
+    return target
+
+
+def test_misleading_wordings_are_plain(tube_image, tmp_path, capsys):
+    import numpy as np
+
+    nrrd = tmp_path / "tube.nrrd"
+    sitk.WriteImage(tube_image, str(nrrd))
+    _refused(capsys, ["run", str(nrrd), "--mask", "--roi", "500", "500", "500", "600", "600", "600"],
+             "--roi 500 500 500 600 600 600 does not overlap", tmp_path / "out")  # fmt: skip
+    _refused(capsys, ["run", str(nrrd), "--mask", "--roi", "0", "0", "0", "0", "10", "10"], "zero volume",
+             tmp_path / "out")  # fmt: skip
+    uniform = sitk.Image(tube_image.GetSize(), sitk.sitkInt16) + 40
+    uniform.CopyInformation(tube_image)
+    sitk.WriteImage(uniform, str(tmp_path / "uniform.nrrd"))
+    _refused(capsys, ["run", str(tmp_path / "uniform.nrrd")], "one value (40) in every voxel", tmp_path / "out")
+    sitk.WriteImage(sitk.GetImageFromArray(np.ones((1, 30, 30), np.uint8)), str(tmp_path / "one.nrrd"))
+    _refused(capsys, ["run", str(tmp_path / "one.nrrd"), "--mask"], "has one slice", tmp_path / "out")
+    (tmp_path / "loop.nrrd").symlink_to(tmp_path / "loop.nrrd")
+    _refused(capsys, ["run", str(tmp_path / "loop.nrrd"), "--mask"], "symbolic link loop", tmp_path / "out")
+    singular = _header_edited(nrrd, tmp_path / "singular.nrrd", b"space directions", b"(1.5,0,0) (1.5,0,0) (0,0,1.5)")
+    _refused(capsys, ["run", str(singular), "--mask"], "direction matrix", tmp_path / "out")
+    mha = tmp_path / "tube.mha"
+    sitk.WriteImage(tube_image, str(mha))
+    (tmp_path / "cut.mha").write_bytes(mha.read_bytes()[: mha.stat().st_size // 2])
+    _refused(capsys, ["run", str(tmp_path / "cut.mha"), "--mask"], "is truncated", tmp_path / "out")
+    point = ["95.1", "-6.87", "-50.27"]  # inside the tube, near its rectum end
+    _refused(capsys, ["run", str(nrrd), "--mask", "--rectum", *point, "--caecum", *point], "the same place",
+             tmp_path / "out")  # fmt: skip
+
+
+def test_an_unreachable_scheduler_is_named(tube_mask, tmp_path, capsys, monkeypatch):
+    from ColonTextureLib import batch
+
+    monkeypatch.setattr(batch, "SCHEDULER_TIMEOUT_S", 2.0)
+    manifest = tmp_path / "cases.csv"
+    manifest.write_text(f"id,input,mode\na,{tube_mask},mask\n", encoding="utf-8")
+    assert main(["batch", str(manifest), "--out", str(tmp_path / "lib"), "--scheduler", "tcp://127.0.0.1:9"]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: cannot reach the Dask scheduler at tcp://127.0.0.1:9")
+
+
+def test_running_out_of_memory_says_how_much_and_what_helps(tube_mask, tmp_path, capsys, monkeypatch):
+    import numpy as np
+
+    from ColonTextureLib import pipeline
+
+    try:  # (what NumPy raises when an allocation fails; whether a huge one fails depends on overcommit)
+        from numpy._core._exceptions import _ArrayMemoryError
+    except ImportError:
+        from numpy.core._exceptions import _ArrayMemoryError
+
+    def exhausted(*args, **kwargs):
+        raise _ArrayMemoryError((1 << 28, 16), np.dtype(np.float64))  # 32 GiB
+
+    monkeypatch.setattr(pipeline, "_texture_lumen", exhausted)
+    assert main(["run", str(tube_mask), "--mask", "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: out of memory (it needed 32.0 GB"), lines
+    assert "--roi" in lines[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_qc_page_is_written_in_the_ascii_locale(tube_run, tmp_path, capsys):
+    """GDCM's DICOM writer leaves a process in the C locale, where text files default to ASCII."""
+    import locale
+    import shutil
+
+    tube_run = shutil.copytree(tube_run, tmp_path / "run")
+    before = locale.setlocale(locale.LC_ALL)
+    locale.setlocale(locale.LC_ALL, "C")
+    try:
+        assert main(["report", str(tube_run)]) == 0
+    finally:
+        locale.setlocale(locale.LC_ALL, before)
+    assert "\u2192" in (tube_run / "report.html").read_text(encoding="utf-8")
+
+
+def test_export_and_report_wait_for_a_run_installing_its_set(tube_run, tmp_path):
+    """They name their files in report.json under the lock a run's install holds (neither undoes the other)."""
+    import shutil
+    import threading
+
+    from ColonTextureLib.io import folder_lock
+    from ColonTextureLib.runner import record_outputs
+
+    tube_run = shutil.copytree(tube_run, tmp_path / "run")
+    before = (tube_run / "report.json").read_bytes()
+    extra = tube_run / "colon.glb"
+    extra.write_bytes(b"glTF")
+    with folder_lock(tube_run):  # (flock: a second open of the folder waits, in this process too)
+        writer = threading.Thread(target=record_outputs, args=(tube_run, {"colon.glb": extra}), kwargs={"by": "export"})
+        writer.start()
+        writer.join(1.0)
+        assert writer.is_alive() and (tube_run / "report.json").read_bytes() == before
+    writer.join(30)
+    assert "colon.glb" in json.loads((tube_run / "report.json").read_text(encoding="utf-8"))["outputs"]
