@@ -729,15 +729,24 @@ def available_memory_bytes() -> int | None:
     return None
 
 
-def check_memory(voxels: int, bytes_per_voxel: float, what: str) -> None:
-    """Refuse a volume whose processing would not fit in the available memory (before allocating it)."""
+def check_memory(voxels: int, bytes_per_voxel: float, what: str, *, roi_helps: bool = True) -> None:
+    """Refuse a volume whose processing would not fit in the available memory (before allocating it).
+
+    ``roi_helps=False`` is for reading the whole file, which ``--roi`` does not avoid: the message
+    then says to crop or resample the file with another tool instead.
+    """
     available = available_memory_bytes()
     need = voxels * bytes_per_voxel
     if available is not None and need > 0.9 * available:
+        advice = (
+            "crop it to a region of interest round the colon with --roi X0 Y0 Z0 X1 Y1 Z1 (LPS mm)"
+            if roi_helps
+            else "--roi cannot help, as the whole file is read before it is cropped: crop or resample the file "
+            "with another tool (e.g. 3D Slicer's Crop Volume) first"
+        )
         msg = (
             f"{what} has {voxels / 1e6:.0f} million voxels and needs about {need / 2**30:.1f} GB, but only "
-            f"{available / 2**30:.1f} GB are available; crop it to a region of interest round the colon with "
-            "--roi X0 Y0 Z0 X1 Y1 Z1 (LPS mm)"
+            f"{available / 2**30:.1f} GB are available; {advice}"
         )
         raise InputError(msg)
 

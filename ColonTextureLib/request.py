@@ -42,6 +42,7 @@ __all__ = [
 MODES = ("mask", "ct")
 # processing needs about this many bytes per input voxel (measured peaks with headroom; benchmarks/)
 BYTES_PER_VOXEL = {"ct": 40.0, "mask": 45.0}
+READ_BYTES_PER_VOXEL = 4.0  # reading a file: its voxels once, at most 32 bits each
 
 
 def _point(value, name: str) -> list[float] | None:
@@ -223,6 +224,8 @@ def _read(request: CaseRequest):
         header = image_information(path)
         if header["size"] is not None and request.roi is None:
             check_memory(int(np.prod(header["size"])), worst, f"'{path}'")
+        elif header["size"] is not None:  # the whole image is read before --roi crops it
+            check_memory(int(np.prod(header["size"])), READ_BYTES_PER_VOXEL, f"'{path}'", roi_helps=False)
         image = read_image(path)
         sha256, code = input_sha256(path), header.get("position", "")
     else:

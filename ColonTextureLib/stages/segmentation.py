@@ -40,6 +40,13 @@ class SegmentationParameters:
 
     air_threshold_hu: float = param(-800.0, "air: smoothed CT at or below this", "HU")
     fluid_threshold_hu: float = param(200.0, "tagged fluid: smoothed CT at or above this", "HU")
+    fluid_low_hu: float = param(
+        100.0, "tagged fluid grows from voxels above fluid_threshold_hu into connected voxels above this", "HU"
+    )
+    wall_hu: float = param(40.0, "the colon wall's HU, from which a pool's edge is measured", "HU")
+    fluid_edge_fraction: float = param(
+        0.42, "a pool's edge against the wall: this share of the way from wall_hu to the fluid nearby"
+    )
     air_boundary_hu: float = param(-500.0, "the air lumen grows into neighbours below this (partial volume)", "HU")
     diffusion_iterations: int = param(3, "curvature anisotropic diffusion iterations (0: none)")
     diffusion_conductance: float = param(1.5, "curvature anisotropic diffusion conductance")
@@ -47,16 +54,21 @@ class SegmentationParameters:
     body_threshold_hu: float = param(-500.0, "outside air and body are told apart at this level", "HU")
     lung_mean_hu: float = param(-930.0, "air components whose mean is above this are lung, not bowel gas", "HU")
     point_snap_mm: float = param(10.0, "a point outside the lumen candidates snaps to one within this", "mm")
-    fluid_level_fraction: float = param(0.5, "fluid joins the colon when this share of its top surface has air above")
+    fluid_level_fraction: float = param(
+        0.5, "fluid joins the colon when this share of its top surface, or of its contact with colon air, has air above"
+    )
     bridge_radius_mm: float = param(3.0, "radius of the tube that joins colon parts split by a collapsed segment", "mm")
     max_bridge_mm: float = param(60.0, "longest gap between colon parts that is bridged", "mm")
 
     def __post_init__(self) -> None:
-        if not self.air_threshold_hu < self.air_boundary_hu < self.fluid_threshold_hu:
-            msg = "thresholds must satisfy air_threshold_hu < air_boundary_hu < fluid_threshold_hu"
+        if not self.air_threshold_hu < self.air_boundary_hu < self.fluid_low_hu <= self.fluid_threshold_hu:
+            msg = "thresholds must satisfy air_threshold_hu < air_boundary_hu < fluid_low_hu <= fluid_threshold_hu"
             raise InputError(msg)
         if self.diffusion_iterations < 0 or self.interface_gap_mm < 0 or self.point_snap_mm < 0:
             msg = "diffusion_iterations, interface_gap_mm and point_snap_mm must be >= 0"
+            raise InputError(msg)
+        if not 0.0 < self.fluid_edge_fraction < 1.0:
+            msg = "fluid_edge_fraction must be between 0 and 1"
             raise InputError(msg)
         if self.diffusion_conductance <= 0:
             msg = "diffusion_conductance must be > 0"
@@ -281,7 +293,7 @@ def segment_colon(
     with step("thresholds_and_vertical_filter", 0.7):
         inside = body[box] & ~lung[box]
         air = (smooth <= parameters.air_threshold_hu) & inside
-        fluid = (smooth >= parameters.fluid_threshold_hu) & inside
+        fluid = _hysteresis((smooth >= parameters.fluid_low_hu) & inside, smooth >= parameters.fluid_threshold_hu)
         gap = int(np.floor(parameters.interface_gap_mm / geometry.spacing_zyx[axis]))
         layer = vertical_filter(air, fluid, axis, sign, gap) & inside
 
@@ -289,7 +301,7 @@ def segment_colon(
         points = [(name, p) for name, p in (("rectum", rectum), ("caecum", caecum)) if p is not None]
         points += [(f"seed {k + 1}", p) for k, p in enumerate(seeds)]
         selection = _select_colon(
-            air, fluid, layer, _Gravity(axis, sign, gap), crop_geometry, body[box], points, parameters
+            air, fluid, layer, _Gravity(axis, sign, gap), crop_geometry, body[box], points, parameters, smooth
         )
         # the air lumen's own partial-volume skin
         keep = selection.mask
@@ -319,6 +331,7 @@ def segment_colon(
         "diffusion_box_zyx": [list(map(int, lower)), list(map(int, upper))],
         "counts": counts,
         "bridges": [_bridge_record(a, b, crop_geometry) for a, b in selection.bridges],
+        "pools": selection.pools,
         "timings_s": step.timings,
     }
     return SegmentationResult(mask, report)
@@ -375,11 +388,37 @@ class _Selection:
     bridges: list
     fluid_kept: int
     fluid_rejected: int
+    pools: list
 
 
-def _select_colon(air, fluid, layer, gravity: _Gravity, geometry, body, points, parameters) -> _Selection:
+def _hysteresis(low: np.ndarray, core: np.ndarray) -> np.ndarray:
+    """The connected components of ``low`` that hold a ``core`` voxel."""
+    labels, count = ndimage.label(low)
+    hit = np.zeros(count + 1, dtype=bool)
+    hit[np.unique(labels[core & low])] = True
+    hit[0] = False
+    return hit[labels]
+
+
+EDGE_WINDOW_MM = 4.0  # half-width of the neighbourhood whose fluid sets a pool's local edge
+MAX_CHAIN_ROUNDS = 8  # air - fluid - air ... links followed from the chosen air
+POOL_REPORT_MIN_ML = 0.5  # fluid regions touching the colon are listed in report.json from this volume
+
+
+def _select_colon(air, fluid, layer, gravity: _Gravity, geometry, body, points, parameters, smooth) -> _Selection:
     """The colon: air components (with the merged layer) holding the points, or the largest; plus the
-    fluid regions that sit under them like pools; joined across collapsed segments."""
+    fluid regions that lie in it like pools; and the air resting on those, link by link; joined
+    across collapsed segments.
+
+    A fluid region touching the colon's air joins it when at least ``fluid_level_fraction`` of
+    its top surface has that air above it (a pool under an open lumen), or of its contact with
+    that air (a stretch drowned from wall to wall, with air on either side, or a pool whose top
+    is partly under a fold: the air meets it from above), or of its surface (a tagged lump
+    standing in the air). Contrast in vessels, kidneys and bone meets the colon's air, if at all,
+    from the side through the wall. A joined region keeps the voxels above halfway between the
+    wall and the fluid near it (``fluid_edge_fraction`` of the way; partial volume: a weakly tagged
+    pool's edge is not a strong one's).
+    """
     gaseous = air | layer
     air_labels, _ = ndimage.label(gaseous)
     fluid_labels, fluid_count = ndimage.label(fluid)
@@ -402,14 +441,67 @@ def _select_colon(air, fluid, layer, gravity: _Gravity, geometry, body, points, 
             msg = "no air-holding lumen was found inside the body"
             raise InputError(msg)
         chosen_air = {int(np.argmax(sizes))}
+    kept, decided = set(chosen_fluid), {}
+    reach = max(gravity.gap, 1)
     colon_air = np.isin(air_labels, sorted(chosen_air)) if chosen_air else np.zeros_like(air)
+    for _ in range(MAX_CHAIN_ROUNDS):
+        near_air = ndimage.binary_dilation(colon_air, structure=np.ones((3, 3, 3), bool))
+        touching = np.unique(fluid_labels[near_air & fluid])
+        touching = [int(t) for t in touching if t and t not in decided and t not in kept]
+        if not touching:
+            break
+        shares = _air_shares(fluid_labels, fluid_count, colon_air, near_air, gravity.axis, gravity.sign, reach)
+        for label in touching:
+            top, contact, surface = (float(share[label]) for share in shares)
+            rule = (
+                "air on top"
+                if top >= parameters.fluid_level_fraction
+                else "air above the contact"
+                if contact >= parameters.fluid_level_fraction
+                else "surrounded by air"
+                if surface >= parameters.fluid_level_fraction
+                else None
+            )
+            decided[label] = {
+                "air_on_top": round(top, 3),
+                "air_above_contact": round(contact, 3),
+                "air_round_surface": round(surface, 3),
+                "rule": rule or "meets the air from the side",
+            }
+            if rule:
+                kept.add(label)
+        # the air resting on the pools just joined (beyond a drowned stretch, between two pools)
+        pooled = np.isin(fluid_labels, sorted(kept))
+        above = _shift_against_gravity(pooled, gravity.axis, gravity.sign, reach)
+        resting = np.unique(air_labels[above & gaseous & ~colon_air])
+        resting = [int(t) for t in resting if t]
+        if resting:
+            chosen_air.update(resting)
+            colon_air = np.isin(air_labels, sorted(chosen_air))
     del air_labels
-    # fluid regions: touching the chosen air, with air resting on most of their top surface
-    touching = np.unique(fluid_labels[ndimage.binary_dilation(colon_air) & fluid])
-    touching = touching[touching > 0]
-    ratio = _air_on_top(fluid_labels, fluid_count, colon_air, gravity.axis, gravity.sign, max(gravity.gap, 1))
-    kept = {int(t) for t in touching if ratio[t] >= parameters.fluid_level_fraction} | chosen_fluid
-    keep = colon_air | np.isin(fluid_labels, sorted(kept))
+    keep = colon_air.copy()
+    pools = []
+    volume_ml = geometry.voxel_volume_mm3 / 1000.0
+    sizes = np.bincount(fluid_labels.reshape(-1), minlength=fluid_count + 1)
+    joined = np.isin(fluid_labels, sorted(kept))
+    # the edge against the wall lies halfway between the wall and the fluid nearby (tagging varies
+    # within and between pools); against the air the vertical filter's level decides, not this
+    interior = ndimage.binary_erosion(joined, iterations=2)
+    window = [max(3, 2 * round(EDGE_WINDOW_MM / s) + 1) for s in geometry.spacing_zyx]
+    weight = ndimage.uniform_filter(interior.astype(np.float32), size=window)
+    local = ndimage.uniform_filter(np.where(interior, smooth, 0.0).astype(np.float32), size=window)
+    local = np.where(weight > 0, local / np.maximum(weight, 1e-6), np.where(joined, smooth, 0.0))
+    edge = parameters.wall_hu + parameters.fluid_edge_fraction * (local - parameters.wall_hu)
+    by_air = ndimage.binary_dilation(colon_air, iterations=2)
+    keep |= joined & ((smooth >= edge) | by_air)
+    for label in sorted(kept):
+        region = fluid_labels == label
+        median = float(np.median(smooth[region]))
+        decided.setdefault(label, {"rule": "holds a point"})["median_hu"] = round(median, 1)
+    for label, record in decided.items():
+        if sizes[label] * volume_ml >= POOL_REPORT_MIN_ML:
+            pools.append({"volume_ml": round(float(sizes[label] * volume_ml), 2), "joined": label in kept, **record})
+    pools.sort(key=lambda pool: -pool["volume_ml"])
     del fluid_labels
     labels, _ = ndimage.label(keep)
     parts = sorted({int(labels[v]) for v in voxels if labels[v]})
@@ -419,27 +511,44 @@ def _select_colon(air, fluid, layer, gravity: _Gravity, geometry, body, points, 
     if voxels:
         labels, _ = ndimage.label(keep)
         keep = np.isin(labels, sorted({int(labels[v]) for v in voxels if labels[v]}))
-    rejected = int(touching.size - len(kept & set(touching.tolist())))
-    return _Selection(keep, len(chosen_air), bridges, len(kept), rejected)
+    rejected = sum(1 for label in decided if label not in kept)
+    return _Selection(keep, len(chosen_air), bridges, len(kept), rejected, pools)
 
 
-def _air_on_top(
-    fluid_labels: np.ndarray, count: int, colon_air: np.ndarray, axis: int, sign: int, reach: int
-) -> np.ndarray:
-    """Per fluid region: the share of its top surface (fluid voxels with no fluid just above, against
-    gravity) that has colon air within ``reach`` voxels above."""
+def _shift_against_gravity(mask: np.ndarray, axis: int, sign: int, reach: int) -> np.ndarray:
+    """Voxels with a ``mask`` voxel within ``reach`` below them (along gravity)."""
+    moved = np.moveaxis(mask, axis, 0)
+    if sign < 0:
+        moved = moved[::-1]
+    out = np.zeros_like(moved)
+    for k in range(1, reach + 1):
+        out[:-k] |= moved[k:]
+    if sign < 0:
+        out = out[::-1]
+    return np.moveaxis(out, 0, axis)
+
+
+def _air_shares(fluid_labels, count: int, colon_air, near_air, axis: int, sign: int, reach: int):
+    """Per fluid region: the shares of its top surface and of its contact with the colon's air that
+    have that air within ``reach`` voxels above, and the share of its surface next to that air."""
     labels = np.moveaxis(fluid_labels, axis, 0)
     gas = np.moveaxis(colon_air, axis, 0)
+    near = np.moveaxis(near_air, axis, 0)
     if sign < 0:  # make "above" the smaller index
-        labels, gas = labels[::-1], gas[::-1]
+        labels, gas, near = labels[::-1], gas[::-1], near[::-1]
+    above = np.zeros(labels.shape, dtype=bool)
+    for k in range(1, reach + 1):
+        above[k:] |= gas[:-k]
     top = np.zeros(labels.shape, dtype=bool)
     top[1:] = (labels[1:] > 0) & (labels[:-1] == 0)
-    covered = np.zeros(labels.shape, dtype=bool)
-    for k in range(1, reach + 1):
-        covered[k:] |= gas[:-k]
-    totals = np.bincount(labels[top], minlength=count + 1).astype(float)
-    hits = np.bincount(labels[top & covered], minlength=count + 1).astype(float)
-    return hits / np.maximum(totals, 1.0)
+    surface = (labels > 0) & ~ndimage.binary_erosion(labels > 0)
+    contact = near & (labels > 0)
+
+    def share(where: np.ndarray, of: np.ndarray) -> np.ndarray:
+        total = np.bincount(labels[of], minlength=count + 1).astype(float)
+        return np.bincount(labels[of & where], minlength=count + 1) / np.maximum(total, 1.0)
+
+    return share(above, top), share(above, contact), share(near, surface)
 
 
 def _boundary_points(labels: np.ndarray, label: int, geometry: ImageGeometry) -> tuple[np.ndarray, np.ndarray]:

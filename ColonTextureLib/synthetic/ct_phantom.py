@@ -21,7 +21,7 @@ from ..geometry import ImageGeometry
 from ..position import canonical, gravity_lps
 from .phantoms import COLON_FRAME, Phantom, colon_frame_centreline
 
-__all__ = ["HU", "abdomen_phantom"]
+__all__ = ["CONTRAST_HU", "HU", "abdomen_phantom", "colon_mask_ct_phantom"]
 
 # Hounsfield units of the tissues
 HU = {
@@ -122,6 +122,14 @@ def _tube(geometry: ImageGeometry, tree: cKDTree, radius: np.ndarray, block: int
         normal = (points - tree.data[index]) / np.maximum(d, 1e-9)[:, None]
         parts.append((np.ravel_multi_index(tuple(voxels.T), geometry.shape), signed, index, normal, points))
     return tuple(np.concatenate([part[k] for part in parts]) for k in range(5))
+
+
+def _scan(hu: np.ndarray, blur_mm: float, spacing_zyx, noise_hu: float, rng) -> np.ndarray:
+    """The scanner's blur (Gaussian, standard deviation in mm) and noise on a HU volume, as ``int16``."""
+    if blur_mm > 0:
+        hu = ndimage.gaussian_filter(hu, sigma=[blur_mm / s for s in spacing_zyx], output=np.float32)
+    hu += rng.normal(0.0, noise_hu, size=hu.shape).astype(np.float32)
+    return np.clip(np.rint(hu), -1024, 3071).astype(np.int16)
 
 
 def _extent_along(normal: np.ndarray, geometry: ImageGeometry) -> np.ndarray:
@@ -225,10 +233,7 @@ def abdomen_phantom(
     lumen.reshape(-1)[flat[signed < 0]] = 1  # the truth: voxel centre inside the wall
     fluid = np.zeros(geometry.shape, dtype=np.uint8)
     fluid.reshape(-1)[flat[(signed < 0) & (height > level)]] = 1
-    if blur_mm > 0:
-        hu = ndimage.gaussian_filter(hu, sigma=[blur_mm / s for s in geometry.spacing_zyx], output=np.float32)
-    hu += rng.normal(0.0, noise_hu, size=hu.shape).astype(np.float32)
-    ct = np.clip(np.rint(hu), -1024, 3071).astype(np.int16)
+    ct = _scan(hu, blur_mm, geometry.spacing_zyx, noise_hu, rng)
     truth = {
         "kind": "abdomen",
         "position": canonical(position),
@@ -241,5 +246,237 @@ def abdomen_phantom(
         "rectum_lps": frame_points[int(np.searchsorted(arc, 15.0))].tolist(),
         "caecum_lps": frame_points[int(np.searchsorted(arc, arc[-1] - 20.0))].tolist(),
         "seed": seed,
+    }
+    return Phantom(ct, geometry, truth)
+
+
+@dataclass
+class _PoolSpec:
+    """A fluid pool of the mask-based phantom: where (fraction of the midline), how deep, how tagged."""
+
+    where: float  # along the reference midline, 0 = rectum, 1 = caecum
+    depth_mm: float  # level below the lumen's lowest point there (a large depth drowns the stretch)
+    tagging_hu: float
+
+
+CONTRAST_HU = {"vessel": 300.0, "kidney": 230.0, "bladder": 450.0, "bone": 700.0}
+
+
+def _smooth_field(rng, shape, spacing_zyx, correlation_mm: float) -> np.ndarray:
+    """Unit-variance Gaussian random field correlated over ``correlation_mm``."""
+    field = ndimage.gaussian_filter(
+        rng.normal(size=shape).astype(np.float32), sigma=[correlation_mm / s for s in spacing_zyx], output=np.float32
+    )
+    return field / max(float(field.std()), 1e-6)
+
+
+def colon_mask_ct_phantom(
+    lumen: np.ndarray,
+    lumen_geometry: ImageGeometry,
+    midline_lps: np.ndarray,
+    *,
+    position: str = "supine",
+    seed: int = 0,
+    noise_hu: float = 40.0,
+    blur_fwhm_mm: float = 1.5,
+    tilt_deg: float = 3.0,
+    margin_mm: float = 25.0,
+    pools: int = 9,
+    stool_lumps: int = 12,
+) -> Phantom:
+    """A CT colonography scan built round a real colon segmentation, with hard tagged fluid.
+
+    The lumen of ``lumen`` (a real colon's mask) is air, except for tagged-fluid pools that fill
+    each chosen stretch to a flat level (the connected lumen below it: a level above a sagging
+    stretch's top drowns it, with air on both sides): ordinary pools, thin layers (2-3 mm),
+    pools at the rectum and the caecum, and pools under haustral folds wherever the real colon
+    has them. The levels are perpendicular to a gravity tilted ``tilt_deg`` from the nominal
+    ``position`` (a patient not quite supine); tagging is weak for some pools (+200 to +300 HU)
+    and heterogeneous (a smooth random field); tagged stool lumps sit on the dependent wall. Round
+    the colon: fat and soft tissue, outside air, a contrast-filled vessel, kidneys, a bladder and
+    bone, all at least 4 mm from the lumen (they must stay out of the result). Blur (FWHM) and
+    noise of low-dose CT finish it.
+
+    Truth convention: the lumen (air, fluid and stool) is ``lumen`` itself, on the CT grid (a
+    voxel is lumen when its centre is inside); tagged stool and fluid are lumen.
+
+    Parameters
+    ----------
+    lumen, lumen_geometry
+        The colon mask and its grid; the CT's grid is this one widened by ``margin_mm``.
+    midline_lps
+        ``(N, 3)`` points from the rectum to the caecum along the colon (where pools are put).
+    position
+        Nominal patient position (the one a reader would be told).
+    seed
+        Seed of every random choice.
+    noise_hu, blur_fwhm_mm
+        Image noise (standard deviation) and blur (full width at half maximum).
+    tilt_deg
+        Angle between the true gravity (the fluid levels) and the nominal position's.
+    margin_mm
+        Body round the colon's bounding box.
+    pools, stool_lumps
+        Counts.
+
+    Returns
+    -------
+    Phantom
+        ``mask`` is the CT (``int16`` HU); ``truth`` holds ``lumen_mask``, ``fluid_mask``,
+        ``contrast_mask`` (the structures that must stay out), ``pools`` (one record each:
+        ``label`` in ``pool_labels``, volume in mL, tagging HU, kind), ``pool_labels``,
+        ``rectum_lps``, ``caecum_lps``, ``position``.
+    """
+    rng = np.random.default_rng(seed)
+    spacing = np.asarray(lumen_geometry.spacing_zyx)
+    pad = np.ceil(margin_mm / spacing).astype(int)
+    # a smooth wall: the mask's staircase blurred (1 mm) is the occupancy, its half level the truth,
+    # and the partial volume of a voxel rises with the occupancy across about one voxel
+    occupancy = ndimage.gaussian_filter(
+        np.pad(np.asarray(lumen) != 0, [(p, p) for p in pad]).astype(np.float32),
+        sigma=[1.0 / s for s in spacing],
+        output=np.float32,
+    )
+    mask = occupancy > 0.5
+    lumen_fraction = np.clip(0.5 + (occupancy - 0.5) * 2.5, 0.0, 1.0)
+    del occupancy
+    geometry = lumen_geometry.crop(-pad, np.asarray(lumen.shape) + pad)
+    shape = mask.shape
+    zyx = np.indices(shape, dtype=np.float32).reshape(3, -1).T
+    lps = geometry.zyx_to_lps(zyx).reshape(*shape, 3).astype(np.float32)
+    del zyx
+    # true gravity: the nominal one tilted about a random axis normal to it
+    nominal = gravity_lps(position)
+    axis = np.cross(nominal, rng.normal(size=3))
+    axis /= np.linalg.norm(axis)
+    angle = np.radians(tilt_deg)
+    gravity = nominal * np.cos(angle) + np.cross(axis, nominal) * np.sin(angle)
+    height = lps @ gravity.astype(np.float32)  # larger is lower (dependent)
+
+    # body: a rounded box (superellipse, power 6) round the colon along z, wide enough that the
+    # whole colon lies in its soft tissue; fat under the skin
+    centre = lps[mask].mean(axis=0)
+    semi = 0.5 * (np.ptp(lps[mask], axis=0)[:2]) + margin_mm * 0.8
+
+    def superellipse(points: np.ndarray) -> np.ndarray:
+        return np.abs((points[..., 0] - centre[0]) / semi[0]) ** 6 + np.abs((points[..., 1] - centre[1]) / semi[1]) ** 6
+
+    semi = semi * max(1.0, float(superellipse(lps[mask]).max()) / 0.6) ** (1.0 / 6.0)
+    radial = superellipse(lps)
+    hu = np.full(shape, HU["air"], dtype=np.float32)
+    hu[radial <= 1.0] = HU["fat"]
+    hu[radial <= 0.85] = HU["soft"]
+    # contrast structures away from the lumen (>= 4 mm), so they never touch it
+    clearance = ndimage.distance_transform_edt(~mask, sampling=spacing) >= 4.0
+    contrast = np.zeros(shape, dtype=bool)
+    low, high = lps[mask].min(axis=0), lps[mask].max(axis=0)
+
+    allowed = clearance & (radial <= 0.85)
+    free = np.argwhere(clearance & (radial <= 0.7))
+    del clearance, radial
+
+    def place(kind: str, inside: np.ndarray) -> None:
+        region = inside & allowed
+        hu[region] = CONTRAST_HU[kind] + 20.0 * _smooth_field(rng, shape, spacing, 3.0)[region]
+        contrast[region] = True
+
+    mid = 0.5 * (low + high)
+    organs = (("kidney", (22.0, 18.0, 45.0)), ("kidney", (22.0, 18.0, 45.0)), ("bladder", (35.0, 30.0, 25.0)))
+    for kind, size_mm in organs:  # centred on a random free point, clipped by the clearance
+        point = lps[tuple(free[rng.integers(len(free))])]
+        place(kind, (((lps - point) / np.asarray(size_mm)) ** 2).sum(axis=-1) <= 1.0)
+    # a vessel running along z, and a vertebral column behind (posterior to) the colon
+    vessel_x, vessel_y = mid[0] + rng.uniform(-20, 20), mid[1] + rng.uniform(-10, 10)
+    place("vessel", np.hypot(lps[..., 0] - vessel_x, lps[..., 1] - vessel_y) <= 8.0)
+    place("bone", np.hypot((lps[..., 0] - mid[0]) / 20.0, (lps[..., 1] - high[1] - 5.0) / 18.0) <= 1.0)
+
+    # fluid pools along the midline
+    midline = np.asarray(midline_lps, dtype=float)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(midline, axis=0), axis=1))])
+    distance_to_wall = ndimage.distance_transform_edt(mask, sampling=spacing)
+    kinds = ["rectum", "caecum", "thin", "thin", "weak", "drowned", "ordinary", "ordinary", "ordinary"]
+    kinds = (kinds * (pools // len(kinds) + 1))[:pools]
+    fluid_labels = np.zeros(shape, dtype=np.int16)
+    records, levels = [], []
+    tree = cKDTree(midline)
+    lumen_points = np.argwhere(mask)
+    near_index = tree.query(lps[mask], workers=-1)[1]
+    for k, kind in enumerate(kinds):
+        where = {"rectum": 0.02, "caecum": 0.97}.get(kind, rng.uniform(0.08, 0.92))
+        target = int(np.searchsorted(arc, where * arc[-1]))
+        # the stretch's lumen within 20 mm of the midline point there; its lowest voxel
+        stretch = np.abs(arc[near_index] - arc[target]) < 20.0
+        if not stretch.any():
+            continue
+        candidates = lumen_points[stretch]
+        candidates = candidates[fluid_labels[tuple(candidates.T)] == 0]  # not in an earlier pool
+        if not len(candidates):
+            continue
+        deepest = candidates[np.argmax(height[tuple(candidates.T)])]
+        lowest = float(height[tuple(deepest)])
+        depth = {
+            "thin": rng.uniform(2.0, 3.0),
+            "drowned": 60.0,
+            "rectum": rng.uniform(6.0, 12.0),
+            "caecum": rng.uniform(8.0, 15.0),
+        }.get(kind, rng.uniform(5.0, 14.0))
+        tagging = rng.uniform(200.0, 300.0) if kind in ("weak", "thin") or rng.random() < 0.3 else rng.uniform(400, 800)
+        # the connected lumen below the level, bounded (no more than 60 mL: a stretch, not the colon)
+        for _ in range(10):
+            below = mask & (height >= lowest - depth) & (fluid_labels == 0)
+            labels, _ = ndimage.label(below)
+            pool = labels == labels[tuple(deepest)]
+            volume_ml = pool.sum() * geometry.voxel_volume_mm3 / 1000.0
+            if volume_ml <= 60.0:
+                break
+            depth *= 0.7
+        if not pool.any() or volume_ml > 60.0:
+            continue
+        fluid_labels[pool] = k + 1
+        records.append(
+            {"label": k + 1, "kind": kind, "volume_ml": round(float(volume_ml), 2), "tagging_hu": round(tagging, 1)}
+        )
+        levels.append(lowest - depth)
+    # what fills the lumen: air, and each pool's fluid mixed with the air above its level by how
+    # much of the voxel lies below it
+    content = np.full(shape, HU["air"], dtype=np.float32)
+    texture = _smooth_field(rng, shape, spacing, 4.0)
+    across_level = float(_extent_along(gravity[None, :], geometry)[0])
+    for record, level in zip(records, levels):
+        pool = fluid_labels == record["label"]
+        zone = ndimage.binary_dilation(pool, iterations=2) & (lumen_fraction > 0) & ((fluid_labels == 0) | pool)
+        below = np.clip(0.5 + (height[zone] - level) / across_level, 0.0, 1.0)
+        fluid_hu = record["tagging_hu"] * (1.0 + 0.15 * texture[zone])
+        content[zone] = HU["air"] * (1.0 - below) + fluid_hu * below
+    del height, texture
+    # tagged stool lumps on the dependent wall: small blobs in the lumen, tagged
+    wall = np.argwhere(mask & (distance_to_wall < 2.0) & (fluid_labels == 0))
+    stool = np.zeros(shape, dtype=bool)
+    for _ in range(stool_lumps):
+        if not len(wall):
+            break
+        point = lps[tuple(wall[rng.integers(len(wall))])]
+        blob = (((lps - point) / rng.uniform(2.0, 4.0)) ** 2).sum(axis=-1) <= 1.0
+        stool |= blob & mask
+    content[stool] = rng.uniform(300.0, 600.0)
+    del lps
+    hu = hu * (1.0 - lumen_fraction) + content * lumen_fraction
+    del content, lumen_fraction
+    ct = _scan(hu, blur_fwhm_mm / 2.3548, spacing, noise_hu, rng)
+    truth = {
+        "kind": "colon-mask-ct",
+        "position": canonical(position),
+        "gravity_lps": gravity.tolist(),
+        "closed": False,
+        "lumen_mask": mask.astype(np.uint8),
+        "fluid_mask": ((fluid_labels > 0) | stool).astype(np.uint8),
+        "pool_labels": fluid_labels,
+        "contrast_mask": contrast.astype(np.uint8),
+        "pools": records,
+        "rectum_lps": midline[int(np.searchsorted(arc, 15.0))].tolist(),
+        "caecum_lps": midline[int(np.searchsorted(arc, arc[-1] - 20.0))].tolist(),
+        "seed": seed,
+        "noise_hu": noise_hu,
+        "blur_fwhm_mm": blur_fwhm_mm,
     }
     return Phantom(ct, geometry, truth)

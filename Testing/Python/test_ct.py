@@ -254,6 +254,9 @@ def test_volume_too_large_for_memory(tmp_path):
     (tmp_path / "huge.raw").write_bytes(b"")  # the header alone says how big it is; nothing is read
     result = colontexture("run", header, "--out", tmp_path / "o")
     assert_error(result, tmp_path / "o", "--roi")
+    # --roi does not stop the whole file being read: it says so instead of suggesting itself
+    result = colontexture("run", header, "--out", tmp_path / "o", "--roi", "0", "0", "0", "10", "10", "10")
+    assert_error(result, tmp_path / "o", "--roi cannot help")
 
 
 def test_points_outside_the_body(ct_files):
