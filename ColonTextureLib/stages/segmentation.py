@@ -415,9 +415,9 @@ def _select_colon(air, fluid, layer, gravity: _Gravity, geometry, body, points, 
     that air (a stretch drowned from wall to wall, with air on either side, or a pool whose top
     is partly under a fold: the air meets it from above), or of its surface (a tagged lump
     standing in the air). Contrast in vessels, kidneys and bone meets the colon's air, if at all,
-    from the side through the wall. A joined region keeps the voxels above halfway between the
-    wall and the fluid near it (``fluid_edge_fraction`` of the way; partial volume: a weakly tagged
-    pool's edge is not a strong one's).
+    from the side through the wall. A joined region keeps the voxels above ``fluid_edge_fraction``
+    of the way from the wall to the fluid near it (partial volume: a weakly tagged pool's edge is
+    not a strong one's).
     """
     gaseous = air | layer
     air_labels, _ = ndimage.label(gaseous)
