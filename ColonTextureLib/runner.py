@@ -219,9 +219,11 @@ def run_to_folder(request: CaseRequest, out_dir: str | os.PathLike, *, report_ht
             f"got {type(request).__name__}"
         )
         raise TypeError(msg)
-    from .evaluation.qc import QC_FILES
+    from .evaluation.qc import QC_CT_FILES, QC_FILES
 
-    extra = (CT_FILES if request.mode != "mask" else ()) + (QC_FILES if report_html else ())
+    from_ct = request.mode != "mask"
+    extra = (CT_FILES if from_ct else ()) + (QC_FILES if report_html else ())
+    extra += QC_CT_FILES if from_ct and report_html else ()
     out_dir = prepare_output_folder(out_dir, [*RUN_FILES, *extra])
     result = run(request)
     with atomic_output_dir(out_dir, previous=previous_outputs) as staging:

@@ -22,7 +22,7 @@ from ..outputs.render import render_png, resources_dir
 from ..report import Report
 from . import quality
 
-__all__ = ["CHECKS", "QC_FILES", "write_qc_report"]
+__all__ = ["CHECKS", "QC_CT_FILES", "QC_FILES", "write_qc_report"]
 
 # (report key, label, limit, how to compare): what "fit for the simulator" means here
 CHECKS = (
@@ -41,6 +41,10 @@ _FIGURES = (
     "qc_centreline.png",
 )
 QC_FILES = ("report.html", *_FIGURES)  # what write_qc_report writes into a run folder
+QC_CT_FILES = ("qc_fluid.png",)  # and, for a run from CT, the tagged fluid it kept and refused
+FLUID_PANELS = 6  # pools shown on the QC page (the largest of those report.json lists)
+FLUID_PANEL_MM = 70.0  # width of each pool's CT panel
+CT_WINDOW_HU = (-1100.0, 900.0)  # a CT colonography window: air black, tissue grey, tagging white
 
 
 def _arrays(surface: vtk.vtkPolyData):
@@ -129,6 +133,123 @@ def _figure_centreline(points: np.ndarray, line: np.ndarray, lumen_lps: np.ndarr
     pyplot.close(figure)
 
 
+def _axial_slice(volume: np.ndarray, geometry, centre_lps) -> tuple[np.ndarray, tuple[float, float], tuple[int, int]]:
+    """The axial slice of ``volume`` through ``centre_lps``, shown as radiologists do (anterior up,
+    patient right on the left): the plane, its pixel size (rows, columns) in mm, and where the
+    point lies in it (row, column)."""
+    image_axis = [int(np.argmax(np.abs(geometry.direction_matrix[world, :]))) for world in range(3)]
+    flipped = [geometry.direction_matrix[world, image_axis[world]] < 0 for world in range(3)]
+    x_axis, y_axis, z_axis = (2 - a for a in image_axis)  # the numpy axes holding LPS x, y, z
+    index = np.rint(geometry.lps_to_zyx(np.asarray([centre_lps], dtype=float))[0]).astype(int)
+    index = np.clip(index, 0, np.asarray(volume.shape) - 1)
+    plane = np.take(volume, index[z_axis], axis=z_axis)
+    rest = [a for a in range(3) if a != z_axis]
+    plane = np.transpose(plane, (rest.index(y_axis), rest.index(x_axis)))  # rows: y (anterior first), columns: x
+    row, column = int(index[y_axis]), int(index[x_axis])
+    if flipped[1]:
+        plane, row = plane[::-1], plane.shape[0] - 1 - row
+    if flipped[0]:
+        plane, column = plane[:, ::-1], plane.shape[1] - 1 - column
+    spacing = geometry.spacing_zyx
+    return plane, (spacing[y_axis], spacing[x_axis]), (row, column)
+
+
+def _figure_fluid(ct, segmentation, geometry, pools: list, fluid_hu: tuple[float, float], path: Path) -> None:
+    """One axial CT panel per pool: the colon found outlined, the tagged fluid kept tinted and, for a
+    refused region, its tagged voxels outlined in red, so a reader checks each decision by eye.
+    ``fluid_hu`` is the segmentation's (``fluid_low_hu``, ``fluid_threshold_hu``)."""
+    from matplotlib import pyplot
+    from scipy import ndimage
+
+    shown = pools[:FLUID_PANELS]
+    columns = min(3, len(shown))
+    rows = int(np.ceil(len(shown) / columns))
+    figure, axes = pyplot.subplots(rows, columns, figsize=(3.6 * columns, 4.4 * rows), dpi=100, squeeze=False)
+    for axis in axes.ravel()[len(shown) :]:
+        axis.axis("off")
+    for axis, pool in zip(axes.ravel(), shown):
+        plane, (row_mm, column_mm), (row, column) = _axial_slice(ct, geometry, pool["centre_lps"])
+        colon = _axial_slice(segmentation, geometry, pool["centre_lps"])[0] != 0
+        half_rows, half_columns = int(FLUID_PANEL_MM / 2 / row_mm), int(FLUID_PANEL_MM / 2 / column_mm)
+        window = (
+            slice(max(row - half_rows, 0), row + half_rows),
+            slice(max(column - half_columns, 0), column + half_columns),
+        )
+        image, kept = plane[window].astype(float), colon[window]
+        extent = (0.0, image.shape[1] * column_mm, image.shape[0] * row_mm, 0.0)
+        axis.imshow(image, cmap="gray", vmin=CT_WINDOW_HU[0], vmax=CT_WINDOW_HU[1], extent=extent)
+        overlay = np.zeros((*image.shape, 4))
+        overlay[kept & (image >= fluid_hu[0])] = (0.1, 0.8, 1.0, 0.45)
+        axis.imshow(overlay, extent=extent)
+        grid = np.meshgrid((np.arange(image.shape[1]) + 0.5) * column_mm, (np.arange(image.shape[0]) + 0.5) * row_mm)
+        if kept.any() and not kept.all():
+            axis.contour(*grid, kept, levels=[0.5], colors=["#3ddc4a"], linewidths=0.9)
+        tagged = ndimage.gaussian_filter(image, 1.0) >= fluid_hu[1]  # the bright core, not the noise
+        if not pool["joined"] and tagged.any() and not tagged.all():
+            axis.contour(*grid, tagged, levels=[0.5], colors=["#ff3b30"], linewidths=0.9)
+        verdict = "kept" if pool["joined"] else "refused"
+        axis.set_title(
+            f"{pool['volume_ml']:.1f} mL, median {pool.get('median_hu', 0):.0f} HU: {verdict}\n{pool['rule']}",
+            fontsize=8,
+            color="#17730f" if pool["joined"] else "#b3261e",
+        )
+        axis.set_xticks([])
+        axis.set_yticks([])
+        axis.set_xlabel("centre LPS ({:.0f}, {:.0f}, {:.0f}) mm".format(*pool["centre_lps"]), fontsize=7)
+    figure.suptitle(
+        "tagged fluid: colon found (green), fluid kept (cyan), refused (red); axial, anterior up, patient right left",
+        fontsize=8,
+    )
+    figure.tight_layout(rect=(0.0, 0.0, 1.0, 0.96))
+    figure.savefig(path)
+    pyplot.close(figure)
+
+
+def _fluid_section(folder: Path, report: Report, ct, ct_geometry) -> tuple[str, list[Path]]:
+    """The QC page's tagged-fluid section of a run from CT: the figure and a table of the pools that
+    ``report.json`` lists; empty for a run from a mask."""
+    segmentation = report.segmentation
+    if not segmentation:
+        return "", []
+    pools = [pool for pool in segmentation.get("pools", []) if "centre_lps" in pool]
+    rows = "\n".join(
+        f"<tr class='{'ok' if pool['joined'] else 'bad'}'><td>{pool['volume_ml']:.2f}</td>"
+        f"<td>{'kept' if pool['joined'] else 'refused'}</td><td>{html.escape(pool['rule'])}</td>"
+        f"<td>{pool.get('median_hu', float('nan')):.0f}</td>"
+        f"<td>{', '.join(f'{x:.1f}' for x in pool['centre_lps'])}</td></tr>"
+        for pool in pools
+    )
+    table = (
+        "<table><tr><th>volume (mL)</th><th>decision</th><th>rule</th><th>median HU</th><th>centre (LPS mm)</th></tr>"
+        f"{rows}</table>"
+    )
+    figure = folder / QC_CT_FILES[0]
+    segmentation_path = folder / "segmentation.nrrd"
+    if ct is None and report.input.path and Path(report.input.path).exists():
+        from ..io import image_to_array, read_image
+
+        ct, ct_geometry = image_to_array(read_image(report.input.path))
+    if ct is None or not pools or not segmentation_path.is_file():
+        why = "no tagged fluid region of 0.5 mL or more met the colon" if not pools else "the CT is not at hand"
+        return f"<h2>Tagged fluid</h2><p>No figure: {why}.</p>{table if pools else ''}", []
+    from ..io import image_to_array, read_image
+
+    colon, _ = image_to_array(read_image(segmentation_path))
+    parameters = segmentation.get("parameters", {})
+    levels = (float(parameters.get("fluid_low_hu", 100.0)), float(parameters.get("fluid_threshold_hu", 200.0)))
+    _figure_fluid(ct, colon, ct_geometry, pools, levels, figure)
+    page = (
+        "<h2>Tagged fluid</h2>"
+        f"<img src='{figure.name}' alt='CT slices through the tagged fluid pools' style='max-width: 1100px'>"
+        "<p>Each tagged region of 0.5 mL or more that meets the colon's air, kept when it lies in the lumen like "
+        "a pool (air on top, or air above where it meets the air: a stretch drowned from wall to wall, a pool under a "
+        "fold) or a lump (air round its surface); refused when it meets the air only from the side, as contrast in a "
+        "vessel, a kidney, the bladder or bone does through the wall.</p>"
+        f"{table}"
+    )
+    return page, [figure]
+
+
 def _lumen_points(folder: Path, report: Report, lumen, lumen_geometry) -> np.ndarray | None:
     if lumen is None:
         candidates = [folder / "segmentation.nrrd"]
@@ -186,7 +307,14 @@ def _repair_rows(report: Report) -> str:
 
 
 def write_qc_report(
-    folder: str | Path, *, report: Report | None = None, lumen=None, lumen_geometry=None, size=(640, 480)
+    folder: str | Path,
+    *,
+    report: Report | None = None,
+    lumen=None,
+    lumen_geometry=None,
+    ct=None,
+    ct_geometry=None,
+    size=(640, 480),
 ) -> list[Path]:
     """Write ``report.html`` and its figures into a run folder.
 
@@ -199,6 +327,9 @@ def write_qc_report(
     lumen, lumen_geometry
         Optional lumen mask for the projection (else ``segmentation.nrrd`` or the input mask
         named in the report, else a projection of the surface).
+    ct, ct_geometry
+        For a run from CT: the CT (default: read from the path ``report.json`` gives), for the
+        tagged-fluid section (``qc_fluid.png``: a CT slice through each pool with what was kept).
     size
         Rendering size in pixels.
 
@@ -257,6 +388,7 @@ def write_qc_report(
         "total time (s)": round(sum(report.timings_s.values()), 1),
     }
     repair_rows = _repair_rows(report)
+    fluid_section, fluid_files = _fluid_section(folder, report, ct, ct_geometry)
     number_rows = "\n".join(
         f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(val))}</td></tr>" for k, val in numbers.items()
     )
@@ -268,7 +400,8 @@ def write_qc_report(
         rows=rows,
         number_rows=number_rows,
         repair_rows=repair_rows,
+        fluid_section=fluid_section,
     )
     target = folder / "report.html"
     target.write_text(page, encoding="utf-8")
-    return [target, *(folder / name for name in _FIGURES)]
+    return [target, *(folder / name for name in _FIGURES), *fluid_files]

@@ -10,9 +10,11 @@
    gravity (from the patient position and the direction cosines, not the array axes), a voxel
    lying within ``interface_gap_mm`` below air and above fluid joins the lumen.
 5. The colon is the labelled component holding the rectum, caecum and seed points (or the
-   largest air-holding one inside the body); fluid joins only where it touches that lumen, so
-   bone, contrast-filled vessels and kidneys stay out. The air boundary grows into its
-   partial-volume voxels (``air_boundary_hu``) and enclosed holes are filled.
+   largest air-holding one inside the body); fluid joins only where it lies in that lumen like a
+   pool, a drowned stretch or a lump, so bone, contrast-filled vessels and kidneys stay out.
+   The lumen then takes its partial-volume skin (the voxels between its air and its fluid, and
+   those past the level halfway from the wall to the lumen's content beside them) and enclosed
+   holes are filled.
 """
 
 from __future__ import annotations
@@ -47,7 +49,9 @@ class SegmentationParameters:
     fluid_edge_fraction: float = param(
         0.42, "a pool's edge against the wall: this share of the way from wall_hu to the fluid nearby"
     )
-    air_boundary_hu: float = param(-500.0, "the air lumen grows into neighbours below this (partial volume)", "HU")
+    air_edge_fraction: float = param(
+        0.5, "the lumen's edge against the wall where air is nearby: this share of the way from wall_hu to that air"
+    )
     diffusion_iterations: int = param(3, "curvature anisotropic diffusion iterations (0: none)")
     diffusion_conductance: float = param(1.5, "curvature anisotropic diffusion conductance")
     interface_gap_mm: float = param(5.0, "thickest air-fluid partial-volume layer the vertical filter merges", "mm")
@@ -61,14 +65,14 @@ class SegmentationParameters:
     max_bridge_mm: float = param(60.0, "longest gap between colon parts that is bridged", "mm")
 
     def __post_init__(self) -> None:
-        if not self.air_threshold_hu < self.air_boundary_hu < self.fluid_low_hu <= self.fluid_threshold_hu:
-            msg = "thresholds must satisfy air_threshold_hu < air_boundary_hu < fluid_low_hu <= fluid_threshold_hu"
+        if not self.air_threshold_hu < self.wall_hu < self.fluid_low_hu <= self.fluid_threshold_hu:
+            msg = "thresholds must satisfy air_threshold_hu < wall_hu < fluid_low_hu <= fluid_threshold_hu"
             raise InputError(msg)
         if self.diffusion_iterations < 0 or self.interface_gap_mm < 0 or self.point_snap_mm < 0:
             msg = "diffusion_iterations, interface_gap_mm and point_snap_mm must be >= 0"
             raise InputError(msg)
-        if not 0.0 < self.fluid_edge_fraction < 1.0:
-            msg = "fluid_edge_fraction must be between 0 and 1"
+        if not (0.0 < self.fluid_edge_fraction < 1.0 and 0.0 < self.air_edge_fraction < 1.0):
+            msg = "fluid_edge_fraction and air_edge_fraction must be between 0 and 1"
             raise InputError(msg)
         if self.diffusion_conductance <= 0:
             msg = "diffusion_conductance must be > 0"
@@ -293,7 +297,10 @@ def segment_colon(
     with step("thresholds_and_vertical_filter", 0.7):
         inside = body[box] & ~lung[box]
         air = (smooth <= parameters.air_threshold_hu) & inside
-        fluid = _hysteresis((smooth >= parameters.fluid_low_hu) & inside, smooth >= parameters.fluid_threshold_hu)
+        fluid_labels = _fluid_regions(
+            (smooth >= parameters.fluid_low_hu) & inside, smooth >= parameters.fluid_threshold_hu
+        )
+        fluid = fluid_labels > 0
         gap = int(np.floor(parameters.interface_gap_mm / geometry.spacing_zyx[axis]))
         layer = vertical_filter(air, fluid, axis, sign, gap) & inside
 
@@ -301,12 +308,9 @@ def segment_colon(
         points = [(name, p) for name, p in (("rectum", rectum), ("caecum", caecum)) if p is not None]
         points += [(f"seed {k + 1}", p) for k, p in enumerate(seeds)]
         selection = _select_colon(
-            air, fluid, layer, _Gravity(axis, sign, gap), crop_geometry, body[box], points, parameters, smooth
+            air, fluid_labels, layer, _Gravity(axis, sign, gap), crop_geometry, body[box], points, parameters, smooth
         )
-        # the air lumen's own partial-volume skin
-        keep = selection.mask
-        keep |= ndimage.binary_dilation(keep, iterations=2) & ~keep & (smooth < parameters.air_boundary_hu) & inside
-        keep = fill_holes(keep)
+        keep = fill_holes(selection.mask)
 
     mask = np.zeros(ct.shape, dtype=np.uint8)
     mask[box] = keep
@@ -391,13 +395,36 @@ class _Selection:
     pools: list
 
 
-def _hysteresis(low: np.ndarray, core: np.ndarray) -> np.ndarray:
-    """The connected components of ``low`` that hold a ``core`` voxel."""
-    labels, count = ndimage.label(low)
-    hit = np.zeros(count + 1, dtype=bool)
-    hit[np.unique(labels[core & low])] = True
-    hit[0] = False
-    return hit[labels]
+FLUID_GROWTH_VOXELS = 8  # how far a tagged region grows out of its bright core, in voxels
+
+
+def _fluid_regions(low: np.ndarray, core: np.ndarray) -> np.ndarray:
+    """Tagged-fluid regions, labelled ``1..n``: each connected ``core`` component grown through
+    ``low`` voxels (its partial-volume rim, the weaker parts of a heterogeneous pool) up to
+    ``FLUID_GROWTH_VOXELS``, without joining another.
+
+    Cores grow, not the ``low`` region: through blur and noise the rims of two bright structures
+    a few millimetres apart (a rectal pool and the sacrum) touch, and the pool would be judged,
+    and kept, together with the bone.
+    """
+    labels, _ = ndimage.label(core & low)
+    labels = labels.astype(np.int32)
+    for _ in range(FLUID_GROWTH_VOXELS):
+        free = low & (labels == 0)
+        if not free.any():
+            break
+        grown = labels.copy()
+        for axis in range(3):  # the largest label among the six face neighbours
+            ahead = [slice(None)] * 3
+            behind = [slice(None)] * 3
+            ahead[axis], behind[axis] = slice(1, None), slice(None, -1)
+            np.maximum(grown[tuple(behind)], labels[tuple(ahead)], out=grown[tuple(behind)])
+            np.maximum(grown[tuple(ahead)], labels[tuple(behind)], out=grown[tuple(ahead)])
+        taken = free & (grown > 0)
+        if not taken.any():
+            break
+        labels[taken] = grown[taken]
+    return labels
 
 
 EDGE_WINDOW_MM = 4.0  # half-width of the neighbourhood whose fluid sets a pool's local edge
@@ -405,7 +432,9 @@ MAX_CHAIN_ROUNDS = 8  # air - fluid - air ... links followed from the chosen air
 POOL_REPORT_MIN_ML = 0.5  # fluid regions touching the colon are listed in report.json from this volume
 
 
-def _select_colon(air, fluid, layer, gravity: _Gravity, geometry, body, points, parameters, smooth) -> _Selection:
+def _select_colon(
+    air, fluid_labels, layer, gravity: _Gravity, geometry, body, points, parameters, smooth
+) -> _Selection:
     """The colon: air components (with the merged layer) holding the points, or the largest; plus the
     fluid regions that lie in it like pools; and the air resting on those, link by link; joined
     across collapsed segments.
@@ -421,7 +450,8 @@ def _select_colon(air, fluid, layer, gravity: _Gravity, geometry, body, points, 
     """
     gaseous = air | layer
     air_labels, _ = ndimage.label(gaseous)
-    fluid_labels, fluid_count = ndimage.label(fluid)
+    fluid = fluid_labels > 0
+    fluid_count = int(fluid_labels.max())
     candidates = gaseous | fluid
     chosen_air, chosen_fluid, voxels = set(), set(), []
     for name, point in points:
@@ -444,20 +474,27 @@ def _select_colon(air, fluid, layer, gravity: _Gravity, geometry, body, points, 
     kept, decided = set(chosen_fluid), {}
     reach = max(gravity.gap, 1)
     colon_air = np.isin(air_labels, sorted(chosen_air)) if chosen_air else np.zeros_like(air)
+    cube = np.ones((3, 3, 3), bool)
     for _ in range(MAX_CHAIN_ROUNDS):
-        near_air = ndimage.binary_dilation(colon_air, structure=np.ones((3, 3, 3), bool))
-        touching = np.unique(fluid_labels[near_air & fluid])
+        near_air = ndimage.binary_dilation(colon_air, structure=cube)
+        # a tagged lump standing in the air is parted from it by its partial-volume skin: it may be
+        # one voxel further, and then only the surface rule can take it (a vessel behind the wall
+        # has little of its surface there)
+        around_air = ndimage.binary_dilation(near_air, structure=cube)
+        touching = np.unique(fluid_labels[around_air & fluid])
         touching = [int(t) for t in touching if t and t not in decided and t not in kept]
         if not touching:
             break
-        shares = _air_shares(fluid_labels, fluid_count, colon_air, near_air, gravity.axis, gravity.sign, reach)
+        shares = _air_shares(
+            fluid_labels, fluid_count, colon_air, near_air, around_air, gravity.axis, gravity.sign, reach
+        )
         for label in touching:
-            top, contact, surface = (float(share[label]) for share in shares)
+            top, contact, surface, met = (float(share[label]) for share in shares)
             rule = (
                 "air on top"
-                if top >= parameters.fluid_level_fraction
+                if met and top >= parameters.fluid_level_fraction
                 else "air above the contact"
-                if contact >= parameters.fluid_level_fraction
+                if met and contact >= parameters.fluid_level_fraction
                 else "surrounded by air"
                 if surface >= parameters.fluid_level_fraction
                 else None
@@ -490,17 +527,27 @@ def _select_colon(air, fluid, layer, gravity: _Gravity, geometry, body, points, 
     window = [max(3, 2 * round(EDGE_WINDOW_MM / s) + 1) for s in geometry.spacing_zyx]
     weight = ndimage.uniform_filter(interior.astype(np.float32), size=window)
     local = ndimage.uniform_filter(np.where(interior, smooth, 0.0).astype(np.float32), size=window)
-    local = np.where(weight > 0, local / np.maximum(weight, 1e-6), np.where(joined, smooth, 0.0))
+    # no pool interior nearby (a thin layer, or the skin beyond): a joined voxel is its own level
+    fallback = np.where(joined, smooth, parameters.fluid_threshold_hu)
+    local = np.where(weight > 0, local / np.maximum(weight, 1e-6), fallback)
     edge = parameters.wall_hu + parameters.fluid_edge_fraction * (local - parameters.wall_hu)
     by_air = ndimage.binary_dilation(colon_air, iterations=2)
-    keep |= joined & ((smooth >= edge) | by_air)
-    for label in sorted(kept):
+    pooled = joined & ((smooth >= edge) | by_air)
+    keep |= pooled
+    keep |= _partial_volume_skin(keep, colon_air, pooled, smooth, body, gravity.axis, parameters)
+    for label in kept:
+        decided.setdefault(label, {"rule": "holds a point"})
+    listed = [label for label in decided if sizes[label] * volume_ml >= POOL_REPORT_MIN_ML]
+    centres = _centres(fluid_labels, fluid_count)[listed] if listed else []
+    for label, centre in zip(listed, centres):
         region = fluid_labels == label
-        median = float(np.median(smooth[region]))
-        decided.setdefault(label, {"rule": "holds a point"})["median_hu"] = round(median, 1)
-    for label, record in decided.items():
-        if sizes[label] * volume_ml >= POOL_REPORT_MIN_ML:
-            pools.append({"volume_ml": round(float(sizes[label] * volume_ml), 2), "joined": label in kept, **record})
+        pools.append({
+            "volume_ml": round(float(sizes[label] * volume_ml), 2),
+            "joined": label in kept,
+            **decided[label],
+            "median_hu": round(float(np.median(smooth[region])), 1),
+            "centre_lps": [round(float(x), 1) for x in geometry.zyx_to_lps(np.asarray([centre]))[0]],
+        })  # fmt: skip
     pools.sort(key=lambda pool: -pool["volume_ml"])
     del fluid_labels
     labels, _ = ndimage.label(keep)
@@ -513,6 +560,85 @@ def _select_colon(air, fluid, layer, gravity: _Gravity, geometry, body, points, 
         keep = np.isin(labels, sorted({int(labels[v]) for v in voxels if labels[v]}))
     rejected = sum(1 for label in decided if label not in kept)
     return _Selection(keep, len(chosen_air), bridges, len(kept), rejected, pools)
+
+
+SKIN_REACH_VOXELS = 2  # the partial-volume skin of the lumen: how far it reaches out, in voxels
+SKIN_CONTENT_VOXELS = 4  # half-width of the same-height window whose lumen gives a skin voxel its content
+
+
+def _shifted(mask: np.ndarray, offset) -> np.ndarray:
+    """``mask`` moved by ``offset`` voxels (zeros come in at the edges)."""
+    out = np.zeros_like(mask)
+    target = tuple(slice(max(o, 0), mask.shape[a] + min(o, 0)) for a, o in enumerate(offset))
+    source = tuple(slice(max(-o, 0), mask.shape[a] + min(-o, 0)) for a, o in enumerate(offset))
+    out[target] = mask[source]
+    return out
+
+
+def _sandwiched(first: np.ndarray, second: np.ndarray, reach: int) -> np.ndarray:
+    """Voxels with ``first`` within ``reach`` voxels on one side and ``second`` within it on the
+    opposite side, along any of the 13 grid directions (the vertical filter, in every direction)."""
+    out = np.zeros_like(first)
+    directions = [d for d in np.ndindex(3, 3, 3) if d > (1, 1, 1)]
+    for direction in directions:
+        step = np.asarray(direction) - 1
+        ahead_a, ahead_b, behind_a, behind_b = (np.zeros_like(first) for _ in range(4))
+        for k in range(1, reach + 1):
+            ahead_a |= _shifted(first, -k * step)
+            ahead_b |= _shifted(second, -k * step)
+            behind_a |= _shifted(first, k * step)
+            behind_b |= _shifted(second, k * step)
+        out |= (ahead_a & behind_b) | (ahead_b & behind_a)
+    return out
+
+
+def _partial_volume_skin(keep, colon_air, pooled, smooth, body, gravity_axis: int, parameters) -> np.ndarray:
+    """The lumen's partial-volume voxels within ``SKIN_REACH_VOXELS`` round ``keep``.
+
+    Two kinds: the voxels between its air and its fluid along some grid direction (the skin of a
+    tagged lump standing in the air, a meniscus off the vertical), which are lumen whatever their
+    value; and the voxels against the wall whose value lies on the lumen's side of the level
+    between ``wall_hu`` and the lumen's content next to them (``air_edge_fraction`` of the way
+    where that content is darker than the wall, ``fluid_edge_fraction`` where brighter). The
+    content is measured, not assumed: the mean of the kept voxels a layer in, at the same height,
+    because air and fluid lie in layers and a voxel at a pool's level meets the level's mix.
+    """
+    reach = SKIN_REACH_VOXELS
+    cube = np.ones((3, 3, 3), bool)
+    band = ndimage.binary_dilation(keep, structure=cube, iterations=reach) & ~keep & body
+    if not band.any():
+        return band
+    lower = np.maximum(np.argwhere(band).min(axis=0) - reach, 0)
+    upper = np.argwhere(band).max(axis=0) + reach + 1
+    box = tuple(slice(lo, hi) for lo, hi in zip(lower, upper))
+    skin = np.zeros_like(keep)
+    between = band[box] & _sandwiched(colon_air[box], pooled[box], reach)
+    core = ndimage.binary_erosion(keep[box], structure=cube)
+    content = np.where(core, smooth[box], 0.0).astype(np.float32)
+    flat = [2 * SKIN_CONTENT_VOXELS + 1] * 3
+    flat[gravity_axis] = 1  # at the same height; where the wall is level (a roof, a floor) none is
+    lumen_hu = np.full(core.shape, np.nan, dtype=np.float32)
+    for size in (flat, 2 * reach + 1):
+        count = ndimage.uniform_filter(core.astype(np.float32), size=size)
+        mean = ndimage.uniform_filter(content, size=size) / np.maximum(count, 1e-6)
+        lumen_hu = np.where(np.isnan(lumen_hu) & (count > 0), mean, lumen_hu)
+    measured = ~np.isnan(lumen_hu)
+    lumen_hu = np.where(measured, lumen_hu, parameters.wall_hu)
+    fraction = np.where(lumen_hu > parameters.wall_hu, parameters.fluid_edge_fraction, parameters.air_edge_fraction)
+    level = parameters.wall_hu + fraction * (lumen_hu - parameters.wall_hu)
+    value = smooth[box]
+    on_lumen_side = np.where(lumen_hu > parameters.wall_hu, value > level, value < level) & measured
+    skin[box] = between | (band[box] & on_lumen_side)
+    return skin
+
+
+def _centres(labels: np.ndarray, count: int) -> np.ndarray:
+    """``(count + 1, 3)`` mean voxel index (z, y, x) of each label (row 0 unused)."""
+    flat = np.flatnonzero(labels)
+    which = labels.reshape(-1)[flat]
+    sizes = np.maximum(np.bincount(which, minlength=count + 1), 1)
+    axes = np.unravel_index(flat, labels.shape)
+    return np.stack([np.bincount(which, weights=axis, minlength=count + 1) / sizes for axis in axes], axis=1)
 
 
 def _shift_against_gravity(mask: np.ndarray, axis: int, sign: int, reach: int) -> np.ndarray:
@@ -528,14 +654,16 @@ def _shift_against_gravity(mask: np.ndarray, axis: int, sign: int, reach: int) -
     return np.moveaxis(out, 0, axis)
 
 
-def _air_shares(fluid_labels, count: int, colon_air, near_air, axis: int, sign: int, reach: int):
+def _air_shares(fluid_labels, count: int, colon_air, near_air, around_air, axis: int, sign: int, reach: int):
     """Per fluid region: the shares of its top surface and of its contact with the colon's air that
-    have that air within ``reach`` voxels above, and the share of its surface next to that air."""
+    have that air within ``reach`` voxels above, the share of its surface within two voxels of that
+    air, and whether it meets the air (a voxel next to it)."""
     labels = np.moveaxis(fluid_labels, axis, 0)
     gas = np.moveaxis(colon_air, axis, 0)
     near = np.moveaxis(near_air, axis, 0)
+    around = np.moveaxis(around_air, axis, 0)
     if sign < 0:  # make "above" the smaller index
-        labels, gas, near = labels[::-1], gas[::-1], near[::-1]
+        labels, gas, near, around = labels[::-1], gas[::-1], near[::-1], around[::-1]
     above = np.zeros(labels.shape, dtype=bool)
     for k in range(1, reach + 1):
         above[k:] |= gas[:-k]
@@ -548,7 +676,8 @@ def _air_shares(fluid_labels, count: int, colon_air, near_air, axis: int, sign: 
         total = np.bincount(labels[of], minlength=count + 1).astype(float)
         return np.bincount(labels[of & where], minlength=count + 1) / np.maximum(total, 1.0)
 
-    return share(above, top), share(above, contact), share(near, surface)
+    met = np.bincount(labels[contact], minlength=count + 1) > 0
+    return share(above, top), share(above, contact), share(around, surface), met
 
 
 def _boundary_points(labels: np.ndarray, label: int, geometry: ImageGeometry) -> tuple[np.ndarray, np.ndarray]:

@@ -147,6 +147,31 @@ def test_full_ct_pipeline_writes_outputs(ct_files, supine):
     assert colon.n_points > 1000 and colon.point_data.active_texture_coordinates_name == "TextureCoordinates"
 
 
+def test_the_qc_page_shows_the_tagged_fluid(ct_files, supine):
+    """A clinician checks the fluid on the QC page: a CT slice through each pool report.json lists,
+    with the colon found outlined and the fluid kept tinted, and a table of the decisions."""
+    from PIL import Image
+
+    folder, _, _ = ct_files
+    out = folder / "out"  # written by test_full_ct_pipeline_writes_outputs
+    if not (out / "report.json").is_file():
+        pytest.skip("needs the CT run of test_full_ct_pipeline_writes_outputs")
+    result = colontexture("report", out)
+    assert result.returncode == 0, result.stderr
+    report = json.loads((out / "report.json").read_text())
+    pools = report["segmentation"]["pools"]
+    assert pools and all(pool["joined"] for pool in pools)  # the phantom's pools all lie in the colon
+    page = (out / "report.html").read_text(encoding="utf-8")
+    assert "<h2>Tagged fluid</h2>" in page and "qc_fluid.png" in page
+    assert page.count("<td>kept</td>") == len(pools)
+    assert "qc_fluid.png" in report["outputs"]
+    figure = np.asarray(Image.open(out / "qc_fluid.png").convert("RGB")).astype(int)
+    r, g, b = figure[..., 0], figure[..., 1], figure[..., 2]
+    cyan = (b > 150) & (g > 120) & (r < 120)  # fluid kept, tinted over the white tagging
+    green = (g > 150) & (r < 120) & (b < 140)  # the colon's outline
+    assert cyan.sum() > 500 and green.sum() > 200
+
+
 def test_progress_is_shown_on_a_terminal_and_silenced_by_quiet(ct_files, tmp_path):
     _, _, mask = ct_files
     main, follower = pty.openpty()

@@ -53,10 +53,18 @@ def test_tagged_fluid_on_an_unseen_colon(segmented):
         f"pools reported {[(p['volume_ml'], p['joined'], p['rule']) for p in result.report['pools']]}"
     )
     assert {pool["kind"] for pool in truth["pools"]} >= {"rectum", "caecum", "thin", "weak"}  # the phantom is hard
-    assert dice >= 0.98 and precision >= 0.98 and recall >= 0.975
-    assert fluid_recall >= 0.95  # measured 0.979 (supine) and 0.956 (prone); the issue asks 0.98 (open)
+    # measured: Dice 0.989 / 0.991, precision 0.987 / 0.990, fluid recall 0.990 / 0.982 (supine / prone);
+    # benchmarks/ct_fluid.py runs more seeds and positions
+    assert dice >= 0.98 and precision >= 0.98 and recall >= 0.985
+    assert fluid_recall >= 0.98
     for name, share in missed.items():
-        if float(name.split()[1]) >= 1.0:  # the issue asks 10 %; a 1.5 mL weakly tagged pool loses 17 % (open)
-            assert share <= 0.20, f"pool {name} lost {100 * share:.1f} %"
+        if float(name.split()[1]) >= 1.0:  # no pool of 1 mL or more loses over 10 % (worst measured 8.6 %)
+            assert share <= 0.10, f"pool {name} lost {100 * share:.1f} %"
+    stool = (truth["fluid_mask"] > 0) & (truth["pool_labels"] == 0)
+    assert np.count_nonzero(stool & found) >= 0.75 * stool.sum()  # tagged lumps: 81-93 % kept (the rest sub-voxel)
     assert not np.any(found & (truth["contrast_mask"] > 0))  # vessel, kidneys, bladder, bone stay out
-    assert result.report["pools"] and all("rule" in pool and "joined" in pool for pool in result.report["pools"])
+    pools = result.report["pools"]
+    assert pools and all({"rule", "joined", "volume_ml", "median_hu", "centre_lps"} <= set(pool) for pool in pools)
+    inside = [np.all((v >= 0) & (v < phantom.mask.shape)) for v in phantom.geometry.lps_to_zyx(
+        np.asarray([pool["centre_lps"] for pool in pools]))]  # fmt: skip
+    assert all(inside)  # the QC page finds each pool by its centre
