@@ -251,11 +251,261 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--obj", type=_path, metavar="FILE", help="OBJ + MTL with one UV set (repeating texture)")
     export.add_argument("--texture", default="mucosa", choices=USER_TEXTURES)
     export.add_argument("--repeats", type=float, default=None, help="texture repeats along V (default: from the mesh)")
+    _add_unfold_and_locate(commands)
     for command in commands.choices.values():
         command.add_argument(
             "--verbose", action="store_true", help="also print what the libraries (VTK, ITK, GDCM) said on the way"
         )
     return parser
+
+
+# --- unfold and locate (issue 13: virtual dissection and the inverse map) ----------------------------------
+
+_RECORDED_CT = "<recorded>"  # --ct given without a file: the CT path the run's report.json records
+
+
+def _add_unfold_and_locate(commands) -> None:
+    from .unfold import DEPTH_MM, PIXEL_MM
+
+    unfold = commands.add_parser(
+        "unfold",
+        help="the virtual dissection: the colon wall unfolded into one image at a fixed scale",
+        description=(
+            "Unfold a run's colon wall into one image: columns around the colon (one column is --pixel-mm of wall "
+            "at the mean circumference), rows along the centreline (one row is --pixel-mm), rectum at the top, "
+            "the local stretch in a side strip. With --ct, the CT sampled on the wall; without, the wall's relief "
+            "lit from the centreline."
+        ),
+    )
+    unfold.add_argument("dir", type=_path, help="a folder written by 'colontexture run'")
+    unfold.add_argument("--png", required=True, type=_path, metavar="FILE", help="the annotated image (PNG)")
+    unfold.add_argument(
+        "--nrrd", type=_path, metavar="FILE", help="also the values as a 2D NRRD (mm spacing, pixel->(U, V))"
+    )
+    unfold.add_argument(
+        "--ct", nargs="?", const=_RECORDED_CT, default=None, metavar="CT",
+        help="the CT the run came from (a file or DICOM folder; alone: the path report.json records)",
+    )  # fmt: skip
+    unfold.add_argument("--pixel-mm", type=float, default=PIXEL_MM, help=f"pixel size [mm] (default {PIXEL_MM})")
+    unfold.add_argument(
+        "--depth-mm", type=float, default=DEPTH_MM,
+        help=f"with --ct: depth into the wall the CT is sampled over, along the normal [mm] (default {DEPTH_MM})",
+    )  # fmt: skip
+    unfold.add_argument(
+        "--projection", choices=("max", "mean"), default="max", help="with --ct: max or mean over the depth"
+    )
+    unfold.add_argument(
+        "--window", nargs=2, type=float, default=None, metavar=("LEVEL", "WIDTH"),
+        help="with --ct: display window in HU (default -200 1500, a CT colonography window)",
+    )  # fmt: skip
+    unfold.add_argument("--markers", type=_path, metavar="FILE", help="markers JSON (LPS or U, V) to draw")
+
+    locate = commands.add_parser(
+        "locate",
+        help="carry points between (U, V) and the wall in LPS; one JSON object per query",
+        description=(
+            "Print where a point lies: one JSON object on one line with uv ([U, V]), lps ([x, y, z] on the wall), "
+            "distance_mm (from the given point to the wall; 0 for --uv) and arc_length_mm (V x the centreline "
+            "length). --csv reads many queries (columns u,v or x,y,z; an optional name column) and writes CSV."
+        ),
+    )
+    locate.add_argument("dir", type=_path, help="a folder written by 'colontexture run'")
+    query = locate.add_mutually_exclusive_group(required=True)
+    query.add_argument("--uv", nargs=2, type=float, metavar=("U", "V"), help="texture coordinates (U in [0, 2))")
+    query.add_argument("--lps", nargs=3, type=float, metavar=("X", "Y", "Z"), help="a point in LPS millimetres")
+    query.add_argument("--csv", type=_path, metavar="FILE", help="CSV of queries: columns u,v or x,y,z")
+
+
+def _read_chart(folder: Path):
+    from .unfold import wall_chart
+
+    surface, line = _read_run(folder, centreline=True)
+    return wall_chart(surface), line
+
+
+def _check_uv(chart, uv: np.ndarray, where: str = "--uv") -> None:
+    if not np.all(np.isfinite(uv)):
+        msg = f"{where}: U and V must be finite numbers"
+        raise InputError(msg)
+    if not chart.closed and np.any((uv[:, 1] < 0.0) | (uv[:, 1] > 1.0)):
+        low, high = chart.v_range
+        msg = f"{where}: V must be between 0 and 1 (0 at the rectum; this colon's wall spans {low:.4f} to {high:.4f})"
+        raise InputError(msg)
+
+
+def _locate_uv(chart, uv: np.ndarray):
+    """Wall points of (U, V) queries (the chart's nearest where none covers) and notes on folds and caps."""
+    from .unfold import uv_to_lps
+
+    wall = uv_to_lps(chart, uv, nearest=True)
+    notes = []
+    for k in np.flatnonzero(wall.covering != 1):
+        u, v = uv[k]
+        if wall.covering[k] == 0:
+            notes.append(f"no wall point has (U, V) = ({u:g}, {v:g}) exactly (beyond a cap's pole); took the nearest")
+        else:
+            notes.append(
+                f"(U, V) = ({u:g}, {v:g}) is covered by {wall.covering[k]} triangles (a residual fold); took triangle "
+                f"{wall.triangle_ids[k]}"
+            )
+    return wall.points, notes
+
+
+def _located(chart, queries: np.ndarray, kind: str):
+    """Rows of (uv, lps, distance, arc length) for (U, V) or LPS queries, and notes."""
+    from .unfold import closest_wall_points
+
+    if kind == "uv":
+        _check_uv(chart, queries)
+        uv = queries.copy()
+        uv[:, 0] = np.mod(uv[:, 0], 2.0)
+        if chart.closed:
+            uv[:, 1] = np.mod(uv[:, 1], 1.0)
+        points, notes = _locate_uv(chart, uv)
+        distance = np.zeros(len(uv))
+    else:
+        if not np.all(np.isfinite(queries)):
+            msg = "the LPS coordinates must be finite numbers"
+            raise InputError(msg)
+        closest = closest_wall_points(chart, queries)
+        uv, points, distance = chart.uv_at(closest.triangle_ids, closest.barycentric), closest.points, closest[3]
+        notes = []
+    return uv, points, distance, uv[:, 1] * chart.length_mm, notes
+
+
+def _read_query_csv(path: Path) -> tuple[list[str] | None, np.ndarray, str]:
+    import csv
+
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as error:
+        msg = f"cannot read the CSV '{path}': {getattr(error, 'strerror', None) or error}"
+        raise InputError(msg) from error
+    reader = csv.reader(text.splitlines())
+    header = [name.strip().lower() for name in next(reader, [])]
+    kind = "uv" if {"u", "v"} <= set(header) else "lps" if {"x", "y", "z"} <= set(header) else None
+    if kind is None:
+        msg = f"the CSV '{path}' needs a header row with columns u,v or x,y,z (found {','.join(header) or 'none'})"
+        raise InputError(msg)
+    columns = [header.index(c) for c in (("u", "v") if kind == "uv" else ("x", "y", "z"))]
+    names = [] if "name" in header else None
+    values = []
+    for line, row in enumerate(reader, start=2):
+        if not any(cell.strip() for cell in row):
+            continue
+        try:
+            values.append([float(row[c]) for c in columns])
+        except (ValueError, IndexError):
+            msg = f"the CSV '{path}' line {line}: expected numbers in columns {','.join(header[c] for c in columns)}"
+            raise InputError(msg) from None
+        if names is not None:
+            names.append(row[header.index("name")] if header.index("name") < len(row) else "")
+    if not values:
+        msg = f"the CSV '{path}' holds no queries"
+        raise InputError(msg)
+    return names, np.asarray(values, dtype=float), kind
+
+
+def _cmd_locate(args: argparse.Namespace) -> int:
+    import csv
+    import json
+
+    if args.csv is not None:
+        names, queries, kind = _read_query_csv(args.csv)
+    else:
+        names, queries, kind = None, np.asarray([args.uv if args.uv is not None else args.lps], dtype=float), (
+            "uv" if args.uv is not None else "lps"
+        )
+    chart, _ = _read_chart(args.dir)
+    uv, points, distance, arc, notes = _located(chart, queries, kind)
+    for note in notes[:20]:
+        sys.stderr.write(f"warning: {note}\n")
+    if args.csv is None:
+        record = {
+            "uv": [round(float(c), 7) for c in uv[0]],
+            "lps": [round(float(c), 4) for c in points[0]],
+            "distance_mm": round(float(distance[0]), 4),
+            "arc_length_mm": round(float(arc[0]), 4),
+        }
+        sys.stdout.write(json.dumps(record) + "\n")
+        return 0
+    writer = csv.writer(sys.stdout, lineterminator="\n")
+    writer.writerow([*(["name"] if names is not None else []), "u", "v", "x", "y", "z", "distance_mm", "arc_length_mm"])
+    for k in range(len(uv)):
+        writer.writerow([
+            *([names[k]] if names is not None else []), f"{uv[k, 0]:.7f}", f"{uv[k, 1]:.7f}",
+            *(f"{c:.4f}" for c in points[k]), f"{distance[k]:.4f}", f"{arc[k]:.4f}",
+        ])  # fmt: skip
+    return 0
+
+
+def _unfold_ct(args: argparse.Namespace):
+    """The CT of ``unfold --ct``: the file given, or the one report.json records; a different file than the
+    run's (by checksum) is a warning."""
+    from .io import input_sha256, read_image
+    from .report import Report
+
+    report = Report.read(args.dir)
+    path = args.ct
+    if path == _RECORDED_CT:
+        if report.input.mode != "ct" or not report.input.path:
+            msg = f"'{args.dir}' is not a CT run (its report.json records no CT); give the CT: --ct FILE"
+            raise InputError(msg)
+        path = report.input.path
+        if not Path(path).exists():
+            msg = f"the CT the run came from, '{path}', is no longer there; give it: --ct FILE"
+            raise InputError(msg)
+    image = read_image(path)
+    if report.input.sha256 and input_sha256(path) != report.input.sha256:
+        sys.stderr.write(f"warning: '{path}' is not the file the run came from (its sha256 differs)\n")
+    return image
+
+
+def _cmd_unfold(args: argparse.Namespace) -> int:
+    from .io import atomic_file, check_output_file
+    from .markers import place_markers, read_markers
+    from .outputs import dissection
+    from .unfold import CT_WINDOW_HU, unfold
+
+    targets = [("--png", args.png), *([("--nrrd", args.nrrd)] if args.nrrd is not None else [])]
+    for flag, path in targets:
+        check_output_file(path, flag)
+    if args.nrrd is not None and Path(args.nrrd).resolve() == Path(args.png).resolve():
+        msg = "--png and --nrrd name the same file"
+        raise InputError(msg)
+    if args.ct is None and (args.window is not None):
+        msg = "--window is for the CT; give --ct"
+        raise InputError(msg)
+    if args.window is not None and not (np.all(np.isfinite(args.window)) and args.window[1] > 0):
+        msg = f"--window needs a finite level and a positive width, got {args.window}"
+        raise InputError(msg)
+    markers = read_markers(args.markers) if args.markers is not None else []
+    chart, line = _read_chart(args.dir)
+    ct = _unfold_ct(args) if args.ct is not None else None
+    placed = place_markers(chart, markers) if markers else []
+    image = unfold(chart, centreline=line, ct=ct, pixel_mm=args.pixel_mm, depth_mm=args.depth_mm,
+                   projection=args.projection)  # fmt: skip
+    what = (
+        f"CT, {image.projection} over {image.depth_mm:g} mm into the wall" if ct is not None else "relief"
+    )
+    title = f"{args.dir.name or args.dir}: unfolded ({what}), {image.pixel_mm:g} mm / pixel"
+    window = tuple(args.window) if args.window is not None else CT_WINDOW_HU
+    rgb = dissection.compose_png(image, markers=placed, window=window, title=title)
+    from .outputs.textures import write_png
+
+    with contextlib.ExitStack() as stack:  # both files or neither
+        png = stack.enter_context(atomic_file(args.png))
+        args.png.parent.mkdir(parents=True, exist_ok=True)
+        write_png(rgb, png)
+        if args.nrrd is not None:
+            args.nrrd.parent.mkdir(parents=True, exist_ok=True)
+            nrrd = stack.enter_context(atomic_file(args.nrrd))
+            dissection.write_nrrd(image, nrrd)
+    written = {str(path): path for _, path in targets}
+    _record_outputs(args.dir, written, by="unfold")
+    rows, columns = image.shape
+    sys.stderr.write(f"wrote {args.png} ({columns} x {rows} pixels, {image.pixel_mm:g} mm / pixel, {what})\n")
+    return 0
 
 
 def _read_run(folder: Path, *, centreline: bool = False):
@@ -617,6 +867,8 @@ def main(argv: list[str] | None = None) -> int:
         "export": _cmd_export,
         "report": _cmd_report,
         "batch": _cmd_batch,
+        "unfold": _cmd_unfold,
+        "locate": _cmd_locate,
     }
     _SIGNALLED.clear()
     handled = (signal.SIGINT, signal.SIGTERM)
