@@ -316,11 +316,18 @@ def _add_unfold_and_locate(commands) -> None:
     query.add_argument("--csv", type=_path, metavar="FILE", help="CSV of queries: columns u,v or x,y,z")
 
 
-def _read_chart(folder: Path):
+def _read_chart(folder: Path, *, centreline: bool = False):
+    """The run's wall chart, and its centreline when asked (the relief is lit from it)."""
+    from .io import read_polydata
     from .unfold import wall_chart
 
-    surface, line = _read_run(folder, centreline=True)
-    return wall_chart(surface), line
+    surface, _ = _read_run(folder)
+    if not centreline:
+        return wall_chart(surface), None
+    if not (folder / "centreline.vtp").is_file():
+        msg = f"'{folder}' has no centreline.vtp, which the relief is lit from; give --ct, or run the case again"
+        raise InputError(msg)
+    return wall_chart(surface), read_polydata(folder / "centreline.vtp")
 
 
 def _check_uv(chart, uv: np.ndarray, where: str = "--uv") -> None:
@@ -480,7 +487,7 @@ def _cmd_unfold(args: argparse.Namespace) -> int:
         msg = f"--window needs a finite level and a positive width, got {args.window}"
         raise InputError(msg)
     markers = read_markers(args.markers) if args.markers is not None else []
-    chart, line = _read_chart(args.dir)
+    chart, line = _read_chart(args.dir, centreline=args.ct is None)
     ct = _unfold_ct(args) if args.ct is not None else None
     placed = place_markers(chart, markers) if markers else []
     image = unfold(chart, centreline=line, ct=ct, pixel_mm=args.pixel_mm, depth_mm=args.depth_mm,

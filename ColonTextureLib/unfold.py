@@ -63,7 +63,8 @@ CT_WINDOW_HU = (-200.0, 1500.0)  # CT colonography window (level, width): air bl
 BIN_EDGES = 2.0  # chart bins are this many median chart edges wide
 INSIDE_TOLERANCE = 1e-9  # barycentric slack that counts a query on an edge as inside
 CLOSEST_TOLERANCE_MM = 1e-6  # the closest point search may miss a triangle at most this much closer (a tie)
-FIRST_CANDIDATES = 4  # the closest point search tests this many nearest triangles first, then 4 x more each round
+FIRST_CANDIDATES = 4  # the closest point search tests this many nearest triangles first ...
+LATER_ROUND_FACTOR = 4  # ... then this many times more in each later round
 POLE_WINDING = 1.0  # |winding of U| (in units of U) above which a vertex or triangle holds a pole (one turn is 2)
 
 
@@ -681,13 +682,13 @@ def closest_wall_points(surface: vtk.vtkPolyData | WallChart, points, *, chunk: 
         tested, k = 0, FIRST_CANDIDATES
         while rows.size:
             k = min(k, tree.n)
-            distance, candidate = tree.query(points[rows], k=k, workers=-1)
-            distance, candidate = distance.reshape(len(rows), k), candidate.reshape(len(rows), k)
-            # a candidate can only be closer when its representative, less the reach, is nearer than the best
-            # so far, and so is the triangle's plane (both lower bounds of the distance to it)
+            # a triangle can only be closer than the best so far when one of its representatives lies within
+            # the best plus the reach: later rounds ask the tree for those only (the rest come back infinite)
+            distance, candidate = _bounded_query(tree, points[rows], k, None if tested == 0 else best_d[rows] + reach)
             if tested == 0:  # the first round: every candidate, as a dense block
                 query, triangle = np.repeat(rows, k), owner[candidate.ravel()]
-            else:  # later rounds: only candidates whose two lower bounds are below the best so far
+            else:  # later rounds: the new candidates whose two lower bounds (representative less the reach,
+                # the triangle's plane) are below the best so far
                 r, c = np.nonzero(distance[:, tested:] - reach < best_d[rows][:, None] - CLOSEST_TOLERANCE_MM)
                 query, triangle = rows[r], owner[candidate[r, c + tested]]
                 plane = np.abs(np.einsum("ij,ij->i", points[query] - chart.points[chart.triangles[triangle, 0]],
@@ -704,11 +705,29 @@ def closest_wall_points(surface: vtk.vtkPolyData | WallChart, points, *, chunk: 
             q, d, t, w = query[first], d[first], triangle[first], w[first]
             better = d < best_d[q]
             best_d[q[better]], best_t[q[better]], best_w[q[better]] = d[better], t[better], w[better]
-            # exact once no untested triangle can be closer: all its representatives are beyond the k-th
-            rows = rows[(np.maximum(distance[:, -1] - reach, 0.0) < best_d[rows] - CLOSEST_TOLERANCE_MM) & (k < tree.n)]
-            tested, k = k, k * 4
+            # exact once no untested triangle can be closer: every representative within the best plus the
+            # reach has been tested (the k-th is beyond that)
+            beyond = np.maximum(distance[:, -1] - reach, 0.0)
+            rows = rows[(beyond < best_d[rows] - CLOSEST_TOLERANCE_MM) & (k < tree.n)]
+            tested, k = k, k * LATER_ROUND_FACTOR
     closest = chart.interpolate(chart.points, best_t, best_w)
     return ClosestPoints(closest, best_t, best_w, best_d)
+
+
+def _bounded_query(tree: cKDTree, points: np.ndarray, k: int, bounds: np.ndarray | None, groups: int = 4):
+    """The k nearest representatives (``(n, k)`` distances and indices), only those within each point's
+    bound (the rest infinite): the points go to the tree in groups of similar bound."""
+    if bounds is None or len(points) < 4 * groups:
+        bound = np.inf if bounds is None else float(np.max(bounds))
+        distance, index = tree.query(points, k=k, workers=-1, distance_upper_bound=bound)
+        return distance.reshape(len(points), k), index.reshape(len(points), k)
+    distance = np.empty((len(points), k))
+    index = np.empty((len(points), k), dtype=np.int64)
+    order = np.argsort(bounds)
+    for part in np.array_split(order, groups):
+        d, i = tree.query(points[part], k=k, workers=-1, distance_upper_bound=float(bounds[part[-1]]))
+        distance[part], index[part] = d.reshape(len(part), k), i.reshape(len(part), k)
+    return distance, index
 
 
 def _closest_on_triangles(chart: WallChart, triangles: np.ndarray, p: np.ndarray):

@@ -20,8 +20,8 @@ from ..unfold import CT_WINDOW_HU, UnfoldedImage
 
 __all__ = ["STRETCH_RANGE", "compose_png", "write_nrrd", "write_png"]
 
-STRETCH_RANGE = 4.0  # the strip's colours run from 1/4 to 4 times the image's scale (log scale)
-MARGIN_LEFT, MARGIN_TOP, MARGIN_BOTTOM, STRIP_GAP, STRIP_WIDTH, MARGIN_RIGHT = 96, 46, 64, 8, 12, 70
+STRETCH_RANGE = 2.0  # the strip's colours run from 1/2 to 2 times the image's scale (log scale)
+MARGIN_LEFT, MARGIN_TOP, MARGIN_BOTTOM, STRIP_GAP, STRIP_WIDTH, MARGIN_RIGHT = 96, 60, 64, 8, 12, 70
 MARKER_COLOUR = (255, 214, 0)
 TEXT_COLOUR = (230, 230, 230)
 BACKGROUND = (24, 24, 28)
@@ -136,7 +136,11 @@ def compose_png(
         cx, cy = MARGIN_LEFT + column + 0.5, top + row + 0.5
         radius = 6
         draw.ellipse([(cx - radius, cy - radius), (cx + radius, cy + radius)], outline=MARKER_COLOUR, width=2)
-        draw.text((cx + radius + 3, cy), marker.name, fill=MARKER_COLOUR, font=small, anchor="lm")
+        right = draw.textlength(marker.name, font=small) + cx + radius + 3 <= MARGIN_LEFT + columns
+        if right:  # the name beside the ring, on the side where it stays on the image
+            draw.text((cx + radius + 3, cy), marker.name, fill=MARKER_COLOUR, font=small, anchor="lm")
+        else:
+            draw.text((cx - radius - 3, cy), marker.name, fill=MARKER_COLOUR, font=small, anchor="rm")
     return np.asarray(figure)
 
 
