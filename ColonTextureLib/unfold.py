@@ -43,9 +43,11 @@ __all__ = [
     "CT_WINDOW_HU",
     "DEPTH_MM",
     "PIXEL_MM",
+    "ClosestPoints",
     "UnfoldedImage",
     "WallChart",
     "WallPoints",
+    "WallUV",
     "arc_length_mm",
     "camera_towards",
     "closest_wall_points",
@@ -60,7 +62,7 @@ PIXEL_MM = 0.5  # default size of one pixel of the unfolded image, mm of wall at
 DEPTH_MM = 3.0  # default depth into the wall over which the CT is projected
 SAMPLE_STEP_MM = 0.25  # spacing of the CT samples along the normal
 CT_WINDOW_HU = (-200.0, 1500.0)  # CT colonography window (level, width): air black, wall grey, tag and bone white
-BIN_EDGES = 2.0  # chart bins are this many median chart edges wide
+BIN_EDGES = 0.5  # chart bins are this many median chart edges wide (few candidates per query)
 INSIDE_TOLERANCE = 1e-9  # barycentric slack that counts a query on an edge as inside
 CLOSEST_TOLERANCE_MM = 1e-6  # the closest point search may miss a triangle at most this much closer (a tie)
 FIRST_CANDIDATES = 4  # the closest point search tests this many nearest triangles first ...
@@ -1079,19 +1081,24 @@ def _ct_on_wall(ct, points: np.ndarray, normals: np.ndarray, depth_mm: float, pr
     depths = np.linspace(0.0, depth_mm, max(2, int(np.ceil(depth_mm / SAMPLE_STEP_MM)) + 1))
     out = np.empty(len(points), dtype=np.float32)
     outside = 0
+    background = float(np.min(array))  # (a pixel whose samples all lie outside the CT)
+    # in index space: the sample at depth d is the wall point's index less d times the normal's index step
+    # (normals point into the lumen, the samples go into the wall)
+    step = (geometry.direction_matrix.T @ np.eye(3) / np.asarray(geometry.spacing)[:, None])[::-1]  # LPS -> zyx
     chunk = max(1, 2_000_000 // len(depths))
     for start in range(0, len(points), chunk):
         p, n = points[start : start + chunk], normals[start : start + chunk]
-        samples = p[:, None, :] - depths[None, :, None] * n[:, None, :]  # normals point into the lumen
-        zyx = geometry.lps_to_zyx(samples.reshape(-1, 3)).T
-        values = ndimage.map_coordinates(array, zyx, order=1, mode="constant", cval=np.nan, output=np.float32)
-        values = values.reshape(len(p), len(depths))
+        origin, direction = geometry.lps_to_zyx(p), n @ step.T
+        zyx = origin[:, None, :] - depths[None, :, None] * direction[:, None, :]
+        values = ndimage.map_coordinates(
+            array, zyx.reshape(-1, 3).T, order=1, mode="constant", cval=np.nan, output=np.float32
+        ).reshape(len(p), len(depths))
         missing = np.isnan(values).all(axis=1)
         outside += int(np.count_nonzero(missing))
         with warnings.catch_warnings():  # (a pixel whose samples all lie outside the CT is an all-NaN slice)
             warnings.simplefilter("ignore", RuntimeWarning)
             projected = np.nanmax(values, axis=1) if projection == "max" else np.nanmean(values, axis=1)
-        out[start : start + chunk] = np.where(missing, float(np.min(array)), projected)
+        out[start : start + chunk] = np.where(missing, background, projected)
     if outside > 0.5 * len(points):
         msg = (
             f"the CT does not cover the colon ({100.0 * outside / len(points):.0f} % of the wall lies outside it); "
