@@ -65,8 +65,8 @@ CT_WINDOW_HU = (-200.0, 1500.0)  # CT colonography window (level, width): air bl
 BIN_EDGES = 0.5  # chart bins are this many median chart edges wide (few candidates per query)
 INSIDE_TOLERANCE = 1e-9  # barycentric slack that counts a query on an edge as inside
 CLOSEST_TOLERANCE_MM = 1e-6  # the closest point search may miss a triangle at most this much closer (a tie)
-FIRST_CANDIDATES = 4  # the closest point search tests this many nearest triangles first ...
-LATER_ROUND_FACTOR = 4  # ... then this many times more in each later round
+FIRST_CANDIDATES = 2  # the closest point search tests this many nearest triangles first ...
+LATER_ROUND_FACTOR = 8  # ... then this many times more in each later round
 POLE_WINDING = 1.0  # |winding of U| (in units of U) above which a vertex or triangle holds a pole (one turn is 2)
 
 
