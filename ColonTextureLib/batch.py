@@ -55,6 +55,7 @@ SUMMARY_COLUMNS = (
     "folded_triangles",
     "tears",
     "filled_by_nearest",
+    "warnings",
 )
 
 
@@ -275,6 +276,7 @@ def _quality(report) -> dict:
         "folded_triangles": quality.get("folded_triangles"),
         "tears": quality.get("tears"),
         "filled_by_nearest": quality.get("filled_by_nearest"),
+        "warnings": list(report.warnings),  # input that textured, but maybe not as meant
         "timings_s": report.timings_s,
     }
 
@@ -288,7 +290,7 @@ def summarise(records: list[dict], root: Path, cluster: dict | None = None) -> t
         writer = csv.DictWriter(handle, fieldnames=SUMMARY_COLUMNS, extrasaction="ignore")
         writer.writeheader()
         for record in records:
-            writer.writerow(record)
+            writer.writerow({**record, "warnings": " | ".join(record.get("warnings") or [])})
     os.replace(temporary, csv_path)
     counts = {status: sum(r["status"] == status for r in records) for status in ("done", "skipped", "failed")}
     temporary = root / ".summary.json.partial"

@@ -60,6 +60,17 @@ def test_a_kept_part_holding_less_than_half_the_lumen_warns(tube, tmp_path, caps
     path = _write(tube, mask, tmp_path / "tube_and_block.nrrd")
     _, warnings = _run(capsys, [path, "--mask", *_ends(tube)], tmp_path / "out")
     assert len(warnings) == 1 and "separate parts" in warnings[0] and "% of the mask's" in warnings[0], warnings
+    # a batch's summary carries the case's warnings too (one column; a list in summary.json)
+    import csv
+
+    from ColonTextureLib import batch
+    from ColonTextureLib.report import Report
+
+    record = {"id": "tube_and_block", "status": "done", **batch._quality(Report.read(tmp_path / "out"))}
+    csv_path, json_path = batch.summarise([record], tmp_path)
+    with open(csv_path, encoding="utf-8") as handle:
+        assert next(csv.DictReader(handle))["warnings"] == warnings[0]
+    assert json.loads(json_path.read_text(encoding="utf-8"))["cases"][0]["warnings"] == warnings
 
 
 def test_several_label_values_warn_and_label_picks_one(tube, tmp_path, capsys):
