@@ -26,7 +26,7 @@ import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
 
-from ..arrays import boundary_voxels, fill_holes, looks_binary, nearest_voxel_within
+from ..arrays import boundary_voxels, dilate, erode, fill_holes, looks_binary, nearest_voxel_within
 from ..errors import CancelledError, InputError
 from ..geometry import ImageGeometry, downsample_mask
 from ..parameters import param
@@ -176,10 +176,10 @@ def vertical_filter(air: np.ndarray, fluid: np.ndarray, axis: int, sign: int, ga
     if sign < 0:  # make gravity point to increasing index
         a, f = a[::-1], f[::-1]
     count = a.shape[0]
-    index = np.arange(count).reshape(-1, 1, 1)
+    index = np.arange(count, dtype=np.int32).reshape(-1, 1, 1)  # int32: half the memory of int64
     # last air index at or above (smaller index) and next fluid index at or below each voxel
-    last_air = np.maximum.accumulate(np.where(a, index, -(10**6)), axis=0)
-    next_fluid = np.minimum.accumulate(np.where(f, index, 10**6)[::-1], axis=0)[::-1]
+    last_air = np.maximum.accumulate(np.where(a, index, np.int32(-(10**6))), axis=0)
+    next_fluid = np.minimum.accumulate(np.where(f, index, np.int32(10**6))[::-1], axis=0)[::-1]
     layer = (
         ((index - last_air) <= gap_voxels)
         & ((next_fluid - index) <= gap_voxels)
@@ -349,14 +349,15 @@ def _bowel_gas(ct: np.ndarray, geometry: ImageGeometry, body: np.ndarray, parame
     """Air inside the body that is not lung: ``(gas, lung, lung components)``."""
     air_raw = (ct <= parameters.air_threshold_hu) & body
     labels, count = ndimage.label(air_raw)
-    sums = ndimage.sum_labels(ct.astype(np.float64), labels, index=np.arange(1, count + 1)) if count else []
-    sizes = np.bincount(labels.reshape(-1), minlength=count + 1)[1:]
-    means = np.asarray(sums) / np.maximum(sizes, 1)
+    which = labels[air_raw]  # the air voxels only: no float64 copy of the CT
+    sums = np.bincount(which, weights=ct[air_raw].astype(np.float64), minlength=count + 1)[1:]
+    sizes = np.bincount(which, minlength=count + 1)[1:]
+    means = sums / np.maximum(sizes, 1)
     is_lung = (means > parameters.lung_mean_hu) & (sizes * geometry.voxel_volume_mm3 > LUNG_MIN_VOLUME_MM3)
     lung_labels = np.flatnonzero(is_lung) + 1
     lung = np.isin(labels, lung_labels) if lung_labels.size else np.zeros(ct.shape, dtype=bool)
     if lung.any():
-        lung = ndimage.binary_dilation(lung, iterations=2)
+        lung = dilate(lung, 2)
     return air_raw & ~lung, lung, int(lung_labels.size)
 
 
@@ -462,7 +463,7 @@ def _select_colon(
         else:  # a point in fluid: that fluid region, and the air resting on it
             region = fluid_labels == fluid_labels[voxel]
             chosen_fluid.add(int(fluid_labels[voxel]))
-            touching = np.unique(air_labels[ndimage.binary_dilation(region) & gaseous])
+            touching = np.unique(air_labels[dilate(region) & gaseous])
             chosen_air.update(int(t) for t in touching if t)
     if not points:
         sizes = np.bincount(air_labels[air].reshape(-1))  # by air volume: dense tissue must not win
@@ -474,13 +475,12 @@ def _select_colon(
     kept, decided = set(chosen_fluid), {}
     reach = max(gravity.gap, 1)
     colon_air = np.isin(air_labels, sorted(chosen_air)) if chosen_air else np.zeros_like(air)
-    cube = np.ones((3, 3, 3), bool)
     for _ in range(MAX_CHAIN_ROUNDS):
-        near_air = ndimage.binary_dilation(colon_air, structure=cube)
+        near_air = dilate(colon_air, cube=True)
         # a tagged lump standing in the air is parted from it by its partial-volume skin: it may be
         # one voxel further, and then only the surface rule can take it (a vessel behind the wall
         # has little of its surface there)
-        around_air = ndimage.binary_dilation(near_air, structure=cube)
+        around_air = dilate(near_air, cube=True)
         touching = np.unique(fluid_labels[around_air & fluid])
         touching = [int(t) for t in touching if t and t not in decided and t not in kept]
         if not touching:
@@ -523,16 +523,20 @@ def _select_colon(
     joined = np.isin(fluid_labels, sorted(kept))
     # the edge against the wall lies halfway between the wall and the fluid nearby (tagging varies
     # within and between pools); against the air the vertical filter's level decides, not this
-    interior = ndimage.binary_erosion(joined, iterations=2)
+    interior = erode(joined, 2)
     window = [max(3, 2 * round(EDGE_WINDOW_MM / s) + 1) for s in geometry.spacing_zyx]
-    weight = ndimage.uniform_filter(interior.astype(np.float32), size=window)
-    local = ndimage.uniform_filter(np.where(interior, smooth, 0.0).astype(np.float32), size=window)
-    # no pool interior nearby (a thin layer, or the skin beyond): a joined voxel is its own level
-    fallback = np.where(joined, smooth, parameters.fluid_threshold_hu)
-    local = np.where(weight > 0, local / np.maximum(weight, 1e-6), fallback)
+    # only the joined voxels need an edge: no full-box float temporaries beyond one filter's output
+    where = np.nonzero(joined)
+    weight = ndimage.uniform_filter(interior.astype(np.float32), size=window)[where]
+    local = ndimage.uniform_filter(np.where(interior, smooth, 0.0).astype(np.float32), size=window)[where]
+    value = smooth[where]
+    # no pool interior nearby (a thin layer): a joined voxel is its own level
+    nearby = weight > 0.5 / np.prod(window)  # an interior voxel in the window (not rounding)
+    local = np.where(nearby, local / np.maximum(weight, 1e-6), value)
     edge = parameters.wall_hu + parameters.fluid_edge_fraction * (local - parameters.wall_hu)
-    by_air = ndimage.binary_dilation(colon_air, iterations=2)
-    pooled = joined & ((smooth >= edge) | by_air)
+    by_air = dilate(colon_air, 2)
+    pooled = np.zeros_like(joined)
+    pooled[where] = (value >= edge) | by_air[where]
     keep |= pooled
     keep |= _partial_volume_skin(keep, colon_air, pooled, smooth, body, gravity.axis, parameters)
     for label in kept:
@@ -604,8 +608,7 @@ def _partial_volume_skin(keep, colon_air, pooled, smooth, body, gravity_axis: in
     because air and fluid lie in layers and a voxel at a pool's level meets the level's mix.
     """
     reach = SKIN_REACH_VOXELS
-    cube = np.ones((3, 3, 3), bool)
-    band = ndimage.binary_dilation(keep, structure=cube, iterations=reach) & ~keep & body
+    band = dilate(keep, reach, cube=True) & ~keep & body
     if not band.any():
         return band
     lower = np.maximum(np.argwhere(band).min(axis=0) - reach, 0)
@@ -613,22 +616,27 @@ def _partial_volume_skin(keep, colon_air, pooled, smooth, body, gravity_axis: in
     box = tuple(slice(lo, hi) for lo, hi in zip(lower, upper))
     skin = np.zeros_like(keep)
     between = band[box] & _sandwiched(colon_air[box], pooled[box], reach)
-    core = ndimage.binary_erosion(keep[box], structure=cube)
+    core = erode(keep[box], cube=True)
     content = np.where(core, smooth[box], 0.0).astype(np.float32)
+    core = core.astype(np.float32)
+    where = np.nonzero(band[box])  # only the band's voxels need a level: no full-box float temporaries
+    value = smooth[box][where]
     flat = [2 * SKIN_CONTENT_VOXELS + 1] * 3
     flat[gravity_axis] = 1  # at the same height; where the wall is level (a roof, a floor) none is
-    lumen_hu = np.full(core.shape, np.nan, dtype=np.float32)
-    for size in (flat, 2 * reach + 1):
-        count = ndimage.uniform_filter(core.astype(np.float32), size=size)
-        mean = ndimage.uniform_filter(content, size=size) / np.maximum(count, 1e-6)
-        lumen_hu = np.where(np.isnan(lumen_hu) & (count > 0), mean, lumen_hu)
+    lumen_hu = np.full(value.shape, np.nan, dtype=np.float32)
+    for size in (flat, [2 * reach + 1] * 3):
+        count = ndimage.uniform_filter(core, size=size)[where]
+        total = ndimage.uniform_filter(content, size=size)[where]
+        fresh = np.isnan(lumen_hu) & (count > 0.5 / np.prod(size))  # a kept voxel in the window (not rounding)
+        lumen_hu[fresh] = total[fresh] / count[fresh]
     measured = ~np.isnan(lumen_hu)
-    lumen_hu = np.where(measured, lumen_hu, parameters.wall_hu)
-    fraction = np.where(lumen_hu > parameters.wall_hu, parameters.fluid_edge_fraction, parameters.air_edge_fraction)
+    brighter = measured & (lumen_hu > parameters.wall_hu)
+    fraction = np.where(brighter, parameters.fluid_edge_fraction, parameters.air_edge_fraction)
     level = parameters.wall_hu + fraction * (lumen_hu - parameters.wall_hu)
-    value = smooth[box]
-    on_lumen_side = np.where(lumen_hu > parameters.wall_hu, value > level, value < level) & measured
-    skin[box] = between | (band[box] & on_lumen_side)
+    on_lumen_side = measured & np.where(brighter, value > level, value < level)
+    skin_box = between
+    skin_box[where] |= on_lumen_side
+    skin[box] = skin_box
     return skin
 
 
@@ -669,7 +677,7 @@ def _air_shares(fluid_labels, count: int, colon_air, near_air, around_air, axis:
         above[k:] |= gas[:-k]
     top = np.zeros(labels.shape, dtype=bool)
     top[1:] = (labels[1:] > 0) & (labels[:-1] == 0)
-    surface = (labels > 0) & ~ndimage.binary_erosion(labels > 0)
+    surface = (labels > 0) & ~erode(labels > 0)
     contact = near & (labels > 0)
 
     def share(where: np.ndarray, of: np.ndarray) -> np.ndarray:

@@ -55,3 +55,22 @@ def test_rejects_bad_geometry(bad, message):
     arguments = {"shape": (2, 2, 2)} | bad
     with pytest.raises(ValueError, match=message):
         ImageGeometry(**arguments)
+
+
+@pytest.mark.parametrize("voxels", [1, 2])
+@pytest.mark.parametrize("cube", [False, True])
+def test_dilate_and_erode_are_scipys_morphology(voxels, cube):
+    """The segmentation's fast morphology gives SciPy's answer exactly (borders included)."""
+    from scipy import ndimage
+
+    from ColonTextureLib.arrays import dilate, erode
+
+    rng = np.random.default_rng(voxels + 2 * cube)
+    structure = np.ones((3, 3, 3), bool) if cube else None
+    for shape in [(17, 23, 29), (3, 40, 5)]:
+        mask = ndimage.gaussian_filter(rng.random(shape), 1.2) > 0.5
+        mask[0, :, :] |= rng.random(shape[1:]) > 0.5  # something on the border
+        expected = ndimage.binary_dilation(mask, structure=structure, iterations=voxels)
+        assert np.array_equal(dilate(mask, voxels, cube=cube), expected)
+        expected = ndimage.binary_erosion(mask, structure=structure, iterations=voxels)
+        assert np.array_equal(erode(mask, voxels, cube=cube), expected)
