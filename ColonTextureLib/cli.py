@@ -67,6 +67,32 @@ def _add_parameters(parser: argparse.ArgumentParser) -> None:
             )
 
 
+def _add_bake_options(parser: argparse.ArgumentParser) -> None:
+    from .outputs import DEFAULT_MAX_SIZE, DEFAULT_TEXEL_MM, RAY_MM
+
+    parser.add_argument(
+        "--texel-mm",
+        type=float,
+        default=DEFAULT_TEXEL_MM,
+        help=f"normal map: mm of wall per texel ({DEFAULT_TEXEL_MM})",
+    )
+    parser.add_argument(
+        "--max-size",
+        type=int,
+        default=DEFAULT_MAX_SIZE,
+        help=f"normal map: largest side in texels, a larger map is refused ({DEFAULT_MAX_SIZE})",
+    )
+    parser.add_argument(
+        "--ray-mm", type=float, default=RAY_MM, help=f"normal map: ray reach either side of the mesh, mm ({RAY_MM})"
+    )
+
+
+def _bake_options(args: argparse.Namespace):
+    from .outputs.normal_map import BakeOptions
+
+    return BakeOptions(texel_mm=args.texel_mm, max_size=args.max_size, ray_mm=args.ray_mm)
+
+
 def _add_segmentation_parameters(parser: argparse.ArgumentParser) -> None:
     from .stages.segmentation import SegmentationParameters
 
@@ -147,6 +173,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--quiet", action="store_true", help="no progress output")
     run.add_argument("--report-html", action="store_true", help="also write the visual QC report DIR/report.html")
+    run.add_argument(
+        "--bake-normal-map",
+        action="store_true",
+        help="also bake DIR/normal_map.png, the fine surface detail smoothing and decimation removed (see 'bake')",
+    )
+    _add_bake_options(run)
     _add_parameters(run)
     _add_segmentation_parameters(run)
 
@@ -213,6 +245,20 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--view", default="outside", choices=VIEWS)
     render.add_argument("--v", type=float, default=0.3, help="endoscopic camera position along the colon, 0..1")
     render.add_argument("--size", nargs=2, type=int, default=(800, 600), metavar=("W", "H"))
+    render.add_argument(
+        "--normal-map", action="store_true", help="shade with the run's baked DIR/normal_map.png (see 'bake')"
+    )
+
+    bake = commands.add_parser(
+        "bake",
+        help="bake a run's normal map DIR/normal_map.png (the detail smoothing and decimation removed)",
+        description=(
+            "Bake the tangent-space normal map of the lumen's full-resolution surface onto DIR/colon.vtp, in a "
+            "unique atlas over (U, V): DIR/normal_map.png, recorded in DIR/report.json as normal_map."
+        ),
+    )
+    bake.add_argument("dir", type=_path, help="a folder written by 'colontexture run'")
+    _add_bake_options(bake)
 
     report = commands.add_parser("report", help="write the visual quality report DIR/report.html of a run")
     report.add_argument("dir", type=_path, help="a folder written by 'colontexture run'")
@@ -251,6 +297,11 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--obj", type=_path, metavar="FILE", help="OBJ + MTL with one UV set (repeating texture)")
     export.add_argument("--texture", default="mucosa", choices=USER_TEXTURES)
     export.add_argument("--repeats", type=float, default=None, help="texture repeats along V (default: from the mesh)")
+    export.add_argument(
+        "--normal-map",
+        action="store_true",
+        help="glTF: add the run's DIR/normal_map.png as normalTexture on its own UV set (TEXCOORD_2; see README)",
+    )
     _add_unfold_and_locate(commands)
     for command in commands.choices.values():
         command.add_argument(
@@ -547,6 +598,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
         raise InputError(msg)
     check_output_file(args.png, "--png")
     surface, line = _read_run(args.dir, centreline=args.view == "endoscopic")
+    normals = _run_normal_map(args.dir) if args.normal_map else None
     args.png.parent.mkdir(parents=True, exist_ok=True)
     render_png(
         surface,
@@ -557,6 +609,40 @@ def _cmd_render(args: argparse.Namespace) -> int:
         v=args.v,
         size=tuple(args.size),
         centreline=line,
+        normal_map=normals,
+    )
+    return 0
+
+
+def _run_normal_map(folder: Path):
+    """The normal map a run folder's report names (baked for its colon.vtp)."""
+    from .io import input_sha256
+    from .outputs.normal_map import NORMAL_MAP_NAME, read_normal_map
+    from .report import Report
+
+    report = Report.read(folder)
+    record = report.outputs.get(NORMAL_MAP_NAME)
+    path = folder / NORMAL_MAP_NAME
+    if report.normal_map is None or not isinstance(record, dict) or not path.is_file():
+        msg = f"'{folder}' has no baked normal map; run 'colontexture bake {folder}' first"
+        raise InputError(msg)
+    if input_sha256(path) != record.get("sha256"):
+        msg = f"'{path}' is not the file its report.json names (changed since); run 'colontexture bake' again"
+        raise InputError(msg)
+    return read_normal_map(path)
+
+
+def _cmd_bake(args: argparse.Namespace) -> int:
+    from .outputs.normal_map import bake_run_folder
+    from .report import Report
+
+    options = _bake_options(args)
+    start = time.perf_counter()
+    path = bake_run_folder(args.dir, options)
+    record = Report.read(args.dir).normal_map
+    sys.stderr.write(
+        f"wrote {path}: {record['width']} x {record['height']} texels at {record['texel_mm']} mm, "
+        f"{100 * record['hit_fraction']:.2f} % hit the full-resolution surface ({time.perf_counter() - start:.1f} s)\n"
     )
     return 0
 
@@ -587,11 +673,17 @@ def _cmd_export(args: argparse.Namespace) -> int:
     for flag, path in (("--glb", args.glb), ("--obj", args.obj)):
         if path is not None:
             check_output_file(path, flag)
+    if args.normal_map and args.glb is None:
+        msg = "--normal-map goes into the glTF (--glb FILE); OBJ has one UV set and gets no normal map"
+        raise InputError(msg)
     surface, _ = _read_run(args.dir)
+    normals = _run_normal_map(args.dir) if args.normal_map else None
     written = {}
     if args.glb is not None:
         args.glb.parent.mkdir(parents=True, exist_ok=True)
-        written[str(args.glb)] = write_glb(surface, args.glb, texture=args.texture, v_repeats=args.repeats)
+        written[str(args.glb)] = write_glb(
+            surface, args.glb, texture=args.texture, v_repeats=args.repeats, normal_map=normals
+        )
     if args.obj is not None:
         args.obj.parent.mkdir(parents=True, exist_ok=True)
         for path in write_obj(surface, args.obj, texture=args.texture, v_repeats=args.repeats):
@@ -684,6 +776,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from .runner import run_to_folder
 
     start = time.perf_counter()
+    bake = _bake_options(args) if args.bake_normal_map else None
     request = CaseRequest(
         args.input,
         mode="mask" if args.mask else "ct",
@@ -699,7 +792,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         progress=_progress(not args.quiet),
         cancel=_signalled,
     )
-    report = run_to_folder(request, args.out, report_html=args.report_html)
+    report = run_to_folder(request, args.out, report_html=args.report_html, bake=bake)
     _print_warnings(report)
     if not args.quiet:
         _summary_line(f"{args.out}/colon.vtp", report, time.perf_counter() - start)
@@ -876,6 +969,7 @@ def main(argv: list[str] | None = None) -> int:
         "batch": _cmd_batch,
         "unfold": _cmd_unfold,
         "locate": _cmd_locate,
+        "bake": _cmd_bake,
     }
     _SIGNALLED.clear()
     handled = (signal.SIGINT, signal.SIGTERM)

@@ -21,6 +21,7 @@ Examples
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,6 +41,7 @@ from .arrays import (
 from .errors import InputError
 from .evaluation import quality as quality_stage
 from .geometry import ImageGeometry, downsample_mask
+from .outputs.normal_map import BakeOptions, NormalMap
 from .parameters import Parameters
 from .progress import Progress, StageTimer
 from .report import Report
@@ -80,6 +82,8 @@ class Result:
         The selected, cropped lumen mask (``uint8``) and ``lumen_geometry`` its grid.
     segmentation, segmentation_geometry
         The CT front end's colon mask and the CT's grid (CT input only).
+    normal_map
+        The baked normal map, when :func:`run` was asked for one (``bake``).
     """
 
     surface: vtk.vtkPolyData
@@ -90,13 +94,17 @@ class Result:
     lumen_geometry: ImageGeometry
     segmentation: np.ndarray | None = None
     segmentation_geometry: ImageGeometry | None = None
+    normal_map: NormalMap | None = None
 
 
 # --- the entry point -----------------------------------------------------------------------------------
 
 
-def run(request: CaseRequest) -> Result:
+def run(request: CaseRequest, *, bake: BakeOptions | None = None) -> Result:
     """Texture one case: everything the request says, nothing more.
+
+    ``bake`` also bakes the normal map of the lumen onto the mesh (stage ``normal map``, paper 2.2;
+    :func:`ColonTextureLib.outputs.normal_map.bake_normal_map`), recorded in the report as ``normal_map``.
 
     Raises
     ------
@@ -128,7 +136,13 @@ def run(request: CaseRequest) -> Result:
             )
         mask = segmented.mask
     textured = _texture_lumen(mask, case.geometry, request, timer)
+    baked = None
+    if bake is not None:
+        with timer("normal map"):
+            baked = bake.bake(textured.surface, textured.prepared.lumen, textured.prepared.geometry)
     report = _build_report(case, request, textured, segmented, timer.timings)
+    if baked is not None:
+        report = dataclasses.replace(report, normal_map={**baked.record, "by": "run"})
     return Result(
         textured.surface,
         textured.centreline,
@@ -138,6 +152,7 @@ def run(request: CaseRequest) -> Result:
         textured.prepared.geometry,
         None if segmented is None else segmented.mask,
         None if segmented is None else case.geometry,
+        baked,
     )
 
 

@@ -25,6 +25,10 @@ Schema, version :data:`REPORT_VERSION` (keys in this order; all lengths in mm, t
   ``after``, ``changed_vertices``, ``regions``, ``dv_mm``/``du_mm`` (how far the changed vertices
   moved along V and around U), largest jumps per mm before and after)
 - ``segmentation`` (CT input only: thresholds, position and where it came from, seeds, parameters)
+- ``normal_map`` (only when one was baked: ``run --bake-normal-map`` or ``bake``): ``file``, ``width``,
+  ``height``, ``texel_mm``, ``bits``, ``covered_texels``, ``hit_texels``, ``hit_fraction``,
+  ``no_hit_texels``, ``source_surface`` (in words), ``source_smoothing_mm``, ``detail_gate``,
+  ``ray_mm``, ``ray_step_mm``, ``frame``, ``closed``, ``by`` (the command that baked it)
 - ``warnings``: one line each about input that textured but maybe not as meant (a kept part holding
   less than half the lumen, several label values without a label chosen, a loop run open, a
   centreline that follows only part of the lumen); empty when nothing looked wrong
@@ -103,6 +107,7 @@ class Report(Mapping):
     topology: dict = field(default_factory=dict)
     repairs: dict = field(default_factory=dict)
     segmentation: dict | None = None
+    normal_map: dict | None = None
     warnings: list = field(default_factory=list)
     request: dict = field(default_factory=dict)
     outputs: dict = field(default_factory=dict)
@@ -111,12 +116,13 @@ class Report(Mapping):
     created_utc: str = field(default_factory=_now)
 
     _FIRST = ("report_version", "colontexture_version", "created_utc")
+    _OPTIONAL = ("segmentation", "normal_map")  # sections written only when there is something in them
 
     def to_dict(self) -> dict:
         """The JSON form (sections in schema order; ``segmentation`` only for CT input)."""
         values = {name: getattr(self, name) for name in self._FIRST}
         for spec in dataclasses.fields(self):
-            if spec.name in self._FIRST or (spec.name == "segmentation" and self.segmentation is None):
+            if spec.name in self._FIRST or (spec.name in self._OPTIONAL and getattr(self, spec.name) is None):
                 continue
             value = getattr(self, spec.name)
             values[spec.name] = value.to_dict() if isinstance(value, InputRecord) else value

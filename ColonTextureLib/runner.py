@@ -179,6 +179,10 @@ def write_run(result, folder: Path, *, report_html: bool = False, extra: dict[st
         path = folder / "segmentation.nrrd"
         sitk.WriteImage(result.segmentation_geometry.to_sitk(result.segmentation.astype(np.uint8)), str(path), True)
         files[path.name] = path
+    if result.normal_map is not None:
+        from .outputs.normal_map import NORMAL_MAP_NAME, write_normal_map
+
+        files[NORMAL_MAP_NAME] = write_normal_map(result.normal_map, folder / NORMAL_MAP_NAME)
     if report_html:
         from .evaluation.qc import write_qc_report
 
@@ -191,7 +195,7 @@ def write_run(result, folder: Path, *, report_html: bool = False, extra: dict[st
     return report
 
 
-def run_to_folder(request: CaseRequest, out_dir: str | os.PathLike, *, report_html: bool = False) -> Report:
+def run_to_folder(request: CaseRequest, out_dir: str | os.PathLike, *, report_html: bool = False, bake=None) -> Report:
     """Texture one case and write its outputs; returns the report written.
 
     Parameters
@@ -204,6 +208,8 @@ def run_to_folder(request: CaseRequest, out_dir: str | os.PathLike, *, report_ht
         file is kept).
     report_html
         Also write the visual QC report.
+    bake
+        :class:`~ColonTextureLib.outputs.normal_map.BakeOptions`: also bake ``normal_map.png``.
 
     Raises
     ------
@@ -224,8 +230,9 @@ def run_to_folder(request: CaseRequest, out_dir: str | os.PathLike, *, report_ht
     from_ct = request.mode != "mask"
     extra = (CT_FILES if from_ct else ()) + (QC_FILES if report_html else ())
     extra += QC_CT_FILES if from_ct and report_html else ()
+    extra += ("normal_map.png",) if bake is not None else ()
     out_dir = prepare_output_folder(out_dir, [*RUN_FILES, *extra])
-    result = run(request)
+    result = run(request, bake=bake)
     with atomic_output_dir(out_dir, previous=previous_outputs) as staging:
         report = write_run(result, staging, report_html=report_html)
         if request.cancel is not None and request.cancel():  # (asked while writing: keep the old set)

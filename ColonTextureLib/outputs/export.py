@@ -10,6 +10,20 @@ glTF (``.glb``)
     ``texture1(TEXCOORD_0) + texture2(TEXCOORD_1)``, as ``Resources/Shaders/two_texture.frag`` does;
     a viewer that only knows the core material shows texture 1 alone (black bands).
 
+glTF with a normal map (``normal_map=``, :mod:`ColonTextureLib.outputs.normal_map`)
+    The baked atlas is the material's ``normalTexture`` on ``TEXCOORD_2 = (U / 2, V)`` (its own
+    UV set: the atlas is unique, not repeated). glTF allows one ``TANGENT``, which must belong to
+    the normal texture's UV set, so with a normal map it follows ``TEXCOORD_2``: ``xyz`` along
+    increasing U (no flip at U = 1), ``w`` such that ``cross(NORMAL, TANGENT.xyz) * w`` points to
+    decreasing ``TEXCOORD_2.t`` (glTF's +Y, up in the image), and the embedded image's green
+    channel is flipped to match (glTF's convention; ``normal_map.png`` keeps +V). The vertices
+    are split along one U = 0/2 cut: the triangles that cross it get copies of their low-U
+    corners with ``TEXCOORD_2.s`` one more, so no triangle interpolates across the atlas; the
+    normal texture's sampler repeats along s (its columns wrap round the colon: the texels either
+    side of the cut are neighbours on the wall) and clamps along t. Texels outside the chart were
+    filled from their nearest covered texel when baking (padding), so filtering and mipmaps
+    never pull in empty texels.
+
 OBJ (``.obj`` + ``.mtl``)
     LPS millimetres, one UV set ``(U / 2, V * repeats)`` with one ordinary repeating texture.
     OBJ stores UVs per face corner, so the triangles across the U = 0/2 seam get U unwrapped by
@@ -62,7 +76,12 @@ def _arrays(surface: vtk.vtkPolyData) -> dict[str, np.ndarray]:
 
 
 def write_glb(
-    surface: vtk.vtkPolyData, path: str | Path, *, texture: str = "mucosa", v_repeats: float | None = None
+    surface: vtk.vtkPolyData,
+    path: str | Path,
+    *,
+    texture: str = "mucosa",
+    v_repeats: float | None = None,
+    normal_map: np.ndarray | None = None,
 ) -> Path:
     """Write the textured colon as glTF 2.0 binary (see the module notes for the layout).
 
@@ -76,19 +95,31 @@ def write_glb(
         Strip pair to embed: ``mucosa``, ``checker`` or ``strips``.
     v_repeats
         Texture repeats along V (default: the mesh's ``VRepeats``).
+    normal_map
+        A baked ``(height, width, 3)`` normal map (T, B, N components, ``normal_map.png`` decoded):
+        written as ``normalTexture`` on ``TEXCOORD_2`` (module notes).
     """
     import pygltflib as gl
 
     repeats = v_repeats_of(surface) if v_repeats is None else float(v_repeats)
-    vertex, indices = _gltf_vertex_data(_arrays(surface), repeats)
+    arrays = _arrays(surface)
+    if normal_map is None:
+        vertex, indices = _gltf_vertex_data(arrays, repeats)
+    else:
+        vertex, indices = _gltf_atlas_vertex_data(arrays, repeats)
     images = [(resources_dir() / "Textures" / f"{texture}_strip{k}.png").read_bytes() for k in (1, 2)]
+    if normal_map is not None:
+        images.append(_gltf_normal_image(normal_map))
     binary = _GlbBuffer()
+    texcoords = {
+        f"TEXCOORD_{k}": binary.attribute(vertex[f"texcoord{k}"], gl.VEC2)
+        for k in range(3 if normal_map is not None else 2)
+    }
     attributes = gl.Attributes(
         POSITION=binary.attribute(vertex["position"], gl.VEC3, bounds=True),
         NORMAL=binary.attribute(vertex["normal"], gl.VEC3),
         TANGENT=binary.attribute(vertex["tangent"], gl.VEC4),
-        TEXCOORD_0=binary.attribute(vertex["texcoord0"], gl.VEC2),
-        TEXCOORD_1=binary.attribute(vertex["texcoord1"], gl.VEC2),
+        **texcoords,
     )
     index_accessor = binary.indices(indices)
     image_views = [binary.add(data) for data in images]
@@ -103,12 +134,16 @@ def write_glb(
         bufferViews=binary.views,
         buffers=[gl.Buffer(byteLength=binary.offset)],
         images=[
-            gl.Image(bufferView=view, mimeType="image/png", name=f"{texture}_strip{k + 1}")
+            gl.Image(bufferView=view, mimeType="image/png", name=(f"{texture}_strip{k + 1}" if k < 2 else "normal_map"))
             for k, view in enumerate(image_views)
         ],
-        samplers=[gl.Sampler(magFilter=gl.LINEAR, minFilter=gl.LINEAR_MIPMAP_LINEAR, wrapS=gl.REPEAT, wrapT=gl.REPEAT)],
-        textures=[gl.Texture(source=0, sampler=0), gl.Texture(source=1, sampler=0)],
-        materials=[_two_texture_material(repeats)],
+        samplers=[
+            gl.Sampler(magFilter=gl.LINEAR, minFilter=gl.LINEAR_MIPMAP_LINEAR, wrapS=gl.REPEAT, wrapT=gl.REPEAT),
+            gl.Sampler(magFilter=gl.LINEAR, minFilter=gl.LINEAR_MIPMAP_LINEAR, wrapS=gl.REPEAT, wrapT=gl.CLAMP_TO_EDGE),
+        ][: 1 if normal_map is None else 2],
+        textures=[gl.Texture(source=0, sampler=0), gl.Texture(source=1, sampler=0)]
+        + ([] if normal_map is None else [gl.Texture(source=2, sampler=1)]),
+        materials=[_two_texture_material(repeats, normal_map=normal_map is not None)],
     )
     gltf.set_binary_blob(binary.blob())
     path = Path(path)
@@ -134,6 +169,50 @@ def _gltf_vertex_data(arrays: dict, repeats: float) -> tuple[dict[str, np.ndarra
         "texcoord1": np.stack([rotated_u(u), v * repeats], axis=1).astype(np.float32),
     }
     return vertex, arrays["triangles"].astype(np.uint32).reshape(-1)
+
+
+def _gltf_atlas_vertex_data(arrays: dict, repeats: float) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The attributes with the normal map's UV set: vertices split along the U = 0/2 cut, ``TEXCOORD_2``
+    = (U / 2, V) with the seam triangles' low-U corners one more along s, ``TANGENT`` along it."""
+    triangles = arrays["triangles"]
+    u = arrays["uv"][:, 0]
+    corner_u = u[triangles]
+    unwrapped = corner_u[:, :1] + wrap(corner_u - corner_u[:, :1], 2.0)  # as the bake unwrapped them
+    unwrapped += np.where(unwrapped.min(axis=1, keepdims=True) < 0.0, 2.0, 0.0)
+    shifted = unwrapped >= 2.0  # the corners past the cut of the triangles across it, given U + 2
+    copies, inverse = np.unique(triangles[shifted], return_inverse=True)
+    corners = triangles.copy()
+    corners[shifted] = len(u) + inverse.reshape(-1)
+    source = np.concatenate([np.arange(len(u)), copies])  # each output vertex's mesh vertex
+    s = 0.5 * u[source] + np.concatenate([np.zeros(len(u)), np.ones(len(copies))])
+    v = arrays["uv"][:, 1][source]
+    rotation = LPS_TO_GLTF / 1e-3
+    normals, tangents = arrays["normals"][source], arrays["tangents"][source]
+    # glTF: bitangent = cross(normal, tangent) * w points to decreasing t (+Y, up in the image) = decreasing V
+    handedness = -np.sign(np.sum(np.cross(normals, tangents) * arrays["bitangents"][source], axis=1))
+    handedness[handedness == 0] = 1.0
+    vertex = {
+        "position": (arrays["points"][source] @ LPS_TO_GLTF.T).astype(np.float32),
+        "normal": (normals @ rotation.T).astype(np.float32),
+        "tangent": np.concatenate([tangents @ rotation.T, handedness[:, None]], axis=1).astype(np.float32),
+        "texcoord0": np.stack([mirrored_u(u[source]), v * repeats], axis=1).astype(np.float32),
+        "texcoord1": np.stack([rotated_u(u[source]), v * repeats], axis=1).astype(np.float32),
+        "texcoord2": np.stack([s, v], axis=1).astype(np.float32),
+    }
+    return vertex, corners.astype(np.uint32).reshape(-1)
+
+
+def _gltf_normal_image(normal_map: np.ndarray) -> bytes:
+    """The atlas as an 8-bit PNG in glTF's convention: green along +Y (decreasing t), so flipped."""
+    import tempfile
+
+    from .normal_map import encode
+    from .textures import write_png
+
+    components = np.asarray(normal_map, dtype=np.float32) * np.array([1.0, -1.0, 1.0], np.float32)
+    with tempfile.TemporaryDirectory() as folder:
+        path = write_png(encode(components, bits=8), Path(folder) / "normal_map.png")
+        return path.read_bytes()
 
 
 class _GlbBuffer:
@@ -178,25 +257,29 @@ class _GlbBuffer:
         return b"".join(self.chunks)
 
 
-def _two_texture_material(repeats: float):
-    """The material: strip 1 on TEXCOORD_0 as base colour; strip 2 and the shading rule in ``extras``."""
+def _two_texture_material(repeats: float, *, normal_map: bool = False):
+    """The material: strip 1 on TEXCOORD_0 as base colour; strip 2 and the shading rule in ``extras``;
+    the normal map (texture 2) on TEXCOORD_2 when there is one."""
     import pygltflib as gl
 
+    notes = {
+        "method": "colour = texture1(TEXCOORD_0) + texture2(TEXCOORD_1) (rotated U, eq. 11-12)",
+        "texture1": {"index": 0, "texCoord": 0},
+        "texture2": {"index": 1, "texCoord": 1},
+        "v_repeats": repeats,
+        "units": "metres; +X patient left, +Y superior, +Z anterior",
+        "tangent": "along TEXCOORD_2.s (the normal map's atlas)" if normal_map else "along TEXCOORD_0.s (U1)",
+    }
+    if normal_map:
+        notes["normal_map"] = {"index": 2, "texCoord": 2, "atlas": "s = U / 2 (repeat), t = V; green = glTF +Y"}
     return gl.Material(
         name="colon-two-texture",
         pbrMetallicRoughness=gl.PbrMetallicRoughness(
             baseColorTexture=gl.TextureInfo(index=0, texCoord=0), metallicFactor=0.0, roughnessFactor=0.6
         ),
+        normalTexture=gl.NormalMaterialTexture(index=2, texCoord=2) if normal_map else None,
         doubleSided=True,
-        extras={
-            "colontexture": {
-                "method": "colour = texture1(TEXCOORD_0) + texture2(TEXCOORD_1) (rotated U, eq. 11-12)",
-                "texture1": {"index": 0, "texCoord": 0},
-                "texture2": {"index": 1, "texCoord": 1},
-                "v_repeats": repeats,
-                "units": "metres; +X patient left, +Y superior, +Z anterior",
-            }
-        },
+        extras={"colontexture": notes},
     )
 
 

@@ -9,6 +9,10 @@ shader templates, with the two textures bound to the actor's property. Methods:
 ``mirrored``     one texture at U1 (the traditional mirroring, with its fold artefacts);
 ``naive``        one texture at U/2 (a visible seam where U wraps).
 
+Any method can add a baked normal map (``normal_map=``, :mod:`ColonTextureLib.outputs.normal_map`):
+the atlas is sampled seam-free as the ``single`` method samples its texture, in the frame of the
+mesh's ``Tangents``, ``Bitangents`` and ``Normals`` (``Resources/Shaders/normal_map.*``).
+
 Off-screen rendering uses VTK's EGL (or OSMesa) window; on a machine without a GPU Mesa's
 software EGL driver serves (Debian: ``libegl1 libgl1-mesa-dri``).
 """
@@ -35,6 +39,7 @@ __all__ = [
     "apply_shading",
     "camera_for_view",
     "make_actor",
+    "normal_map_texture",
     "render",
     "render_png",
     "resources_dir",
@@ -162,6 +167,7 @@ def make_actor(
     v_repeats: float | None = None,
     lighting: bool = True,
     extra_fragment_code: str = "",
+    normal_map: np.ndarray | None = None,
 ) -> vtk.vtkActor:
     """A VTK actor that shades ``surface`` (with U, V TCoords) by one of :data:`METHODS`.
 
@@ -180,6 +186,9 @@ def make_actor(
         False renders the texture unlit (flat), as the seam measurement needs.
     extra_fragment_code
         GLSL appended to the fragment implementation (used by the tests to provoke errors).
+    normal_map
+        A baked ``(height, width, 3)`` normal map (T, B, N components in [-1, 1]) to shade with
+        (needs ``lighting``).
 
     Returns
     -------
@@ -200,7 +209,13 @@ def make_actor(
     else:
         prop.LightingOff()
     apply_shading(
-        actor, surface, method=method, texture=texture, v_repeats=v_repeats, extra_fragment_code=extra_fragment_code
+        actor,
+        surface,
+        method=method,
+        texture=texture,
+        v_repeats=v_repeats,
+        extra_fragment_code=extra_fragment_code,
+        normal_map=normal_map if lighting else None,
     )
     return actor
 
@@ -213,11 +228,14 @@ def apply_shading(
     texture="mucosa",
     v_repeats: float | None = None,
     extra_fragment_code: str = "",
+    normal_map: np.ndarray | None = None,
 ) -> vtk.vtkActor:
     """Give an existing actor (one of a 3D Slicer view, say) a method's textures and shader code.
 
     The actor's mapper must draw ``surface`` with its (U, V) texture coordinates active; its
-    colour and lighting are left as they are. Returns the actor.
+    colour and lighting are left as they are. With ``normal_map`` (a baked atlas, see
+    :func:`make_actor`) the mapper also passes the mesh's ``Tangents`` and ``Bitangents`` to the
+    shaders and the lighting uses the mapped normal. Returns the actor.
     """
     if method not in METHODS:
         msg = f"unknown method {method!r} (choose from {', '.join(METHODS)})"
@@ -239,9 +257,64 @@ def apply_shading(
     shaders.AddVertexShaderReplacement("//VTK::TCoord::Impl", True, "//VTK::TCoord::Impl\n" + vs_impl, False)
     shaders.AddFragmentShaderReplacement("//VTK::TCoord::Dec", True, "//VTK::TCoord::Dec\n" + fs_dec, False)
     shaders.AddFragmentShaderReplacement("//VTK::TCoord::Impl", True, fs_impl + extra_fragment_code, False)
+    if normal_map is not None:
+        _add_normal_map(actor, surface, normal_map)
     repeats = v_repeats_of(surface) if v_repeats is None else float(v_repeats)
     shaders.GetVertexCustomUniforms().SetUniformf("vRepeats", repeats)
     return actor
+
+
+NORMAL_MAP_SAMPLER = "normalMap"
+
+
+def normal_map_texture(normal_map: np.ndarray) -> vtk.vtkTexture:
+    """The atlas as a VTK texture, 8 bit, row 0 (V = 0) at t = 0, repeating (U wraps)."""
+    from .normal_map import encode
+
+    return _texture(encode(np.asarray(normal_map), bits=8)[::-1])  # (_texture puts row 0 at t = 1)
+
+
+def _add_normal_map(actor: vtk.vtkActor, surface: vtk.vtkPolyData, normal_map: np.ndarray) -> None:
+    """The normal-map shader code and texture on top of a method's (``Resources/Shaders/normal_map.*``)."""
+    data = surface.GetPointData()
+    if data.GetArray("Tangents") is None or data.GetArray("Bitangents") is None or data.GetNormals() is None:
+        msg = "normal mapping needs the mesh's Normals, Tangents and Bitangents (a colon.vtp written by 'run')"
+        raise ValueError(msg)
+    if normal_map.ndim != 3 or normal_map.shape[2] != 3:
+        msg = f"a normal map is a (height, width, 3) array, got shape {normal_map.shape}"
+        raise ValueError(msg)
+    actor.GetProperty().SetTexture(NORMAL_MAP_SAMPLER, normal_map_texture(normal_map))
+    mapper = actor.GetMapper()
+    points = vtk.vtkDataObject.FIELD_ASSOCIATION_POINTS
+    mapper.MapDataArrayToVertexAttribute("colontextureTangentMC", "Tangents", points, -1)
+    mapper.MapDataArrayToVertexAttribute("colontextureBitangentMC", "Bitangents", points, -1)
+    shaders = actor.GetShaderProperty()
+    vs_dec = (
+        "in vec3 colontextureTangentMC;\nin vec3 colontextureBitangentMC;\nout vec3 colontextureAtlasST;\n"
+        "out vec3 colontextureTangentVC;\nout vec3 colontextureBitangentVC;\n" + _block("normal_map.vert", "vertex")
+    )
+    vs_impl = (
+        "colontextureAtlasST = colontextureAtlasCoordinates(tcoord);\n"
+        "colontextureTangentVC = normalMatrix * colontextureTangentMC;\n"
+        "colontextureBitangentVC = normalMatrix * colontextureBitangentMC;\n"
+    )
+    fs_dec = (
+        "in vec3 colontextureAtlasST;\nin vec3 colontextureTangentVC;\nin vec3 colontextureBitangentVC;\n"
+        + _block("normal_map.frag", "fragment")
+    )
+    # after VTK's own normal code, which normalises its normalVCVSOutput and flips it on back faces
+    # (two-sided lighting): map the mesh's normal, then flip the result the same way
+    fs_normal = (
+        "//VTK::Normal::Impl\n{\n"
+        "  float colontextureSide = (gl_FrontFacing == false) ? -1.0 : 1.0;\n"
+        f"  normalVCVSOutput = colontextureSide * colontextureMappedNormal({NORMAL_MAP_SAMPLER}, "
+        "colontextureAtlasST, colontextureSide * normalVCVSOutput, colontextureTangentVC, colontextureBitangentVC);\n"
+        "}\n"
+    )
+    shaders.AddVertexShaderReplacement("//VTK::Normal::Dec", True, "//VTK::Normal::Dec\n" + vs_dec, False)
+    shaders.AddVertexShaderReplacement("//VTK::Normal::Impl", True, "//VTK::Normal::Impl\n" + vs_impl, False)
+    shaders.AddFragmentShaderReplacement("//VTK::Normal::Dec", True, "//VTK::Normal::Dec\n" + fs_dec, False)
+    shaders.AddFragmentShaderReplacement("//VTK::Normal::Impl", True, fs_normal, False)
 
 
 def camera_for_view(
@@ -384,8 +457,11 @@ def render(
     v_repeats: float | None = None,
     lighting: bool = True,
     direction_lps=None,
+    normal_map: np.ndarray | None = None,
 ) -> np.ndarray:
     """Render a textured colon off screen; returns ``(H, W, 3)`` uint8.
+
+    ``normal_map``: a baked atlas to shade with (:func:`make_actor`).
 
     Examples
     --------
@@ -396,7 +472,9 @@ def render(
     >>> render(result.surface, size=(64, 48)).shape
     (48, 64, 3)
     """
-    actor = make_actor(surface, method=method, texture=texture, v_repeats=v_repeats, lighting=lighting)
+    actor = make_actor(
+        surface, method=method, texture=texture, v_repeats=v_repeats, lighting=lighting, normal_map=normal_map
+    )
     background = (0.0, 0.0, 0.0) if view == "endoscopic" else (0.08, 0.08, 0.1)
     return render_actors(
         [actor],

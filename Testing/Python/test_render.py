@@ -79,7 +79,17 @@ def test_shader_errors_raise_instead_of_a_black_image(small_tube_result):
         render.render_actors([actor], size=(64, 48))
 
 
-@pytest.mark.parametrize("name", ["two_texture.vert", "two_texture.frag", "single_texture.vert", "single_texture.frag"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "two_texture.vert",
+        "two_texture.frag",
+        "single_texture.vert",
+        "single_texture.frag",
+        "normal_map.vert",
+        "normal_map.frag",
+    ],
+)
 def test_standalone_shaders_compile_as_they_are(name):
     window = render._render_window((64, 64))
     window.AddRenderer(vtk.vtkRenderer())
