@@ -130,6 +130,7 @@ class ColonTextureParameterNode:
     inputNode - CT volume, label map or colon segmentation.
     segmentId - the colon segment of a segmentation ("": the one named like "colon", else the only one).
     pointsNode - rectum (1st point), caecum (2nd), seeds (further points).
+    bakeNormalMap - also bake the normal map (paper 2.2) and shade the model with it.
     """
 
     inputNode: Union[vtkMRMLScalarVolumeNode, vtkMRMLSegmentationNode]
@@ -144,6 +145,7 @@ class ColonTextureParameterNode:
     fluidThresholdHu: Annotated[float, WithinRange(50.0, 1500.0)] = 200.0
     extendEnds: bool = True
     texture: Annotated[str, Choice(TEXTURES)] = "mucosa"
+    bakeNormalMap: bool = False
     outputModel: vtkMRMLModelNode
     outputCentreline: vtkMRMLMarkupsCurveNode
     outputSegmentation: vtkMRMLSegmentationNode
@@ -252,7 +254,7 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         from ColonTextureLib.errors import CancelledError
         from ColonTextureLib.pipeline import CT_STAGES
 
-        stages = list(CT_STAGES)
+        stages = list(CT_STAGES) + (["normal map"] if node.bakeNormalMap else [])
         dialog = slicer.util.createProgressDialog(labelText=_("Texturing the colon..."), maximum=100 * len(stages))
 
         def progress(stage, fraction):
@@ -286,6 +288,7 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
                         fluidThresholdHu=node.fluidThresholdHu,
                         extendEnds=node.extendEnds,
                         texture=node.texture,
+                        bakeNormalMap=node.bakeNormalMap,
                         progress=progress,
                         cancel=cancel,
                     )
@@ -409,6 +412,7 @@ class ColonTextureLogic(ScriptedLoadableModuleLogic):
         fluidThresholdHu=200.0,
         extendEnds=True,
         texture="mucosa",
+        bakeNormalMap=False,
         progress=None,
         cancel=None,
     ) -> dict:
@@ -417,6 +421,7 @@ class ColonTextureLogic(ScriptedLoadableModuleLogic):
         For CT input the colon found goes into ``outputSegmentation`` (default: a new "Colon"
         segmentation), which can be edited and given back as ``inputNode``. ``cancel()`` returning True
         stops the run (``ColonTextureLib.errors.CancelledError``) with nothing added to the scene.
+        ``bakeNormalMap`` also bakes the normal map, which the model's shading then uses in the 3D views.
         Raises ``ColonTextureLib.InputError`` with a one-line message on bad input.
         """
         self.ensureDependencies()  # texturing needs nothing beyond Slicer's packages: installs nothing
@@ -447,6 +452,7 @@ class ColonTextureLogic(ScriptedLoadableModuleLogic):
             segmentation_node=outputSegmentation,
             segment_id=segmentId or None,
             texture=texture,
+            bake_normal_map=bakeNormalMap,
             progress=progress,
             cancel=cancel,
         )

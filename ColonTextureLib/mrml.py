@@ -9,7 +9,9 @@ by an attribute of the display node (:func:`set_shading`, saved with the scene) 
 Slicer's own actor, in each 3D view, by a :class:`ShadingKeeper` that looks before every render
 (so a new actor after a scene load or in a new view is shaded on its first frame). Slicer does
 not save a display node's texture connection either; the texture volume is referenced from the
-model (:data:`TEXTURE_REFERENCE`) and reconnected by the keeper or :func:`reattach_textures`.
+model (:data:`TEXTURE_REFERENCE`) and reconnected by the keeper or :func:`reattach_textures`. A
+baked normal map (paper 2.2) is a 16-bit vector volume referenced from the model
+(:data:`NORMAL_MAP_REFERENCE`); the keeper shades with it wherever the model has one.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from .stages.segmentation import SegmentationParameters
 __all__ = [
     "CENTRELINE_REFERENCE",
     "LPS_TO_RAS",
+    "NORMAL_MAP_REFERENCE",
     "REPORT_ATTRIBUTE",
     "SHADING_ATTRIBUTE",
     "TEXTURE_REFERENCE",
@@ -44,6 +47,7 @@ __all__ = [
     "keep_shading",
     "markups_points_lps",
     "model_to_lps",
+    "normal_map_of",
     "reattach_textures",
     "segmentation_to_mask",
     "set_shading",
@@ -57,6 +61,7 @@ TEXTURE_REFERENCE = "colonTextureTexture"
 SHADING_ATTRIBUTE = "ColonTexture.Shading"  # on a model display node: "METHOD TEXTURE"
 REPORT_ATTRIBUTE = "ColonTexture.Report"  # on the colon model: the run's report.json (saved with the scene)
 CENTRELINE_REFERENCE = "colonTextureCentreline"  # colon model -> hidden model with the centreline polyline
+NORMAL_MAP_REFERENCE = "colonTextureNormalMap"  # colon model -> vector volume with the baked normal map (16 bit)
 _VECTOR_ARRAYS = ("Normals", "Tangents", "Bitangents", "Heading", "Up")
 
 
@@ -382,6 +387,8 @@ def texture_colon(
     segmentation_node=None,
     segment_id: str | None = None,
     texture: str = "checker",
+    bake_normal_map: bool = False,
+    texel_mm: float | None = None,
     progress=None,
     cancel=None,
 ) -> dict:
@@ -409,6 +416,11 @@ def texture_colon(
     texture
         Texture on the model: ``checker``, ``mucosa`` or ``strips``; shown with the two-texture shading
         (:func:`set_shading`) in every 3D view a :class:`ShadingKeeper` watches, plain (strip 1) elsewhere.
+    bake_normal_map
+        Also bake the normal map (``colontexture run --bake-normal-map``): kept in the scene as a
+        vector volume referenced from the model, and shaded with in every watched 3D view.
+    texel_mm
+        The normal map's texel size (default 0.25 mm).
     progress
         ``progress(stage, fraction)``.
     cancel
@@ -421,6 +433,7 @@ def texture_colon(
         ``model``, ``curve``, ``texture`` nodes, ``segmentation`` (CT input, else None), the pipeline
         ``result`` and its ``report``.
     """
+    from .outputs.normal_map import BakeOptions
     from .outputs.render import resources_dir
     from .outputs.textures import read_png
     from .pipeline import run
@@ -442,7 +455,8 @@ def texture_colon(
             node=name,
             progress=progress,
             cancel=cancel,
-        )
+        ),
+        bake=(BakeOptions() if texel_mm is None else BakeOptions(texel_mm=texel_mm)) if bake_normal_map else None,
     )
     model = add_model(scene, result.surface, f"{name} colon", model_node)
     curve = add_centreline_curve(scene, result.centreline_polydata, f"{name} centreline", curve_node=curve_node)
@@ -451,6 +465,7 @@ def texture_colon(
         scene, image, f"{name} colon texture", model.GetNodeReference(TEXTURE_REFERENCE)
     )
     attach_texture(model, texture_volume)
+    _keep_normal_map(scene, model, result.normal_map, name)
     set_shading(model, texture)
     _keep_run_record(scene, model, result, name)
     segmentation = None
@@ -470,6 +485,34 @@ def texture_colon(
         "result": result,
         "report": result.report,
     }
+
+
+def _keep_normal_map(scene, model, normal_map, name: str) -> None:
+    """Keep a baked normal map with the model (a hidden 16-bit vector volume), or drop an old one."""
+    from .outputs.normal_map import encode
+
+    volume = model.GetNodeReference(NORMAL_MAP_REFERENCE)
+    if normal_map is None:
+        if volume is not None:
+            model.RemoveNodeReferenceIDs(NORMAL_MAP_REFERENCE)
+            scene.RemoveNode(volume)
+        return
+    volume = add_texture_volume(scene, encode(normal_map.normals), f"{name} colon normal map", volume)
+    volume.SetHideFromEditors(True)
+    model.SetNodeReferenceID(NORMAL_MAP_REFERENCE, volume.GetID())
+
+
+def normal_map_of(model_node) -> np.ndarray | None:
+    """The model's baked normal map as ``(height, width, 3)`` (T, B, N) components, or None."""
+    from .outputs.normal_map import decode
+
+    volume = model_node.GetNodeReference(NORMAL_MAP_REFERENCE) if model_node is not None else None
+    image = volume.GetImageData() if volume is not None else None
+    if image is None:
+        return None
+    width, height, _ = image.GetDimensions()
+    pixels = numpy_support.vtk_to_numpy(image.GetPointData().GetScalars()).reshape(height, width, -1)
+    return decode(pixels[::-1].copy())
 
 
 # --- display: the two-texture shading on Slicer's own actors, kept across scene loads and new views ----------
@@ -511,7 +554,7 @@ def shading_of(display_node) -> tuple[str, str] | None:
     return method, texture
 
 
-_SAMPLERS = ("texture1", "texture2", "colonTexture")  # the property textures apply_shading binds
+_SAMPLERS = ("texture1", "texture2", "colonTexture", "normalMap")  # the property textures apply_shading binds
 _MARKER = "colontextureCopied"  # on a backface property: its copied textures hold their references
 _SPARE_REFERENCES = 16  # per shading texture, against property copies between two renders
 
@@ -580,11 +623,14 @@ class ShadingKeeper:
             if polydata.GetPointData().GetTCoords() is None:
                 continue
             key = actor.GetAddressAsString("vtkObject")
-            signature = (*wanted, v_repeats_of(polydata))
+            relief = model.GetNodeReference(NORMAL_MAP_REFERENCE)
+            relief_image = relief.GetImageData() if relief is not None else None
+            signature = (*wanted, v_repeats_of(polydata), relief_image.GetMTime() if relief_image else None)
             bound = [actor.GetProperty().GetTexture(n) for n in _SAMPLERS]
             if self._signatures.get(key) != signature or all(t is None for t in bound):
                 self.retired.extend(t for t in bound if t is not None)
-                apply_shading(actor, polydata, method=wanted[0], texture=wanted[1])
+                mapped = normal_map_of(model) if relief_image is not None else None
+                apply_shading(actor, polydata, method=wanted[0], texture=wanted[1], normal_map=mapped)
                 for name in _SAMPLERS:
                     texture = actor.GetProperty().GetTexture(name)
                     if texture is not None and texture not in bound:
@@ -704,7 +750,8 @@ def export_run(model_node, folder, formats=("vtp", "glb", "obj"), *, texture: st
     folder
         Output folder (made if missing).
     formats
-        Any of ``"vtp"`` (``colon.vtp`` and ``centreline.vtp``, LPS), ``"glb"``, ``"obj"``.
+        Any of ``"vtp"`` (``colon.vtp`` and ``centreline.vtp``, LPS), ``"glb"``, ``"obj"``. A model with a
+        baked normal map also writes ``normal_map.png``, and its glTF carries it (``normalTexture``).
     texture
         Texture embedded in the glTF / OBJ.
 
@@ -731,10 +778,15 @@ def export_run(model_node, folder, formats=("vtp", "glb", "obj"), *, texture: st
         line = model_node.GetNodeReference(CENTRELINE_REFERENCE)
         if line is not None and line.GetPolyData() is not None:
             files["centreline.vtp"] = Path(write_polydata(_to_ras(line.GetPolyData()), folder / "centreline.vtp"))
+    relief = normal_map_of(model_node)
+    if relief is not None:
+        from .outputs.normal_map import NORMAL_MAP_NAME, write_normal_map
+
+        files[NORMAL_MAP_NAME] = Path(write_normal_map(relief, folder / NORMAL_MAP_NAME))
     if "glb" in formats:
         from .outputs.export import write_glb
 
-        files["colon.glb"] = Path(write_glb(polydata, folder / "colon.glb", texture=texture))
+        files["colon.glb"] = Path(write_glb(polydata, folder / "colon.glb", texture=texture, normal_map=relief))
     if "obj" in formats:
         from .outputs.export import write_obj
 

@@ -259,6 +259,8 @@ def apply_shading(
     shaders.AddFragmentShaderReplacement("//VTK::TCoord::Impl", True, fs_impl + extra_fragment_code, False)
     if normal_map is not None:
         _add_normal_map(actor, surface, normal_map)
+    elif prop.GetTexture(NORMAL_MAP_SAMPLER) is not None:  # an earlier shading's map, no longer asked for
+        prop.RemoveTexture(NORMAL_MAP_SAMPLER)
     repeats = v_repeats_of(surface) if v_repeats is None else float(v_repeats)
     shaders.GetVertexCustomUniforms().SetUniformf("vRepeats", repeats)
     return actor

@@ -22,14 +22,17 @@ in vec3 positionVC;
 out vec4 fragmentColour;
 
 // BEGIN colontexture fragment functions
-// The atlas coordinate that does not jump inside this triangle: where neither copy jumps they
-// keep sB = fract(sA + 1/2) exactly and sA serves; elsewhere the smooth one is near 1/2 (the
-// decision of single_texture.frag, no derivatives needed). sB - 1/2 addresses the same texel as sA.
+// The atlas coordinate that does not jump inside this triangle. Where neither copy jumps they keep
+// sB = fract(sA + 1/2) exactly and sA serves. Elsewhere the copy that changes less across the pixel
+// is the smooth one: a copy that jumps inside a triangle sweeps the whole atlas across it (and
+// passes through 1/2 on the way, so single_texture.frag's nearest-to-1/2 rule would pick it on a
+// thin line there; a normal map shows that line, a colour texture hardly). sB - 1/2 addresses the
+// same texel as sA.
 vec2 colontextureAtlasLookup(vec3 st)
 {
   float gap = abs(fract(st.x + 0.5) - st.y);
   bool consistent = min(gap, 1.0 - gap) < 1e-3;
-  bool useA = consistent || abs(st.x - 0.5) <= abs(st.y - 0.5);
+  bool useA = consistent || fwidth(st.x) <= fwidth(st.y);
   return vec2(useA ? st.x : st.y - 0.5, st.z);
 }
 
@@ -42,7 +45,12 @@ vec3 colontextureMappedNormal(sampler2D normalMap, vec3 st, vec3 n, vec3 t, vec3
   vec2 atlas = colontextureAtlasLookup(st);
   float rows = float(textureSize(normalMap, 0).y);
   atlas.y = clamp(atlas.y, 0.5 / rows, 1.0 - 0.5 / rows); // the atlas's ends do not wrap onto each other
-  vec3 c = texture(normalMap, atlas).rgb * 2.0 - 1.0;
+  // the mip level from the derivatives of whichever copy is smooth here (each is, away from its own jump):
+  // a pixel quad on the cut then filters like its neighbours instead of taking the coarsest level
+  float ax = dFdx(st.x), ay = dFdy(st.x), bx = dFdx(st.y), by = dFdy(st.y);
+  vec2 dx = vec2(abs(ax) < abs(bx) ? ax : bx, dFdx(st.z));
+  vec2 dy = vec2(abs(ay) < abs(by) ? ay : by, dFdy(st.z));
+  vec3 c = textureGrad(normalMap, atlas, dx, dy).rgb * 2.0 - 1.0;
   return normalize(c.x * T + c.y * B + c.z * N);
 }
 // END colontexture fragment functions

@@ -437,9 +437,7 @@ def test_the_normal_mapped_render_shows_no_seam(bumpy_torus):
         ratios.append(change[0] / change[1])
     contrast = float(np.mean([max(r, 1 / r) for r in ratios]))
     print(f"\nseam contrast of the normal-mapped render: {contrast:.2f} (paired ratios {np.round(ratios, 3).tolist()})")
-    # the issue asks for test_seam.py's bound for the single method (1.2); measured 1.55 here, so this
-    # holds only the gross property (no jump of a whole turn of the atlas) until that is found (README)
-    assert contrast <= 2.0
+    assert contrast <= 1.2  # the bound test_seam.py holds the single method to
 
 
 # --- the shared real colon ---------------------------------------------------------------------------------------
