@@ -20,10 +20,15 @@ Texels
 
 High-resolution surface
     The 0.5 level set of the lumen mask smoothed by a Gaussian of ``source_smoothing_mm`` (an
-    implicit surface, not a mesh). With no smoothing it is the trilinear iso-surface of the mask,
-    which is what marching cubes triangulates, voxel staircase included (13 degrees of normal
-    error on a 0.5 mm tube); the default light smoothing removes the staircase and keeps
-    1-3 mm bumps (measured in ``benchmarks/bake.py``).
+    implicit surface, not a mesh; default 0.75 of the finest voxel spacing). With no smoothing it
+    is the trilinear iso-surface of the mask, which is what marching cubes triangulates, voxel
+    staircase included (10-15 degrees of normal error on a 0.5 mm tube); the light smoothing
+    removes most of the staircase and keeps 1-3 mm bumps (``benchmarks/bake.py``). What is left
+    of the staircase is a few degrees of noise, which would make the map worse than the mesh where
+    the wall has no relief, so a **detail gate** decides per texel: where the lumen smoothed
+    coarsely (2 voxels) lies within 1.5 degrees of the mesh's normal there is no relief to restore
+    and the mesh's normal is kept; beyond 4 degrees the source's normal is taken; in between they
+    are blended.
 
 Rays
     From each texel's point on the final mesh, along the interpolated normal in both directions

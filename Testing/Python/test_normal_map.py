@@ -378,6 +378,22 @@ def analytic_surface(phantom, around: int = 1536, across: int = 384) -> vtk.vtkP
     return mesh
 
 
+def analytic_actor(phantom) -> vtk.vtkActor:
+    """The analytic surface, white, lit as :func:`render.make_actor` lights the colon."""
+    mapper = vtk.vtkPolyDataMapper()
+    mapper.SetInputData(analytic_surface(phantom))
+    mapper.ScalarVisibilityOff()
+    actor = vtk.vtkActor()
+    actor.SetMapper(mapper)
+    prop = actor.GetProperty()
+    prop.SetColor(1.0, 1.0, 1.0)
+    prop.SetAmbient(0.15)
+    prop.SetDiffuse(0.85)
+    prop.SetSpecular(0.15)
+    prop.SetSpecularPower(20.0)
+    return actor
+
+
 def endoscopic_luminance(actor, result, v: float) -> np.ndarray:
     image = render.render_actors(
         [actor],
@@ -393,17 +409,7 @@ def endoscopic_luminance(actor, result, v: float) -> np.ndarray:
 def test_the_map_brings_the_render_close_to_the_full_resolution_surface(bumpy_torus):
     phantom, result, baked = bumpy_torus
     white = np.full((64, 64, 3), 255, np.uint8)
-    full = vtk.vtkActor()
-    mapper = vtk.vtkPolyDataMapper()
-    mapper.SetInputData(analytic_surface(phantom))
-    mapper.ScalarVisibilityOff()
-    full.SetMapper(mapper)
-    prop = full.GetProperty()
-    prop.SetColor(1.0, 1.0, 1.0)
-    prop.SetAmbient(0.15)
-    prop.SetDiffuse(0.85)
-    prop.SetSpecular(0.15)
-    prop.SetSpecularPower(20.0)
+    full = analytic_actor(phantom)
     differences = {"with the map": [], "without": []}
     for v in (0.2, 0.55, 0.8):
         reference = endoscopic_luminance(full, result, v)

@@ -137,9 +137,10 @@ def test_phantom_pipeline_runs_under_the_release(release, tmp_path):
     bundled = pins(release)
     for name in ("numpy", "scipy", "vtk", "simpleitk"):
         assert result["versions"]["SimpleITK" if name == "simpleitk" else name] == bundled[name]
-    assert [s["stage"] for s in result["stages"]] == ["imports", "tube", "torus", "ct", "export"]
+    assert [s["stage"] for s in result["stages"]] == ["imports", "tube", "torus", "ct", "export", "normal map"]
     tube = next(s for s in result["stages"] if s["stage"] == "tube")["detail"]
     assert tube["tears"] == 0 and tube["points"] > 1000
+    assert next(s for s in result["stages"] if s["stage"] == "normal map")["detail"]["hit_fraction"] > 0.99
 
 
 def resolved(python: Path, *arguments, tmp_path: Path) -> dict[str, str]:

@@ -8,8 +8,9 @@ first on ``sys.path``: what is tested is the checkout, not an installed copy.
 
 Stages: ``imports`` (every ColonTextureLib module), ``tube`` (open tube with its endpoints),
 ``torus`` (``closed=True``), ``ct`` (a small synthetic CT colonography through segmentation),
-``export`` (glb and obj of the tube). Each failure is recorded with ``file:line`` of the innermost
-frame inside the checkout. Exit status 0 when every stage passed, 1 otherwise.
+``export`` (glb and obj of the tube), ``normal map`` (the tube's normal map baked, and in a glb).
+Each failure is recorded with ``file:line`` of the innermost frame inside the checkout. Exit status 0
+when every stage passed, 1 otherwise.
 """
 
 import argparse
@@ -115,12 +116,23 @@ def main(argv=None):
         obj = exports.write_obj(surface, os.path.join(work, "colon.obj"))
         return {"glb_bytes": os.path.getsize(str(glb)), "obj": [os.path.basename(str(p)) for p in obj]}
 
+    def normal_map():
+        from ColonTextureLib.outputs import export as exports
+        from ColonTextureLib.outputs import normal_map as maps
+
+        result = shared["tube"]
+        baked = maps.bake_normal_map(result.surface, result.lumen, result.lumen_geometry, texel_mm=1.0)
+        png = maps.write_normal_map(baked, os.path.join(work, "normal_map.png"))
+        glb = exports.write_glb(result.surface, os.path.join(work, "relief.glb"), normal_map=maps.read_normal_map(png))
+        return {"hit_fraction": baked.record["hit_fraction"], "glb_bytes": os.path.getsize(str(glb))}
+
     stage("imports", imports)
     stage("tube", tube)
     stage("torus", torus)
     stage("ct", ct)
     if "tube" in shared:
         stage("export", export)
+        stage("normal map", normal_map)
     versions = {"python": platform.python_version()}
     for dist in ("numpy", "scipy", "vtk", "SimpleITK", "pygltflib"):
         try:
