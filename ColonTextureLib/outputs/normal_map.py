@@ -676,11 +676,12 @@ def bake_run_folder(folder: str | Path, options: BakeOptions | None = None) -> P
     """
     from ..io import folder_lock, read_polydata
     from ..report import Report
-    from ..runner import read_complete_run
+    from ..runner import check_targets, read_complete_run
 
     options = options or BakeOptions()
     folder = Path(folder)
     report = read_complete_run(folder)
+    check_targets(folder, [NORMAL_MAP_NAME])  # a normal_map.png this tool did not write stays
     surface = read_polydata(folder / "colon.vtp")
     atlas_size(surface, options.texel_mm, int(options.max_size))  # refuse before reading anything big
     lumen, geometry, source = _run_lumen(folder, report)

@@ -209,6 +209,14 @@ def test_bake_refusals_write_nothing(baked_run, tmp_path):
     assert (copy / "report.json").read_bytes() == report and (copy / "normal_map.png").read_bytes() == png
     done = subprocess.run([str(EXECUTABLE), "bake", str(tmp_path / "nothing")], capture_output=True, text=True)
     assert done.returncode == 2 and done.stderr.startswith("error:")
+    # a normal_map.png the report does not name is the user's: left alone
+    report_json = json.loads(report)
+    del report_json["outputs"]["normal_map.png"]
+    (copy / "report.json").write_text(json.dumps(report_json))
+    (copy / "normal_map.png").write_bytes(b"mine")
+    done = subprocess.run([str(EXECUTABLE), "bake", str(copy)], capture_output=True, text=True)
+    assert done.returncode == 2 and "not written by colontexture" in done.stderr
+    assert (copy / "normal_map.png").read_bytes() == b"mine"
 
 
 def test_render_and_export_need_a_baked_map(tmp_path, tube_result):
