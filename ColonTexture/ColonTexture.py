@@ -183,6 +183,9 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.applyButton.connect("clicked(bool)", self.onApplyButton)
         self.ui.exportButton.connect("clicked(bool)", self.onExportButton)
         self.ui.endpointsButton.connect("clicked(bool)", self.onEndpointsButton)
+        self.ui.unfoldButton.connect("clicked(bool)", self.onUnfoldButton)
+        self.ui.jumpButton.connect("clicked(bool)", self.onJumpButton)
+        self._dissection = None
         self.ui.inputSelector.connect("currentNodeChanged(vtkMRMLNode*)", self._showSegmentSelector)
         self.ui.segmentSelector.connect("currentSegmentChanged(QString)", self._onSegmentChanged)
         self._running = False
@@ -247,6 +250,8 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.applyButton.toolTip = _("Texture the colon") if ready else _("Select an input CT or segmentation")
         self.ui.applyButton.enabled = ready
         self.ui.exportButton.enabled = bool(self._parameterNode and self._parameterNode.outputModel)
+        self.ui.unfoldButton.enabled = bool(self._parameterNode and self._parameterNode.outputModel)
+        self.ui.jumpButton.enabled = self._dissection is not None
 
     def onApplyButton(self) -> None:
         """Run the pipeline with a progress dialog (Cancel honoured at the next check); errors are shown."""
@@ -321,6 +326,45 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             node.pointsNode = self.logic.automaticEndpoints(
                 node.inputNode, node.pointsNode, segmentId=node.segmentId, position=node.position
             )
+
+    def onUnfoldButton(self) -> None:
+        """Lay the colon's wall out flat in the Red slice view; markers placed there get 3D twins."""
+        with slicer.util.tryWithErrorDisplay(_("Failed to unfold the colon."), waitCursor=True):
+            node = self._parameterNode
+            if self._dissection is not None:
+                self._dissection.close()
+            ct = node.inputNode if node.inputNode and node.inputNode.IsA("vtkMRMLScalarVolumeNode") else None
+            if ct is not None and ct.IsA("vtkMRMLLabelMapVolumeNode"):
+                ct = None
+            self._dissection = self.logic.unfold(node.outputModel, ct)
+            red = slicer.app.layoutManager().sliceWidget("Red")
+            self._dissection.show(red.mrmlSliceNode(), red.mrmlSliceCompositeNode())
+            red.sliceLogic().FitSliceToAll()
+            self.ui.dissectionPlaceWidget.setCurrentNode(self._dissection.flat)
+            self.ui.statusLabel.text = _(
+                "Unfolded in the Red view: {rows} x {columns} pixels of {pixel} mm. Place markers there or on the wall."
+            ).format(
+                rows=self._dissection.image.shape[0],
+                columns=self._dissection.image.shape[1],
+                pixel=self._dissection.image.pixel_mm,
+            )
+            self._checkCanApply()
+
+    def onJumpButton(self) -> None:
+        """Send the first 3D view's camera to the last marker on the unfolded image."""
+        with slicer.util.tryWithErrorDisplay(_("Failed to show the marker in 3D."), waitCursor=True):
+            flat = self._dissection.flat
+            if flat.GetNumberOfControlPoints() == 0:
+                raise ValueError(_("Place a marker on the unfolded image first."))
+            ras = [0.0, 0.0, 0.0]
+            flat.GetNthControlPointPositionWorld(flat.GetNumberOfControlPoints() - 1, ras)
+            view = slicer.app.layoutManager().threeDWidget(0).mrmlViewNode()
+            cameras = [
+                camera
+                for camera in slicer.mrmlScene.GetNodesByClass("vtkMRMLCameraNode")
+                if camera.GetLayoutName() == view.GetLayoutName()
+            ]
+            self._dissection.jump(cameras[0], self._dissection.flat_uv([ras])[0])
 
     def onExportButton(self) -> None:
         with slicer.util.tryWithErrorDisplay(_("Failed to export."), waitCursor=True):
@@ -464,6 +508,17 @@ class ColonTextureLogic(ScriptedLoadableModuleLogic):
         return mrml.add_automatic_endpoints(
             slicer.mrmlScene, inputNode, pointsNode, segment_id=segmentId or None, position=position
         )
+
+    def unfold(self, modelNode, ctNode=None, pixelMm: float = 0.5):
+        """The colon's wall laid out flat (a volume node) with markers kept on it and on the wall in step.
+
+        Returns a ``ColonTextureLib.mrml.Dissection`` (``volume``, ``flat`` and ``wall`` point lists,
+        ``jump(cameraNode, uv)``, ``markers()``). Raises ``ColonTextureLib.InputError`` for a model that
+        was not textured here.
+        """
+        from ColonTextureLib import mrml
+
+        return mrml.Dissection(slicer.mrmlScene, modelNode, ct_node=ctNode, pixel_mm=pixelMm)
 
     def export(self, modelNode, folder: str, formats, texture: str = "mucosa") -> list:
         """Write what the command line writes: ``colon.vtp``, ``centreline.vtp`` (LPS), glb, obj, ``report.json``."""

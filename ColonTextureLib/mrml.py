@@ -34,6 +34,8 @@ __all__ = [
     "REPORT_ATTRIBUTE",
     "SHADING_ATTRIBUTE",
     "TEXTURE_REFERENCE",
+    "UNFOLDED_REFERENCE",
+    "Dissection",
     "ShadingKeeper",
     "add_automatic_endpoints",
     "add_centreline_curve",
@@ -812,3 +814,210 @@ def model_to_lps(model_node) -> vtk.vtkPolyData:
         raise InputError(msg)
     data.SetActiveTCoords("TextureCoordinates")
     return polydata
+
+
+# --- virtual dissection in the scene (issue 13): the unfolded wall as a volume, marker twins, the camera ----
+
+UNFOLDED_REFERENCE = "colonTextureUnfolded"  # colon model -> the unfolded image's volume node
+UNFOLDED_GAP_MM = 100.0  # the unfolded image's plane lies this far above the colon (clear of its slices)
+
+
+def _position(markups_node, index: int) -> np.ndarray:
+    ras = [0.0, 0.0, 0.0]
+    markups_node.GetNthControlPointPositionWorld(index, ras)
+    return np.asarray(ras)
+
+
+def _centreline_of(model_node):
+    """The run's centreline (LPS) kept with a textured model."""
+    from .unfold import read_centreline
+
+    line = model_node.GetNodeReference(CENTRELINE_REFERENCE) if model_node is not None else None
+    if line is None or line.GetPolyData() is None:
+        msg = f"'{model_node.GetName() if model_node else None}' has no centreline; run ColonTexture on it first"
+        raise InputError(msg)
+    return read_centreline(_to_ras(line.GetPolyData()))
+
+
+class Dissection:
+    """A textured colon model's wall laid out flat in the scene, with markers kept in both places.
+
+    The unfolded image (:func:`ColonTextureLib.unfold.unfold`) becomes a scalar volume one slice
+    thick, in a plane of constant S ``UNFOLDED_GAP_MM`` above the colon, oriented for an axial slice
+    view: columns run to the screen's right (around the colon, U from 0), rows down (along it, the
+    rectum at the top). Two markups point lists hold the markers: ``flat`` on that plane and
+    ``wall`` on the colon's wall; point ``i`` of one is point ``i`` of the other, and moving,
+    adding or removing one moves, adds or removes its twin (the flat point's (U, V) through the
+    chart to the wall, the wall point's closest wall point to its (U, V)).
+
+    Parameters
+    ----------
+    scene
+        The ``vtkMRMLScene``.
+    model_node
+        A colon model textured by :func:`texture_colon` (its centreline is kept with it).
+    ct_node
+        Optional CT volume node the run came from: the image shows it sampled on the wall (else
+        the relief).
+    pixel_mm
+        Pixel size of the unfolded image.
+    """
+
+    def __init__(self, scene, model_node, *, ct_node=None, pixel_mm: float = 0.5) -> None:
+        from . import unfold
+
+        self.scene = scene
+        self.model = model_node
+        surface = model_to_lps(model_node)
+        self.chart = unfold.wall_chart(surface)
+        self.centreline = _centreline_of(model_node)
+        ct = volume_to_image(ct_node) if ct_node is not None else None
+        self.image = unfold.unfold(self.chart, centreline=self.centreline, ct=ct, pixel_mm=pixel_mm)
+        name = model_node.GetName()
+        self.volume = self._add_volume(model_node.GetNodeReference(UNFOLDED_REFERENCE), f"{name} unfolded")
+        model_node.SetNodeReferenceID(UNFOLDED_REFERENCE, self.volume.GetID())
+        self.flat = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", f"{name} markers (unfolded)")
+        self.wall = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", f"{name} markers (wall)")
+        self._busy = False
+        self._observers = []
+        for node in (self.flat, self.wall):
+            for event in (
+                node.PointPositionDefinedEvent,
+                node.PointModifiedEvent,
+                node.PointRemovedEvent,
+            ):
+                self._observers.append((node, node.AddObserver(event, self._changed)))
+
+    # the image's grid: pixel (row, column) <-> RAS
+    def _ijk_to_ras(self) -> np.ndarray:
+        pixel = self.image.pixel_mm
+        bounds = self.model.GetPolyData().GetBounds()
+        matrix = np.eye(4)
+        matrix[:3, 0] = (-pixel, 0.0, 0.0)  # i, the column: to the screen's right (towards patient left, -R)
+        matrix[:3, 1] = (0.0, -pixel, 0.0)  # j, the row: down the screen (posterior)
+        matrix[:3, 2] = (0.0, 0.0, pixel)
+        matrix[:3, 3] = (bounds[0] + 0.5 * (bounds[1] - bounds[0]), bounds[3], bounds[5] + UNFOLDED_GAP_MM)
+        return matrix
+
+    def _add_volume(self, node, name: str):
+        rows, columns = self.image.shape
+        data = vtk.vtkImageData()
+        data.SetDimensions(columns, rows, 1)
+        data.GetPointData().SetScalars(
+            numpy_support.numpy_to_vtk(np.ascontiguousarray(self.image.values, dtype=np.float32).ravel(), deep=True)
+        )
+        if node is None:
+            node = self.scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", name)
+        node.SetAndObserveImageData(data)
+        matrix = vtk.vtkMatrix4x4()
+        ijk_to_ras = self._ijk_to_ras()
+        for i in range(4):
+            for j in range(4):
+                matrix.SetElement(i, j, ijk_to_ras[i, j])
+        node.SetIJKToRASMatrix(matrix)
+        for key, value in self.image.key_values().items():
+            node.SetAttribute(key, value)
+        if node.GetDisplayNode() is None:
+            node.CreateDefaultDisplayNodes()
+        display = node.GetDisplayNode()
+        display.SetAutoWindowLevel(False)
+        if self.image.content == "relief":
+            display.SetWindowLevel(1.0, 0.5)
+        else:
+            display.SetWindowLevel(1500.0, -200.0)  # a CT colonography window, as `colontexture unfold`
+        return node
+
+    def flat_ras(self, uv) -> np.ndarray:
+        """``(N, 3)`` RAS points on the unfolded image's plane of ``(N, 2)`` (U, V)."""
+        rows_columns = self.image.uv_to_pixel(uv)
+        count = len(rows_columns)
+        ijk = np.column_stack([rows_columns[:, 1], rows_columns[:, 0], np.zeros(count), np.ones(count)])
+        return (ijk @ self._ijk_to_ras().T)[:, :3]
+
+    def flat_uv(self, ras) -> np.ndarray:
+        """``(N, 2)`` (U, V) of ``(N, 3)`` RAS points on (or projected onto) the image's plane."""
+        ras = np.asarray(ras, dtype=float).reshape(-1, 3)
+        ijk = (np.column_stack([ras, np.ones(len(ras))]) @ np.linalg.inv(self._ijk_to_ras()).T)[:, :3]
+        return self.image.pixel_to_uv(np.column_stack([ijk[:, 1], ijk[:, 0]]))
+
+    def wall_ras(self, uv) -> np.ndarray:
+        """``(N, 3)`` RAS wall points of ``(N, 2)`` (U, V)."""
+        from .unfold import uv_to_lps
+
+        return uv_to_lps(self.chart, np.asarray(uv, dtype=float).reshape(-1, 2), nearest=True).points @ LPS_TO_RAS.T
+
+    def wall_uv(self, ras) -> np.ndarray:
+        """``(N, 2)`` (U, V) of the wall points closest to ``(N, 3)`` RAS points."""
+        from .unfold import lps_to_uv
+
+        return lps_to_uv(self.chart, np.asarray(ras, dtype=float).reshape(-1, 3) @ LPS_TO_RAS.T).uv
+
+    def _changed(self, caller, event) -> None:
+        if self._busy:
+            return
+        self._busy = True
+        try:
+            source, target = (self.flat, self.wall) if caller is self.flat else (self.wall, self.flat)
+            to_uv = self.flat_uv if source is self.flat else self.wall_uv
+            to_ras = self.wall_ras if source is self.flat else self.flat_ras
+            count = source.GetNumberOfControlPoints()
+            defined = [i for i in range(count) if source.GetNthControlPointPositionStatus(i) == source.PositionDefined]
+            if target.GetNumberOfControlPoints() > count:  # a point was removed: which one is not said
+                target.RemoveAllControlPoints()
+            if defined:
+                twins = to_ras(to_uv(np.asarray([_position(source, i) for i in defined])))
+                for i, point in zip(defined, twins):
+                    label = source.GetNthControlPointLabel(i)
+                    if i < target.GetNumberOfControlPoints():
+                        target.SetNthControlPointPositionWorld(i, *point)
+                        target.SetNthControlPointLabel(i, label)
+                    else:
+                        target.AddControlPointWorld(vtk.vtkVector3d(*point), label)
+        finally:
+            self._busy = False
+
+    def show(self, slice_node, composite_node) -> None:
+        """Show the unfolded image in a slice view (axial, at its plane; the caller fits the view)."""
+        slice_node.SetOrientationToAxial()
+        slice_node.SetSliceOffset(float(self._ijk_to_ras()[2, 3]))
+        composite_node.SetBackgroundVolumeID(self.volume.GetID())
+
+    def add_markers(self, markers) -> None:
+        """Put markers (:class:`~ColonTextureLib.markers.Marker`, in LPS or (U, V)) in both lists."""
+        from .markers import place_markers
+
+        placed = place_markers(self.chart, markers)
+        self._busy = True
+        try:
+            for marker in placed:
+                uv = np.asarray([marker.uv])
+                self.wall.AddControlPointWorld(vtk.vtkVector3d(*self.wall_ras(uv)[0]), marker.name)
+                self.flat.AddControlPointWorld(vtk.vtkVector3d(*self.flat_ras(uv)[0]), marker.name)
+        finally:
+            self._busy = False
+
+    def markers(self) -> list:
+        """The markers as placed now (names are the control points' labels), for :func:`write_markers`."""
+        from .markers import Marker, place_markers
+
+        points = [
+            Marker(self.wall.GetNthControlPointLabel(i), lps=tuple(LPS_TO_RAS @ _position(self.wall, i)))
+            for i in range(self.wall.GetNumberOfControlPoints())
+        ]
+        return place_markers(self.chart, points)
+
+    def jump(self, camera_node, uv) -> None:
+        """Point a 3D view's camera at the wall point of ``uv``: from the centreline, one mean radius
+        before it, looking at it (what choosing a point in the flat view does)."""
+        from .unfold import camera_towards
+
+        position, focal, up = camera_towards(self.chart, self.centreline, uv)
+        camera_node.SetPosition(*(LPS_TO_RAS @ position))
+        camera_node.SetFocalPoint(*(LPS_TO_RAS @ focal))
+        camera_node.SetViewUp(*(LPS_TO_RAS @ up))
+
+    def close(self) -> None:
+        """Stop keeping the twins in step (the nodes stay in the scene)."""
+        for node, tag in self._observers:
+            node.RemoveObserver(tag)
+        self._observers = []
