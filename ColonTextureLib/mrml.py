@@ -819,6 +819,8 @@ def model_to_lps(model_node) -> vtk.vtkPolyData:
 # --- virtual dissection in the scene (issue 13): the unfolded wall as a volume, marker twins, the camera ----
 
 UNFOLDED_REFERENCE = "colonTextureUnfolded"  # colon model -> the unfolded image's volume node
+UNFOLDED_MARKERS_REFERENCE = "colonTextureUnfoldedMarkers"  # colon model -> the markers on that image
+WALL_MARKERS_REFERENCE = "colonTextureWallMarkers"  # colon model -> their twins on the wall
 UNFOLDED_GAP_MM = 100.0  # the unfolded image's plane lies this far above the colon (clear of its slices)
 
 
@@ -876,8 +878,9 @@ class Dissection:
         name = model_node.GetName()
         self.volume = self._add_volume(model_node.GetNodeReference(UNFOLDED_REFERENCE), f"{name} unfolded")
         model_node.SetNodeReferenceID(UNFOLDED_REFERENCE, self.volume.GetID())
-        self.flat = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", f"{name} markers (unfolded)")
-        self.wall = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", f"{name} markers (wall)")
+        # a model unfolded again keeps its image node and its markers (the same chart, the same grid)
+        self.flat = self._markers(UNFOLDED_MARKERS_REFERENCE, f"{name} markers (unfolded)")
+        self.wall = self._markers(WALL_MARKERS_REFERENCE, f"{name} markers (wall)")
         self._busy = False
         self._observers = []
         for node in (self.flat, self.wall):
@@ -887,6 +890,13 @@ class Dissection:
                 node.PointRemovedEvent,
             ):
                 self._observers.append((node, node.AddObserver(event, self._changed)))
+
+    def _markers(self, reference: str, name: str):
+        node = self.model.GetNodeReference(reference)
+        if node is None:
+            node = self.scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", name)
+            self.model.SetNodeReferenceID(reference, node.GetID())
+        return node
 
     # the image's grid: pixel (row, column) <-> RAS
     def _ijk_to_ras(self) -> np.ndarray:

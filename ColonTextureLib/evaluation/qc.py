@@ -223,17 +223,15 @@ def _fluid_section(folder: Path, report: Report, ct, ct_geometry) -> tuple[str, 
         "<table><tr><th>volume (mL)</th><th>decision</th><th>rule</th><th>median HU</th><th>centre (LPS mm)</th></tr>"
         f"{rows}</table>"
     )
+    from ..io import image_to_array, read_image
+
     figure = folder / QC_CT_FILES[0]
     segmentation_path = folder / "segmentation.nrrd"
-    if ct is None and report.input.path and Path(report.input.path).exists():
-        from ..io import image_to_array, read_image
-
+    if ct is None and pools and report.input.path and Path(report.input.path).exists():
         ct, ct_geometry = image_to_array(read_image(report.input.path))
     if ct is None or not pools or not segmentation_path.is_file():
         why = "no tagged fluid region of 0.5 mL or more met the colon" if not pools else "the CT is not at hand"
         return f"<h2>Tagged fluid</h2><p>No figure: {why}.</p>{table if pools else ''}", []
-    from ..io import image_to_array, read_image
-
     colon, _ = image_to_array(read_image(segmentation_path))
     parameters = segmentation.get("parameters", {})
     levels = (float(parameters.get("fluid_low_hu", 100.0)), float(parameters.get("fluid_threshold_hu", 200.0)))

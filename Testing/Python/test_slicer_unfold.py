@@ -98,3 +98,17 @@ def test_the_camera_jumps_to_a_point_chosen_on_the_flat_image(dissected):
     position = np.asarray(camera.GetPosition())
     line = dissection.centreline.points @ mrml.LPS_TO_RAS.T
     assert np.min(np.linalg.norm(line - position, axis=1)) < 1.0  # the camera stands on the centreline
+
+
+def test_unfolding_a_model_again_keeps_its_image_and_markers(dissected):
+    world, model, dissection = dissected
+    dissection.add_markers([Marker("kept", uv=(0.5, 0.5))])
+    dissection.close()
+    again = Dissection(world.scene, model, pixel_mm=1.0)
+    try:
+        assert again.volume is dissection.volume and again.flat is dissection.flat and again.wall is dissection.wall
+        assert again.flat.GetNthControlPointLabel(0) == "kept"
+        again.flat.SetNthControlPointPositionWorld(0, *again.flat_ras(np.array([[0.6, 0.4]]))[0])
+        assert np.allclose(again.wall_uv(_position(again.wall, 0)[None])[0], (0.6, 0.4), atol=1e-3)
+    finally:
+        again.close()
