@@ -551,20 +551,10 @@ def decode(image: np.ndarray) -> np.ndarray:
 
 def write_normal_map(normal_map: NormalMap | np.ndarray, path: str | Path) -> Path:
     """Write ``normal_map.png`` (RGB, 16 bit, row 0 = V 0 at the top), atomically."""
-    from ..io import atomic_file
+    from .textures import write_png
 
     normals = normal_map.normals if isinstance(normal_map, NormalMap) else np.asarray(normal_map)
-    pixels = np.ascontiguousarray(encode(normals)[::-1])  # VTK's rows run bottom up
-    data = vtk.vtkImageData()
-    data.SetDimensions(pixels.shape[1], pixels.shape[0], 1)
-    data.GetPointData().SetScalars(numpy_support.numpy_to_vtk(pixels.reshape(-1, 3), deep=True))
-    path = Path(path)
-    with atomic_file(path) as temporary:
-        writer = vtk.vtkPNGWriter()
-        writer.SetFileName(str(temporary))
-        writer.SetInputData(data)
-        writer.Write()
-    return path
+    return write_png(encode(normals), path)
 
 
 def read_normal_map(path: str | Path) -> np.ndarray:

@@ -147,12 +147,14 @@ def generate() -> dict[str, np.ndarray]:
 
 
 def write_png(image: np.ndarray, path: str | Path) -> Path:
-    """Write an ``(H, W, 3|4)`` uint8 image (row 0 at the top) as PNG with VTK."""
+    """Write an ``(H, W, 3|4)`` image (row 0 at the top) as PNG with VTK: 16 bit for ``uint16``, else 8 bit."""
     import vtk
     from vtk.util import numpy_support
 
     path = Path(path)
-    image = np.ascontiguousarray(np.asarray(image, dtype=np.uint8)[::-1])  # VTK rows run bottom up
+    image = np.asarray(image)
+    dtype = np.uint16 if image.dtype == np.uint16 else np.uint8
+    image = np.ascontiguousarray(image.astype(dtype, copy=False)[::-1])  # VTK rows run bottom up
     data = vtk.vtkImageData()
     data.SetDimensions(image.shape[1], image.shape[0], 1)
     scalars = numpy_support.numpy_to_vtk(image.reshape(-1, image.shape[2]), deep=True)
