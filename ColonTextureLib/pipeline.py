@@ -22,6 +22,7 @@ Examples
 from __future__ import annotations
 
 import dataclasses
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -296,6 +297,10 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
     with timer("centreline"):
         traced = _trace_centreline(prepared, closed, parameters, cut_shortcuts=repair_handles)
         lumen = prepared.lumen  # the shortcut cuts' lumen
+    # the surface of this lumen, meshed on the second core while Laplace runs on the first; it is
+    # the surface when the handle repair cuts nothing, else the cut lumen is meshed again
+    meshed = _Background(_mesh, lumen, grid, parameters)
+    meshed_lumen = lumen
 
     with timer("laplace"):
         centre_flat, centre_lps = correspondence_stage.voxelise_centreline(traced.centreline, lumen, grid)
@@ -325,15 +330,12 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
         del domain
 
     with timer("surface"):
-        surface = surface_stage.mesh_lumen(
-            lumen,
-            grid,
-            smoothing_iterations=parameters.smoothing_iterations,
-            smoothing_passband=parameters.smoothing_passband,
-            decimation_target_reduction=parameters.decimation,
-            decimation_regularization=parameters.decimation_regularization,
-            relaxation_iterations=parameters.relaxation_iterations,
-        )
+        if lumen is meshed_lumen:
+            surface = meshed.result()
+        else:
+            meshed.wait()
+            surface = _mesh(lumen, grid, parameters)
+        del meshed
         points, triangles = polydata_points(surface), polydata_triangles(surface)
 
     with timer("texture"):
@@ -372,6 +374,50 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
         "triangles": int(surface.GetNumberOfPolys()),
     }
     return _Textured(prepared, surface, traced, counts, laplace, v_repeats, quality, topology, repairs)
+
+
+def _mesh(lumen: np.ndarray, grid: ImageGeometry, parameters: Parameters) -> vtk.vtkPolyData:
+    return surface_stage.mesh_lumen(
+        lumen,
+        grid,
+        smoothing_iterations=parameters.smoothing_iterations,
+        smoothing_passband=parameters.smoothing_passband,
+        decimation_target_reduction=parameters.decimation,
+        decimation_regularization=parameters.decimation_regularization,
+        relaxation_iterations=parameters.relaxation_iterations,
+    )
+
+
+class _Background:
+    """``function(*args)`` in a daemon thread; :meth:`result` waits for it and re-raises its error.
+
+    VTK's filters release the GIL, so a VTK stage runs on the second core beside NumPy and SciPy
+    work on the first. Daemon: a cancelled or interrupted run does not wait for it to finish.
+    """
+
+    def __init__(self, function, *args) -> None:
+        self._value = None
+        self._error: BaseException | None = None
+
+        def target() -> None:
+            try:
+                self._value = function(*args)
+            except BaseException as error:  # handed to the caller by result()
+                self._error = error
+
+        self._thread = threading.Thread(target=target, name=f"colontexture-{function.__name__}", daemon=True)
+        self._thread.start()
+
+    def wait(self) -> None:
+        """Wait for the thread, discarding its result and any error."""
+        self._thread.join()
+        self._value = self._error = None
+
+    def result(self):
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._value
 
 
 @dataclass

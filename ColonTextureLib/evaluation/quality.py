@@ -116,6 +116,7 @@ def tear_edges(
     *,
     length_mm: float,
     closed: bool = False,
+    edge_length_mm: np.ndarray | None = None,
 ) -> np.ndarray:
     """Mask of torn edges.
 
@@ -124,9 +125,10 @@ def tear_edges(
     edges that cross the V wrap. ``local_radius_mm`` is each vertex's distance from the
     centreline measured in the plane normal to the heading, so edges round a cap's pole,
     where U legitimately spans every value, are measured at their true small circumference.
+    ``edge_length_mm`` (the edges' 3D lengths) may be given when the same mesh is measured often.
     """
     a, b = edges[:, 0], edges[:, 1]
-    length3d = np.linalg.norm(points[a] - points[b], axis=1)
+    length3d = np.linalg.norm(points[a] - points[b], axis=1) if edge_length_mm is None else edge_length_mm
     limit = TEAR_FACTOR * length3d + TEAR_SLACK_MM
     radius = 0.5 * (local_radius_mm[a] + local_radius_mm[b])
     around = np.abs(circular_difference(u[a], u[b], 2.0)) * np.pi * radius

@@ -35,29 +35,40 @@ from ..evaluation import quality
 __all__ = ["defects", "edge_jumps", "limit_slope", "mean_value_weights", "repair_map"]
 
 
-def edge_jumps(points, edges, u, v, radius_mm, *, length_mm: float, closed: bool = False):
+def edge_jumps(points, edges, u, v, radius_mm, *, length_mm: float, closed: bool = False, edge_length_mm=None):
     """Texture jump per millimetre of edge along V (``|dV| L / |e|``) and around U (``|dU| pi r / |e|``).
 
-    An isometric map gives values near 1; ``radius_mm`` is each vertex's local in-plane radius.
+    An isometric map gives values near 1; ``radius_mm`` is each vertex's local in-plane radius;
+    ``edge_length_mm`` the edges' lengths, when known.
     """
     a, b = edges[:, 0], edges[:, 1]
-    length = np.maximum(np.linalg.norm(points[a] - points[b], axis=1), 1e-9)
+    if edge_length_mm is None:
+        edge_length_mm = np.linalg.norm(points[a] - points[b], axis=1)
+    length = np.maximum(edge_length_mm, 1e-9)
     dv = wrap(v[a] - v[b], 1.0) if closed else v[a] - v[b]
     along = np.abs(dv) * length_mm / length
     around = np.abs(wrap(u[a] - u[b], 2.0)) * np.pi * 0.5 * (radius_mm[a] + radius_mm[b]) / length
     return along, around
 
 
-def defects(points, triangles, edges, u, v, centreline, *, jump_limit: float) -> dict:
-    """Folded and degenerate chart triangles, torn and steep edges, and the vertices they touch."""
+def defects(points, triangles, edges, u, v, centreline, *, jump_limit: float, cache: dict | None = None) -> dict:
+    """Folded and degenerate chart triangles, torn and steep edges, and the vertices they touch.
+
+    ``cache`` (a dict kept by the caller across calls on one mesh) holds the edge lengths and the
+    last call's local radii, so that only the vertices whose V changed are measured again.
+    """
     closed = bool(centreline.closed)
-    radius, distance = quality.local_radius(points, v, centreline)
+    radius, distance, edge_length = _measures(points, edges, v, centreline, cache)
     chart = quality.chart_coordinates(
         triangles, u, v, radius_mm=float(np.mean(distance)), length_mm=centreline.length, closed=closed
     )
     folded, degenerate, _ = quality.folded_triangles(chart)
-    torn = quality.tear_edges(points, edges, u, v, radius, length_mm=centreline.length, closed=closed)
-    along, around = edge_jumps(points, edges, u, v, radius, length_mm=centreline.length, closed=closed)
+    torn = quality.tear_edges(
+        points, edges, u, v, radius, length_mm=centreline.length, closed=closed, edge_length_mm=edge_length
+    )
+    along, around = edge_jumps(
+        points, edges, u, v, radius, length_mm=centreline.length, closed=closed, edge_length_mm=edge_length
+    )
     steep = (along > jump_limit) | (around > jump_limit)
     broken_triangles, broken_edges = folded | degenerate, torn
     bad = _touched(len(points), triangles, edges, broken_triangles, broken_edges | steep)
@@ -78,6 +89,23 @@ def defects(points, triangles, edges, u, v, centreline, *, jump_limit: float) ->
         "radius": radius,
         "counts": counts,
     }
+
+
+def _measures(points, edges, v, centreline, cache: dict | None):
+    """Local radii (in-plane and 3D) of the vertices at their V, and the edge lengths; see :func:`defects`."""
+    if cache is None:
+        return (*quality.local_radius(points, v, centreline), None)
+    if "edge_length" not in cache:
+        cache["edge_length"] = np.linalg.norm(points[edges[:, 0]] - points[edges[:, 1]], axis=1)
+    if "v" in cache and cache["v"].shape == v.shape:
+        changed = np.flatnonzero(cache["v"] != v)
+        radius, distance = cache["radius"].copy(), cache["distance"].copy()
+        if changed.size:
+            radius[changed], distance[changed] = quality.local_radius(points[changed], v[changed], centreline)
+    else:
+        radius, distance = quality.local_radius(points, v, centreline)
+    cache.update(v=np.array(v, dtype=float), radius=radius, distance=distance)
+    return radius, distance, cache["edge_length"]
 
 
 def limit_slope(
@@ -226,7 +254,7 @@ def _better_parts(region, adjacency, triangles, edges, current: dict, trial: dic
 def _harmonic_rounds(points, triangles, edges, adjacency, weights, centreline, u, v, current, *, settings):
     """Harmonic re-solves of the defective regions, grown round by round, each region kept only where better."""
     closed = bool(centreline.closed)
-    jump_limit, rings = settings["jump_limit"], settings["rings"]
+    jump_limit, rings, cache = settings["jump_limit"], settings["rings"], settings["cache"]
     steeper = np.maximum(current["along"], current["around"]) > settings["detect_limit"]
     seeds = _touched(len(points), triangles, edges, current["broken_triangles"], current["broken_edges"] | steeper)
     region = _grow(seeds, adjacency, rings)
@@ -240,13 +268,13 @@ def _harmonic_rounds(points, triangles, edges, adjacency, weights, centreline, u
             solved_v = np.mod(np.arctan2(turn[:, 1], turn[:, 0]) / (2 * np.pi), 1.0)
         else:
             solved_v = np.clip(_harmonic(region, weights, v[:, None])[:, 0], 0.0, 1.0)
-        trial = defects(points, triangles, edges, solved_u, solved_v, centreline, jump_limit=jump_limit)
+        trial = defects(points, triangles, edges, solved_u, solved_v, centreline, jump_limit=jump_limit, cache=cache)
         # each region on its own: its solve is kept only where it leaves fewer defects round it (a
         # region round a cap's pole, where U is undefined, can fold more than the paper's map did)
         better = _better_parts(region, adjacency, triangles, edges, current, trial)
         u = np.where(better, solved_u, u)
         v = np.where(better, solved_v, v)
-        current = defects(points, triangles, edges, u, v, centreline, jump_limit=jump_limit)
+        current = defects(points, triangles, edges, u, v, centreline, jump_limit=jump_limit, cache=cache)
         history.append({"region_vertices": int(region.sum()), "kept_vertices": int(better.sum()), **current["counts"]})
         if not current["vertices"].any():
             break
@@ -275,7 +303,7 @@ def _limit_steep_parts(points, edges, adjacency, v, steep, slope_limit, length_m
     return np.where(keep, limited, v)
 
 
-def _settle_vertices(points, triangles, edges, u, v, centreline, state, *, jump_limit, sweeps: int = 3):
+def _settle_vertices(points, triangles, edges, u, v, centreline, state, *, jump_limit, sweeps: int = 3, cache=None):
     """Move single vertices of the folded and degenerate triangles left to the best place in their fan.
 
     A vertex's (U, V) decides the chart orientation of its incident triangles only, so each is
@@ -335,7 +363,7 @@ def _settle_vertices(points, triangles, edges, u, v, centreline, state, *, jump_
             if (broken[best], steep[best]) < (broken[now], steep[now]):
                 u[vertex], v[vertex] = cand_u[best], cand_v[best]
                 moved = True
-        state = defects(points, triangles, edges, u, v, centreline, jump_limit=jump_limit)
+        state = defects(points, triangles, edges, u, v, centreline, jump_limit=jump_limit, cache=cache)
         if not moved or not state["broken_triangles"].any():
             break
     return u, v, state
@@ -413,7 +441,9 @@ def repair_map(
         "rings": rings,
         "grow_per_round": grow_per_round,
         "max_rounds": max_rounds,
+        "cache": {},  # edge lengths and local radii of this mesh, measured again only where V changes
     }
+    cache = settings["cache"]
     slope_limit = 2.0 / 3.0 * jump_limit if slope_limit is None else slope_limit
     u, v = np.asarray(u, dtype=float), np.asarray(v, dtype=float)
     edges = quality.mesh_edges(triangles)
@@ -422,7 +452,7 @@ def repair_map(
         (np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])), shape=(n, n)
     ).tocsr()
     weights = mean_value_weights(points, triangles)
-    first = defects(points, triangles, edges, u, v, centreline, jump_limit=jump_limit)
+    first = defects(points, triangles, edges, u, v, centreline, jump_limit=jump_limit, cache=cache)
     current, new_u, new_v = first, u, v
     history = []
     for pass_index in range(passes):
@@ -436,7 +466,7 @@ def repair_map(
             trial_v = _limit_steep_parts(
                 points, edges, adjacency, new_v, current["steep"], slope_limit, centreline.length, spread_limit_mm
             )
-        limited = defects(points, triangles, edges, new_u, trial_v, centreline, jump_limit=jump_limit)
+        limited = defects(points, triangles, edges, new_u, trial_v, centreline, jump_limit=jump_limit, cache=cache)
         trial_u, trial_v, trial, rounds = _harmonic_rounds(
             points, triangles, edges, adjacency, weights, centreline, new_u, trial_v, limited, settings=settings
         )
@@ -446,7 +476,7 @@ def repair_map(
         current, new_u, new_v = trial, trial_u, trial_v
     if current["broken_triangles"].any():
         new_u, new_v, current = _settle_vertices(
-            points, triangles, edges, new_u, new_v, centreline, current, jump_limit=jump_limit
+            points, triangles, edges, new_u, new_v, centreline, current, jump_limit=jump_limit, cache=cache
         )
     final = current  # the defects of the map kept
     dv = np.abs(wrap(new_v - v, 1.0) if closed else new_v - v) * centreline.length

@@ -131,17 +131,29 @@ def find_contacts(
     flat, s_mm
         Sorted flat indices of the voxels to remove, and their correspondences' arc lengths.
     """
-    lookup = np.full(int(np.prod(shape)), -1, dtype=np.int64)
-    lookup[voxel_flat] = np.arange(voxel_flat.size)
+    voxel_flat = np.asarray(voxel_flat, dtype=np.int64)
+    index_type = np.int32 if voxel_flat.size < np.iinfo(np.int32).max else np.int64
+    lookup = np.full(int(np.prod(shape)), -1, dtype=index_type)
+    lookup[voxel_flat] = np.arange(voxel_flat.size, dtype=index_type)
+    # one contiguous float32 array per axis: the (N, 3) gathers and the row norms were the cost
+    components = [np.ascontiguousarray(voxel_phi[:, k], dtype=np.float32) for k in range(3)]
+    limit = np.float32(prefilter_mm**2)
     forward, _ = _steps(shape)
     firsts, seconds = [], []
     for step in forward:
         other = lookup[voxel_flat + step]
         a = np.flatnonzero(other >= 0)
         b = other[a]
-        apart = np.linalg.norm(voxel_phi[a] - voxel_phi[b], axis=1) > prefilter_mm
+        distance2 = np.zeros(a.size, dtype=np.float32)
+        for values in components:
+            difference = values[a]
+            difference -= values[b]
+            difference *= difference
+            distance2 += difference
+        apart = distance2 > limit  # NaN (unresolved) never passes, as before
         firsts.append(a[apart])
         seconds.append(b[apart])
+    del lookup
     a, b = np.concatenate(firsts), np.concatenate(seconds)
     s = np.full(voxel_flat.size, np.nan)
     involved = np.unique(np.concatenate([a, b]))
