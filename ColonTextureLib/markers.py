@@ -28,8 +28,12 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["MARKERS_SCHEMA", "Marker", "markers_from_json", "markers_to_json", "place_markers", "read_markers",
-           "write_markers"]  # fmt: skip
+__all__ = ["MARKERS_SCHEMA", "MARKER_RADIUS_MM", "Marker", "markers_from_json", "markers_to_json", "place_markers",
+           "read_markers", "write_markers"]  # fmt: skip
+
+# radius of the disc ``export --markers`` paints round each marker on the wall: a 6 mm polyp, the smallest
+# size CT colonography reports (here, without VTK, so the CLI's --help reads it cheaply)
+MARKER_RADIUS_MM = 3.0
 
 _NUMBER = {"type": "number"}
 MARKERS_SCHEMA = {

@@ -24,6 +24,20 @@ glTF with a normal map (``normal_map=``, :mod:`ColonTextureLib.outputs.normal_ma
     filled from their nearest covered texel when baking (padding), so filtering and mipmaps
     never pull in empty texels.
 
+glTF with markers (``markers=``, :func:`paint_markers`)
+    Markers (polyps, lesions, landmarks) painted as discs of ``radius_mm`` on the wall into a
+    **marker atlas** with the normal map's layout (columns U in [0, 2), rows V in [0, 1], rectum at
+    the top; the baked map's size when there is one): RGBA 8 bit, ``A`` the disc's coverage of
+    the texel (antialiased over one texel) and ``RGB`` the marker colour times ``A``
+    (premultiplied, black elsewhere, so it can serve as an emissive map). It is embedded on the
+    atlas UV set ``TEXCOORD_2`` (the vertices split as above; ``TANGENT`` keeps the
+    ``TEXCOORD_0`` contract unless there is a normal map too), named in the material's
+    ``extras.colontexture.markers``, and with ``markers_emissive`` it is also the material's
+    ``emissiveTexture`` so any viewer shows the discs. The marker list goes into the scene's
+    ``extras.colontexture.markers`` and each marker is an empty child node of the colon node at
+    its wall point (glTF frame), its local +Y along the wall normal into the lumen and +Z along
+    the colon (increasing V), so an engine can place an object at it.
+
 OBJ (``.obj`` + ``.mtl``)
     LPS millimetres, one UV set ``(U / 2, V * repeats)`` with one ordinary repeating texture.
     OBJ stores UVs per face corner, so the triangles across the U = 0/2 seam get U unwrapped by
@@ -35,6 +49,8 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -42,14 +58,31 @@ import vtk
 from vtk.util import numpy_support
 
 from ..arrays import wrap
+from ..errors import InputError
 from ..io import atomic_file
+from ..markers import MARKER_RADIUS_MM, Marker
 from ..stages.tcoords import mirrored_u, rotated_u
+from . import DEFAULT_MAX_SIZE, DEFAULT_TEXEL_MM
 from .render import resources_dir, v_repeats_of
 
-__all__ = ["LPS_TO_GLTF", "describe", "write_glb", "write_obj"]
+__all__ = [
+    "LPS_TO_GLTF",
+    "MARKER_ATLAS_COLOUR",
+    "MARKER_RADIUS_MM",
+    "MarkerAtlas",
+    "describe",
+    "marker_atlas_size",
+    "marker_records",
+    "paint_markers",
+    "write_glb",
+    "write_marker_atlas",
+    "write_obj",
+]
 
 # glTF axes (x, y, z) = (patient left, superior, anterior) in metres
 LPS_TO_GLTF = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]) * 1e-3
+MARKER_ATLAS_COLOUR = (255, 214, 0)  # the discs' colour (the unfolded image's marker yellow)
+MARKER_BOX = 2.0  # a disc's first search box reaches this many radii at the marker's own stretch
 
 
 def _arrays(surface: vtk.vtkPolyData) -> dict[str, np.ndarray]:
@@ -82,6 +115,8 @@ def write_glb(
     texture: str = "mucosa",
     v_repeats: float | None = None,
     normal_map: np.ndarray | None = None,
+    markers: MarkerAtlas | None = None,
+    markers_emissive: bool = False,
 ) -> Path:
     """Write the textured colon as glTF 2.0 binary (see the module notes for the layout).
 
@@ -98,23 +133,41 @@ def write_glb(
     normal_map
         A baked ``(height, width, 3)`` normal map (T, B, N components, ``normal_map.png`` decoded):
         written as ``normalTexture`` on ``TEXCOORD_2`` (module notes).
+    markers
+        Markers painted by :func:`paint_markers` on this mesh: the atlas on ``TEXCOORD_2``, the list
+        in the scene's ``extras`` and one node per marker (module notes).
+    markers_emissive
+        Also make the marker atlas the material's ``emissiveTexture`` (any viewer shows the discs).
+
+    Returns
+    -------
+    Path
+        ``path``.
     """
     import pygltflib as gl
 
+    if markers_emissive and markers is None:
+        msg = "markers_emissive needs markers"
+        raise ValueError(msg)
     repeats = v_repeats_of(surface) if v_repeats is None else float(v_repeats)
     arrays = _arrays(surface)
-    if normal_map is None:
+    if normal_map is None and markers is None:
         vertex, indices = _gltf_vertex_data(arrays, repeats)
     else:
-        vertex, indices = _gltf_atlas_vertex_data(arrays, repeats)
+        vertex, indices = _gltf_atlas_vertex_data(arrays, repeats, atlas_tangent=normal_map is not None)
     images = [(resources_dir() / "Textures" / f"{texture}_strip{k}.png").read_bytes() for k in (1, 2)]
+    names = [f"{texture}_strip1", f"{texture}_strip2"]
+    slots = {}  # texture index of the atlas textures
     if normal_map is not None:
+        slots["normal_map"] = len(images)
         images.append(_gltf_normal_image(normal_map))
+        names.append("normal_map")
+    if markers is not None:
+        slots["markers"] = len(images)
+        images.append(_png_bytes(markers.image))
+        names.append("markers")
     binary = _GlbBuffer()
-    texcoords = {
-        f"TEXCOORD_{k}": binary.attribute(vertex[f"texcoord{k}"], gl.VEC2)
-        for k in range(3 if normal_map is not None else 2)
-    }
+    texcoords = {f"TEXCOORD_{k}": binary.attribute(vertex[f"texcoord{k}"], gl.VEC2) for k in range(3 if slots else 2)}
     attributes = gl.Attributes(
         POSITION=binary.attribute(vertex["position"], gl.VEC3, bounds=True),
         NORMAL=binary.attribute(vertex["normal"], gl.VEC3),
@@ -124,26 +177,28 @@ def write_glb(
     index_accessor = binary.indices(indices)
     image_views = [binary.add(data) for data in images]
     primitive = gl.Primitive(attributes=attributes, indices=index_accessor, material=0, mode=gl.TRIANGLES)
+    records = [] if markers is None else marker_records(markers, first_node=1)
+    nodes = [gl.Node(mesh=0, name="colon", children=[r["node"] for r in records])]
+    nodes += [_marker_node(markers, k, record) for k, record in enumerate(records)]
+    scene = gl.Scene(nodes=[0])
+    if markers is not None:
+        scene.extras = {"colontexture": {"markers": records, "marker_atlas": _marker_atlas_notes(markers, slots)}}
     gltf = gl.GLTF2(
         asset=gl.Asset(version="2.0", generator="ColonTexture"),
         scene=0,
-        scenes=[gl.Scene(nodes=[0])],
-        nodes=[gl.Node(mesh=0, name="colon")],
+        scenes=[scene],
+        nodes=nodes,
         meshes=[gl.Mesh(name="colon", primitives=[primitive])],
         accessors=binary.accessors,
         bufferViews=binary.views,
         buffers=[gl.Buffer(byteLength=binary.offset)],
-        images=[
-            gl.Image(bufferView=view, mimeType="image/png", name=(f"{texture}_strip{k + 1}" if k < 2 else "normal_map"))
-            for k, view in enumerate(image_views)
-        ],
+        images=[gl.Image(bufferView=view, mimeType="image/png", name=name) for view, name in zip(image_views, names)],
         samplers=[
             gl.Sampler(magFilter=gl.LINEAR, minFilter=gl.LINEAR_MIPMAP_LINEAR, wrapS=gl.REPEAT, wrapT=gl.REPEAT),
             gl.Sampler(magFilter=gl.LINEAR, minFilter=gl.LINEAR_MIPMAP_LINEAR, wrapS=gl.REPEAT, wrapT=gl.CLAMP_TO_EDGE),
-        ][: 1 if normal_map is None else 2],
-        textures=[gl.Texture(source=0, sampler=0), gl.Texture(source=1, sampler=0)]
-        + ([] if normal_map is None else [gl.Texture(source=2, sampler=1)]),
-        materials=[_two_texture_material(repeats, normal_map=normal_map is not None)],
+        ][: 2 if slots else 1],
+        textures=[gl.Texture(source=k, sampler=0 if k < 2 else 1) for k in range(len(images))],
+        materials=[_two_texture_material(repeats, slots=slots, emissive=markers_emissive)],
     )
     gltf.set_binary_blob(binary.blob())
     path = Path(path)
@@ -152,15 +207,19 @@ def write_glb(
     return path
 
 
+def _texcoord0_tangents(u: np.ndarray, normals: np.ndarray, tangents: np.ndarray, bitangents: np.ndarray):
+    """``TANGENT`` along increasing ``TEXCOORD_0.s`` = U1, which runs backwards where U >= 1 (LPS), and w."""
+    tangent = tangents * np.where(u < 1.0, 1.0, -1.0)[:, None]
+    handedness = np.sign(np.sum(np.cross(normals, tangent) * bitangents, axis=1))
+    handedness[handedness == 0] = 1.0
+    return tangent, handedness
+
+
 def _gltf_vertex_data(arrays: dict, repeats: float) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Per-vertex glTF attributes (metres, glTF axes) and the triangle indices."""
     u, v = arrays["uv"][:, 0], arrays["uv"][:, 1]
     rotation = LPS_TO_GLTF / 1e-3
-    # glTF tangents follow TEXCOORD_0.s = U1, which runs backwards where U >= 1
-    direction = np.where(u < 1.0, 1.0, -1.0)[:, None]
-    tangent_lps = arrays["tangents"] * direction
-    handedness = np.sign(np.sum(np.cross(arrays["normals"], tangent_lps) * arrays["bitangents"], axis=1))
-    handedness[handedness == 0] = 1.0
+    tangent_lps, handedness = _texcoord0_tangents(u, arrays["normals"], arrays["tangents"], arrays["bitangents"])
     vertex = {
         "position": (arrays["points"] @ LPS_TO_GLTF.T).astype(np.float32),
         "normal": (arrays["normals"] @ rotation.T).astype(np.float32),
@@ -171,9 +230,12 @@ def _gltf_vertex_data(arrays: dict, repeats: float) -> tuple[dict[str, np.ndarra
     return vertex, arrays["triangles"].astype(np.uint32).reshape(-1)
 
 
-def _gltf_atlas_vertex_data(arrays: dict, repeats: float) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """The attributes with the normal map's UV set: vertices split along the U = 0/2 cut, ``TEXCOORD_2``
-    = (U / 2, V) with the seam triangles' low-U corners one more along s, ``TANGENT`` along it."""
+def _gltf_atlas_vertex_data(
+    arrays: dict, repeats: float, *, atlas_tangent: bool = True
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The attributes with the atlas UV set: vertices split along the U = 0/2 cut, ``TEXCOORD_2``
+    = (U / 2, V) with the seam triangles' low-U corners one more along s, ``TANGENT`` along it
+    (``atlas_tangent``: a normal map's) or along ``TEXCOORD_0.s`` as without an atlas."""
     triangles = arrays["triangles"]
     u = arrays["uv"][:, 0]
     corner_u = u[triangles]
@@ -187,10 +249,13 @@ def _gltf_atlas_vertex_data(arrays: dict, repeats: float) -> tuple[dict[str, np.
     s = 0.5 * u[source] + np.concatenate([np.zeros(len(u)), np.ones(len(copies))])
     v = arrays["uv"][:, 1][source]
     rotation = LPS_TO_GLTF / 1e-3
-    normals, tangents = arrays["normals"][source], arrays["tangents"][source]
-    # glTF: bitangent = cross(normal, tangent) * w points to decreasing t (+Y, up in the image) = decreasing V
-    handedness = -np.sign(np.sum(np.cross(normals, tangents) * arrays["bitangents"][source], axis=1))
-    handedness[handedness == 0] = 1.0
+    normals, tangents, bitangents = arrays["normals"][source], arrays["tangents"][source], arrays["bitangents"][source]
+    if atlas_tangent:
+        # glTF: bitangent = cross(normal, tangent) * w points to decreasing t (+Y, up in the image) = decreasing V
+        handedness = -np.sign(np.sum(np.cross(normals, tangents) * bitangents, axis=1))
+        handedness[handedness == 0] = 1.0
+    else:
+        tangents, handedness = _texcoord0_tangents(u[source], normals, tangents, bitangents)
     vertex = {
         "position": (arrays["points"][source] @ LPS_TO_GLTF.T).astype(np.float32),
         "normal": (normals @ rotation.T).astype(np.float32),
@@ -202,17 +267,22 @@ def _gltf_atlas_vertex_data(arrays: dict, repeats: float) -> tuple[dict[str, np.
     return vertex, corners.astype(np.uint32).reshape(-1)
 
 
-def _gltf_normal_image(normal_map: np.ndarray) -> bytes:
-    """The atlas as an 8-bit PNG in glTF's convention: green along +Y (decreasing t), so flipped."""
+def _png_bytes(image: np.ndarray) -> bytes:
+    """An image (row 0 at the top) as PNG file bytes."""
     import tempfile
 
-    from .normal_map import encode
     from .textures import write_png
 
-    components = np.asarray(normal_map, dtype=np.float32) * np.array([1.0, -1.0, 1.0], np.float32)
     with tempfile.TemporaryDirectory() as folder:
-        path = write_png(encode(components, bits=8), Path(folder) / "normal_map.png")
-        return path.read_bytes()
+        return write_png(image, Path(folder) / "image.png").read_bytes()
+
+
+def _gltf_normal_image(normal_map: np.ndarray) -> bytes:
+    """The atlas as an 8-bit PNG in glTF's convention: green along +Y (decreasing t), so flipped."""
+    from .normal_map import encode
+
+    components = np.asarray(normal_map, dtype=np.float32) * np.array([1.0, -1.0, 1.0], np.float32)
+    return _png_bytes(encode(components, bits=8))
 
 
 class _GlbBuffer:
@@ -257,11 +327,14 @@ class _GlbBuffer:
         return b"".join(self.chunks)
 
 
-def _two_texture_material(repeats: float, *, normal_map: bool = False):
+def _two_texture_material(repeats: float, *, slots: dict[str, int] | None = None, emissive: bool = False):
     """The material: strip 1 on TEXCOORD_0 as base colour; strip 2 and the shading rule in ``extras``;
-    the normal map (texture 2) on TEXCOORD_2 when there is one."""
+    the atlas textures (``slots``: their texture index) on TEXCOORD_2: the normal map as ``normalTexture``,
+    the marker atlas named in ``extras`` (and the ``emissiveTexture`` when ``emissive``)."""
     import pygltflib as gl
 
+    slots = slots or {}
+    normal_map = "normal_map" in slots
     notes = {
         "method": "colour = texture1(TEXCOORD_0) + texture2(TEXCOORD_1) (rotated U, eq. 11-12)",
         "texture1": {"index": 0, "texCoord": 0},
@@ -271,16 +344,286 @@ def _two_texture_material(repeats: float, *, normal_map: bool = False):
         "tangent": "along TEXCOORD_2.s (the normal map's atlas)" if normal_map else "along TEXCOORD_0.s (U1)",
     }
     if normal_map:
-        notes["normal_map"] = {"index": 2, "texCoord": 2, "atlas": "s = U / 2 (repeat), t = V; green = glTF +Y"}
+        notes["normal_map"] = {
+            "index": slots["normal_map"], "texCoord": 2, "atlas": "s = U / 2 (repeat), t = V; green = glTF +Y"
+        }  # fmt: skip
+    if "markers" in slots:
+        notes["markers"] = {
+            "index": slots["markers"], "texCoord": 2,
+            "atlas": "s = U / 2 (repeat), t = V; A = marker disc coverage, RGB = colour x A", "emissive": emissive,
+        }  # fmt: skip
     return gl.Material(
         name="colon-two-texture",
         pbrMetallicRoughness=gl.PbrMetallicRoughness(
             baseColorTexture=gl.TextureInfo(index=0, texCoord=0), metallicFactor=0.0, roughnessFactor=0.6
         ),
-        normalTexture=gl.NormalMaterialTexture(index=2, texCoord=2) if normal_map else None,
+        normalTexture=gl.NormalMaterialTexture(index=slots["normal_map"], texCoord=2) if normal_map else None,
+        emissiveTexture=gl.TextureInfo(index=slots["markers"], texCoord=2) if emissive else None,
+        emissiveFactor=[1.0, 1.0, 1.0] if emissive else [0.0, 0.0, 0.0],
         doubleSided=True,
         extras={"colontexture": notes},
     )
+
+
+# --- markers painted into the atlas, listed in the glTF (issue 13: simulator use) ---------------------------
+
+
+@dataclass(frozen=True)
+class MarkerAtlas:
+    """Markers painted into a unique (U, V) atlas (see the module notes), and where they are on the wall.
+
+    Attributes
+    ----------
+    image
+        ``(height, width, 4)`` uint8 RGBA, row 0 at V = 0: ``A`` the discs' coverage, ``RGB`` the colour x A.
+    coverage
+        ``(height, width)`` float32 in [0, 1]: the texel's share inside a marker's disc (the largest).
+    markers
+        The markers placed (:func:`~ColonTextureLib.markers.place_markers`: LPS, (U, V), arc length, distance).
+    wall_points
+        ``(N, 3)`` LPS mm: each marker's point on the wall (the disc's centre).
+    frames
+        ``(N, 3, 3)`` unit LPS vectors per marker, rows ``X`` (= Y x Z), ``Y`` (the wall normal into the
+        lumen) and ``Z`` (along the colon, increasing V, in the wall's tangent plane).
+    radius_mm
+        Disc radius on the wall (mm).
+    texel_mm
+        Wall per texel at the mean circumference (mm).
+    """
+
+    image: np.ndarray
+    coverage: np.ndarray
+    markers: list[Marker]
+    wall_points: np.ndarray
+    frames: np.ndarray
+    radius_mm: float
+    texel_mm: float
+
+
+def marker_atlas_size(
+    surface: vtk.vtkPolyData, *, texel_mm: float = DEFAULT_TEXEL_MM, max_size: int = DEFAULT_MAX_SIZE
+) -> tuple[int, int]:
+    """``(width, height)`` of a marker atlas where no normal map was baked: the atlas a default bake would
+    give (``texel_mm`` of wall per texel), or, for a colon too long for ``max_size`` texels, the coarser
+    texel that fits.
+
+    Parameters
+    ----------
+    surface
+        A ``colon.vtp`` mesh (``CentrelineLengthMM``, ``MeanRadiusMM``).
+    texel_mm
+        Wall per texel (mm).
+    max_size
+        Largest atlas side (texels).
+
+    Returns
+    -------
+    tuple of int
+        ``(width, height)``.
+    """
+    from .normal_map import _field_value, atlas_size
+
+    length, radius = _field_value(surface, "CentrelineLengthMM"), _field_value(surface, "MeanRadiusMM")
+    longest = max(2.0 * np.pi * (radius or 0.0), length or 0.0)
+    fits = np.ceil(1e4 * longest / max_size) / 1e4  # (atlas_size refuses a mesh without that field data)
+    return atlas_size(surface, max(float(texel_mm), fits), max_size)
+
+
+def paint_markers(
+    surface,
+    markers: Sequence[Marker],
+    *,
+    width: int,
+    height: int,
+    radius_mm: float = MARKER_RADIUS_MM,
+    colour: tuple[int, int, int] = MARKER_ATLAS_COLOUR,
+) -> MarkerAtlas:
+    """Paint markers as discs on the wall into a unique (U, V) atlas (the normal map's layout).
+
+    Texel ``(row i, column j)`` is centred at ``U = 2 (j + 1/2) / width``, ``V = (i + 1/2) / height``
+    (columns wrap round the colon; the rows of a closed loop wrap too). A texel belongs to a
+    marker's disc where its wall point (the inverse map, :func:`~ColonTextureLib.unfold.uv_to_lps`)
+    lies within ``radius_mm`` of the marker's wall point, so the disc is round on the wall whatever
+    the atlas's stretch there (an ellipse in the atlas, wider where the colon is narrow); its edge
+    is antialiased over one texel's footprint on the wall, and only the texels connected to the
+    marker's own are painted (the wall across a fold or a bend can come as close in 3D).
+
+    Parameters
+    ----------
+    surface
+        The textured surface (``colon.vtp``) or its :class:`~ColonTextureLib.unfold.WallChart`.
+    markers
+        As read by :func:`~ColonTextureLib.markers.read_markers` (LPS and/or (U, V); placed here).
+    width, height
+        Atlas size (texels): the baked normal map's, or :func:`marker_atlas_size`.
+    radius_mm
+        Disc radius on the wall (mm).
+    colour
+        RGB of the discs (8 bit).
+
+    Returns
+    -------
+    MarkerAtlas
+
+    Raises
+    ------
+    InputError
+        A bad radius or atlas size, or a marker no wall point has (V outside the colon).
+    """
+    from ..markers import place_markers
+    from ..unfold import wall_chart
+
+    if not (np.isfinite(radius_mm) and 0.0 < radius_mm <= 100.0):
+        msg = f"the marker radius must be in (0, 100] mm, got {radius_mm}"
+        raise InputError(msg)
+    if int(width) != width or int(height) != height or min(width, height) < 1:
+        msg = f"the marker atlas needs a whole positive size, got {width} x {height}"
+        raise InputError(msg)
+    chart = wall_chart(surface)
+    placed = place_markers(chart, markers)
+    coverage = np.zeros((int(height), int(width)), np.float32)
+    points, frames = np.zeros((len(placed), 3)), np.zeros((len(placed), 3, 3))
+    for k, marker in enumerate(placed):
+        rows, columns, values, points[k], frames[k] = _marker_disc(chart, marker.uv, coverage.shape, radius_mm)
+        np.maximum.at(coverage, (rows, columns), values)
+    image = np.empty((*coverage.shape, 4), np.uint8)
+    image[..., :3] = np.rint(coverage[..., None] * np.asarray(colour, float)[None, None, :])
+    image[..., 3] = np.rint(255.0 * coverage)
+    texel_mm = 2.0 * chart.u_scale_mm / coverage.shape[1]
+    return MarkerAtlas(image, coverage, placed, points, frames, float(radius_mm), float(texel_mm))
+
+
+def _box_offsets(half: int, period: int) -> np.ndarray:
+    """Offsets ``-half..half`` from a texel, or one whole period when that is more (each texel once)."""
+    if 2 * half + 1 >= period:
+        return np.arange(-(period // 2), period - period // 2)
+    return np.arange(-half, half + 1)
+
+
+def _marker_disc(chart, uv, shape: tuple[int, int], radius_mm: float):
+    """One marker's disc: its texels' rows, columns and coverage, its wall point and frame (X, Y, Z)."""
+    from scipy import ndimage
+
+    from ..unfold import uv_to_lps
+
+    height, width = shape
+    u, v = float(np.mod(uv[0], 2.0)), float(uv[1])
+    centre = uv_to_lps(chart, [[u, v]], nearest=True)
+    point = centre.points[0]
+    normal = chart.normals_at(centre.triangle_ids, centre.barycentric)[0]
+    # the atlas's stretch at the marker: wall mm per column and per row (finite differences of a texel)
+    low, high = (v - 1.0, v + 1.0) if chart.closed else chart.v_range
+    v_before, v_after = max(v - 1.0 / height, low), min(v + 1.0 / height, high)
+    around = uv_to_lps(chart, [[u - 2.0 / width, v], [u + 2.0 / width, v]], nearest=True).points
+    along = uv_to_lps(chart, [[u, v_before], [u, v_after]], nearest=True).points
+    per_column = max(np.linalg.norm(around[1] - around[0]) / 2.0, 1e-6)
+    per_row = max(np.linalg.norm(along[1] - along[0]) / max((v_after - v_before) * height, 1e-9), 1e-6)
+    footprint = float(np.sqrt(per_column * per_row))  # the antialiased edge's width on the wall
+    frame = _marker_frame(normal, along[1] - along[0], around[1] - around[0])
+    row0 = int(np.floor(v * height)) if chart.closed else min(max(int(np.floor(v * height)), 0), height - 1)
+    column0 = min(int(np.floor(u * 0.5 * width)), width - 1)
+    half_rows = int(np.ceil(MARKER_BOX * radius_mm / per_row)) + 1
+    half_columns = int(np.ceil(MARKER_BOX * radius_mm / per_column)) + 1
+    while True:  # grow the box until the disc lies inside it (the stretch changes across a wide disc)
+        rows = row0 + _box_offsets(half_rows, height if chart.closed else 2 * height + 1)
+        if not chart.closed:
+            rows = rows[(rows >= 0) & (rows < height)]
+        columns = column0 + _box_offsets(half_columns, width)
+        rr, cc = np.meshgrid(rows, columns, indexing="ij")
+        texel_uv = np.column_stack([np.mod(2.0 * (cc.ravel() + 0.5) / width, 2.0), (rr.ravel() + 0.5) / height])
+        if chart.closed:
+            texel_uv[:, 1] = np.mod(texel_uv[:, 1], 1.0)
+        wall = uv_to_lps(chart, texel_uv, nearest=True).points.reshape(*rr.shape, 3)
+        distance = np.linalg.norm(wall - point, axis=2)
+        values = np.clip((radius_mm - distance) / footprint + 0.5, 0.0, 1.0)
+        labels, _ = ndimage.label(values > 0.0, structure=np.ones((3, 3)))
+        here = (int(row0 - rows[0]), int(column0 - columns[0]))
+        if labels[here] == 0:  # a disc smaller than a texel: its own texel, by the share of its area
+            values = np.zeros_like(values)
+            values[here] = min(1.0, np.pi * radius_mm**2 / footprint**2)
+        else:
+            values = np.where(labels == labels[here], values, 0.0)
+        inside = values > 0.0
+        rows_whole = len(rows) >= height  # (open: every row; closed: one whole period)
+        clipped_rows = not rows_whole and (inside[0].any() or inside[-1].any())
+        clipped_columns = len(columns) < width and (inside[:, 0].any() or inside[:, -1].any())
+        if not chart.closed and not rows_whole:  # the atlas's first and last rows are no box edge
+            clipped_rows = (inside[0].any() and rows[0] > 0) or (inside[-1].any() and rows[-1] < height - 1)
+        if not (clipped_rows or clipped_columns):
+            break
+        half_rows *= 2 if clipped_rows else 1
+        half_columns *= 2 if clipped_columns else 1
+    keep = np.nonzero(inside)
+    return np.mod(rr[keep], height), np.mod(cc[keep], width), values[keep].astype(np.float32), point, frame
+
+
+def _marker_frame(normal: np.ndarray, along: np.ndarray, around: np.ndarray) -> np.ndarray:
+    """Rows X = Y x Z, Y = the normal, Z = ``along`` in the tangent plane (``around`` where along is degenerate)."""
+    y = normal / np.linalg.norm(normal)
+    for direction in (along, around, np.eye(3)[np.argmin(np.abs(y))]):
+        z = direction - np.dot(direction, y) * y
+        if np.linalg.norm(z) > 1e-9:
+            break
+    z = z / np.linalg.norm(z)
+    return np.stack([np.cross(y, z), y, z])
+
+
+def marker_records(atlas: MarkerAtlas, *, first_node: int | None = None) -> list[dict]:
+    """The markers as the glTF's ``extras`` list them (JSON-ready; keys in the README's file contract).
+
+    Each record has the markers file's keys (``name``, ``lps``, ``uv``, ``arc_length_mm``,
+    ``distance_mm``) and ``wall_lps`` (the wall point, LPS mm), ``position`` (it in glTF's frame,
+    metres), ``normal`` (the wall normal into the lumen there, glTF frame), ``atlas_st`` (its
+    ``TEXCOORD_2``: (U / 2, V)) and, with ``first_node``, ``node`` (the index of its glTF node).
+    """
+    rotation = LPS_TO_GLTF / 1e-3
+    records = []
+    for k, marker in enumerate(atlas.markers):
+        record = marker.to_json()
+        record["wall_lps"] = [round(float(c), 4) for c in atlas.wall_points[k]]
+        record["position"] = [round(float(c), 8) for c in LPS_TO_GLTF @ atlas.wall_points[k]]
+        record["normal"] = [round(float(c), 6) for c in rotation @ atlas.frames[k, 1]]
+        record["atlas_st"] = [round(0.5 * float(np.mod(marker.uv[0], 2.0)), 7), round(float(marker.uv[1]), 7)]
+        if first_node is not None:
+            record["node"] = first_node + k
+        records.append(record)
+    return records
+
+
+def _marker_node(atlas: MarkerAtlas, k: int, record: dict):
+    """An empty glTF node at a marker's wall point: local +Y along the normal, +Z along the colon."""
+    import pygltflib as gl
+    from scipy.spatial.transform import Rotation
+
+    rotation = LPS_TO_GLTF / 1e-3
+    axes = rotation @ atlas.frames[k].T  # columns: the node's X, Y, Z in glTF's frame
+    quaternion = Rotation.from_matrix(axes).as_quat()  # (x, y, z, w): glTF's order
+    return gl.Node(
+        name=record["name"],
+        translation=record["position"],
+        rotation=[float(c) for c in quaternion],
+        extras={"colontexture_marker": {key: value for key, value in record.items() if key != "node"}},
+    )
+
+
+def _marker_atlas_notes(atlas: MarkerAtlas, slots: dict[str, int]) -> dict:
+    return {
+        "texture": slots["markers"],
+        "texCoord": 2,
+        "width": int(atlas.image.shape[1]),
+        "height": int(atlas.image.shape[0]),
+        "texel_mm": round(atlas.texel_mm, 4),
+        "radius_mm": atlas.radius_mm,
+        "content": "RGBA: A = the texel's coverage by a marker disc (round on the wall), RGB = colour x A",
+        "layout": "s = U / 2 across (repeat), t = V down (rectum at the top), as normal_map.png",
+    }
+
+
+def write_marker_atlas(atlas: MarkerAtlas, path: str | Path) -> Path:
+    """Write the marker atlas as an RGBA PNG (row 0 = V 0 at the top), atomically."""
+    from .textures import write_png
+
+    return write_png(atlas.image, path)
 
 
 def write_obj(
