@@ -419,3 +419,23 @@ def test_a_bad_markers_file_is_one_error_line_and_nothing_written(tube, tmp_path
         assert result.returncode == 2 and result.stderr.startswith("error:") and fragment in result.stderr
     assert not (tmp_path / "c.obj").exists() and not atlas.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["colon.glb", "m.json"]  # no partial files
+
+
+@pytest.mark.real_data
+def test_real_colon_markers_paint_on_the_wall_and_pass_the_validator(real_colon_result, real_colon, tmp_path):
+    surface = real_colon_result.surface
+    chart = unfold.wall_chart(surface)
+    size = export.marker_atlas_size(surface)
+    path = real_colon["points"]
+    markers = [Marker(f"uv {k}", uv=uv) for k, uv in enumerate([(0.0, 0.5), (1.999, 0.2), (0.7, 0.8), (1.3, 0.05)])]
+    markers += [Marker(f"path {k}", lps=tuple(path[k])) for k in (len(path) // 4, len(path) // 2)]
+    atlas = export.paint_markers(chart, markers, width=size[0], height=size[1])
+    rows, columns = np.nonzero(atlas.coverage)
+    points = unfold.uv_to_lps(chart, texel_uv(rows, columns, size), nearest=True).points
+    nearest = np.min([np.linalg.norm(points - c, axis=1) for c in atlas.wall_points], axis=0)
+    print(f"\nreal colon: {size[0]} x {size[1]} atlas, {rows.size} texels painted, farthest {nearest.max():.3f} mm")
+    assert nearest.max() <= RADIUS + 0.5
+    for centre in atlas.wall_points:  # each disc is there
+        assert np.count_nonzero(np.linalg.norm(points - centre, axis=1) <= RADIUS) > 50
+    out = export.write_glb(surface, tmp_path / "colon.glb", markers=atlas, markers_emissive=True)
+    _validated(out)
