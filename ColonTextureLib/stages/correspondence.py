@@ -181,33 +181,38 @@ def laplace_system(domain: Domain, geometry: ImageGeometry, *, dtype=np.float64)
     """The 7-point anisotropic Laplacian on R \\ C (symmetric positive definite) and its right side.
 
     Each row is ``sum_n w_n (u_p - u_n) = 0`` with ``w = min(h)^2 / h_axis^2``; neighbours on C
-    contribute 0 V and neighbours outside R 10000 V to the right-hand side.
+    contribute 0 V and neighbours outside R 10000 V to the right-hand side. Every row has 7
+    entries: a neighbour that is not an unknown leaves an explicit zero in the diagonal's column,
+    so the matrix is built without compressing 7 N entries (the product is the same; the rows are
+    not canonical, which only pyamg needs: :func:`solve_laplace` sums the duplicates for it).
     """
     count = domain.n_unknown
     unknown = domain.node_flat[:count]
     h = geometry.spacing_zyx
     scale = min(h) ** 2  # keeps the coefficients near 1
     axis_of = (0, 1, 2, 2, 1, 0)
+    rows = np.arange(count, dtype=np.int32)
     columns = np.empty((count, 7), dtype=np.int32)
     values = np.empty((count, 7), dtype=dtype)
     rhs = np.zeros(count, dtype=np.float64)
     diagonal = 0.0
-    slots = (0, 1, 2, 4, 5, 6)  # slot 3 is the diagonal, keeping each row's columns sorted
+    slots = (0, 1, 2, 4, 5, 6)  # slot 3 is the diagonal
     for slot, stride, axis in zip(slots, _face_strides(domain.shape), axis_of):
         weight = scale / h[axis] ** 2
         diagonal += weight
         neighbour = domain.code[unknown + stride]
-        coupled = (neighbour >= 0) & (neighbour < count)
-        columns[:, slot] = np.where(coupled, neighbour, -1)
-        values[:, slot] = -weight
+        uncoupled = (neighbour < 0) | (neighbour >= count)
+        columns[:, slot] = np.where(uncoupled, rows, neighbour)
+        values[:, slot] = np.where(uncoupled, 0.0, -weight)
         outside = (neighbour == _OUTSIDE) | (neighbour >= count)
         rhs[outside] += weight * SURFACE_POTENTIAL
-    columns[:, 3] = np.arange(count, dtype=np.int32)
+    columns[:, 3] = rows
     values[:, 3] = diagonal
-    keep = columns >= 0
-    indptr = np.concatenate([[0], np.cumsum(keep.sum(axis=1), dtype=np.int64)])
-    matrix = sparse.csr_array((values[keep], columns[keep], indptr.astype(np.int32)), shape=(count, count))
-    matrix.has_sorted_indices = True
+    index_type = np.int32 if 7 * count < np.iinfo(np.int32).max else np.int64
+    indptr = np.arange(0, 7 * count + 1, 7, dtype=index_type)
+    matrix = sparse.csr_array(
+        (values.reshape(-1), columns.reshape(-1).astype(index_type, copy=False), indptr), shape=(count, count)
+    )
     return matrix, rhs.astype(dtype)
 
 
@@ -269,8 +274,11 @@ def solve_laplace(
             report(counter[0] / (counter[0] + 100.0))  # iterations to go are unknown: approach 1
 
     if solver == "amg":
+        canonical = matrix.copy()
+        canonical.sum_duplicates()
+        canonical.eliminate_zeros()
         hierarchy = require_pyamg().smoothed_aggregation_solver(
-            matrix,
+            canonical,
             symmetry="symmetric",
             max_coarse=500,
             smooth=("jacobi", {"weighting": "local"}),
