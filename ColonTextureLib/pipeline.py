@@ -577,8 +577,12 @@ def _label_values(mask: np.ndarray) -> list:
     """The distinct nonzero values of a mask (a label map holds several)."""
     if mask.dtype == bool:
         return [1] if mask.any() else []
-    if np.issubdtype(mask.dtype, np.integer) and mask.min() >= 0 and mask.max() < 1 << 16:
-        return [int(v) for v in np.flatnonzero(np.bincount(mask.reshape(-1)))[1:] if v]  # (linear, not a sort)
+    if np.issubdtype(mask.dtype, np.integer) and mask.min() >= 0:
+        high = int(mask.max())
+        if high <= 1:  # a binary mask, the common case: no pass over the values
+            return [1] if high == 1 else []
+        if high < 1 << 16:  # counted over the nonzero voxels only (linear, not a sort)
+            return [int(v) for v in np.flatnonzero(np.bincount(mask[mask != 0]))]
     return [v.item() for v in np.unique(mask) if v != 0]
 
 
@@ -635,7 +639,7 @@ def _prepare(
             "or put both points in one part"
         )
         raise InputError(msg)
-    sizes = np.bincount(labels.reshape(-1))[1:]
+    sizes = np.bincount(labels[lumen], minlength=count + 1)[1:]  # (the lumen's voxels only: a tenth of the box)
     keep = next(iter(component_of.values())) if component_of else int(np.argmax(sizes)) + 1
     warnings = _mask_warnings(mask, label, sizes, keep)
     component = labels == keep

@@ -448,7 +448,7 @@ def eulerian_correspondence(
     order = np.argsort(node_u)
     position = np.empty(count, dtype=np.int32)
     position[order] = np.arange(count, dtype=np.int32)
-    upwind, weights = upwind[order], weights[order]
+    upwind, weights = np.take(upwind, order, axis=0), np.take(weights, order, axis=0)  # (take: 3x a fancy index)
     on_centre = (weights > 0) & (upwind <= -2)
     rows, slots = np.nonzero(on_centre)
     rhs = np.zeros((count, 3))
@@ -458,7 +458,7 @@ def eulerian_correspondence(
     columns[:, :3] = position[np.where(free, upwind, 0)]
     columns[:, 3] = np.arange(count, dtype=np.int32)  # unit diagonal
     values = np.empty((count, 4))
-    values[:, :3] = -weights
+    np.negative(weights, out=values[:, :3])
     values[:, 3] = 1.0
     keep = np.concatenate([free, np.ones((count, 1), dtype=bool)], axis=1)
     del upwind, weights, free, on_centre
@@ -469,7 +469,7 @@ def eulerian_correspondence(
     )
     del columns, values, keep
     phi = spsolve_triangular(matrix, rhs, lower=True, unit_diagonal=True, overwrite_A=True, overwrite_b=True)
-    phi = np.asarray(phi).reshape(count, 3)[position]  # back to node order
+    phi = np.take(np.asarray(phi).reshape(count, 3), position, axis=0)  # back to node order
     phi[isolated] = np.nan
 
     # surface voxels: S and the voxels of R with a face neighbour on S
