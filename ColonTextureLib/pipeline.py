@@ -141,7 +141,7 @@ def run(request: CaseRequest, *, bake: BakeOptions | None = None) -> Result:
     if bake is not None:
         with timer("normal map"):
             baked = bake.bake(textured.surface, textured.prepared.lumen, textured.prepared.geometry)
-    report = _build_report(case, request, textured, segmented, timer.timings)
+    report = _build_report(case, request, textured, segmented, timer.timings, timer.peak_rss_mb)
     if baked is not None:
         report = dataclasses.replace(report, normal_map={**baked.record, "by": "run"})
     return Result(
@@ -474,6 +474,7 @@ def _build_report(
     textured: _Textured,
     segmented: SegmentationResult | None,
     timings: dict,
+    peak_rss_mb: dict,
 ) -> Report:
     """The run's report, in one place, from what the stages returned."""
     centreline, laplace = textured.centreline, textured.laplace
@@ -505,6 +506,7 @@ def _build_report(
         topology=textured.topology,
         repairs=textured.repairs,
         timings_s=dict(timings),
+        peak_rss_mb=dict(peak_rss_mb),
         segmentation=segmentation,
         warnings=[*textured.prepared.warnings, *_centreline_warnings(textured, request.closed)],
         request=request.fingerprint(case.source.sha256, case.mode),

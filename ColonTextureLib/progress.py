@@ -7,12 +7,49 @@ made for the sub-steps of one stage (``parent=``) reports the parent stage's fra
 from __future__ import annotations
 
 import contextlib
+import os
+import threading
 import time
 from collections.abc import Callable, Iterator
 
 from .errors import CancelledError
 
-__all__ = ["Progress", "StageTimer"]
+__all__ = ["Progress", "StageTimer", "resident_mb"]
+
+MEMORY_SAMPLE_S = 0.02  # how often a stage's resident memory is sampled for its peak
+
+
+def resident_mb() -> float | None:
+    """The process's resident memory now (MB), from ``/proc/self/statm``; None where there is none."""
+    try:
+        with open("/proc/self/statm", "rb") as statm:
+            pages = int(statm.read().split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+class _PeakMemory:
+    """Samples :func:`resident_mb` in a daemon thread until :meth:`stop`, which returns the largest seen."""
+
+    def __init__(self) -> None:
+        self.peak = resident_mb()
+        self._done = threading.Event()
+        self._thread = None
+        if self.peak is not None:
+            self._thread = threading.Thread(target=self._sample, name="colontexture-memory", daemon=True)
+            self._thread.start()
+
+    def _sample(self) -> None:
+        while not self._done.wait(MEMORY_SAMPLE_S):
+            self.peak = max(self.peak, resident_mb() or 0.0)
+
+    def stop(self) -> float | None:
+        if self._thread is None:
+            return None
+        self._done.set()
+        self._thread.join()
+        return round(max(self.peak, resident_mb() or 0.0), 1)
 
 Progress = Callable[[str, float], None]
 
@@ -35,6 +72,7 @@ class StageTimer:
         self.cancel = cancel
         self.parent = parent
         self.timings: dict[str, float] = {}
+        self.peak_rss_mb: dict[str, float] = {}  # each stage's largest resident memory (Linux; top-level stages)
 
     def check(self) -> None:
         """Raise :class:`CancelledError` if the cancel callback says so."""
@@ -59,7 +97,13 @@ class StageTimer:
         if self.progress and self.parent is None:
             self.progress(name, 0.0)
         start = time.perf_counter()
-        yield
+        memory = _PeakMemory() if self.parent is None else None
+        try:
+            yield
+        finally:
+            peak = memory.stop() if memory is not None else None
         self.timings[name] = round(time.perf_counter() - start, 3)
+        if peak is not None:
+            self.peak_rss_mb[name] = peak
         if self.progress:
             self.progress(self.parent or name, fraction if self.parent else 1.0)

@@ -15,7 +15,9 @@ Schema, version :data:`REPORT_VERSION` (keys in this order; all lengths in mm, t
   meshed: after the handle cuts)
 - ``centreline_length_mm``, ``centreline_grid_factor``, ``centreline_extension``,
   ``texture_v_repeats``, ``centreline_holonomy_deg``, ``laplace``, ``quality`` (of the map written,
-  after the map repair; the paper's map's counts are ``repairs.map.before``), ``timings_s``
+  after the map repair; the paper's map's counts are ``repairs.map.before``), ``timings_s``,
+  ``peak_rss_mb`` (each stage's largest resident memory of the process, MB; sampled every 20 ms, on
+  Linux; empty elsewhere)
 - ``topology`` of ``colon.vtp``: ``components``, ``euler_characteristic``, ``genus``,
   ``boundary_edges``, ``boundary_loops``, ``non_manifold_edges``, the same ``before_repair`` (the
   mask's surface before the handle cuts) and ``target_genus`` (0, or 1 for a closed loop)
@@ -104,6 +106,7 @@ class Report(Mapping):
     laplace: dict
     quality: dict
     timings_s: dict
+    peak_rss_mb: dict = field(default_factory=dict)
     topology: dict = field(default_factory=dict)
     repairs: dict = field(default_factory=dict)
     segmentation: dict | None = None
