@@ -8,9 +8,11 @@
    the trilinear iso-surface of the mask, what marching cubes triangulates) and lightly smoothed
    ones, with and without the detail gate; and the marching-cubes mesh itself, unsmoothed and
    windowed-sinc smoothed, as an alternative source (its vertex normals against the truth).
-3. The endoscopic render of the bumpy torus (decimation 0.95) against the analytic surface's:
-   mean absolute luminance difference without the map, with the baked map, and with an ideal map
-   (the analytic normals written into the atlas), which bounds what any bake could give.
+3. The endoscopic render of the bumpy torus (decimation 0.95) against the full-resolution surface
+   the bake reads (``normal_map.source_surface``: the fine source's level set with the bake's
+   normals) and against the analytic surface: mean absolute luminance difference without the map,
+   with the baked map, and with an ideal map (the analytic normals written into the atlas), which
+   bounds what any bake could give against the analytic wall.
 
     .venv/bin/python benchmarks/bake.py
 """
@@ -91,7 +93,7 @@ def source_surfaces() -> None:
                              "on": errors["on"][0], "away": errors["away"][0]})  # fmt: skip
                 first = False
             label = f"map, sigma {sigma} mm" + (" (unsmoothed)" if sigma == 0 else "")
-            label += f", gate {gate[0]}-{gate[1]} deg (default)" if gate else ""
+            label += f", gated {gate[0]}-{gate[1]} deg on the broad surface (default)" if gate else ""
             rows.append({"decimation": decimation, "triangles": triangles, "source": label,
                          "on": errors["on"][1], "away": errors["away"][1]})  # fmt: skip
     # the marching-cubes mesh as a source: its own vertex normals against the truth
@@ -120,7 +122,7 @@ def source_surfaces() -> None:
 
 
 def torus_luminance() -> None:
-    from test_normal_map import analytic_actor, endoscopic_luminance
+    from test_normal_map import analytic_actor, endoscopic_luminance, plain_actor
 
     from ColonTextureLib import pipeline
     from ColonTextureLib.outputs import normal_map as nm
@@ -141,21 +143,34 @@ def torus_luminance() -> None:
     ideal = baked.normals.reshape(-1, 3).copy()
     ideal[texel] = np.stack([np.sum(truth * t, 1), np.sum(truth * b, 1), np.sum(truth * n, 1)], axis=1)
     ideal = ideal.reshape(baked.normals.shape)
-    full = analytic_actor(phantom)
+    references = {"full": plain_actor(nm.source_surface(result.lumen, result.lumen_geometry)),
+                  "analytic": analytic_actor(phantom)}  # fmt: skip
     white = np.full((64, 64, 3), 255, np.uint8)
-    totals: dict[str, list] = {}
+    totals: dict[tuple, list] = {}
     for v in (0.2, 0.55, 0.8):
-        reference = endoscopic_luminance(full, result, v)
-        for name, normals in (("no map", None), ("baked map", baked.normals), ("ideal map", ideal)):
-            actor = render.make_actor(result.surface, texture=white, normal_map=normals)
-            image = endoscopic_luminance(actor, result, v)
-            totals.setdefault(name, []).append(np.abs(image - reference).mean())
-    plain = float(np.mean(totals["no map"]))
-    rows = [{"render": name, "difference": float(np.mean(values)), "less": 100 * (1 - np.mean(values) / plain)}
-            for name, values in totals.items()]  # fmt: skip
+        images = {"no map": None, "baked map": baked.normals, "ideal map": ideal}
+        for name, normals in images.items():
+            images[name] = endoscopic_luminance(render.make_actor(result.surface, texture=white, normal_map=normals),
+                                                result, v)  # fmt: skip
+        for reference_name, actor in references.items():
+            reference = endoscopic_luminance(actor, result, v)
+            for name, image in images.items():
+                totals.setdefault((reference_name, name), []).append(np.abs(image - reference).mean())
+            totals.setdefault((reference_name, "(the full-resolution surface itself)"), []).append(
+                np.abs(endoscopic_luminance(references["full"], result, v) - reference).mean()
+            )
+    rows = []
+    for name in ("no map", "baked map", "ideal map", "(the full-resolution surface itself)"):
+        row = {"render": name}
+        for reference_name in references:
+            value, plain = np.mean(totals[reference_name, name]), np.mean(totals[reference_name, "no map"])
+            row[reference_name], row[reference_name + "_less"] = float(value), 100 * (1 - value / plain)
+        rows.append(row)
     print(f"\nBumpy torus ({result.surface.GetNumberOfPolys()} triangles), endoscopic views at V 0.2, 0.55, 0.8: "
-          "mean |luminance - analytic surface's| (0-255)\n")  # fmt: skip
-    print(table(rows, [("render", "decimated mesh with"), ("difference", "mean abs. difference"), ("less", "% less")]))
+          "mean |luminance difference| (0-255) from the full-resolution surface the bake reads and from the "
+          "analytic surface\n")  # fmt: skip
+    print(table(rows, [("render", "decimated mesh with"), ("full", "vs full resolution"), ("full_less", "% less"),
+                       ("analytic", "vs analytic"), ("analytic_less", "% less")]))  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -25,10 +25,12 @@ High-resolution surface
     staircase included (10-15 degrees of normal error on a 0.5 mm tube); the light smoothing
     removes most of the staircase and keeps 1-3 mm bumps (``benchmarks/bake.py``). What is left
     of the staircase is a few degrees of noise, which would make the map worse than the mesh where
-    the wall has no relief, so a **detail gate** decides per texel: where the lumen smoothed
-    coarsely (2 voxels) lies within 1.5 degrees of the mesh's normal there is no relief to restore
-    and the mesh's normal is kept; beyond 4 degrees the source's normal is taken; in between they
-    are blended.
+    the wall has no relief, so a **detail gate** decides per texel: where the lumen smoothed at 2
+    voxels leans within 3 degrees of the lumen smoothed broadly (4 voxels, no staircase left) there
+    is no relief to restore and the broad surface's normal is kept (better than the decimated
+    mesh's on a plain wall); beyond 6 degrees the fine source's normal is taken; in between they
+    are blended. The normal field is a function of position alone: :func:`source_surface` gives
+    the same surface as a mesh with these normals (the render tests' full-resolution reference).
 
 Rays
     From each texel's point on the final mesh, along the interpolated normal in both directions
@@ -54,7 +56,7 @@ import vtk
 from scipy import ndimage
 from vtk.util import numpy_support
 
-from ..arrays import wrap
+from ..arrays import polydata_points, polydata_triangles, wrap
 from ..errors import InputError
 from ..geometry import ImageGeometry
 from . import DEFAULT_MAX_SIZE, DEFAULT_TEXEL_MM, RAY_MM
@@ -75,14 +77,17 @@ __all__ = [
     "rasterise_atlas",
     "read_normal_map",
     "sample_normal_map",
+    "source_surface",
     "write_normal_map",
 ]
 
 NORMAL_MAP_NAME = "normal_map.png"
 RAY_STEP_FRACTION = 0.5  # ray samples every half of the finest voxel spacing (finer than any crossing pair)
 SOURCE_SMOOTHING_VOXELS = 0.75  # Gaussian sigma of the bake's source surface, in voxels (benchmarks/bake.py)
-COARSE_SMOOTHING_VOXELS = 2.0  # ... of the coarse surface that decides where there is relief to restore
-DETAIL_GATE_DEG = (1.5, 4.0)  # coarse surface vs mesh normal: below the first keep the mesh, above the second the map
+COARSE_SMOOTHING_VOXELS = 2.0  # ... of the mid-scale surface that decides where there is relief to restore
+BASE_SMOOTHING_VOXELS = 4.0  # ... of the broad surface whose normal serves where there is none (no staircase left)
+DETAIL_GATE_DEG = (3.0, 6.0)  # mid-scale vs broad normal: below the first the broad normal, above the second the fine
+BASE_FALLBACK_DEG = 30.0  # a broad normal this far from the mesh's is no wall's (a structure thinner than the blur)
 GRADIENT_STEP_VOXELS = 0.25  # central differences of the cubic spline field
 PAD_FRACTION = 0.25  # of the width, wrapped onto each side for the padding's nearest-texel search
 _CHUNK = 131072  # texels per ray batch (bounds the sample arrays to ~100 MB)
@@ -173,8 +178,8 @@ def atlas_size(surface: vtk.vtkPolyData, texel_mm: float, max_size: int = DEFAUL
     >>> import vtk
     >>> from ColonTextureLib.arrays import add_point_array
     >>> mesh = vtk.vtkPolyData()
-    >>> add_point_array(mesh, "CentrelineLengthMM", [100.0], dtype=float, field=True)
-    >>> add_point_array(mesh, "MeanRadiusMM", [10.0], dtype=float, field=True)
+    >>> _ = add_point_array(mesh, "CentrelineLengthMM", [100.0], dtype=float, field=True)
+    >>> _ = add_point_array(mesh, "MeanRadiusMM", [10.0], dtype=float, field=True)
     >>> atlas_size(mesh, 0.5)
     (126, 200)
     """
@@ -422,6 +427,9 @@ def bake_normal_map(
         finest voxel spacing; 0 bakes the unsmoothed (trilinear, marching-cubes) surface.
     source
         Where the lumen came from, for the record.
+    detail_gate_deg
+        (low, high) degrees of the detail gate (:func:`_gate_detail`); None bakes the fine
+        source's normal everywhere.
 
     Returns
     -------
@@ -446,9 +454,8 @@ def bake_normal_map(
     finest = float(min(geometry.spacing))
     smoothing = SOURCE_SMOOTHING_VOXELS * finest if source_smoothing_mm is None else float(source_smoothing_mm)
     step = RAY_STEP_FRACTION * finest
-    lumen_field = _LumenField(lumen, geometry, smoothing)
-    coarse = COARSE_SMOOTHING_VOXELS * finest
-    coarse_field = _LumenField(lumen, geometry, coarse, cubic=False) if detail_gate_deg is not None else None
+    lumen_field, gate_fields = _source_fields(lumen, geometry, smoothing, gated=detail_gate_deg is not None)
+    coarse, base = COARSE_SMOOTHING_VOXELS * finest, BASE_SMOOTHING_VOXELS * finest
     texel, triangle, barycentric = rasterise_atlas(arrays["triangles"], arrays["uv"], width, height, closed=closed)
     tangent_space = np.zeros((texel.size, 3), np.float32)
     tangent_space[:, 2] = 1.0
@@ -463,10 +470,8 @@ def bake_normal_map(
         good = length > 1e-9
         found[np.flatnonzero(found)[~good]] = False
         normal = gradient[good] / length[good, None]
-        if coarse_field is not None:
-            broad = coarse_field.gradient(hit_zyx[:, good])
-            broad /= np.maximum(np.linalg.norm(broad, axis=1, keepdims=True), 1e-12)
-            normal = _gate_detail(normal, broad, n[found], detail_gate_deg)
+        if gate_fields is not None:
+            normal = _gate_detail(normal, hit_zyx[:, good], gate_fields, n[found], detail_gate_deg)
         frame = np.stack([t[found], b[found], n[found]], axis=1)  # (K, 3 axes, 3 components)
         tangent_space[part][found] = np.einsum("kad,kd->ka", frame, normal)
         hits[part] = found
@@ -488,8 +493,12 @@ def bake_normal_map(
         ),
         "source_smoothing_mm": round(smoothing, 4),
         "detail_gate": None
-        if coarse_field is None
-        else {"coarse_smoothing_mm": round(coarse, 4), "degrees": [float(d) for d in detail_gate_deg]},
+        if gate_fields is None
+        else {
+            "coarse_smoothing_mm": round(coarse, 4),
+            "base_smoothing_mm": round(base, 4),
+            "degrees": [float(d) for d in detail_gate_deg],
+        },
         "ray_mm": float(ray_mm),
         "ray_step_mm": round(step, 4),
         "frame": "components along the mesh's Tangents, Bitangents, Normals (into the lumen), re-orthonormalised",
@@ -498,19 +507,122 @@ def bake_normal_map(
     return NormalMap(normals, hit, covered, record)
 
 
-def _gate_detail(normal: np.ndarray, coarse: np.ndarray, mesh_normal: np.ndarray, gate_deg) -> np.ndarray:
-    """The source's normal where the coarse surface shows relief the mesh lacks; the mesh's normal where not.
+def _source_fields(lumen: np.ndarray, geometry: ImageGeometry, smoothing_mm: float, *, gated: bool):
+    """The fine source field and (when ``gated``) the mid-scale and broad fields of the detail gate."""
+    finest = float(min(geometry.spacing))
+    fine = _LumenField(lumen, geometry, smoothing_mm)
+    if not gated:
+        return fine, None
+    return fine, tuple(
+        _LumenField(lumen, geometry, voxels * finest, cubic=False)
+        for voxels in (COARSE_SMOOTHING_VOXELS, BASE_SMOOTHING_VOXELS)
+    )
 
-    What is left of the voxel staircase after the source's light smoothing is a few degrees of
-    noise; where the coarsely smoothed surface (which has no staircase left) lies within
-    ``gate_deg[0]`` of the mesh's normal there is no relief to restore and the mesh's normal is kept,
-    beyond ``gate_deg[1]`` the source's normal is taken whole, and in between they are blended.
+
+def source_surface(
+    lumen: np.ndarray,
+    geometry: ImageGeometry,
+    *,
+    source_smoothing_mm: float | None = None,
+    detail_gate_deg: tuple[float, float] | None = DETAIL_GATE_DEG,
+) -> vtk.vtkPolyData:
+    """The full-resolution surface a bake reads, as a mesh with the normals the bake gives it.
+
+    Flying edges on the fine source field (the 0.5 level set of the lumen smoothed by
+    ``source_smoothing_mm``, triangles about half a voxel), each vertex with the normal
+    :func:`bake_normal_map` takes where a ray hits there (the fine field's gradient, gated against
+    the broad surface), triangles facing into the lumen as ``colon.vtp``'s. What a renderer of
+    the full-resolution surface shows, to compare the normal-mapped decimated mesh with.
+
+    Parameters
+    ----------
+    lumen, geometry
+        ``[z, y, x]`` lumen mask (nonzero inside) and its grid (LPS mm).
+    source_smoothing_mm, detail_gate_deg
+        As :func:`bake_normal_map`'s.
+
+    Returns
+    -------
+    vtk.vtkPolyData
+        Triangles in LPS mm with point ``Normals`` (unit, into the lumen).
     """
+    finest = float(min(geometry.spacing))
+    smoothing = SOURCE_SMOOTHING_VOXELS * finest if source_smoothing_mm is None else float(source_smoothing_mm)
+    fine, gate_fields = _source_fields(lumen, geometry, smoothing, gated=detail_gate_deg is not None)
+    image = vtk.vtkImageData()
+    image.SetDimensions(*fine.values.shape[::-1])
+    image.GetPointData().SetScalars(numpy_support.numpy_to_vtk(fine.values.ravel(), deep=True))
+    contour = vtk.vtkFlyingEdges3D()
+    contour.SetInputData(image)
+    contour.SetValue(0, 0.5)
+    contour.ComputeNormalsOff()
+    contour.ComputeGradientsOff()
+    contour.Update()
+    mesh = contour.GetOutput()
+    xyz = numpy_support.vtk_to_numpy(mesh.GetPoints().GetData()).astype(float)
+    zyx = np.ascontiguousarray(xyz[:, ::-1].T)
+    normals = _unit(fine.gradient(zyx))
+    if gate_fields is not None:
+        normals = _gate_detail(normals, zyx, gate_fields, normals, detail_gate_deg)
+    mesh.GetPoints().SetData(numpy_support.numpy_to_vtk(geometry.zyx_to_lps(zyx.T), deep=True))
+    triangles = polydata_triangles(mesh).astype(np.int64)
+    corners = polydata_points(mesh)[triangles]
+    facing = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    backwards = np.sum(facing * normals[triangles[:, 0]], axis=1) < 0
+    triangles[backwards] = triangles[backwards][:, ::-1]  # front faces into the lumen, as colon.vtp's
+    polys = vtk.vtkCellArray()
+    offsets = numpy_support.numpy_to_vtkIdTypeArray(np.arange(0, triangles.size + 1, 3, dtype=np.int64), deep=True)
+    polys.SetData(offsets, numpy_support.numpy_to_vtkIdTypeArray(triangles.ravel(), deep=True))
+    mesh.SetPolys(polys)
+    array = numpy_support.numpy_to_vtk(normals, deep=True)
+    array.SetName("Normals")
+    mesh.GetPointData().SetNormals(array)
+    return mesh
+
+
+def _unit(vectors: np.ndarray) -> np.ndarray:
+    return vectors / np.maximum(np.linalg.norm(vectors, axis=1, keepdims=True), 1e-12)
+
+
+def _gate_detail(
+    normal: np.ndarray, zyx: np.ndarray, fields: tuple[_LumenField, _LumenField], mesh_normal: np.ndarray, gate_deg
+) -> np.ndarray:
+    """The fine source's normal where the wall has relief, the broad surface's where it has none.
+
+    Parameters
+    ----------
+    normal
+        ``(K, 3)`` unit normals of the fine source at the hits.
+    zyx
+        ``(3, K)`` index coordinates of the hits.
+    fields
+        The mid-scale and the broad lumen fields (:data:`COARSE_SMOOTHING_VOXELS`,
+        :data:`BASE_SMOOTHING_VOXELS`).
+    mesh_normal
+        ``(K, 3)`` the mesh's interpolated normals (only where the broad normal is unusable).
+    gate_deg
+        (low, high) degrees between the mid-scale and the broad normals.
+
+    Returns
+    -------
+    np.ndarray
+        ``(K, 3)`` unit normals.
+
+    What is left of the voxel staircase after the fine source's light smoothing is a few degrees
+    of noise, and the decimated mesh's normal is a degree or two off on a plain wall too; the
+    broad surface (4 voxels of smoothing) has neither, so it serves where there is no relief.
+    Relief is where the mid-scale surface (2 voxels, no staircase left) leans more than
+    ``gate_deg[0]`` from the broad one; beyond ``gate_deg[1]`` the fine normal is taken whole, in
+    between they are blended. Everything here is a function of the position alone, so the normal
+    field does not depend on the mesh baked onto (but where the broad surface is no wall's).
+    """
+    mid, broad = (_unit(f.gradient(zyx)) for f in fields)
+    fallback = np.sum(broad * mesh_normal, axis=1) < np.cos(np.radians(BASE_FALLBACK_DEG))
+    broad[fallback] = mesh_normal[fallback]
     low, high = np.radians(gate_deg[0]), np.radians(gate_deg[1])
-    angle = np.arccos(np.clip(np.sum(coarse * mesh_normal, axis=1), -1.0, 1.0))
+    angle = np.arccos(np.clip(np.sum(mid * broad, axis=1), -1.0, 1.0))
     weight = np.clip((angle - low) / (high - low), 0.0, 1.0)[:, None]
-    blended = (1.0 - weight) * mesh_normal + weight * normal
-    return blended / np.linalg.norm(blended, axis=1, keepdims=True)
+    return _unit((1.0 - weight) * broad + weight * normal)
 
 
 def _fill_atlas(texel, tangent_space, hits, width: int, height: int):
@@ -675,7 +787,7 @@ def bake_run_folder(folder: str | Path, options: BakeOptions | None = None) -> P
     surface = read_polydata(folder / "colon.vtp")
     atlas_size(surface, options.texel_mm, int(options.max_size))  # refuse before reading anything big
     lumen, geometry, source = _run_lumen(folder, report)
-    margin = options.ray_mm + 4.0 * COARSE_SMOOTHING_VOXELS * max(geometry.spacing) + 2.0 * max(geometry.spacing)
+    margin = options.ray_mm + 4.0 * BASE_SMOOTHING_VOXELS * max(geometry.spacing) + 2.0 * max(geometry.spacing)
     lumen, geometry = _crop_to_surface(lumen, geometry, surface, margin)
     baked = options.bake(surface, lumen, geometry, source=source)
     path = write_normal_map(baked, folder / NORMAL_MAP_NAME)

@@ -92,7 +92,7 @@ def test_the_map_restores_the_bumps_the_decimated_mesh_lost(bumpy_tube, engine_t
     )
     assert errors["on"][0] > 10.0  # the decimated mesh lost the relief: the map has work to do
     assert errors["on"][1] <= 0.5 * errors["on"][0]
-    assert errors["away"][1] <= errors["away"][0] + 0.1  # no worse where there is no relief (0.1 deg: sampling)
+    assert errors["away"][1] <= errors["away"][0]  # no worse where there is no relief
     assert baked.record["hit_fraction"] >= 0.999
 
 
@@ -105,7 +105,38 @@ def test_at_the_default_decimation_the_map_still_helps(bumpy_tube):
         f"deg, map {errors['on'][1]:.1f} deg; away mesh {errors['away'][0]:.2f}, map {errors['away'][1]:.2f} deg"
     )
     assert errors["on"][1] < errors["on"][0]
-    assert errors["away"][1] <= errors["away"][0] + 0.1
+    assert errors["away"][1] <= errors["away"][0]
+
+
+def test_the_full_resolution_surface_lies_on_the_wall_with_the_bakes_normals(bumpy_tube, engine_tube):
+    """The reference the render test compares with: the bake's source surface, on the analytic wall."""
+    from vtk.util import numpy_support
+
+    from ColonTextureLib.arrays import polydata_points
+
+    result, baked = engine_tube
+    source = nm.source_surface(result.lumen, result.lumen_geometry)
+    points = polydata_points(source)
+    normals = numpy_support.vtk_to_numpy(source.GetPointData().GetNormals()).astype(float)
+    truth = bumpy_tube.truth
+    rho, theta, s = relief._tube_coordinates(points, truth)
+    wall = (s > 5.0) & (s < truth["length_mm"] - 5.0)
+    radius = relief._relief(theta, s, truth["wall_radius_mm"], relief._bumps_of(truth), None)[0]
+    offset = np.abs(rho - radius)[wall]
+    angle = angles_deg(normals, relief.relief_normals(points, truth))[wall]
+    print(f"\nsource surface: {np.median(offset):.3f} mm from the wall (median; p99 {np.percentile(offset, 99):.3f}), "
+          f"normals {np.median(angle):.2f} deg (median)")  # fmt: skip
+    assert np.median(offset) < 0.1 and np.percentile(offset, 99) < 0.25  # (the voxels are 0.5 mm)
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-5)
+    # the same normal field as the bake's: where the mesh runs through the source, map and source agree
+    from scipy.spatial import cKDTree
+
+    arrays, triangle, barycentric = inside_triangles(result.surface, 20000)
+    where = nm.mesh_frames(arrays, triangle, barycentric)[0]
+    sampled = nm.sample_normal_map(result.surface, baked.normals, triangle, barycentric)
+    distance, nearest = cKDTree(points).query(where)
+    close = distance < 0.1
+    assert close.sum() > 1000 and np.median(angles_deg(sampled, normals[nearest])[close]) < 1.0
 
 
 def test_atlas_layout_and_the_png_round_trip(engine_tube, tmp_path):
@@ -388,8 +419,13 @@ def analytic_surface(phantom, around: int = 1536, across: int = 384) -> vtk.vtkP
 
 def analytic_actor(phantom) -> vtk.vtkActor:
     """The analytic surface, white, lit as :func:`render.make_actor` lights the colon."""
+    return plain_actor(analytic_surface(phantom))
+
+
+def plain_actor(mesh: vtk.vtkPolyData) -> vtk.vtkActor:
+    """A mesh with its own normals, white, lit as :func:`render.make_actor` lights the colon."""
     mapper = vtk.vtkPolyDataMapper()
-    mapper.SetInputData(analytic_surface(phantom))
+    mapper.SetInputData(mesh)
     mapper.ScalarVisibilityOff()
     actor = vtk.vtkActor()
     actor.SetMapper(mapper)
@@ -414,21 +450,38 @@ def endoscopic_luminance(actor, result, v: float) -> np.ndarray:
     return image.astype(float) @ np.array([0.2126, 0.7152, 0.0722])
 
 
+def render_differences(phantom, result, baked, views=(0.2, 0.55, 0.8)) -> dict[str, dict[str, float]]:
+    """Mean |luminance difference| of the decimated mesh's endoscopic renders, with and without the map,
+    from the full-resolution surface the bake reads and from the analytic surface (same camera, light)."""
+    white = np.full((64, 64, 3), 255, np.uint8)
+    references = {
+        "full resolution": plain_actor(nm.source_surface(result.lumen, result.lumen_geometry)),
+        "analytic": analytic_actor(phantom),
+    }
+    totals = {name: {"without": [], "with the map": []} for name in references}
+    for v in views:
+        mapped = {
+            name: endoscopic_luminance(render.make_actor(result.surface, texture=white, normal_map=normals), result, v)
+            for name, normals in (("without", None), ("with the map", baked.normals))
+        }
+        for name, actor in references.items():
+            reference = endoscopic_luminance(actor, result, v)
+            for key, image in mapped.items():
+                totals[name][key].append(np.abs(image - reference).mean())
+    return {name: {key: float(np.mean(values)) for key, values in parts.items()} for name, parts in totals.items()}
+
+
 def test_the_map_brings_the_render_close_to_the_full_resolution_surface(bumpy_torus):
     phantom, result, baked = bumpy_torus
-    white = np.full((64, 64, 3), 255, np.uint8)
-    full = analytic_actor(phantom)
-    differences = {"with the map": [], "without": []}
-    for v in (0.2, 0.55, 0.8):
-        reference = endoscopic_luminance(full, result, v)
-        for name, normals in (("with the map", baked.normals), ("without", None)):
-            actor = render.make_actor(result.surface, texture=white, normal_map=normals)
-            differences[name].append(np.abs(endoscopic_luminance(actor, result, v) - reference).mean())
-    mapped, plain = np.mean(differences["with the map"]), np.mean(differences["without"])
-    print(f"\nmean |luminance - full resolution|: without the map {plain:.2f}, with it {mapped:.2f} "
-          f"({100 * (1 - mapped / plain):.0f} % less)")  # fmt: skip
-    # the issue asks for 60 % less; measured here 20 % (README, known limitations): assert the direction
-    assert mapped < 0.9 * plain
+    differences = render_differences(phantom, result, baked)
+    for name, parts in differences.items():
+        plain, mapped = parts["without"], parts["with the map"]
+        print(f"\nmean |luminance - {name} surface|: without the map {plain:.2f}, with it {mapped:.2f} "
+              f"({100 * (1 - mapped / plain):.0f} % less)")  # fmt: skip
+    full = differences["full resolution"]
+    assert full["with the map"] <= 0.4 * full["without"]  # the issue's bound: at least 60 % less
+    # against the analytic wall the source's own error stays (README, known limitations): the direction
+    assert differences["analytic"]["with the map"] < 0.9 * differences["analytic"]["without"]
 
 
 def test_the_normal_mapped_render_shows_no_seam(bumpy_torus):
