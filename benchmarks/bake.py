@@ -5,9 +5,10 @@
 2. The source surface: on the bumpy tube (0.5 mm, bumps and dimples 1-3 mm high, 1.5-3 mm wide),
    the median angle to the analytic normal at points inside the triangles, on the bumps and away
    from them, for the mesh's own normal and for maps baked from the unsmoothed surface (sigma 0:
-   the trilinear iso-surface of the mask, what marching cubes triangulates) and lightly smoothed
-   ones, with and without the detail gate; and the marching-cubes mesh itself, unsmoothed and
-   windowed-sinc smoothed, as an alternative source (its vertex normals against the truth).
+   the trilinear iso-surface of the mask, what marching cubes triangulates), Gaussian-smoothed
+   ones and the constrained smooth surface (the default), with and without the detail gate; and
+   the marching-cubes mesh itself, unsmoothed and windowed-sinc smoothed, as an alternative source
+   (its vertex normals against the truth).
 3. The endoscopic render of the bumpy torus (decimation 0.95) against the full-resolution surface
    the bake reads (``normal_map.source_surface``: the fine source's level set with the bake's
    normals) and against the analytic surface: mean absolute luminance difference without the map,
@@ -83,7 +84,9 @@ def source_surfaces() -> None:
         result = texture_tube(phantom, decimation)
         triangles = result.surface.GetNumberOfPolys()
         first = True
-        for sigma, gate in ((0.0, None), (0.25, None), (0.375, None), (0.5, None), (0.375, nm.DETAIL_GATE_DEG)):
+        sources = ((0.0, None), (0.25, None), (0.375, None), (0.5, None), (None, None),
+                   (0.375, nm.DETAIL_GATE_DEG), (None, nm.DETAIL_GATE_DEG))  # fmt: skip
+        for sigma, gate in sources:
             baked = nm.bake_normal_map(
                 result.surface, result.lumen, result.lumen_geometry, source_smoothing_mm=sigma, detail_gate_deg=gate
             )
@@ -92,8 +95,10 @@ def source_surfaces() -> None:
                 rows.append({"decimation": decimation, "triangles": triangles, "source": "(the mesh's own normal)",
                              "on": errors["on"][0], "away": errors["away"][0]})  # fmt: skip
                 first = False
-            label = f"map, sigma {sigma} mm" + (" (unsmoothed)" if sigma == 0 else "")
-            label += f", gated {gate[0]}-{gate[1]} deg on the broad surface (default)" if gate else ""
+            label = "map, constrained" if sigma is None else f"map, sigma {sigma} mm"
+            label += " (unsmoothed)" if sigma == 0 else ""
+            label += f", gated {gate[0]}-{gate[1]} deg on the broad surface" if gate else ""
+            label += " (default)" if gate and sigma is None else ""
             rows.append({"decimation": decimation, "triangles": triangles, "source": label,
                          "on": errors["on"][1], "away": errors["away"][1]})  # fmt: skip
     # the marching-cubes mesh as a source: its own vertex normals against the truth

@@ -19,18 +19,20 @@ Texels
     interpolates the exported frame the same way reconstructs ``n = r T + g B + b N``.
 
 High-resolution surface
-    The 0.5 level set of the lumen mask smoothed by a Gaussian of ``source_smoothing_mm`` (an
-    implicit surface, not a mesh; default 0.75 of the finest voxel spacing). With no smoothing it
-    is the trilinear iso-surface of the mask, which is what marching cubes triangulates, voxel
-    staircase included (10-15 degrees of normal error on a 0.5 mm tube); the light smoothing
-    removes most of the staircase and keeps 1-3 mm bumps (``benchmarks/bake.py``). What is left
-    of the staircase is a few degrees of noise, which would make the map worse than the mesh where
-    the wall has no relief, so a **detail gate** decides per texel: where the lumen smoothed at 2
-    voxels leans within 3 degrees of the lumen smoothed broadly (4 voxels, no staircase left) there
-    is no relief to restore and the broad surface's normal is kept (better than the decimated
-    mesh's on a plain wall); beyond 6 degrees the fine source's normal is taken; in between they
-    are blended. The normal field is a function of position alone: :func:`source_surface` gives
-    the same surface as a mesh with these normals (the render tests' full-resolution reference).
+    The lumen mask's **constrained smooth surface** (an implicit surface, not a mesh): the mask's
+    signed distance relaxed by biharmonic flow with every voxel kept on its own side of the
+    surface (:func:`_constrained_field`), so the voxel staircase goes but nothing the mask says
+    is lost and bumps are not rounded; or (``source_smoothing_mm``) the 0.5 level set of the mask
+    smoothed by a Gaussian, which with no smoothing is the trilinear iso-surface marching cubes
+    triangulates, staircase included (10-15 degrees of normal error on a 0.5 mm tube). What is
+    left of the staircase is a few degrees of noise, which would make the map worse than the
+    mesh where the wall has no relief, so a **detail gate** decides per texel: where the lumen
+    smoothed at 2 voxels leans within 3 degrees of the lumen smoothed broadly (4 voxels, no
+    staircase left) there is no relief to restore and the broad surface's normal is kept (better
+    than the decimated mesh's on a plain wall); beyond 6 degrees the fine source's normal is
+    taken; in between they are blended. The normal field is a function of position alone:
+    :func:`source_surface` gives the same surface as a mesh with these normals (the render
+    tests' full-resolution reference). Measured in ``benchmarks/bake.py``.
 
 Rays
     From each texel's point on the final mesh, along the interpolated normal in both directions
@@ -53,7 +55,7 @@ from pathlib import Path
 
 import numpy as np
 import vtk
-from scipy import ndimage
+from scipy import ndimage, sparse
 from vtk.util import numpy_support
 
 from ..arrays import polydata_points, polydata_triangles, wrap
@@ -83,7 +85,10 @@ __all__ = [
 
 NORMAL_MAP_NAME = "normal_map.png"
 RAY_STEP_FRACTION = 0.5  # ray samples every half of the finest voxel spacing (finer than any crossing pair)
-SOURCE_SMOOTHING_VOXELS = 0.75  # Gaussian sigma of the bake's source surface, in voxels (benchmarks/bake.py)
+CONSTRAINED_ITERATIONS = 30  # biharmonic steps of the constrained source surface (benchmarks/bake.py)
+CONSTRAINED_RATE = 0.01  # per step (explicit biharmonic flow on the 7-point Laplacian is stable below 1/72)
+CONSTRAINED_CLIP_VOXELS = 5.0  # the signed distance's reach (beyond the band and the two layers it reads)
+CONSTRAINED_BAND_VOXELS = 2.5  # voxels this near the surface move
 COARSE_SMOOTHING_VOXELS = 2.0  # ... of the mid-scale surface that decides where there is relief to restore
 BASE_SMOOTHING_VOXELS = 4.0  # ... of the broad surface whose normal serves where there is none (no staircase left)
 DETAIL_GATE_DEG = (3.0, 6.0)  # mid-scale vs broad normal: below the first the broad normal, above the second the fine
@@ -317,14 +322,72 @@ def mesh_frames(arrays: dict, triangle: np.ndarray, barycentric: np.ndarray):
     return interpolate(arrays["points"]), t, b, n
 
 
+def _constrained_field(lumen: np.ndarray) -> np.ndarray:
+    """The lumen's constrained smooth surface as a field: 1 deep in the lumen, 0 outside, the surface at 0.5.
+
+    A signed distance (chessboard, in voxels, clipped to :data:`CONSTRAINED_CLIP_VOXELS`; the
+    staircase at the voxel faces) relaxed by :data:`CONSTRAINED_ITERATIONS` steps of biharmonic
+    flow, which flattens the staircase but leaves planes and spheres (whose fields' fourth
+    derivatives vanish) alone, so it neither shrinks bumps nor moves a curved wall; after each
+    step every voxel is put back on its own side (a lumen voxel's field is not below the
+    surface's, a wall voxel's not above), so the surface never leaves what the mask says.
+    Only voxels within :data:`CONSTRAINED_BAND_VOXELS` of the surface move (the others cannot
+    reach it in so few steps).
+    """
+    pad = int(CONSTRAINED_CLIP_VOXELS) + 1  # the padding's outer layer stays clipped: no step leaves the array
+    inside = np.pad(np.asarray(lumen) != 0, pad)
+    phi = ndimage.distance_transform_cdt(inside, metric="chessboard").astype(np.float32)
+    phi -= ndimage.distance_transform_cdt(~inside, metric="chessboard")  # (each is 0 on the other side)
+    phi -= np.where(inside, np.float32(0.5), np.float32(-0.5))  # the surface half way between voxel centres
+    np.clip(phi, -CONSTRAINED_CLIP_VOXELS, CONSTRAINED_CLIP_VOXELS, out=phi)
+    shape = phi.shape
+    phi, inside = phi.ravel(), inside.ravel()
+    # the band, packed: the voxels that move, those whose Laplacian they need (one more voxel out),
+    # and those that Laplacian reads (one more): neighbour tables into the packed values stay in cache
+    reach = np.abs(phi)
+    packed = np.flatnonzero(reach <= CONSTRAINED_BAND_VOXELS + 2.0)
+    where = np.full(phi.size, -1, np.int32)  # (the clipped values beyond the band never change)
+    where[packed] = np.arange(packed.size, dtype=np.int32)
+    strides = np.array([shape[1] * shape[2], shape[2], 1], np.int64)
+    steps = np.concatenate([strides, -strides])
+    ring = np.flatnonzero(reach[packed] <= CONSTRAINED_BAND_VOXELS + 1.0)
+    moving = np.flatnonzero(reach[packed] <= CONSTRAINED_BAND_VOXELS)
+
+    def laplace_rows(at: np.ndarray):
+        """The 7-point Laplacian at packed voxels ``at``, as a sparse matrix over the packed values."""
+        neighbours = np.stack([where[packed[at] + step] for step in steps], axis=1)
+        columns = np.concatenate([at[:, None], neighbours], axis=1)
+        weights = np.tile(np.array([-6.0, 1, 1, 1, 1, 1, 1], np.float32), (at.size, 1))
+        rows = np.repeat(np.arange(at.size, dtype=np.int64), 7)
+        return sparse.csr_matrix((weights.ravel(), (rows, columns.ravel())), shape=(at.size, packed.size))
+
+    ring_laplace, moving_laplace = laplace_rows(ring), laplace_rows(moving)
+    lumen_side = inside[packed[moving]]
+    values = phi[packed]
+    laplacian = np.zeros_like(values)
+    for _ in range(CONSTRAINED_ITERATIONS):
+        laplacian[ring] = ring_laplace @ values
+        moved = values[moving] - np.float32(CONSTRAINED_RATE) * (moving_laplace @ laplacian)
+        values[moving] = np.where(lumen_side, np.maximum(moved, 0.0), np.minimum(moved, 0.0))
+    phi[packed] = values
+    field_ = 0.5 + phi.reshape(shape)[pad:-pad, pad:-pad, pad:-pad] / (2.0 * CONSTRAINED_CLIP_VOXELS)
+    return np.ascontiguousarray(field_, dtype=np.float32)
+
+
 class _LumenField:
     """The lumen mask smoothed by a Gaussian: 1 deep in the lumen, 0 outside; the surface is its 0.5 level."""
 
-    def __init__(self, lumen: np.ndarray, geometry: ImageGeometry, smoothing_mm: float, *, cubic: bool = True) -> None:
+    def __init__(
+        self, lumen: np.ndarray, geometry: ImageGeometry, smoothing_mm: float | None, *, cubic: bool = True
+    ) -> None:
         self.geometry = geometry
-        sigma = smoothing_mm / np.asarray(geometry.spacing_zyx)
-        values = (np.asarray(lumen) != 0).astype(np.float32)
-        self.values = ndimage.gaussian_filter(values, sigma, mode="constant", cval=0.0) if smoothing_mm > 0 else values
+        if smoothing_mm is None:  # the constrained surface
+            self.values = _constrained_field(lumen)
+        else:
+            sigma = smoothing_mm / np.asarray(geometry.spacing_zyx)
+            values = (np.asarray(lumen) != 0).astype(np.float32)
+            smoothed = smoothing_mm > 0
+            self.values = ndimage.gaussian_filter(values, sigma, mode="constant", cval=0.0) if smoothed else values
         # cubic B-spline coefficients: the refined crossing and its gradient are smooth (trilinear ones are not)
         self.order = 3 if cubic else 1
         self.coefficients = (
@@ -423,8 +486,9 @@ def bake_normal_map(
     ray_mm
         How far rays reach either side of the mesh (mm).
     source_smoothing_mm
-        Gaussian sigma of the source surface (mm); default :data:`SOURCE_SMOOTHING_VOXELS` of the
-        finest voxel spacing; 0 bakes the unsmoothed (trilinear, marching-cubes) surface.
+        None (default): the constrained smooth surface of the mask (:func:`_constrained_field`);
+        a number: the mask smoothed by a Gaussian of that sigma (mm) instead, 0 the unsmoothed
+        (trilinear, marching-cubes) surface.
     source
         Where the lumen came from, for the record.
     detail_gate_deg
@@ -452,7 +516,7 @@ def bake_normal_map(
     arrays = _mesh_arrays(surface)
     closed = _is_closed(arrays["triangles"], arrays["uv"][:, 1])
     finest = float(min(geometry.spacing))
-    smoothing = SOURCE_SMOOTHING_VOXELS * finest if source_smoothing_mm is None else float(source_smoothing_mm)
+    smoothing = None if source_smoothing_mm is None else float(source_smoothing_mm)
     step = RAY_STEP_FRACTION * finest
     lumen_field, gate_fields = _source_fields(lumen, geometry, smoothing, gated=detail_gate_deg is not None)
     coarse, base = COARSE_SMOOTHING_VOXELS * finest, BASE_SMOOTHING_VOXELS * finest
@@ -486,12 +550,8 @@ def bake_normal_map(
         "hit_texels": int(hits.sum()),
         "hit_fraction": round(float(hits.mean()) if hits.size else 0.0, 6),
         "no_hit_texels": int(hits.size - hits.sum()),
-        "source_surface": (
-            f"0.5 level set of {source} smoothed by a Gaussian of sigma {smoothing:.3f} mm "
-            f"({'unsmoothed: the marching-cubes surface' if smoothing == 0 else 'the voxel staircase removed'}; "
-            "before the mesh's smoothing and decimation)"
-        ),
-        "source_smoothing_mm": round(smoothing, 4),
+        "source_surface": _source_words(source, smoothing),
+        "source_smoothing_mm": None if smoothing is None else round(smoothing, 4),
         "detail_gate": None
         if gate_fields is None
         else {
@@ -507,9 +567,29 @@ def bake_normal_map(
     return NormalMap(normals, hit, covered, record)
 
 
-def _source_fields(lumen: np.ndarray, geometry: ImageGeometry, smoothing_mm: float, *, gated: bool):
+def _source_words(source: str, smoothing: float | None) -> str:
+    """The source surface in words, for ``report.json``."""
+    if smoothing is None:
+        return (
+            f"0.5 level set of the constrained smooth surface of {source} (its signed distance relaxed by "
+            f"{CONSTRAINED_ITERATIONS} biharmonic steps, every voxel kept on its own side: the voxel staircase "
+            "removed, the detail kept; before the mesh's smoothing and decimation)"
+        )
+    kind = "unsmoothed: the marching-cubes surface" if smoothing == 0 else "the voxel staircase removed"
+    return (
+        f"0.5 level set of {source} smoothed by a Gaussian of sigma {smoothing:.3f} mm "
+        f"({kind}; before the mesh's smoothing and decimation)"
+    )
+
+
+def _source_fields(lumen: np.ndarray, geometry: ImageGeometry, smoothing_mm: float | None, *, gated: bool):
     """The fine source field and (when ``gated``) the mid-scale and broad fields of the detail gate."""
     finest = float(min(geometry.spacing))
+    # wall beyond the grid's edge: the fields there are those of a lumen that ends (the spline's mirrored
+    # edge then mirrors a constant), so a run's tight lumen grid and 'bake DIR''s wider one give one map
+    pad = int(CONSTRAINED_CLIP_VOXELS) + 1
+    lumen = np.pad(np.asarray(lumen) != 0, pad)
+    geometry = geometry.crop([-pad] * 3, np.asarray(lumen.shape) - pad)
     fine = _LumenField(lumen, geometry, smoothing_mm)
     if not gated:
         return fine, None
@@ -528,8 +608,8 @@ def source_surface(
 ) -> vtk.vtkPolyData:
     """The full-resolution surface a bake reads, as a mesh with the normals the bake gives it.
 
-    Flying edges on the fine source field (the 0.5 level set of the lumen smoothed by
-    ``source_smoothing_mm``, triangles about half a voxel), each vertex with the normal
+    Flying edges on the fine source field (its 0.5 level set, triangles about half a voxel;
+    by default the constrained smooth surface), each vertex with the normal
     :func:`bake_normal_map` takes where a ray hits there (the fine field's gradient, gated against
     the broad surface), triangles facing into the lumen as ``colon.vtp``'s. What a renderer of
     the full-resolution surface shows, to compare the normal-mapped decimated mesh with.
@@ -546,8 +626,7 @@ def source_surface(
     vtk.vtkPolyData
         Triangles in LPS mm with point ``Normals`` (unit, into the lumen).
     """
-    finest = float(min(geometry.spacing))
-    smoothing = SOURCE_SMOOTHING_VOXELS * finest if source_smoothing_mm is None else float(source_smoothing_mm)
+    smoothing = None if source_smoothing_mm is None else float(source_smoothing_mm)
     fine, gate_fields = _source_fields(lumen, geometry, smoothing, gated=detail_gate_deg is not None)
     image = vtk.vtkImageData()
     image.SetDimensions(*fine.values.shape[::-1])
@@ -564,7 +643,7 @@ def source_surface(
     normals = _unit(fine.gradient(zyx))
     if gate_fields is not None:
         normals = _gate_detail(normals, zyx, gate_fields, normals, detail_gate_deg)
-    mesh.GetPoints().SetData(numpy_support.numpy_to_vtk(geometry.zyx_to_lps(zyx.T), deep=True))
+    mesh.GetPoints().SetData(numpy_support.numpy_to_vtk(fine.geometry.zyx_to_lps(zyx.T), deep=True))
     triangles = polydata_triangles(mesh).astype(np.int64)
     corners = polydata_points(mesh)[triangles]
     facing = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
