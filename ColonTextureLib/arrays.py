@@ -23,6 +23,8 @@ __all__ = [
     "nearest_voxel_within",
     "polydata_points",
     "polydata_triangles",
+    "unique",
+    "unique_rows",
     "wrap",
 ]
 
@@ -32,9 +34,56 @@ def wrap(difference: np.ndarray, period: float) -> np.ndarray:
     return np.mod(np.asarray(difference) + 0.5 * period, period) - 0.5 * period
 
 
+def unique(
+    values: np.ndarray, *, return_index: bool = False, return_inverse: bool = False, return_counts: bool = False
+):
+    """``np.unique`` of a flattened array, by one sort.
+
+    NumPy 2.4's ``np.unique`` takes 50-100x longer than a sort on millions of distinct integers (6 M
+    int64 keys: 7 s against 0.08 s here); this gives the same sorted values, and ``return_index``
+    (first occurrence), ``return_inverse`` and ``return_counts`` as ``np.unique`` does.
+
+    Examples
+    --------
+    >>> unique(np.array([3, 1, 3, 2]), return_index=True, return_inverse=True, return_counts=True)
+    (array([1, 2, 3]), array([1, 3, 0]), array([2, 0, 2, 1]), array([1, 1, 2]))
+    """
+    values = np.asarray(values).reshape(-1)
+    extras = return_index or return_inverse
+    order = np.argsort(values, kind="stable") if extras else None
+    ordered = values[order] if extras else np.sort(values)
+    starts = np.ones(ordered.size, dtype=bool)
+    if ordered.size:
+        starts[1:] = ordered[1:] != ordered[:-1]
+        if np.issubdtype(ordered.dtype, np.floating):  # NaNs collapse into one, as np.unique does
+            nan = np.isnan(ordered)
+            starts[1:] &= ~(nan[1:] & nan[:-1])
+    result = [ordered[starts]]
+    if return_index:
+        result.append(order[starts])
+    if return_inverse:
+        inverse = np.empty(values.size, dtype=np.intp)
+        inverse[order] = np.cumsum(starts) - 1
+        result.append(inverse)
+    if return_counts:
+        result.append(np.diff(np.append(np.flatnonzero(starts), ordered.size)))
+    return result[0] if len(result) == 1 else tuple(result)
+
+
+def unique_rows(pairs: np.ndarray, *, return_counts: bool = False):
+    """``np.unique(pairs, axis=0)`` for ``(N, 2)`` non-negative integers: one int64 key per row and
+    :func:`unique` (sorting rows as records is many times slower); the same rows in the same order."""
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    base = int(pairs.max()) + 1 if pairs.size else 1
+    found = unique(pairs[:, 0] * base + pairs[:, 1], return_counts=return_counts)
+    keys, counts = found if return_counts else (found, None)
+    rows = np.stack([keys // base, keys % base], axis=1)
+    return (rows, counts) if return_counts else rows
+
+
 def looks_binary(array: np.ndarray) -> bool:
     """A segmentation rather than a CT: at most two values, none negative (a sample of the slices)."""
-    values = np.unique(np.asarray(array)[:: max(1, array.shape[0] // 16)])
+    values = unique(np.asarray(array)[:: max(1, array.shape[0] // 16)])
     return values.size <= 2 and values.min() >= 0
 
 

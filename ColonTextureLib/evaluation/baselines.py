@@ -20,6 +20,7 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
+from ..arrays import unique, unique_rows
 from ..stages.correspondence import require_pyamg
 from ..stages.tcoords import u_from_frame
 
@@ -77,14 +78,14 @@ def _cotangent_laplacian(points: np.ndarray, triangles: np.ndarray) -> sparse.cs
 
 def _boundary_loops(triangles: np.ndarray, count: int) -> list[np.ndarray]:
     edges = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
-    unique, uses = np.unique(edges, axis=0, return_counts=True)
-    boundary = unique[uses == 1]
+    distinct, uses = unique_rows(edges, return_counts=True)
+    boundary = distinct[uses == 1]
     if boundary.size == 0:
         return []
     graph = sparse.coo_array((np.ones(len(boundary)), (boundary[:, 0], boundary[:, 1])), shape=(count, count))
     _, labels = connected_components(graph, directed=False)
-    vertices = np.unique(boundary)
-    return [vertices[labels[vertices] == label] for label in np.unique(labels[vertices])]
+    vertices = unique(boundary)
+    return [vertices[labels[vertices] == label] for label in unique(labels[vertices])]
 
 
 def harmonic_tcoords(points: np.ndarray, triangles: np.ndarray, centreline) -> HarmonicResult:
@@ -116,18 +117,17 @@ def harmonic_tcoords(points: np.ndarray, triangles: np.ndarray, centreline) -> H
         shape=(count, count),
     )
     _, labels = connected_components(graph, directed=False)
-    used = np.unique(kept_triangles)
+    used = unique(kept_triangles)
     if used.size == 0:
         msg = "not applicable: nothing is left after cutting the end caps"
         raise NotApplicableError(msg)
     largest = np.bincount(labels[used]).argmax()
     kept_triangles = kept_triangles[labels[kept_triangles[:, 0]] == largest]
-    used = np.unique(kept_triangles)
-    edges = np.unique(
+    used = unique(kept_triangles)
+    edges = unique_rows(
         np.sort(
             np.concatenate([kept_triangles[:, [0, 1]], kept_triangles[:, [1, 2]], kept_triangles[:, [2, 0]]]), axis=1
-        ),
-        axis=0,
+        )
     )
     euler = len(used) - len(edges) + len(kept_triangles)
     loops = _boundary_loops(kept_triangles, count)

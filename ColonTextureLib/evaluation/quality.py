@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..arrays import wrap
+from ..arrays import unique, unique_rows, wrap
 
 __all__ = [
     "TEAR_FACTOR",
@@ -104,7 +104,7 @@ def mesh_edges(triangles: np.ndarray) -> np.ndarray:
     """Unique undirected edges ``(E, 2)`` of a triangle mesh."""
     edges = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
     edges.sort(axis=1)
-    return np.unique(edges, axis=0)
+    return unique_rows(edges)
 
 
 def tear_edges(
@@ -278,19 +278,19 @@ def surface_topology(triangles: np.ndarray, vertex_count: int | None = None) -> 
     from scipy.sparse.csgraph import connected_components
 
     triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
-    used = np.unique(triangles)
+    used = unique(triangles)
     count = int(vertex_count if vertex_count is not None else (used.max() + 1 if used.size else 0))
     half = np.sort(triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    edges, multiplicity = np.unique(half, axis=0, return_counts=True)
+    edges, multiplicity = unique_rows(half, return_counts=True)
     graph = sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(count, count))
     _, labels = connected_components(graph, directed=False)
-    components = int(np.unique(labels[used]).size)
+    components = int(unique(labels[used]).size)
     boundary = edges[multiplicity == 1]
     loops = 0
     if boundary.size:
         loop_graph = sparse.coo_matrix((np.ones(len(boundary)), (boundary[:, 0], boundary[:, 1])), shape=(count, count))
         _, loop_labels = connected_components(loop_graph, directed=False)
-        loops = int(np.unique(loop_labels[np.unique(boundary)]).size)
+        loops = int(unique(loop_labels[unique(boundary)]).size)
     euler = int(used.size - len(edges) + len(triangles))
     return {
         "components": components,

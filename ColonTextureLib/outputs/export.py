@@ -57,7 +57,7 @@ import numpy as np
 import vtk
 from vtk.util import numpy_support
 
-from ..arrays import wrap
+from ..arrays import unique, wrap
 from ..errors import InputError
 from ..io import atomic_file
 from ..markers import MARKER_RADIUS_MM, Marker
@@ -242,7 +242,7 @@ def _gltf_atlas_vertex_data(
     unwrapped = corner_u[:, :1] + wrap(corner_u - corner_u[:, :1], 2.0)  # as the bake unwrapped them
     unwrapped += np.where(unwrapped.min(axis=1, keepdims=True) < 0.0, 2.0, 0.0)
     shifted = unwrapped >= 2.0  # the corners past the cut of the triangles across it, given U + 2
-    copies, inverse = np.unique(triangles[shifted], return_inverse=True)
+    copies, inverse = unique(triangles[shifted], return_inverse=True)
     corners = triangles.copy()
     corners[shifted] = len(u) + inverse.reshape(-1)
     source = np.concatenate([np.arange(len(u)), copies])  # each output vertex's mesh vertex

@@ -58,7 +58,7 @@ import vtk
 from scipy import ndimage, sparse
 from vtk.util import numpy_support
 
-from ..arrays import polydata_points, polydata_triangles, wrap
+from ..arrays import polydata_points, polydata_triangles, unique, wrap
 from ..errors import InputError
 from ..geometry import ImageGeometry
 from . import DEFAULT_MAX_SIZE, DEFAULT_TEXEL_MM, RAY_MM
@@ -296,7 +296,7 @@ def rasterise_atlas(
         weights.append(np.stack([b0[inside], b1[inside], b2[inside]], axis=1))
     if not texels:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3))
-    texel, first = np.unique(np.concatenate(texels), return_index=True)  # a shared edge's texels once
+    texel, first = unique(np.concatenate(texels), return_index=True)  # a shared edge's texels once
     return texel, np.concatenate(owners)[first], np.clip(np.concatenate(weights)[first], 0.0, 1.0)
 
 

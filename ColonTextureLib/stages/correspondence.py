@@ -23,6 +23,7 @@ import SimpleITK as sitk
 from scipy import ndimage, sparse
 from scipy.sparse.linalg import cg, spsolve_triangular
 
+from ..arrays import unique
 from ..errors import InputError
 from ..geometry import ImageGeometry
 from .centreline import Centreline
@@ -75,7 +76,7 @@ def voxelise_centreline(
     position, _, _ = centreline.frame_at(s)
     zyx = np.rint(geometry.lps_to_zyx(position)).astype(np.int64)
     inside = np.all((zyx >= 0) & (zyx < np.asarray(lumen.shape)[None, :]), axis=1)
-    flat = np.unique(np.ravel_multi_index(tuple(zyx[inside].T), lumen.shape))
+    flat = unique(np.ravel_multi_index(tuple(zyx[inside].T), lumen.shape))
     flat = flat[lumen.reshape(-1)[flat] != 0]
     if flat.size == 0:
         msg = "the centreline does not pass through the lumen"
@@ -469,7 +470,8 @@ def eulerian_correspondence(
     )
     del columns, values, keep
     phi = spsolve_triangular(matrix, rhs, lower=True, unit_diagonal=True, overwrite_A=True, overwrite_b=True)
-    phi = np.take(np.asarray(phi).reshape(count, 3), position, axis=0)  # back to node order
+    phi = np.asarray(phi).reshape(count, 3)
+    phi = np.stack([np.take(phi[:, k], position) for k in range(3)], axis=1)  # node order (by column: phi is F-ordered)
     phi[isolated] = np.nan
 
     # surface voxels: S and the voxels of R with a face neighbour on S

@@ -26,7 +26,7 @@ import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
 
-from ..arrays import boundary_voxels, dilate, erode, fill_holes, looks_binary, nearest_voxel_within
+from ..arrays import boundary_voxels, dilate, erode, fill_holes, looks_binary, nearest_voxel_within, unique
 from ..errors import CancelledError, InputError
 from ..geometry import ImageGeometry, downsample_mask
 from ..parameters import param
@@ -147,7 +147,7 @@ def _outside_and_body(ct: np.ndarray, geometry: ImageGeometry, threshold: float)
     loose = ct < threshold
     coarse, _ = downsample_mask(loose, geometry, factor=factor)
     labels, _ = ndimage.label(coarse)
-    border = np.unique(
+    border = unique(
         np.concatenate([labels[[0, -1]].ravel(), labels[:, [0, -1]].ravel(), labels[:, :, [0, -1]].ravel()])
     )
     outside_coarse = np.isin(labels, border[border > 0])
@@ -463,7 +463,7 @@ def _select_colon(
         else:  # a point in fluid: that fluid region, and the air resting on it
             region = fluid_labels == fluid_labels[voxel]
             chosen_fluid.add(int(fluid_labels[voxel]))
-            touching = np.unique(air_labels[dilate(region) & gaseous])
+            touching = unique(air_labels[dilate(region) & gaseous])
             chosen_air.update(int(t) for t in touching if t)
     if not points:
         sizes = np.bincount(air_labels[air].reshape(-1))  # by air volume: dense tissue must not win
@@ -481,7 +481,7 @@ def _select_colon(
         # one voxel further, and then only the surface rule can take it (a vessel behind the wall
         # has little of its surface there)
         around_air = dilate(near_air, cube=True)
-        touching = np.unique(fluid_labels[around_air & fluid])
+        touching = unique(fluid_labels[around_air & fluid])
         touching = [int(t) for t in touching if t and t not in decided and t not in kept]
         if not touching:
             break
@@ -510,7 +510,7 @@ def _select_colon(
         # the air resting on the pools just joined (beyond a drowned stretch, between two pools)
         pooled = np.isin(fluid_labels, sorted(kept))
         above = _shift_against_gravity(pooled, gravity.axis, gravity.sign, reach)
-        resting = np.unique(air_labels[above & gaseous & ~colon_air])
+        resting = unique(air_labels[above & gaseous & ~colon_air])
         resting = [int(t) for t in resting if t]
         if resting:
             chosen_air.update(resting)

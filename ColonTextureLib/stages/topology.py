@@ -30,6 +30,7 @@ import numpy as np
 from scipy import ndimage, sparse
 from scipy.sparse.csgraph import connected_components
 
+from ..arrays import unique
 from ..geometry import ImageGeometry
 
 __all__ = [
@@ -156,7 +157,7 @@ def find_contacts(
     del lookup
     a, b = np.concatenate(firsts), np.concatenate(seconds)
     s = np.full(voxel_flat.size, np.nan)
-    involved = np.unique(np.concatenate([a, b]))
+    involved = unique(np.concatenate([a, b]))
     finite = involved[np.isfinite(voxel_phi[involved]).all(axis=1)]
     s[finite] = centreline.locate(voxel_phi[finite])
     jump = np.abs(s[a] - s[b])
@@ -164,7 +165,7 @@ def find_contacts(
         jump = np.minimum(jump, centreline.length - jump)
     local = np.maximum(np.interp(s[a], profile[:, 0], profile[:, 1]), np.interp(s[b], profile[:, 0], profile[:, 1]))
     contact = (jump > min_jump_mm) & (jump > radius_factor * local)
-    chosen = np.unique(np.concatenate([a[contact], b[contact]]))
+    chosen = unique(np.concatenate([a[contact], b[contact]]))
     order = np.argsort(voxel_flat[chosen])
     return voxel_flat[chosen][order], s[chosen][order]
 
