@@ -293,13 +293,16 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
         prepared = _prepare(mask, geometry, request.rectum, request.caecum, parameters, label=request.label)
         grid = prepared.geometry
         uncut = prepared.lumen
+    # the surface of this lumen, meshed on the second core while the centreline and Laplace run on
+    # the first; it is the surface when no cut changes the lumen, else the cut lumen is meshed again
+    meshed = _Background(_mesh, uncut, grid, parameters)
 
     with timer("centreline"):
         traced = _trace_centreline(prepared, closed, parameters, cut_shortcuts=repair_handles)
         lumen = prepared.lumen  # the shortcut cuts' lumen
-    # the surface of this lumen, meshed on the second core while Laplace runs on the first; it is
-    # the surface when the handle repair cuts nothing, else the cut lumen is meshed again
-    meshed = _Background(_mesh, lumen, grid, parameters)
+        if lumen is not uncut:
+            meshed.wait()
+            meshed = _Background(_mesh, lumen, grid, parameters)
     meshed_lumen = lumen
 
     with timer("laplace"):
