@@ -438,6 +438,12 @@ def _cut_contacts(prepared, traced, domain, correspondence, centre_lps, handles:
         centreline.locate(phi), np.linalg.norm(correspondence.surface_lps[known] - phi, axis=1), centreline.length
     )
     n = domain.n_unknown
+
+    def index_of(flat: np.ndarray) -> np.ndarray:
+        """Position in the voxel list below (unknowns, then centreline voxels) from the domain's codes."""
+        code = domain.code[flat]
+        return np.where((code >= 0) & (code < n), code, np.where(code <= -2, n - 2 - code, -1))
+
     flat, s_mm = topology_stage.find_contacts(
         domain.shape,
         np.concatenate([domain.node_flat[:n], domain.centre_flat]),
@@ -446,6 +452,7 @@ def _cut_contacts(prepared, traced, domain, correspondence, centre_lps, handles:
         profile,
         radius_factor=parameters.contact_radius_factor,
         min_jump_mm=parameters.contact_min_jump_mm,
+        index_of=index_of,
     )
     if flat.size == 0:
         correspondence.node_phi = None

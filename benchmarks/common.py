@@ -16,9 +16,18 @@ print(_json.dumps({'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_ma
 """
 
 
-def run_child(code: str) -> dict:
-    """Run ``code`` in a fresh Python (so peak memory is the case's own); it sets ``RESULT``, a dict."""
-    completed = subprocess.run([sys.executable, "-c", code + _REPORT], capture_output=True, text=True, cwd=REPO)
+def run_child(code: str, *, python: str | None = None) -> dict:
+    """Run ``code`` in a fresh Python (so peak memory is the case's own); it sets ``RESULT``, a dict.
+
+    ``python``: another interpreter (a Slicer release's venv); the checkout is put first on its path.
+    """
+    env = None
+    if python is not None:
+        import os
+
+        env = {**os.environ, "PYTHONPATH": str(REPO)}
+    command = [python or sys.executable, "-c", code + _REPORT]
+    completed = subprocess.run(command, capture_output=True, text=True, cwd=REPO, env=env)
     if completed.returncode != 0:
         raise RuntimeError(completed.stderr[-3000:])
     return json.loads(completed.stdout.strip().splitlines()[-1])
@@ -64,3 +73,32 @@ def phantom_and_real_results(*, torus: bool = False):
     mask, geometry = io.image_to_array(io.read_image(folder / "mask.nrrd"))
     caecum = points[(landmarks["ICVc"] + landmarks["AO"]) // 2]
     yield "real colon", pipeline.texture_mask(mask, geometry, rectum=points[0], caecum=caecum)
+
+
+def real_colon_resampled(spacing_mm: float) -> Path:
+    """The shared colon mask resampled to ``spacing_mm`` isotropic, cached in the temp folder.
+
+    The mask's signed distance map is interpolated linearly and cut at 0, so the finer lumen follows the
+    voxel surface's smooth interpolation instead of repeating its staircase (about 8 M lumen voxels at
+    0.4 mm: the size of a real insufflated colon on a fine scan).
+    """
+    import tempfile
+
+    import SimpleITK as sitk
+
+    target = Path(tempfile.gettempdir()) / f"colontexture-benchmark-real-colon-{spacing_mm:g}mm.nrrd"
+    if target.is_file():
+        return target
+    mask = sitk.ReadImage(str(SHARED / "data" / "gca-edin-00090" / "mask.nrrd")) != 0
+    distance = sitk.SignedMaurerDistanceMap(mask, insideIsPositive=False, squaredDistance=False, useImageSpacing=True)
+    size = [round(n * s / spacing_mm) for n, s in zip(mask.GetSize(), mask.GetSpacing())]
+    origin = mask.TransformContinuousIndexToPhysicalPoint([-0.5 + 0.5 * spacing_mm / s for s in mask.GetSpacing()])
+    resampled = sitk.Resample(
+        sitk.Cast(distance, sitk.sitkFloat32), size, sitk.Transform(), sitk.sitkLinear, origin,
+        [spacing_mm] * 3, mask.GetDirection(), 1e3, sitk.sitkFloat32,
+    )  # fmt: skip
+    lumen = sitk.Cast(resampled < 0, sitk.sitkUInt8)
+    partial = target.with_suffix(".partial.nrrd")
+    sitk.WriteImage(lumen, str(partial), useCompression=True)
+    partial.replace(target)
+    return target

@@ -1,12 +1,20 @@
-"""Per-stage time and peak memory of the mask pipeline (issue 2 performance targets).
+"""Per-stage time and peak memory of the mask pipeline (issue 14's targets), and how it scales.
 
-Cases: the torus at 0.5 mm, the real colon mask in ../shared/data/gca-edin-00090 (with the handle
-repair, the default, and with --keep-handles: issue 11's time bound is 1.3 x), and a
-synthetic insufflated-colon lumen of about 8 million voxels at 0.8 x 0.8 x 0.7 mm. Each case runs
-in its own process; phantom generation and file reading are not counted in the pipeline time.
+Cases: the torus at 0.5 mm; the real colon mask in ../shared/data/gca-edin-00090 (with the handle
+repair, the default, and with --keep-handles: issue 11's time bound is 1.3 x); the same colon
+resampled to 0.4 mm isotropic (about 7 M lumen voxels, a real colon at the size of a fine scan);
+the synthetic insufflated-colon lumen of about 8 million voxels at 0.8 x 0.8 x 0.7 mm; and the
+same lumen on coarser grids (1, 2 and 4 M voxels) for the scaling. Each case runs in its own
+process; phantom generation and file reading are not counted in the pipeline time.
 
-    .venv/bin/python benchmarks/core.py            # all cases
-    .venv/bin/python benchmarks/core.py torus      # one case
+    .venv/bin/python benchmarks/core.py                      # all cases
+    .venv/bin/python benchmarks/core.py torus                # cases whose name holds "torus"
+    .venv/bin/python benchmarks/core.py --plot docs/scaling.png lumen   # the scaling series and its plot
+    .venv/bin/python benchmarks/core.py --slicer 5.8 lumen   # under Slicer 5.8's Python and packages
+
+``--slicer 5.X`` builds (or reuses) the venv of that release's bundled packages the way
+``Testing/Python/test_slicer_releases.py`` does (scipy 1.13.1 and no pyamg for 5.8) and runs the
+cases there; ``--python PY`` runs them under any other interpreter.
 """
 
 from __future__ import annotations
@@ -15,7 +23,9 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import SHARED, run_child, table
+from pathlib import Path
+
+from common import REPO, SHARED, run_child, table
 
 CASES = {
     "torus 0.5 mm": """
@@ -39,6 +49,15 @@ mask, g = io.image_to_array(io.read_image('{SHARED}/data/gca-edin-00090/mask.nrr
 r = pipeline.texture_mask(mask, g, rectum=pts[0], caecum=pts[(lm['ICVc'] + lm['AO']) // 2],
                           parameters=pipeline.Parameters(keep_handles=True))
 """,
+    "real colon at 0.4 mm": f"""
+import json, sys, numpy as np
+sys.path.insert(0, 'benchmarks')
+from common import real_colon_resampled
+from ColonTextureLib import io, pipeline
+d = json.load(open('{SHARED}/data/gca-edin-00090/path.json')); pts = np.array(d['points']); lm = d['landmarks']
+mask, g = io.image_to_array(io.read_image(real_colon_resampled(0.4)))
+r = pipeline.texture_mask(mask, g, rectum=pts[0], caecum=pts[(lm['ICVc'] + lm['AO']) // 2])
+""",
     "8M-voxel lumen": """
 from ColonTextureLib.synthetic import phantoms
 from ColonTextureLib import pipeline
@@ -46,6 +65,15 @@ p = phantoms.colon_frame_phantom()
 r = pipeline.texture_mask(p.mask, p.geometry, rectum=p.truth['rectum_lps'], caecum=p.truth['caecum_lps'])
 """,
 }
+BASE_SPACING = (0.8, 0.8, 0.7)  # the 8M-voxel lumen's grid
+for _millions in (4, 2, 1):  # the same lumen on coarser grids: voxels scale as 1 / spacing^3
+    _factor = (8 / _millions) ** (1 / 3)
+    CASES[f"{_millions}M-voxel lumen"] = f"""
+from ColonTextureLib.synthetic import phantoms
+from ColonTextureLib import pipeline
+p = phantoms.colon_frame_phantom(spacing={tuple(round(s * _factor, 4) for s in BASE_SPACING)})
+r = pipeline.texture_mask(p.mask, p.geometry, rectum=p.truth['rectum_lps'], caecum=p.truth['caecum_lps'])
+"""
 SUFFIX = """
 import numpy as np
 from scipy.spatial import cKDTree
@@ -69,7 +97,15 @@ def pipeline_stages() -> tuple[str, ...]:
     return STAGES
 
 
-def main(selected: list[str]) -> None:
+def slicer_python(release: str) -> str:
+    """The Python of a Slicer release's venv, built as the release tests build it."""
+    sys.path.insert(0, str(REPO / "Testing" / "Python"))
+    from test_slicer_releases import release_venv
+
+    return str(release_venv(release) / "bin" / "python")
+
+
+def main(selected: list[str], *, python: str | None = None, plot: str | None = None) -> None:
     rows = []
     for name, code in CASES.items():
         if selected and not any(s in name for s in selected):
@@ -77,15 +113,19 @@ def main(selected: list[str]) -> None:
         if "real" in name and not (SHARED / "data" / "gca-edin-00090").is_dir():
             print(f"skipping {name}: ../shared is absent")
             continue
-        result = run_child(code + SUFFIX)
+        result = run_child(code + SUFFIX, python=python)
         rows.append({"case": name, **result, "peak_gb": result["peak_rss_mb"] / 1024})
         print(f"{name}: {result['total_s']:.1f} s, peak {result['peak_rss_mb'] / 1024:.2f} GB", flush=True)
+    stages = pipeline_stages()
+    for row in rows:
+        row["s_per_million"] = row["total_s"] / (row["voxels"] / 1e6)
+        for stage in stages:
+            row[f"{stage}_share"] = f"{100 * row.get(f'{stage}_s', 0.0) / row['total_s']:.0f} %"
     columns = [("case", "case"), ("voxels", "lumen voxels"), ("triangles", "triangles")]
-    columns += [
-        (f"{s}_s", s) for s in pipeline_stages()
-    ]
+    columns += [(f"{s}_s", s) for s in stages]
     columns += [
         ("total_s", "total s"),
+        ("s_per_million", "s per M voxels"),
         ("peak_gb", "peak GB"),
         ("grid", "centreline grid"),
         ("centreline_error_mm", "centreline error mm"),
@@ -94,7 +134,54 @@ def main(selected: list[str]) -> None:
     ]
     print()
     print(table(rows, columns))
+    print()
+    print("Share of each stage in the total:")
+    print()
+    print(table(rows, [("case", "case"), *((f"{s}_share", s) for s in stages)]))
+    series = sorted((r for r in rows if r["case"].endswith("M-voxel lumen")), key=lambda r: r["voxels"])
+    if len(series) >= 2:
+        ratio = series[-1]["s_per_million"] / series[0]["s_per_million"]
+        print(f"\nseconds per million voxels: {series[-1]['s_per_million']:.2f} at {series[-1]['voxels'] / 1e6:.1f} M, "
+              f"{series[0]['s_per_million']:.2f} at {series[0]['voxels'] / 1e6:.1f} M ({ratio:.2f} x)")  # fmt: skip
+    if plot and series:
+        _plot(series, stages, plot)
+
+
+def _plot(series: list[dict], stages, path: str) -> None:
+    """Total and per-stage seconds against lumen voxels (stacked), written to ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    voxels = [r["voxels"] / 1e6 for r in series]
+    figure, axes = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    bottom = [0.0] * len(series)
+    for stage in stages:
+        values = [r.get(f"{stage}_s", 0.0) for r in series]
+        axes.fill_between(voxels, bottom, [b + v for b, v in zip(bottom, values)], label=stage, alpha=0.8, step=None)
+        bottom = [b + v for b, v in zip(bottom, values)]
+    axes.plot(voxels, bottom, "k.-", label="total")
+    axes.set_xlabel("lumen voxels (millions)")
+    axes.set_ylabel("seconds (2 cores)")
+    axes.set_title("Mask -> colon.vtp: time against lumen size (stages stacked)")
+    axes.set_xlim(0, max(voxels) * 1.05)
+    axes.set_ylim(0, max(bottom) * 1.1)
+    axes.legend(fontsize=7, ncol=2, loc="upper left")
+    figure.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path)
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("cases", nargs="*", help="run the cases whose names hold one of these")
+    parser.add_argument("--python", help="run the cases under this interpreter")
+    parser.add_argument("--slicer", choices=["5.8", "5.10", "5.12"], help="run under this Slicer release's packages")
+    parser.add_argument("--plot", help="write the scaling plot of the N-M-voxel lumens to this PNG")
+    arguments = parser.parse_args()
+    interpreter = slicer_python(arguments.slicer) if arguments.slicer else arguments.python
+    main(arguments.cases, python=interpreter, plot=arguments.plot)

@@ -107,6 +107,7 @@ def find_contacts(
     radius_factor: float = 3.0,
     min_jump_mm: float = 20.0,
     prefilter_mm: float = 2.0,
+    index_of=None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Lumen voxels whose 26-neighbours correspond to centreline points far apart along the centreline.
 
@@ -126,6 +127,10 @@ def find_contacts(
     prefilter_mm
         Pairs whose correspondences are closer than this in space are not located on the
         centreline (neighbours within one stretch map a fraction of a millimetre apart).
+    index_of
+        ``index_of(flat)``: the position in ``voxel_flat`` of each grid voxel ``flat``, -1 where it
+        is not one of them. By default a grid-sized lookup table is made; a caller that already
+        numbers the voxels on the grid (the Laplace domain) passes its own and saves that memory.
 
     Returns
     -------
@@ -133,16 +138,19 @@ def find_contacts(
         Sorted flat indices of the voxels to remove, and their correspondences' arc lengths.
     """
     voxel_flat = np.asarray(voxel_flat, dtype=np.int64)
-    index_type = np.int32 if voxel_flat.size < np.iinfo(np.int32).max else np.int64
-    lookup = np.full(int(np.prod(shape)), -1, dtype=index_type)
-    lookup[voxel_flat] = np.arange(voxel_flat.size, dtype=index_type)
+    lookup = None
+    if index_of is None:
+        index_type = np.int32 if voxel_flat.size < np.iinfo(np.int32).max else np.int64
+        lookup = np.full(int(np.prod(shape)), -1, dtype=index_type)
+        lookup[voxel_flat] = np.arange(voxel_flat.size, dtype=index_type)
+        index_of = lookup.__getitem__
     # one contiguous float32 array per axis: the (N, 3) gathers and the row norms were the cost
     components = [np.ascontiguousarray(voxel_phi[:, k], dtype=np.float32) for k in range(3)]
     limit = np.float32(prefilter_mm**2)
     forward, _ = _steps(shape)
     firsts, seconds = [], []
     for step in forward:
-        other = lookup[voxel_flat + step]
+        other = index_of(voxel_flat + step)
         a = np.flatnonzero(other >= 0)
         b = other[a]
         distance2 = np.zeros(a.size, dtype=np.float32)
@@ -154,7 +162,7 @@ def find_contacts(
         apart = distance2 > limit  # NaN (unresolved) never passes, as before
         firsts.append(a[apart])
         seconds.append(b[apart])
-    del lookup
+    del lookup, index_of
     a, b = np.concatenate(firsts), np.concatenate(seconds)
     s = np.full(voxel_flat.size, np.nan)
     involved = unique(np.concatenate([a, b]))
