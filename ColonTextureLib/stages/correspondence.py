@@ -19,9 +19,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+import scipy
 import SimpleITK as sitk
 from scipy import ndimage, sparse
-from scipy.sparse.linalg import cg, spsolve_triangular
+from scipy.sparse.linalg import cg, spsolve, spsolve_triangular
 
 from ..arrays import unique
 from ..errors import InputError
@@ -469,7 +470,7 @@ def eulerian_correspondence(
         (values[keep], columns[keep].astype(index_type, copy=False), indptr), shape=(count, count)
     )
     del columns, values, keep
-    phi = spsolve_triangular(matrix, rhs, lower=True, unit_diagonal=True, overwrite_A=True, overwrite_b=True)
+    phi = _solve_unit_lower(matrix, rhs)
     phi = np.asarray(phi).reshape(count, 3)
     phi = np.stack([np.take(phi[:, k], position) for k in range(3)], axis=1)  # node order (by column: phi is F-ordered)
     phi[isolated] = np.nan
@@ -486,6 +487,19 @@ def eulerian_correspondence(
     if keep_nodes:
         correspondence.node_phi = phi.astype(np.float32)
     return correspondence
+
+
+# SciPy's spsolve_triangular is compiled from 1.14; before (Slicer 5.8 and 5.10 bundle 1.13.1) it loops in
+# Python, 7x slower here than SuperLU on the triangular matrix in its own order (no pivoting happens:
+# the diagonal is 1 and no off-diagonal weight exceeds 1)
+_COMPILED_TRIANGULAR = tuple(int(p) for p in scipy.__version__.split(".")[:2]) >= (1, 14)
+
+
+def _solve_unit_lower(matrix: sparse.csr_array, rhs: np.ndarray) -> np.ndarray:
+    """``matrix^-1 rhs`` for a unit lower-triangular CSR ``matrix`` (the ordered pass of eq. 4)."""
+    if _COMPILED_TRIANGULAR:
+        return spsolve_triangular(matrix, rhs, lower=True, unit_diagonal=True, overwrite_A=True, overwrite_b=True)
+    return spsolve(sparse.csc_matrix(matrix), rhs, permc_spec="NATURAL")
 
 
 def _at_voxels(flat: np.ndarray, domain: Domain, node_phi: np.ndarray, centre_lps: np.ndarray, geometry):
