@@ -495,11 +495,24 @@ def eulerian_correspondence(
 _COMPILED_TRIANGULAR = tuple(int(p) for p in scipy.__version__.split(".")[:2]) >= (1, 14)
 
 
-def _solve_unit_lower(matrix: sparse.csr_array, rhs: np.ndarray) -> np.ndarray:
-    """``matrix^-1 rhs`` for a unit lower-triangular CSR ``matrix`` (the ordered pass of eq. 4)."""
+def _solve_unit_lower(matrix: sparse.csr_array, rhs: np.ndarray, *, block_rows: int = 500_000) -> np.ndarray:
+    """``matrix^-1 rhs`` for a unit lower-triangular CSR ``matrix`` (the ordered pass of eq. 4).
+
+    Without the compiled solver, SuperLU solves ``block_rows`` rows at a time (its memory grows with
+    the rows it holds: the whole 7.5 M-row pass at once took 3 GB more), each block after moving the
+    columns already solved to the right-hand side.
+    """
     if _COMPILED_TRIANGULAR:
         return spsolve_triangular(matrix, rhs, lower=True, unit_diagonal=True, overwrite_A=True, overwrite_b=True)
-    return spsolve(sparse.csc_matrix(matrix), rhs, permc_spec="NATURAL")
+    matrix = sparse.csr_matrix(matrix)
+    solution = np.empty(rhs.shape)
+    for start in range(0, matrix.shape[0], block_rows):
+        stop = min(start + block_rows, matrix.shape[0])
+        rows = matrix[start:stop]
+        right = rhs[start:stop] - rows[:, :start] @ solution[:start] if start else rhs[start:stop]
+        block = sparse.csc_matrix(rows[:, start:stop])
+        solution[start:stop] = np.asarray(spsolve(block, right, permc_spec="NATURAL")).reshape(stop - start, -1)
+    return solution
 
 
 def _at_voxels(flat: np.ndarray, domain: Domain, node_phi: np.ndarray, centre_lps: np.ndarray, geometry):
