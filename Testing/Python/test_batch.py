@@ -141,7 +141,7 @@ def test_outputs_are_byte_identical_to_single_runs(killed_batch, cases, tmp_path
         batch_report = json.loads((root / case_id / "report.json").read_text())
         single_report = json.loads((tmp_path / case_id / "report.json").read_text())
         for report in (batch_report, single_report):
-            del report["created_utc"], report["timings_s"]
+            del report["created_utc"], report["timings_s"], report["peak_rss_mb"]  # measurements of the run
             report.get("segmentation", {}).pop("timings_s", None)
         assert batch_report == single_report, case_id
 
