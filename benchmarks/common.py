@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -21,11 +23,7 @@ def run_child(code: str, *, python: str | None = None) -> dict:
 
     ``python``: another interpreter (a Slicer release's venv); the checkout is put first on its path.
     """
-    env = None
-    if python is not None:
-        import os
-
-        env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env = None if python is None else {**os.environ, "PYTHONPATH": str(REPO)}
     command = [python or sys.executable, "-c", code + _REPORT]
     completed = subprocess.run(command, capture_output=True, text=True, cwd=REPO, env=env)
     if completed.returncode != 0:
@@ -79,11 +77,9 @@ def real_colon_resampled(spacing_mm: float) -> Path:
     """The shared colon mask resampled to ``spacing_mm`` isotropic, cached in the temp folder.
 
     The mask's signed distance map is interpolated linearly and cut at 0, so the finer lumen follows the
-    voxel surface's smooth interpolation instead of repeating its staircase (about 8 M lumen voxels at
-    0.4 mm: the size of a real insufflated colon on a fine scan).
+    voxel surface's smooth interpolation instead of repeating its staircase (7.1 M lumen voxels at
+    0.4 mm: about the size of a real insufflated colon on a fine scan).
     """
-    import tempfile
-
     import SimpleITK as sitk
 
     target = Path(tempfile.gettempdir()) / f"colontexture-benchmark-real-colon-{spacing_mm:g}mm.nrrd"
