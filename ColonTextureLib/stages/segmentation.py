@@ -409,7 +409,7 @@ def _fluid_regions(low: np.ndarray, core: np.ndarray) -> np.ndarray:
     and kept, together with the bone.
     """
     labels, _ = ndimage.label(core & low)
-    labels = labels.astype(np.int32)
+    labels = labels.astype(np.int32, copy=False)  # (ndimage.label gives int32 already: no copy)
     for _ in range(FLUID_GROWTH_VOXELS):
         free = low & (labels == 0)
         if not free.any():
@@ -519,16 +519,19 @@ def _select_colon(
     keep = colon_air.copy()
     pools = []
     volume_ml = geometry.voxel_volume_mm3 / 1000.0
-    sizes = np.bincount(fluid_labels.reshape(-1), minlength=fluid_count + 1)
+    sizes = np.bincount(fluid_labels[fluid_labels > 0], minlength=fluid_count + 1)  # (the fluid's voxels only)
     joined = np.isin(fluid_labels, sorted(kept))
     # the edge against the wall lies halfway between the wall and the fluid nearby (tagging varies
     # within and between pools); against the air the vertical filter's level decides, not this
     interior = erode(joined, 2)
     window = [max(3, 2 * round(EDGE_WINDOW_MM / s) + 1) for s in geometry.spacing_zyx]
-    # only the joined voxels need an edge: no full-box float temporaries beyond one filter's output
+    # only the joined voxels need an edge, so the window means are taken over their bounding box
+    # (grown by half a window: every window stays inside it, the means are those of the whole grid)
     where = np.nonzero(joined)
-    weight = ndimage.uniform_filter(interior.astype(np.float32), size=window)[where]
-    local = ndimage.uniform_filter(np.where(interior, smooth, 0.0).astype(np.float32), size=window)[where]
+    box = _box_around(where, window, joined.shape)
+    inside = tuple(w - b.start for w, b in zip(where, box))
+    weight = ndimage.uniform_filter(interior[box].astype(np.float32), size=window)[inside]
+    local = ndimage.uniform_filter(np.where(interior[box], smooth[box], 0.0).astype(np.float32), size=window)[inside]
     value = smooth[where]
     # no pool interior nearby (a thin layer): a joined voxel is its own level
     nearby = weight > 0.5 / np.prod(window)  # an interior voxel in the window (not rounding)
@@ -594,6 +597,16 @@ def _sandwiched(first: np.ndarray, second: np.ndarray, reach: int) -> np.ndarray
             behind_b |= _shifted(second, k * step)
         out |= (ahead_a & behind_b) | (ahead_b & behind_a)
     return out
+
+
+def _box_around(where: tuple, window, shape) -> tuple[slice, ...]:
+    """The bounding box of the voxels ``where`` (``np.nonzero``'s form), grown by half ``window`` and clipped."""
+    if where[0].size == 0:
+        return tuple(slice(0, 0) for _ in shape)
+    return tuple(
+        slice(max(int(w.min()) - size // 2, 0), min(int(w.max()) + size // 2 + 1, n))
+        for w, size, n in zip(where, window, shape)
+    )
 
 
 def _partial_volume_skin(keep, colon_air, pooled, smooth, body, gravity_axis: int, parameters) -> np.ndarray:
