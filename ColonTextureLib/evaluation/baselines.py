@@ -23,6 +23,7 @@ from scipy.sparse.csgraph import connected_components
 from ..arrays import unique, unique_rows
 from ..stages.correspondence import require_pyamg
 from ..stages.tcoords import u_from_frame
+from .quality import mesh_edges
 
 __all__ = ["HarmonicResult", "NotApplicableError", "closest_point_tcoords", "harmonic_tcoords"]
 
@@ -124,11 +125,7 @@ def harmonic_tcoords(points: np.ndarray, triangles: np.ndarray, centreline) -> H
     largest = np.bincount(labels[used]).argmax()
     kept_triangles = kept_triangles[labels[kept_triangles[:, 0]] == largest]
     used = unique(kept_triangles)
-    edges = unique_rows(
-        np.sort(
-            np.concatenate([kept_triangles[:, [0, 1]], kept_triangles[:, [1, 2]], kept_triangles[:, [2, 0]]]), axis=1
-        )
-    )
+    edges = mesh_edges(kept_triangles)
     euler = len(used) - len(edges) + len(kept_triangles)
     loops = _boundary_loops(kept_triangles, count)
     if euler != 0 or len(loops) != 2:

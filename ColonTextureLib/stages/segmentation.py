@@ -624,9 +624,7 @@ def _partial_volume_skin(keep, colon_air, pooled, smooth, body, gravity_axis: in
     band = dilate(keep, reach, cube=True) & ~keep & body
     if not band.any():
         return band
-    lower = np.maximum(np.argwhere(band).min(axis=0) - reach, 0)
-    upper = np.argwhere(band).max(axis=0) + reach + 1
-    box = tuple(slice(lo, hi) for lo, hi in zip(lower, upper))
+    box = _box_around(np.nonzero(band), [2 * reach + 1] * 3, band.shape)
     skin = np.zeros_like(keep)
     between = band[box] & _sandwiched(colon_air[box], pooled[box], reach)
     core = erode(keep[box], cube=True)
