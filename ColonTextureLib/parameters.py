@@ -52,7 +52,10 @@ class Parameters:
     )
     laplace_tolerance: float = param(1e-4, "relative residual at which the Laplace solve stops")
     laplace_solver: str = param(
-        "cg", "Laplace solver: 'cg' (cascadic conjugate gradients) or 'amg' (pyamg)", choices=("cg", "amg")
+        "multigrid",
+        "Laplace solver: 'multigrid' (conjugate gradients preconditioned by a geometric multigrid V-cycle), "
+        "'cg' (cascadic conjugate gradients) or 'amg' (pyamg)",
+        choices=("multigrid", "cg", "amg"),
     )
     interpolation_cutoff_mm: float = param(2.0, "surface voxels within this distance of a vertex give it U, V", "mm")
     interpolation_neighbours: int = param(16, "at most this many surface voxels per vertex")

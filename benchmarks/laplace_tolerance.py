@@ -2,7 +2,8 @@
 
 For the curved tube phantom (0.7 x 0.7 x 1.0 mm) and the real colon mask, the lumen and
 centreline of one pipeline run are kept; Laplace's equation is then solved at each tolerance
-(conjugate gradients from the cascadic initial guess, float32, as the pipeline does) and the
+(float32, as the pipeline does) by the default multigrid-preconditioned conjugate gradients and by
+plain conjugate gradients from the cascadic initial guess (``--laplace-solver cg``), and the
 Eulerian correspondence computed. Each is compared with a float64 solve to 1e-9: the distance
 between corresponding centreline points X_c at the surface voxels (mm; the error in V times the
 length), and how many surface voxels jump by more than JUMP_MM: those sit where streamlines from
@@ -26,6 +27,7 @@ from common import phantom_and_real_results, table
 from ColonTextureLib.stages import correspondence as co
 
 TOLERANCES = (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
+SOLVERS = ("multigrid", "cg")
 REFERENCE = 1e-9
 JUMP_MM = 5.0  # a move this large is a different stretch of the centreline, not an error
 
@@ -38,9 +40,9 @@ def main() -> None:
         domain = co.build_domain(lumen, centre_flat)
         reference = co.solve_laplace(domain, geometry, tolerance=REFERENCE, dtype=np.float64, max_iterations=20000)
         truth = co.eulerian_correspondence(domain, geometry, reference, centre_lps).centreline_lps
-        for tolerance in TOLERANCES:
+        for solver, tolerance in ((solver, tolerance) for solver in SOLVERS for tolerance in TOLERANCES):
             start = time.perf_counter()
-            laplace = co.solve_laplace(domain, geometry, tolerance=tolerance)
+            laplace = co.solve_laplace(domain, geometry, tolerance=tolerance, solver=solver)
             seconds = time.perf_counter() - start
             found = co.eulerian_correspondence(domain, geometry, laplace, centre_lps).centreline_lps
             distance = np.linalg.norm(found - truth, axis=1)
@@ -49,6 +51,7 @@ def main() -> None:
                 {
                     "case": name,
                     "unknowns": domain.n_unknown,
+                    "solver": solver,
                     "tolerance": f"{tolerance:.0e}",
                     "iterations": laplace.iterations,
                     "solve_s": seconds,
@@ -60,13 +63,14 @@ def main() -> None:
                     "jumps_pct": 100 * float((distance > JUMP_MM).mean()),
                 }
             )
-            print(f"{name} {tolerance:.0e}: {seconds:.2f} s, max {distance.max():.3f} mm", flush=True)
+            print(f"{name} {solver} {tolerance:.0e}: {seconds:.2f} s, max {distance.max():.3f} mm", flush=True)
     print(f"\nCorrespondence X_c at the surface voxels against a float64 solve to {REFERENCE:.0e}\n")
     columns = [
         ("case", "case"),
         ("unknowns", "unknowns"),
+        ("solver", "solver"),
         ("tolerance", "tolerance"),
-        ("iterations", "CG iterations"),
+        ("iterations", "iterations"),
         ("solve_s", "solve [s]"),
         ("median_mm", "median |dX_c| [mm]"),
         ("mean_mm", "mean [mm]"),

@@ -74,6 +74,65 @@ def test_solvers_agree():
     assert np.max(np.abs(a.potential - b.potential)) < 0.5  # volts, of 10000
 
 
+def tube_domain(spacing, radius=8.0):
+    mask, g = straight_tube(spacing, radius=radius)
+    axis = np.stack([np.linspace(0, 60, 600), np.zeros(600), np.zeros(600)], axis=1)
+    flat, _ = co.voxelise_centreline(cl.build_centreline(axis, smoothing_window_mm=0), mask, g)
+    return co.build_domain(mask, flat), g
+
+
+@pytest.mark.parametrize("spacing", [(0.5, 0.5, 0.5), (0.4, 0.6, 0.5)])
+def test_multigrid_agrees_with_conjugate_gradients(spacing):
+    domain, g = tube_domain(spacing)
+    assert domain.n_unknown > 4 * co.DIRECT_SOLVE_UNKNOWNS  # so the V-cycle has coarser grids
+    a = co.solve_laplace(domain, g, tolerance=1e-9, solver="cg", dtype=np.float64)
+    b = co.solve_laplace(domain, g, tolerance=1e-9, solver="multigrid", dtype=np.float64)
+    assert len(b.levels) >= 2 and b.relative_residual <= 1e-9
+    assert np.max(np.abs(a.potential - b.potential)) < 0.05  # volts, of 10000
+    # at the default 1e-4 the multigrid potential is closer to the exact one than plain CG's
+    exact = b.potential
+    coarse_cg = co.solve_laplace(domain, g, solver="cg", dtype=np.float32).potential
+    coarse_mg = co.solve_laplace(domain, g, solver="multigrid", dtype=np.float32).potential
+    assert np.percentile(np.abs(coarse_mg - exact), 99) <= np.percentile(np.abs(coarse_cg - exact), 99)
+
+
+def test_prolongation_interpolates_the_coarse_potential_trilinearly():
+    from scipy import ndimage
+
+    domain, g = tube_domain((0.4, 0.6, 0.5))
+    coarse, _ = co._coarser(domain, g)
+    prolongation = co._prolongation(domain, coarse, dtype=np.float64)
+    assert np.allclose(prolongation.sum(axis=1), 1.0)  # the 8 weights of every fine unknown sum to 1
+    rng = np.random.default_rng(0)
+    coarse_u = rng.uniform(0, co.SURFACE_POTENTIAL, coarse.n_unknown)
+    field = np.full(coarse.code.size, co.SURFACE_POTENTIAL)
+    field[coarse.centre_flat] = co.CENTRELINE_POTENTIAL
+    field[coarse.node_flat[: coarse.n_unknown]] = coarse_u
+    fine_zyx = np.stack(np.unravel_index(domain.node_flat[: domain.n_unknown], domain.shape), 0)
+    coarse_zyx = (fine_zyx - 0.5) / 2.0 + 1.0  # fine voxel centres in coarse index space
+    expected = ndimage.map_coordinates(field.reshape(coarse.shape), coarse_zyx, order=1)
+    boundary = [co.SURFACE_POTENTIAL, co.CENTRELINE_POTENTIAL]
+    assert np.allclose(prolongation @ np.concatenate([coarse_u, boundary]), expected, atol=1e-6)
+
+
+def test_v_cycle_is_symmetric_and_positive_definite():
+    # conjugate gradients need a symmetric positive definite preconditioner
+    domain, g = tube_domain((0.3, 0.45, 0.4))
+    levels = co._multigrid_levels(domain, g, dtype=np.float64)
+    assert len(levels) >= 3
+    rng = np.random.default_rng(1)
+    x, y = rng.standard_normal((2, domain.n_unknown))
+    mx, my = co._v_cycle(levels, 0, x), co._v_cycle(levels, 0, y)
+    assert abs(x @ my - mx @ y) <= 1e-9 * np.linalg.norm(x) * np.linalg.norm(my)
+    assert x @ mx > 0 and y @ my > 0
+
+
+def test_unknown_solver_is_refused():
+    domain, g = tube_domain((1.0, 1.0, 1.0))
+    with pytest.raises(ValueError, match="unknown Laplace solver"):
+        co.solve_laplace(domain, g, solver="jacobi")
+
+
 def test_domain_requires_padding():
     mask = np.ones((5, 5, 5), np.uint8)
     with pytest.raises(ValueError, match="border"):

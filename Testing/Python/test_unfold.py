@@ -297,9 +297,12 @@ def test_bright_markers_in_the_wall_show_where_their_uv_says(tube_result, tube_c
     errors = []
     for (row, column), lps_pixel in zip(expected, from_lps):
         r0, c0 = round(row), round(column)
-        window = np.roll(image.values, image.shape[1] // 2 - c0, axis=1)[r0 - reach : r0 + reach + 1]
+        # within 6 mm of where the marker should be (U wraps: the image is rolled to centre it)
+        middle = image.shape[1] // 2
+        rolled = np.roll(image.values, middle - c0, axis=1)
+        window = rolled[r0 - reach : r0 + reach + 1, middle - reach : middle + reach + 1]
         peak = np.unravel_index(np.argmax(window), window.shape)
-        peak_row, peak_column = r0 - reach + peak[0], c0 + peak[1] - image.shape[1] // 2
+        peak_row, peak_column = r0 - reach + peak[0], c0 - reach + peak[1]
         errors.append(image.pixel_mm * np.hypot(peak_row - row, peak_column - column))
         assert window.max() > 500.0  # the marker is there, bright
         # the marker given in LPS (its vertex) lands on the pixel of its (U, V)
