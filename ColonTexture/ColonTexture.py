@@ -140,7 +140,7 @@ class ColonTextureParameterNode:
     decimation: Annotated[float, WithinRange(0.0, 0.95)] = 0.75
     interpolationCutoffMm: Annotated[float, WithinRange(0.5, 10.0)] = 2.0
     smoothingIterations: Annotated[int, WithinRange(0, 100)] = 20
-    laplaceTolerance: Annotated[float, WithinRange(1e-8, 1e-2)] = 1e-4
+    laplaceTolerance: Annotated[float, WithinRange(1e-8, 1e-2)] = 1e-6
     airThresholdHu: Annotated[float, WithinRange(-1000.0, -300.0)] = -800.0
     fluidThresholdHu: Annotated[float, WithinRange(50.0, 1500.0)] = 200.0
     extendEnds: bool = True
@@ -451,7 +451,7 @@ class ColonTextureLogic(ScriptedLoadableModuleLogic):
         decimation=0.75,
         interpolationCutoffMm=2.0,
         smoothingIterations=20,
-        laplaceTolerance=1e-4,
+        laplaceTolerance=1e-6,
         airThresholdHu=-800.0,
         fluidThresholdHu=200.0,
         extendEnds=True,

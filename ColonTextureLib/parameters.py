@@ -50,7 +50,7 @@ class Parameters:
     endpoint_snap_mm: float = param(
         10.0, "an endpoint outside the lumen moves to the nearest lumen voxel within this", "mm"
     )
-    laplace_tolerance: float = param(1e-4, "relative residual at which the Laplace solve stops")
+    laplace_tolerance: float = param(1e-6, "relative residual at which the Laplace solve stops")
     laplace_solver: str = param(
         "multigrid",
         "Laplace solver: 'multigrid' (conjugate gradients preconditioned by a geometric multigrid V-cycle), "

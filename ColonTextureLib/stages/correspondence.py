@@ -188,7 +188,9 @@ class LaplaceSolution:
     levels: tuple[int, ...] = ()
 
 
-def laplace_system(domain: Domain, geometry: ImageGeometry, *, dtype=np.float64) -> tuple[sparse.csr_array, np.ndarray]:
+def laplace_system(
+    domain: Domain, geometry: ImageGeometry, *, dtype=np.float64, deficit: bool = False
+) -> tuple[sparse.csr_array, np.ndarray]:
     """The 7-point anisotropic Laplacian on R \\ C (symmetric positive definite) and its right side.
 
     Each row is ``sum_n w_n (u_p - u_n) = 0`` with ``w = min(h)^2 / h_axis^2``; neighbours on C
@@ -196,6 +198,9 @@ def laplace_system(domain: Domain, geometry: ImageGeometry, *, dtype=np.float64)
     entries: a neighbour that is not an unknown leaves an explicit zero in the diagonal's column,
     so the matrix is built without compressing 7 N entries (the product is the same; the rows are
     not canonical, which only pyamg needs: :func:`solve_laplace` sums the duplicates for it).
+    ``deficit`` gives the right-hand side of ``10000 V - u`` instead (10000 V on C, 0 V outside R):
+    the same matrix, and a float32 value near the wall that keeps its digits where u is nearly
+    10000 V (deep pouches, where float32 u rounds to 10000 V and the ordered pass finds no way down).
     """
     count = domain.n_unknown
     unknown = domain.node_flat[:count]
@@ -218,9 +223,10 @@ def laplace_system(domain: Domain, geometry: ImageGeometry, *, dtype=np.float64)
         columns[start:stop] = np.where(uncoupled, rows[:, None], neighbour)
         values[start:stop] = np.where(uncoupled, 0.0, -weights[None, :])
         values[start:stop, 3] = diagonal
-        outside = (neighbour == _OUTSIDE) | (neighbour >= count)
-        outside[:, 3] = False
-        rhs[start:stop] = (outside * weights[None, :]).sum(axis=1) * SURFACE_POTENTIAL
+        # the boundary neighbours that are not at 0 V: outside R for u, on C for 10000 V - u
+        held = (neighbour <= -2) if deficit else (neighbour == _OUTSIDE) | (neighbour >= count)
+        held[:, 3] = False
+        rhs[start:stop] = (held * weights[None, :]).sum(axis=1) * SURFACE_POTENTIAL
     indptr = np.arange(0, 7 * count + 1, 7, dtype=index_type)
     matrix = sparse.csr_array((values.reshape(-1), columns.reshape(-1), indptr), shape=(count, count))
     return matrix, rhs.astype(dtype)
@@ -230,7 +236,7 @@ def solve_laplace(
     domain: Domain,
     geometry: ImageGeometry,
     *,
-    tolerance: float = 1e-4,
+    tolerance: float = 1e-6,
     solver: str = "multigrid",
     max_iterations: int = 5000,
     surface_distance: np.ndarray | None = None,
@@ -246,16 +252,19 @@ def solve_laplace(
     geometry
         Grid of ``domain`` (its spacing weights the stencil).
     tolerance
-        Relative residual ``|b - A u| / |b|`` at which the iteration stops. At 1e-4 the
-        surface voxels' centreline points agree with a float64 1e-9 solve to 0.08 mm (99th
-        percentile) on the tube phantom and 0.5 mm on the real colon, where 0.2 % of them sit
-        on watershed lines and move to another stretch of the centreline at any tolerance
+        Relative residual ``|b - A u| / |b|`` at which the iteration stops. The multigrid
+        solver reaches 1e-6 in about 15 fine iterations; there the surface voxels' centreline
+        points equal a float64 1e-9 solve's (99th percentile 0.00 mm on the tube and the real
+        colon), and no voxel of a deep pouch is left without a way down to the centreline: at
+        1e-4 the potential there is still a few hundredths of a volt off a deficit far smaller,
+        and 826-1005 surface voxels of the real colon at 0.4 mm were unresolved
         (``benchmarks/laplace_tolerance.py``).
     solver
         ``"multigrid"`` (default): conjugate gradients preconditioned by a geometric multigrid
-        V-cycle, started on each grid from the next coarser grid's solution (about 8 iterations
-        on the finest grid where plain conjugate gradients need 120, and at the same residual
-        its potential is ten times closer to the exact one); ``"cg"``: unpreconditioned
+        V-cycle, started on each grid from the next coarser grid's solution, for the deficit
+        ``10000 V - u`` in ``dtype`` (about 8 iterations on the finest grid at 1e-4 where plain
+        conjugate gradients need 120, and at the same residual its potential is ten times closer
+        to the exact one); ``"cg"``: unpreconditioned
         conjugate gradients from the cascadic initial guess; ``"amg"``: conjugate gradients
         preconditioned by pyamg smoothed aggregation (costly setup).
     max_iterations
@@ -285,8 +294,10 @@ def solve_laplace(
         levels = _multigrid_levels(domain, geometry, dtype=dtype)
         if report is not None:
             report(0.3)  # the grids and their stencils: about a third of the time
-        potential, iterations = _full_multigrid(levels, tolerance, max_iterations, report)
-        matrix, rhs = levels[0].matrix, levels[0].rhs
+        deficit, iterations = _full_multigrid(levels, tolerance, max_iterations, report)
+        matrix = levels[0].matrix
+        rhs = laplace_system_rhs(levels[0])
+        potential = SURFACE_POTENTIAL - deficit.astype(np.float64)
         grid_unknowns = tuple(level.domain.n_unknown for level in levels)
     else:
         matrix, rhs = laplace_system(domain, geometry, dtype=dtype)
@@ -396,7 +407,7 @@ class _Level:
 
     domain: Domain
     matrix: sparse.csr_array
-    rhs: np.ndarray
+    rhs: np.ndarray  # of the deficit 10000 V - u (see laplace_system), which the V-cycle solves for
     diagonal: float  # every row's diagonal (the stencil's weights do not vary)
     prolongation: sparse.csr_array | None = None  # from the next coarser grid: its unknowns, then 10000 V, then 0 V
     factor: object = None  # coarsest grid: its sparse LU factorisation
@@ -406,7 +417,7 @@ def _multigrid_levels(domain: Domain, geometry: ImageGeometry, *, dtype) -> list
     """The grids, coarsened by :func:`_coarser` until :data:`DIRECT_SOLVE_UNKNOWNS` remain."""
     levels = []
     while True:
-        matrix, rhs = laplace_system(domain, geometry, dtype=dtype)
+        matrix, rhs = laplace_system(domain, geometry, dtype=dtype, deficit=True)
         level = _Level(domain, matrix, rhs, _diagonal(geometry))
         levels.append(level)
         if domain.n_unknown <= DIRECT_SOLVE_UNKNOWNS or min(domain.shape) < 8:
@@ -498,7 +509,7 @@ def _full_multigrid(
 ) -> tuple[np.ndarray, int]:
     """Solve on the coarsest grid, then on each finer one by V-cycle preconditioned conjugate
     gradients from the interpolated coarser solution. Returns the finest potential and its iterations."""
-    boundary = np.array([SURFACE_POTENTIAL, CENTRELINE_POTENTIAL])
+    boundary = SURFACE_POTENTIAL - np.array([SURFACE_POTENTIAL, CENTRELINE_POTENTIAL])  # the deficit on S, on C
     coarsest = levels[-1]
     dtype = coarsest.rhs.dtype
     potential = _v_cycle(levels, len(levels) - 1, coarsest.rhs)
@@ -515,8 +526,17 @@ def _full_multigrid(
     return potential, iterations
 
 
+def laplace_system_rhs(level: _Level) -> np.ndarray:
+    """The right-hand side for u of a level that holds the deficit's: A (10000 V) = b_u + b_deficit."""
+    held = level.matrix @ np.full(level.matrix.shape[0], SURFACE_POTENTIAL, dtype=np.float64)
+    return held - level.rhs.astype(np.float64)
+
+
 def _preconditioned_cg(levels, index, start, tolerance, max_iterations, *, report=None) -> tuple[np.ndarray, int]:
+    """V-cycle preconditioned CG for the deficit on grid ``index``, stopped at ``tolerance`` relative to
+    u's right-hand side (the residuals of u and of the deficit are the same vector, negated)."""
     level = levels[index]
+    tolerance = tolerance * np.linalg.norm(laplace_system_rhs(level)) / max(np.linalg.norm(level.rhs), 1e-300)
     counter = [0]
 
     def count(_) -> None:
@@ -809,8 +829,8 @@ def surface_correspondence(
     geometry: ImageGeometry,
     centreline: Centreline,
     *,
-    tolerance: float = 1e-4,
-    solver: str = "cg",
+    tolerance: float = 1e-6,
+    solver: str = "multigrid",
     surface_distance: np.ndarray | None = None,
 ) -> tuple[Correspondence, LaplaceSolution, int]:
     """Voxelise the centreline, solve Laplace, then the Eulerian PDE: ``phi_0`` at the surface voxels.
