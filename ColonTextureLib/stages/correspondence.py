@@ -305,7 +305,7 @@ def solve_laplace(
                                                  max_iterations=max_iterations, surface_distance=surface_distance,
                                                  dtype=dtype, report=report)  # fmt: skip
         grid_unknowns = (domain.n_unknown, *coarser)
-    relative = float(np.linalg.norm(rhs - matrix @ potential) / np.linalg.norm(rhs))
+    relative = _norm(rhs - matrix @ potential) / _norm(rhs)
     if not np.all(np.isfinite(potential)) or relative > 10 * tolerance:
         msg = f"Laplace solve did not converge (relative residual {relative:.2e} after {iterations} iterations)"
         raise RuntimeError(msg)
@@ -526,6 +526,11 @@ def _full_multigrid(
     return potential, iterations
 
 
+def _norm(x: np.ndarray) -> float:
+    """Euclidean norm by NumPy's pairwise sum: the same digits whatever BLAS's thread count (batch workers)."""
+    return float(np.sqrt(np.sum(np.square(x, dtype=np.float64))))
+
+
 def laplace_system_rhs(level: _Level) -> np.ndarray:
     """The right-hand side for u of a level that holds the deficit's: A (10000 V) = b_u + b_deficit."""
     held = level.matrix @ np.full(level.matrix.shape[0], SURFACE_POTENTIAL, dtype=np.float64)
@@ -536,7 +541,7 @@ def _preconditioned_cg(levels, index, start, tolerance, max_iterations, *, repor
     """V-cycle preconditioned CG for the deficit on grid ``index``, stopped at ``tolerance`` relative to
     u's right-hand side (the residuals of u and of the deficit are the same vector, negated)."""
     level = levels[index]
-    tolerance = tolerance * np.linalg.norm(laplace_system_rhs(level)) / max(np.linalg.norm(level.rhs), 1e-300)
+    tolerance = tolerance * _norm(laplace_system_rhs(level)) / max(_norm(level.rhs), 1e-300)
     counter = [0]
 
     def count(_) -> None:
