@@ -295,9 +295,11 @@ def solve_laplace(
         if report is not None:
             report(0.3)  # the grids and their stencils: about a third of the time
         deficit, iterations = _full_multigrid(levels, tolerance, max_iterations, report)
-        matrix = levels[0].matrix
-        rhs = laplace_system_rhs(levels[0])
-        potential = SURFACE_POTENTIAL - deficit.astype(np.float64)
+        deficit = deficit.astype(np.float64)
+        finest = levels[0]
+        # u's residual is the deficit's, negated; the tolerance is relative to u's right-hand side
+        relative = _norm(finest.rhs - finest.matrix @ deficit) / finest.rhs_norm
+        potential = SURFACE_POTENTIAL - deficit
         grid_unknowns = tuple(level.domain.n_unknown for level in levels)
     else:
         matrix, rhs = laplace_system(domain, geometry, dtype=dtype)
@@ -305,7 +307,7 @@ def solve_laplace(
                                                  max_iterations=max_iterations, surface_distance=surface_distance,
                                                  dtype=dtype, report=report)  # fmt: skip
         grid_unknowns = (domain.n_unknown, *coarser)
-    relative = _norm(rhs - matrix @ potential) / _norm(rhs)
+        relative = _norm(rhs - matrix @ potential) / _norm(rhs)
     if not np.all(np.isfinite(potential)) or relative > 10 * tolerance:
         msg = f"Laplace solve did not converge (relative residual {relative:.2e} after {iterations} iterations)"
         raise RuntimeError(msg)
@@ -409,6 +411,7 @@ class _Level:
     matrix: sparse.csr_array
     rhs: np.ndarray  # of the deficit 10000 V - u (see laplace_system), which the V-cycle solves for
     diagonal: float  # every row's diagonal (the stencil's weights do not vary)
+    rhs_norm: float  # |b| of u's right-hand side, to which the tolerance is relative
     prolongation: sparse.csr_array | None = None  # from the next coarser grid: its unknowns, then 10000 V, then 0 V
     factor: object = None  # coarsest grid: its sparse LU factorisation
 
@@ -418,7 +421,10 @@ def _multigrid_levels(domain: Domain, geometry: ImageGeometry, *, dtype) -> list
     levels = []
     while True:
         matrix, rhs = laplace_system(domain, geometry, dtype=dtype, deficit=True)
-        level = _Level(domain, matrix, rhs, _diagonal(geometry))
+        # A (10000 V everywhere) = b_u + b_deficit gives u's right-hand side
+        held = matrix @ np.full(matrix.shape[0], SURFACE_POTENTIAL, dtype=np.float64)
+        level = _Level(domain, matrix, rhs, _diagonal(geometry), _norm(held - rhs))
+        del held
         levels.append(level)
         if domain.n_unknown <= DIRECT_SOLVE_UNKNOWNS or min(domain.shape) < 8:
             break
@@ -531,17 +537,11 @@ def _norm(x: np.ndarray) -> float:
     return float(np.sqrt(np.sum(np.square(x, dtype=np.float64))))
 
 
-def laplace_system_rhs(level: _Level) -> np.ndarray:
-    """The right-hand side for u of a level that holds the deficit's: A (10000 V) = b_u + b_deficit."""
-    held = level.matrix @ np.full(level.matrix.shape[0], SURFACE_POTENTIAL, dtype=np.float64)
-    return held - level.rhs.astype(np.float64)
-
-
 def _preconditioned_cg(levels, index, start, tolerance, max_iterations, *, report=None) -> tuple[np.ndarray, int]:
     """V-cycle preconditioned CG for the deficit on grid ``index``, stopped at ``tolerance`` relative to
     u's right-hand side (the residuals of u and of the deficit are the same vector, negated)."""
     level = levels[index]
-    tolerance = tolerance * _norm(laplace_system_rhs(level)) / max(_norm(level.rhs), 1e-300)
+    tolerance = tolerance * level.rhs_norm / max(_norm(level.rhs), 1e-300)
     counter = [0]
 
     def count(_) -> None:
