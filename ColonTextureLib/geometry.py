@@ -179,9 +179,12 @@ def downsample_mask(
     shape = [n + (-n % factor) for n in inside.shape]
     padded = np.zeros(shape, dtype=bool)
     padded[: inside.shape[0], : inside.shape[1], : inside.shape[2]] = inside
-    blocks = padded.reshape(shape[0] // factor, factor, shape[1] // factor, factor, shape[2] // factor, factor)
-    count = blocks.sum(axis=(1, 3, 5), dtype=np.int32)
-    coarse = count * 2 >= factor**3
+    # the block counts by strided sums along one axis at a time: NumPy 1.26 (Slicer 5.8) takes 9 s for
+    # one 3-axis reduction of a 57 M-voxel reshaped view, these take 0.03 s (the same integers)
+    count = padded.view(np.uint8) if factor**3 < 256 else padded.astype(np.uint16)
+    for axis in range(3):
+        count = sum(count[(slice(None),) * axis + (slice(k, None, factor),)] for k in range(factor))
+    coarse = count.astype(np.int32) * 2 >= factor**3
     if pad:
         coarse = np.pad(coarse, pad)
     centre = 0.5 * (factor - 1) - pad * factor

@@ -391,16 +391,28 @@ def _mesh(lumen: np.ndarray, grid: ImageGeometry, parameters: Parameters) -> vtk
     )
 
 
+# VTK's Python wrappers release the GIL while a filter runs from VTK 9.3 on (measured: Slicer 5.10's
+# 9.5 and 5.12's 9.6 do; 5.8's 9.2 holds it, so a VTK thread would stall the main thread at some
+# NumPy call until the filter ends, and a mesh that a cut made useless would cost its full time)
+VTK_RELEASES_GIL = (vtk.vtkVersion.GetVTKMajorVersion(), vtk.vtkVersion.GetVTKMinorVersion()) >= (9, 3)
+
+
 class _Background:
     """``function(*args)`` in a daemon thread; :meth:`result` waits for it and re-raises its error.
 
     VTK's filters release the GIL, so a VTK stage runs on the second core beside NumPy and SciPy
     work on the first. Daemon: a cancelled or interrupted run does not wait for it to finish.
+    Where VTK holds the GIL (:data:`VTK_RELEASES_GIL`), nothing runs until :meth:`result`, which
+    then calls ``function`` itself, and :meth:`wait` drops the call unmade.
     """
 
-    def __init__(self, function, *args) -> None:
+    def __init__(self, function, *args, threaded: bool | None = None) -> None:
         self._value = None
         self._error: BaseException | None = None
+        self._call = None
+        if not (VTK_RELEASES_GIL if threaded is None else threaded):
+            self._call, self._thread = (function, args), None
+            return
 
         def target() -> None:
             try:
@@ -412,11 +424,16 @@ class _Background:
         self._thread.start()
 
     def wait(self) -> None:
-        """Wait for the thread, discarding its result and any error."""
-        self._thread.join()
-        self._value = self._error = None
+        """Wait for the thread, discarding its result and any error (a deferred call is dropped)."""
+        if self._thread is not None:
+            self._thread.join()
+        self._value = self._error = self._call = None
 
     def result(self):
+        if self._call is not None:
+            function, args = self._call
+            self._call = None
+            return function(*args)
         self._thread.join()
         if self._error is not None:
             raise self._error

@@ -211,3 +211,28 @@ def test_export_validates_before_touching_a_good_file(tube_folder, tmp_path):
         assert main(["export", str(folder), "--glb", str(glb), "--repeats", bad]) == 2
         assert glb.read_bytes() == good
     assert not list(tmp_path.glob(".*partial*"))
+
+
+def test_surface_is_meshed_in_the_stage_itself_where_vtk_holds_the_gil(small_tube, monkeypatch):
+    import threading
+
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    from ColonTextureLib import pipeline
+    from ColonTextureLib.arrays import polydata_points
+
+    calls = []
+    deferred = pipeline._Background(lambda x: calls.append(threading.current_thread()) or x, 7, threaded=False)
+    deferred.wait()
+    assert calls == []  # a mesh that a cut made useless is never made
+    deferred = pipeline._Background(lambda x: calls.append(threading.current_thread()) or x, 7, threaded=False)
+    assert deferred.result() == 7 and calls == [threading.current_thread()]
+    # the pipeline gives the same surface and texture coordinates either way
+    tube, _ = small_tube
+    results = []
+    for releases in (True, False):
+        monkeypatch.setattr(pipeline, "VTK_RELEASES_GIL", releases)
+        result = run(CaseRequest(tube.mask, tube.geometry, mode="mask"))
+        tcoords = vtk_to_numpy(result.surface.GetPointData().GetTCoords())
+        results.append((polydata_points(result.surface), tcoords))
+    assert np.array_equal(results[0][0], results[1][0]) and np.array_equal(results[0][1], results[1][1])
