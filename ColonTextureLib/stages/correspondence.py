@@ -298,7 +298,7 @@ def solve_laplace(
         deficit = deficit.astype(np.float64)
         finest = levels[0]
         # u's residual is the deficit's, negated; the tolerance is relative to u's right-hand side
-        relative = _norm(finest.rhs - finest.matrix @ deficit) / finest.rhs_norm
+        relative = _residual_norm(finest.matrix, finest.rhs, deficit) / finest.rhs_norm
         potential = SURFACE_POTENTIAL - deficit
         grid_unknowns = tuple(level.domain.n_unknown for level in levels)
     else:
@@ -421,8 +421,9 @@ def _multigrid_levels(domain: Domain, geometry: ImageGeometry, *, dtype) -> list
     levels = []
     while True:
         matrix, rhs = laplace_system(domain, geometry, dtype=dtype, deficit=True)
-        # A (10000 V everywhere) = b_u + b_deficit gives u's right-hand side
-        held = matrix @ np.full(matrix.shape[0], SURFACE_POTENTIAL, dtype=np.float64)
+        # A (10000 V everywhere) = b_u + b_deficit gives u's right-hand side (A 1 in the matrix's own
+        # type: a float64 vector would make SciPy copy the whole matrix to float64)
+        held = (matrix @ np.ones(matrix.shape[0], dtype=matrix.dtype)).astype(np.float64) * SURFACE_POTENTIAL
         level = _Level(domain, matrix, rhs, _diagonal(geometry), _norm(held - rhs))
         del held
         levels.append(level)
@@ -530,6 +531,16 @@ def _full_multigrid(
             levels, index, start, tolerance, max_iterations, report=report if finest else None
         )
     return potential, iterations
+
+
+def _residual_norm(matrix: sparse.csr_array, rhs: np.ndarray, x: np.ndarray) -> float:
+    """``|rhs - matrix x|`` in float64, by blocks of rows (no float64 copy of a float32 matrix at once)."""
+    squares = 0.0
+    for start in range(0, matrix.shape[0], SYSTEM_BLOCK_ROWS):
+        stop = min(start + SYSTEM_BLOCK_ROWS, matrix.shape[0])
+        rows = matrix[start:stop].astype(np.float64)
+        squares += float(np.sum(np.square(rhs[start:stop].astype(np.float64) - rows @ x)))
+    return float(np.sqrt(squares))
 
 
 def _norm(x: np.ndarray) -> float:
