@@ -188,6 +188,14 @@ class LaplaceSolution:
     levels: tuple[int, ...] = ()
 
 
+def _stencil_weights(geometry: ImageGeometry) -> np.ndarray:
+    """Weights ``min(h)^2 / h_axis^2`` of the 7 stencil slots -z, -y, -x, (diagonal: 0), +x, +y, +z;
+    their sum is every row's diagonal."""
+    h = geometry.spacing_zyx
+    scale = min(h) ** 2  # keeps the coefficients near 1
+    return np.array([0.0 if axis is None else scale / h[axis] ** 2 for axis in (0, 1, 2, None, 2, 1, 0)])
+
+
 def laplace_system(
     domain: Domain, geometry: ImageGeometry, *, dtype=np.float64, deficit: bool = False
 ) -> tuple[sparse.csr_array, np.ndarray]:
@@ -204,11 +212,9 @@ def laplace_system(
     """
     count = domain.n_unknown
     unknown = domain.node_flat[:count]
-    h = geometry.spacing_zyx
-    scale = min(h) ** 2  # keeps the coefficients near 1
     # slots in column order -z, -y, -x, diagonal, +x, +y, +z (the diagonal's offset and weight are unused)
     offsets = np.array([*_face_strides(domain.shape)[:3], 0, *_face_strides(domain.shape)[3:]], dtype=np.int64)
-    weights = np.array([0.0 if axis is None else scale / h[axis] ** 2 for axis in (0, 1, 2, None, 2, 1, 0)])
+    weights = _stencil_weights(geometry)
     diagonal = float(weights.sum())
     index_type = np.int32 if 7 * count < np.iinfo(np.int32).max else np.int64
     columns = np.empty((count, 7), dtype=index_type)
@@ -424,7 +430,7 @@ def _multigrid_levels(domain: Domain, geometry: ImageGeometry, *, dtype) -> list
         # A (10000 V everywhere) = b_u + b_deficit gives u's right-hand side (A 1 in the matrix's own
         # type: a float64 vector would make SciPy copy the whole matrix to float64)
         held = (matrix @ np.ones(matrix.shape[0], dtype=matrix.dtype)).astype(np.float64) * SURFACE_POTENTIAL
-        level = _Level(domain, matrix, rhs, _diagonal(geometry), _norm(held - rhs))
+        level = _Level(domain, matrix, rhs, float(_stencil_weights(geometry).sum()), _norm(held - rhs))
         del held
         levels.append(level)
         if domain.n_unknown <= DIRECT_SOLVE_UNKNOWNS or min(domain.shape) < 8:
@@ -442,12 +448,6 @@ def _multigrid_levels(domain: Domain, geometry: ImageGeometry, *, dtype) -> list
         canonical.eliminate_zeros()
         coarsest.factor = splu(canonical)
     return levels
-
-
-def _diagonal(geometry: ImageGeometry) -> float:
-    """The diagonal of :func:`laplace_system`'s rows: the sum of the 6 neighbours' weights."""
-    h = np.asarray(geometry.spacing_zyx, dtype=np.float64)
-    return float(2.0 * np.sum(np.min(h) ** 2 / h**2))
 
 
 def _prolongation(fine: Domain, coarse: Domain, *, dtype) -> sparse.csr_array:
