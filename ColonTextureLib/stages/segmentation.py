@@ -165,7 +165,8 @@ def _gravity_axis(geometry: ImageGeometry, gravity_lps: np.ndarray) -> tuple[int
 
 
 def vertical_filter(air: np.ndarray, fluid: np.ndarray, axis: int, sign: int, gap_voxels: int) -> np.ndarray:
-    """Voxels of the air-fluid partial-volume layer: air within ``gap_voxels`` above, fluid within it below.
+    """Voxels of the air-fluid partial-volume layer: neither air nor fluid, with the nearest air above
+    and the nearest fluid below both within ``gap_voxels`` and at most ``gap_voxels + 1`` apart.
 
     "Above" is against gravity: gravity points along ``sign`` times array ``axis``.
     """
@@ -175,18 +176,16 @@ def vertical_filter(air: np.ndarray, fluid: np.ndarray, axis: int, sign: int, ga
     f = np.moveaxis(fluid, axis, 0)
     if sign < 0:  # make gravity point to increasing index
         a, f = a[::-1], f[::-1]
-    count = a.shape[0]
-    index = np.arange(count, dtype=np.int32).reshape(-1, 1, 1)  # int32: half the memory of int64
-    # last air index at or above (smaller index) and next fluid index at or below each voxel
-    last_air = np.maximum.accumulate(np.where(a, index, np.int32(-(10**6))), axis=0)
-    next_fluid = np.minimum.accumulate(np.where(f, index, np.int32(10**6))[::-1], axis=0)[::-1]
-    layer = (
-        ((index - last_air) <= gap_voxels)
-        & ((next_fluid - index) <= gap_voxels)
-        & ((next_fluid - last_air) <= gap_voxels + 1)
-        & ~a
-        & ~f
-    )
+    # air j voxels above and fluid l below with j + l <= gap + 1 (the nearest ones, at most the gap
+    # each), by shifted boolean passes: no whole-grid integer scans
+    near_fluid = np.zeros_like(f)  # fluid within m voxels below
+    layer = np.zeros_like(a)
+    for m in range(1, gap_voxels + 1):
+        near_fluid[:-m] |= f[m:]
+        j = gap_voxels + 1 - m
+        layer[j:] |= a[:-j] & near_fluid[j:]
+    layer &= ~a
+    layer &= ~f
     if sign < 0:
         layer = layer[::-1]
     return np.moveaxis(layer, 0, axis)
@@ -410,21 +409,26 @@ def _fluid_regions(low: np.ndarray, core: np.ndarray) -> np.ndarray:
     """
     labels, _ = ndimage.label(core & low)
     labels = labels.astype(np.int32, copy=False)  # (ndimage.label gives int32 already: no copy)
+    flat = labels.reshape(-1)
+    # only the free voxels (low, unlabelled) can change: each round they take the largest label among
+    # their six face neighbours, read before any is written (the whole-grid passes' answer, without them)
+    free = np.flatnonzero(low & (labels == 0))
+    zyx = np.unravel_index(free, labels.shape)
+    strides = (labels.shape[1] * labels.shape[2], labels.shape[2], 1)
     for _ in range(FLUID_GROWTH_VOXELS):
-        free = low & (labels == 0)
-        if not free.any():
+        if free.size == 0:
             break
-        grown = labels.copy()
-        for axis in range(3):  # the largest label among the six face neighbours
-            ahead = [slice(None)] * 3
-            behind = [slice(None)] * 3
-            ahead[axis], behind[axis] = slice(1, None), slice(None, -1)
-            np.maximum(grown[tuple(behind)], labels[tuple(ahead)], out=grown[tuple(behind)])
-            np.maximum(grown[tuple(ahead)], labels[tuple(behind)], out=grown[tuple(ahead)])
-        taken = free & (grown > 0)
+        grown = np.zeros(free.size, dtype=np.int32)
+        for axis in range(3):
+            for side, inside in ((-1, zyx[axis] > 0), (1, zyx[axis] < labels.shape[axis] - 1)):
+                # a neighbour beyond the grid reads the voxel itself, which is free: label 0
+                np.maximum(grown, flat[np.where(inside, free + side * strides[axis], free)], out=grown)
+        taken = grown > 0
         if not taken.any():
             break
-        labels[taken] = grown[taken]
+        flat[free[taken]] = grown[taken]
+        left = ~taken
+        free, zyx = free[left], tuple(c[left] for c in zyx)
     return labels
 
 
@@ -573,28 +577,34 @@ SKIN_REACH_VOXELS = 2  # the partial-volume skin of the lumen: how far it reache
 SKIN_CONTENT_VOXELS = 4  # half-width of the same-height window whose lumen gives a skin voxel its content
 
 
-def _shifted(mask: np.ndarray, offset) -> np.ndarray:
-    """``mask`` moved by ``offset`` voxels (zeros come in at the edges)."""
-    out = np.zeros_like(mask)
-    target = tuple(slice(max(o, 0), mask.shape[a] + min(o, 0)) for a, o in enumerate(offset))
-    source = tuple(slice(max(-o, 0), mask.shape[a] + min(-o, 0)) for a, o in enumerate(offset))
-    out[target] = mask[source]
-    return out
+def _sandwiched_at(where: tuple, first: np.ndarray, second: np.ndarray, reach: int) -> np.ndarray:
+    """At the voxels ``where`` (``np.nonzero``'s form): ``first`` within ``reach`` voxels on one side and
+    ``second`` within it on the opposite side, along any of the 13 grid directions (the vertical
+    filter, in every direction). Beyond the grid counts as neither."""
+    grid = first.shape
+    shape = np.asarray(grid)[:, None]
+    first, second = np.ascontiguousarray(first).reshape(-1), np.ascontiguousarray(second).reshape(-1)
+    zyx = np.stack(where)
+    base = np.ravel_multi_index(where, grid)
+    strides = np.array([grid[1] * grid[2], grid[2], 1])
 
+    def at(offset) -> tuple[np.ndarray, np.ndarray]:
+        moved = zyx + np.asarray(offset)[:, None]
+        valid = ((moved >= 0) & (moved < shape)).all(axis=0)
+        flat = np.where(valid, base + int(np.dot(offset, strides)), 0)
+        return first[flat] & valid, second[flat] & valid
 
-def _sandwiched(first: np.ndarray, second: np.ndarray, reach: int) -> np.ndarray:
-    """Voxels with ``first`` within ``reach`` voxels on one side and ``second`` within it on the
-    opposite side, along any of the 13 grid directions (the vertical filter, in every direction)."""
-    out = np.zeros_like(first)
-    directions = [d for d in np.ndindex(3, 3, 3) if d > (1, 1, 1)]
-    for direction in directions:
+    out = np.zeros(zyx.shape[1], dtype=bool)
+    for direction in (d for d in np.ndindex(3, 3, 3) if d > (1, 1, 1)):
         step = np.asarray(direction) - 1
-        ahead_a, ahead_b, behind_a, behind_b = (np.zeros_like(first) for _ in range(4))
+        ahead_a, ahead_b, behind_a, behind_b = (np.zeros_like(out) for _ in range(4))
         for k in range(1, reach + 1):
-            ahead_a |= _shifted(first, -k * step)
-            ahead_b |= _shifted(second, -k * step)
-            behind_a |= _shifted(first, k * step)
-            behind_b |= _shifted(second, k * step)
+            a, b = at(k * step)
+            ahead_a |= a
+            ahead_b |= b
+            a, b = at(-k * step)
+            behind_a |= a
+            behind_b |= b
         out |= (ahead_a & behind_b) | (ahead_b & behind_a)
     return out
 
@@ -626,11 +636,11 @@ def _partial_volume_skin(keep, colon_air, pooled, smooth, body, gravity_axis: in
         return band
     box = _box_around(np.nonzero(band), [2 * reach + 1] * 3, band.shape)
     skin = np.zeros_like(keep)
-    between = band[box] & _sandwiched(colon_air[box], pooled[box], reach)
     core = erode(keep[box], cube=True)
     content = np.where(core, smooth[box], 0.0).astype(np.float32)
     core = core.astype(np.float32)
     where = np.nonzero(band[box])  # only the band's voxels need a level: no full-box float temporaries
+    between = _sandwiched_at(where, colon_air[box], pooled[box], reach)
     value = smooth[box][where]
     flat = [2 * SKIN_CONTENT_VOXELS + 1] * 3
     flat[gravity_axis] = 1  # at the same height; where the wall is level (a roof, a floor) none is
@@ -645,8 +655,8 @@ def _partial_volume_skin(keep, colon_air, pooled, smooth, body, gravity_axis: in
     fraction = np.where(brighter, parameters.fluid_edge_fraction, parameters.air_edge_fraction)
     level = parameters.wall_hu + fraction * (lumen_hu - parameters.wall_hu)
     on_lumen_side = measured & np.where(brighter, value > level, value < level)
-    skin_box = between
-    skin_box[where] |= on_lumen_side
+    skin_box = np.zeros(band[box].shape, dtype=bool)
+    skin_box[where] = between | on_lumen_side
     skin[box] = skin_box
     return skin
 

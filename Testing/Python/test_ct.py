@@ -315,3 +315,96 @@ def test_dicom_with_mixed_series(dicom_copy, tmp_path):
     for name in sorted((REAL_CT / "dicom").iterdir()):
         shutil.copyfile(name, dicom_copy / f"second_{name.name}")
     assert_error(colontexture("run", dicom_copy, "--out", tmp_path / "o"), tmp_path / "o", "series")
+
+
+def _fluid_regions_by_passes(low, core, growth):
+    """The definition of the fluid regions' growth, by whole-grid passes: every round, each free voxel
+    (low, unlabelled) takes the largest label among its face neighbours."""
+    from scipy import ndimage
+
+    labels, _ = ndimage.label(core & low)
+    padded = np.pad(labels, 1)
+    for _ in range(growth):
+        centre = tuple(slice(1, -1) for _ in range(3))
+        grown = np.zeros_like(labels)
+        for axis in range(3):
+            for side in (-1, 1):
+                moved = list(centre)
+                moved[axis] = slice(1 + side, padded.shape[axis] - 1 + side)
+                grown = np.maximum(grown, padded[tuple(moved)])
+        taken = low & (labels == 0) & (grown > 0)
+        labels[taken] = grown[taken]
+        padded = np.pad(labels, 1)
+    return labels
+
+
+def _sandwiched_by_brute_force(first, second, reach):
+    out = np.zeros(first.shape, dtype=bool)
+    for p in np.ndindex(*first.shape):
+        for direction in (d for d in np.ndindex(3, 3, 3) if d > (1, 1, 1)):
+            step = np.asarray(direction) - 1
+
+            def any_of(mask, sign, p=p, step=step):
+                for k in range(1, reach + 1):
+                    q = np.asarray(p) + sign * k * step
+                    if np.all(q >= 0) and np.all(q < first.shape) and mask[tuple(q)]:
+                        return True
+                return False
+
+            if (any_of(first, 1) and any_of(second, -1)) or (any_of(second, 1) and any_of(first, -1)):
+                out[p] = True
+    return out
+
+
+def test_fluid_regions_grow_by_their_definition():
+    rng = np.random.default_rng(4)
+    low = rng.random((23, 17, 19)) < 0.55
+    core = rng.random(low.shape) < 0.04
+    got = segmentation._fluid_regions(low, core)
+    want = _fluid_regions_by_passes(low, core, segmentation.FLUID_GROWTH_VOXELS)
+    assert got.max() > 3 and np.count_nonzero(got) > np.count_nonzero(core & low) * 2  # it grew, near the edges too
+    assert np.array_equal(got, want)
+
+
+def test_sandwiched_voxels_by_their_definition():
+    rng = np.random.default_rng(5)
+    first = rng.random((9, 8, 10)) < 0.08
+    second = rng.random(first.shape) < 0.08
+    where = np.nonzero(rng.random(first.shape) < 0.5)
+    for reach in (1, 2):
+        want = _sandwiched_by_brute_force(first, second, reach)[where]
+        got = segmentation._sandwiched_at(where, first, second, reach)
+        assert 0 < np.count_nonzero(want) < want.size
+        assert np.array_equal(got, want)
+
+
+def _vertical_filter_by_scans(air, fluid, axis, sign, gap):
+    """The layer's definition: along each column against gravity, the last air at or above and the next
+    fluid at or below, both within ``gap`` and at most ``gap + 1`` apart."""
+    a, f = np.moveaxis(air, axis, 0), np.moveaxis(fluid, axis, 0)
+    if sign < 0:
+        a, f = a[::-1], f[::-1]
+    layer = np.zeros(a.shape, dtype=bool)
+    for column in np.ndindex(*a.shape[1:]):
+        last_air = None
+        for i in range(a.shape[0]):
+            if a[(i, *column)]:
+                last_air = i
+            below = [k for k in range(i, a.shape[0]) if f[(k, *column)]]
+            if last_air is None or not below or a[(i, *column)] or f[(i, *column)]:
+                continue
+            layer[(i, *column)] = i - last_air <= gap and below[0] - i <= gap and below[0] - last_air <= gap + 1
+    if sign < 0:
+        layer = layer[::-1]
+    return np.moveaxis(layer, 0, axis)
+
+
+@pytest.mark.parametrize(("axis", "sign"), [(0, 1), (1, -1), (2, 1)])
+def test_vertical_filter_by_its_definition(axis, sign):
+    rng = np.random.default_rng(6 + axis)
+    air = rng.random((14, 12, 13)) < 0.15
+    fluid = ~air & (rng.random(air.shape) < 0.15)
+    for gap in (1, 3, 20):
+        want = _vertical_filter_by_scans(air, fluid, axis, sign, gap)
+        assert want.any()
+        assert np.array_equal(segmentation.vertical_filter(air, fluid, axis, sign, gap), want)
