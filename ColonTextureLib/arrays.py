@@ -5,6 +5,10 @@ Masks are ``[z, y, x]`` boolean (or 0/1) arrays; points are ``(N, 3)`` LPS mm.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import sys
+
 import numpy as np
 import vtk
 from scipy import ndimage
@@ -23,6 +27,7 @@ __all__ = [
     "nearest_voxel_within",
     "polydata_points",
     "polydata_triangles",
+    "return_free_memory",
     "unique",
     "unique_rows",
     "wrap",
@@ -208,3 +213,25 @@ def add_point_array(polydata: vtk.vtkPolyData, name: str, values, *, dtype=np.fl
     array.SetName(name)
     (polydata.GetFieldData() if field else polydata.GetPointData()).AddArray(array)
     return array
+
+
+def _glibc_trim():
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+    except (OSError, AttributeError):  # not glibc (musl has no malloc_trim)
+        return None
+
+
+_MALLOC_TRIM = _glibc_trim()
+
+
+def return_free_memory() -> None:
+    """Give the memory freed by worker threads back to the system (glibc's ``malloc_trim``; elsewhere nothing).
+
+    glibc keeps each thread's freed blocks in that thread's arena: after the Laplace threads' row
+    blocks are freed, 0.5-0.7 GB stayed resident through the later stages of an 8M-voxel lumen.
+    """
+    if _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)

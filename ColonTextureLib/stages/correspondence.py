@@ -16,7 +16,9 @@ lower-triangular system and solved by one compiled triangular solve.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,7 +27,7 @@ import SimpleITK as sitk
 from scipy import ndimage, sparse
 from scipy.sparse.linalg import LinearOperator, cg, splu, spsolve, spsolve_triangular
 
-from ..arrays import unique
+from ..arrays import return_free_memory, unique
 from ..errors import InputError
 from ..geometry import ImageGeometry
 from .centreline import Centreline
@@ -56,7 +58,7 @@ SMOOTHING_SWEEPS = 1  # Jacobi sweeps before and after each coarse-grid correcti
 COARSE_CORRECTION = 0.5  # the coarse grid's own stencil is about half of the Galerkin P^T A P (3-D, trilinear P)
 COARSEST_JACOBI_SWEEPS = 20  # where a grid too large to factorise cannot be coarsened further
 _OUTSIDE = -1  # code of voxels outside R that are not on S
-SYSTEM_BLOCK_ROWS = 500_000  # rows built at a time (their temporaries stay small and in cache)
+SYSTEM_BLOCK_ROWS = 500_000  # rows built, and multiplied by a thread, at a time (small temporaries, in cache)
 
 
 def require_pyamg():
@@ -210,6 +212,12 @@ def laplace_system(
     the same matrix, and a float32 value near the wall that keeps its digits where u is nearly
     10000 V (deep pouches, where float32 u rounds to 10000 V and the ordered pass finds no way down).
     """
+    blocks, rhs = _laplace_blocks(domain, geometry, dtype, deficit, _Threads())
+    return blocks.to_csr(), rhs
+
+
+def _laplace_blocks(domain, geometry, dtype, deficit: bool, threads: _Threads) -> tuple[_RowBlocks, np.ndarray]:
+    """:func:`laplace_system`'s matrix as row blocks, built side by side on ``threads``."""
     count = domain.n_unknown
     unknown = domain.node_flat[:count]
     # slots in column order -z, -y, -x, diagonal, +x, +y, +z (the diagonal's offset and weight are unused)
@@ -217,25 +225,30 @@ def laplace_system(
     weights = _stencil_weights(geometry)
     diagonal = float(weights.sum())
     index_type = np.int32 if 7 * count < np.iinfo(np.int32).max else np.int64
-    columns = np.empty((count, 7), dtype=index_type)
-    values = np.empty((count, 7), dtype=dtype)
     rhs = np.zeros(count, dtype=np.float64)
-    for start in range(0, count, SYSTEM_BLOCK_ROWS):  # by blocks of rows: the (rows, 7) writes stay contiguous
-        stop = min(start + SYSTEM_BLOCK_ROWS, count)
+
+    def block(start: int, stop: int) -> sparse.csr_array:  # the (rows, 7) writes stay contiguous
         rows = np.arange(start, stop, dtype=index_type)
         neighbour = domain.code[unknown[start:stop, None] + offsets[None, :]]
         uncoupled = (neighbour < 0) | (neighbour >= count)
         uncoupled[:, 3] = True
-        columns[start:stop] = np.where(uncoupled, rows[:, None], neighbour)
-        values[start:stop] = np.where(uncoupled, 0.0, -weights[None, :])
-        values[start:stop, 3] = diagonal
+        columns = np.where(uncoupled, rows[:, None], neighbour).astype(index_type, copy=False)
+        values = np.where(uncoupled, 0.0, -weights[None, :]).astype(dtype)
+        values[:, 3] = diagonal
         # the boundary neighbours that are not at 0 V: outside R for u, on C for 10000 V - u
         held = (neighbour <= -2) if deficit else (neighbour == _OUTSIDE) | (neighbour >= count)
         held[:, 3] = False
         rhs[start:stop] = (held * weights[None, :]).sum(axis=1) * SURFACE_POTENTIAL
-    indptr = np.arange(0, 7 * count + 1, 7, dtype=index_type)
-    matrix = sparse.csr_array((values.reshape(-1), columns.reshape(-1), indptr), shape=(count, count))
-    return matrix, rhs.astype(dtype)
+        return _fixed_width_rows(values, columns, count)
+
+    return _RowBlocks.build(block, count, count, threads), rhs.astype(dtype)
+
+
+def _fixed_width_rows(values: np.ndarray, columns: np.ndarray, column_count: int) -> sparse.csr_array:
+    """A CSR matrix from ``(rows, k)`` arrays of values and columns (k entries in every row)."""
+    rows, width = values.shape
+    indptr = np.arange(0, width * rows + 1, width, dtype=columns.dtype)
+    return sparse.csr_array((values.reshape(-1), columns.reshape(-1), indptr), shape=(rows, column_count))
 
 
 def solve_laplace(
@@ -297,16 +310,21 @@ def solve_laplace(
         msg = f"unknown Laplace solver {solver!r} (use one of {', '.join(SOLVERS)})"
         raise ValueError(msg)
     if solver == "multigrid":
-        levels = _multigrid_levels(domain, geometry, dtype=dtype)
-        if report is not None:
-            report(0.3)  # the grids and their stencils: about a third of the time
-        deficit, iterations = _full_multigrid(levels, tolerance, max_iterations, report)
-        deficit = deficit.astype(np.float64)
-        finest = levels[0]
-        # u's residual is the deficit's, negated; the tolerance is relative to u's right-hand side
-        relative = _residual_norm(finest.matrix, finest.rhs, deficit) / finest.rhs_norm
+        threads, levels = _Threads(solver_threads()), []
+        try:
+            levels = _multigrid_levels(domain, geometry, dtype=dtype, threads=threads)
+            if report is not None:
+                report(0.3)  # the grids and their stencils: about a third of the time
+            deficit, iterations = _full_multigrid(levels, tolerance, max_iterations, report, threads)
+            deficit = deficit.astype(np.float64)
+            # u's residual is the deficit's, negated; the tolerance is relative to u's right-hand side
+            relative = levels[0].residual_norm(deficit, threads) / levels[0].rhs_norm
+            grid_unknowns = tuple(level.domain.n_unknown for level in levels)
+        finally:
+            threads.close()
+            levels = []
+            return_free_memory()  # the threads' freed row blocks
         potential = SURFACE_POTENTIAL - deficit
-        grid_unknowns = tuple(level.domain.n_unknown for level in levels)
     else:
         matrix, rhs = laplace_system(domain, geometry, dtype=dtype)
         potential, iterations, coarser = _krylov(domain, geometry, matrix, rhs, tolerance=tolerance, solver=solver,
@@ -409,27 +427,133 @@ def _coarse_potential(
 # --- geometric multigrid ----------------------------------------------------------------------------
 
 
+def solver_threads() -> int:
+    """Threads the multigrid's sparse products use: SimpleITK's global default, which batch workers cap
+    (SciPy's sparse products release the GIL; the results do not depend on the count)."""
+    return max(1, min(os.cpu_count() or 1, sitk.ProcessObject.GetGlobalDefaultNumberOfThreads()))
+
+
+class _Threads:
+    """Runs ``function(k)`` for blocks ``k = 0 .. count-1`` (of rows), on a pool where there is more than
+    one thread; the results come back in block order, so a sum over blocks is the same on any pool."""
+
+    def __init__(self, threads: int = 1) -> None:
+        self._pool = ThreadPoolExecutor(threads, thread_name_prefix="colontexture-laplace") if threads > 1 else None
+
+    def map(self, function: Callable[[int], object], count: int) -> list:
+        if self._pool is None or count < 2:
+            return [function(k) for k in range(count)]
+        return list(self._pool.map(function, range(count)))
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+
+
+class _RowBlocks:
+    """A sparse matrix held as blocks of :data:`SYSTEM_BLOCK_ROWS` rows, each with arrays of its own
+    (SciPy copies a view of a much larger array), multiplied block by block on the threads."""
+
+    def __init__(self, parts: list[sparse.csr_array], column_count: int) -> None:
+        self.parts = parts
+        stops = np.cumsum([part.shape[0] for part in parts])
+        self.ranges = [(int(stop - part.shape[0]), int(stop)) for stop, part in zip(stops, parts)]
+        self.shape = (int(stops[-1]) if parts else 0, column_count)
+        self.dtype = parts[0].dtype
+
+    @classmethod
+    def build(cls, block: Callable[[int, int], sparse.csr_array], count: int, column_count: int, threads: _Threads):
+        """The matrix whose rows ``start:stop`` are ``block(start, stop)``."""
+        starts = range(0, count, SYSTEM_BLOCK_ROWS)
+        ranges = [(start, min(start + SYSTEM_BLOCK_ROWS, count)) for start in starts]
+        return cls(threads.map(lambda k: block(*ranges[k]), len(ranges)), column_count)
+
+    def to_csr(self) -> sparse.csr_array:
+        return sparse.csr_array(sparse.vstack(self.parts, format="csr"))
+
+    def product(self, x: np.ndarray, threads: _Threads, *, into: np.ndarray | None = None, scale: float = 1.0):
+        """``matrix @ x``, or ``into += scale matrix @ x`` (in place)."""
+        out = np.empty(self.shape[0], dtype=np.result_type(self.dtype, x.dtype)) if into is None else into
+
+        def rows(k: int) -> None:
+            start, stop = self.ranges[k]
+            if into is None:
+                out[start:stop] = self.parts[k] @ x
+            else:
+                out[start:stop] += scale * (self.parts[k] @ x)
+
+        threads.map(rows, len(self.parts))
+        return out
+
+    def __matmul__(self, x: np.ndarray) -> np.ndarray:
+        return self.product(np.asarray(x), _Threads())
+
+    def sum(self, axis: int) -> np.ndarray:
+        return np.concatenate([part.sum(axis=axis) for part in self.parts])
+
+
 @dataclass
 class _Level:
     """One grid of the multigrid hierarchy (finest first)."""
 
     domain: Domain
-    matrix: sparse.csr_array
+    matrix: _RowBlocks
     rhs: np.ndarray  # of the deficit 10000 V - u (see laplace_system), which the V-cycle solves for
     diagonal: float  # every row's diagonal (the stencil's weights do not vary)
     rhs_norm: float  # |b| of u's right-hand side, to which the tolerance is relative
-    prolongation: sparse.csr_array | None = None  # from the next coarser grid: its unknowns, then 10000 V, then 0 V
+    prolongation: _RowBlocks | None = None  # from the next coarser grid: its unknowns, then 10000 V, then 0 V
     factor: object = None  # coarsest grid: its sparse LU factorisation
 
+    def jacobi(self, correction: np.ndarray, residual: np.ndarray, threads: _Threads) -> np.ndarray:
+        """One damped Jacobi sweep on ``matrix correction = residual`` (a new vector: every block reads the old)."""
+        step = JACOBI_WEIGHT / self.diagonal
+        out = np.empty_like(correction)
 
-def _multigrid_levels(domain: Domain, geometry: ImageGeometry, *, dtype) -> list[_Level]:
+        def rows(k: int) -> None:
+            start, stop = self.matrix.ranges[k]
+            left = residual[start:stop] - self.matrix.parts[k] @ correction
+            out[start:stop] = correction[start:stop] + step * left
+
+        threads.map(rows, len(self.matrix.parts))
+        return out
+
+    def restrict(self, correction: np.ndarray, residual: np.ndarray, threads: _Threads) -> np.ndarray:
+        """``P^T (residual - matrix correction)`` on the coarser grid's unknowns (block partial sums, in order)."""
+
+        def rows(k: int) -> np.ndarray:
+            start, stop = self.matrix.ranges[k]
+            left = residual[start:stop] - self.matrix.parts[k] @ correction
+            return self.prolongation.parts[k].T @ left
+
+        partials = threads.map(rows, len(self.matrix.parts))
+        total = partials[0]
+        for partial in partials[1:]:
+            total += partial
+        return total[:-2]
+
+    def residual_norm(self, x: np.ndarray, threads: _Threads) -> float:
+        """``|rhs - matrix x|`` in float64 (block by block: no float64 copy of the whole matrix)."""
+        x = np.asarray(x, dtype=np.float64)  # a float64 x makes SciPy multiply a block in float64
+
+        def rows(k: int) -> float:
+            start, stop = self.matrix.ranges[k]
+            return float(np.sum(np.square(self.rhs[start:stop].astype(np.float64) - self.matrix.parts[k] @ x)))
+
+        return float(np.sqrt(sum(threads.map(rows, len(self.matrix.parts)))))
+
+
+def _multigrid_levels(
+    domain: Domain, geometry: ImageGeometry, *, dtype, threads: _Threads | None = None
+) -> list[_Level]:
     """The grids, coarsened by :func:`_coarser` until :data:`DIRECT_SOLVE_UNKNOWNS` remain."""
+    threads = threads or _Threads()
     levels = []
     while True:
-        matrix, rhs = laplace_system(domain, geometry, dtype=dtype, deficit=True)
+        matrix, rhs = _laplace_blocks(domain, geometry, dtype, True, threads)
         # A (10000 V everywhere) = b_u + b_deficit gives u's right-hand side (A 1 in the matrix's own
-        # type: a float64 vector would make SciPy copy the whole matrix to float64)
-        held = (matrix @ np.ones(matrix.shape[0], dtype=matrix.dtype)).astype(np.float64) * SURFACE_POTENTIAL
+        # type: a float64 vector would make SciPy copy the matrix to float64)
+        ones = np.ones(matrix.shape[0], dtype=matrix.dtype)
+        held = matrix.product(ones, threads).astype(np.float64) * SURFACE_POTENTIAL
         level = _Level(domain, matrix, rhs, float(_stencil_weights(geometry).sum()), _norm(held - rhs))
         del held
         levels.append(level)
@@ -439,18 +563,18 @@ def _multigrid_levels(domain: Domain, geometry: ImageGeometry, *, dtype) -> list
             coarse, coarse_geometry = _coarser(domain, geometry)
         except InputError:  # nothing is left off the centreline on the coarser grid
             break
-        level.prolongation = _prolongation(domain, coarse, dtype=dtype)
+        level.prolongation = _prolongation(domain, coarse, dtype=dtype, threads=threads)
         domain, geometry = coarse, coarse_geometry
     coarsest = levels[-1]
     if coarsest.domain.n_unknown <= 4 * DIRECT_SOLVE_UNKNOWNS:
-        canonical = sparse.csc_matrix(coarsest.matrix.astype(np.float64))
+        canonical = sparse.csc_matrix(coarsest.matrix.to_csr().astype(np.float64))
         canonical.sum_duplicates()
         canonical.eliminate_zeros()
         coarsest.factor = splu(canonical)
     return levels
 
 
-def _prolongation(fine: Domain, coarse: Domain, *, dtype) -> sparse.csr_array:
+def _prolongation(fine: Domain, coarse: Domain, *, dtype, threads: _Threads | None = None) -> _RowBlocks:
     """Trilinear interpolation from a :func:`_coarser` grid to the fine unknowns, as a sparse matrix.
 
     Columns are the coarse unknowns, then one column for every coarse voxel held at 10000 V (S and
@@ -475,72 +599,65 @@ def _prolongation(fine: Domain, coarse: Domain, *, dtype) -> sparse.csr_array:
         [[along[pz][dz] * along[py][dy] * along[px][dx] for dz, dy, dx in cube] for pz, py, px in cube],
         dtype=dtype,
     )  # weight of corner k (columns) for a fine voxel of parity p = 4 (z odd) + 2 (y odd) + (x odd)
-    columns = np.empty((count, 8), dtype=index_type)
-    values = np.empty((count, 8), dtype=dtype)
-    for start in range(0, count, SYSTEM_BLOCK_ROWS):
-        stop = min(start + SYSTEM_BLOCK_ROWS, count)
+
+    def block(start: int, stop: int) -> sparse.csr_array:
         z, rest = np.divmod(fine.node_flat[start:stop].astype(index_type), plane)
         y, x = np.divmod(rest, row)
         low = ((z + 1) >> 1) * coarse_plane + ((y + 1) >> 1) * coarse_row + ((x + 1) >> 1)
-        columns[start:stop] = column_of[low[:, None] + corners[None, :]]
-        values[start:stop] = table[(z & 1) << 2 | (y & 1) << 1 | (x & 1)]
-    indptr = np.arange(0, 8 * count + 1, 8, dtype=index_type)
-    return sparse.csr_array((values.reshape(-1), columns.reshape(-1), indptr), shape=(count, coarse_count + 2))
+        columns = column_of[low[:, None] + corners[None, :]]
+        return _fixed_width_rows(table[(z & 1) << 2 | (y & 1) << 1 | (x & 1)], columns, coarse_count + 2)
+
+    return _RowBlocks.build(block, count, coarse_count + 2, threads or _Threads())
 
 
-def _v_cycle(levels: list[_Level], index: int, residual: np.ndarray) -> np.ndarray:
+def _v_cycle(levels: list[_Level], index: int, residual: np.ndarray, threads: _Threads) -> np.ndarray:
     """One symmetric V-cycle from grid ``index`` down: an approximate ``A^-1 residual``."""
     level = levels[index]
+    step = JACOBI_WEIGHT / level.diagonal
+    correction = step * residual  # the first sweep from zero
     if index == len(levels) - 1:
         if level.factor is not None:
             return level.factor.solve(residual.astype(np.float64)).astype(residual.dtype)
-        step = JACOBI_WEIGHT / level.diagonal
-        correction = step * residual
         for _ in range(COARSEST_JACOBI_SWEEPS - 1):
-            correction += step * (residual - level.matrix @ correction)
+            correction = level.jacobi(correction, residual, threads)
         return correction
-    step = JACOBI_WEIGHT / level.diagonal
-    correction = step * residual  # the first sweep from zero
     for _ in range(SMOOTHING_SWEEPS - 1):
-        correction += step * (residual - level.matrix @ correction)
-    coarse_residual = (level.prolongation.T @ (residual - level.matrix @ correction))[:-2]
-    coarse = _v_cycle(levels, index + 1, coarse_residual)
-    correction += COARSE_CORRECTION * (level.prolongation @ np.concatenate([coarse, np.zeros(2, coarse.dtype)]))
+        correction = level.jacobi(correction, residual, threads)
+    coarse = _v_cycle(levels, index + 1, level.restrict(correction, residual, threads), threads)
+    # the coarse-grid correction, zero on the boundary
+    extended = np.concatenate([coarse, np.zeros(2, coarse.dtype)])
+    level.prolongation.product(extended, threads, into=correction, scale=COARSE_CORRECTION)
     for _ in range(SMOOTHING_SWEEPS):
-        correction += step * (residual - level.matrix @ correction)
+        correction = level.jacobi(correction, residual, threads)
     return correction
 
 
 def _full_multigrid(
-    levels: list[_Level], tolerance: float, max_iterations: int, report: Callable[[float], None] | None
+    levels: list[_Level],
+    tolerance: float,
+    max_iterations: int,
+    report: Callable[[float], None] | None,
+    threads: _Threads,
 ) -> tuple[np.ndarray, int]:
     """Solve on the coarsest grid, then on each finer one by V-cycle preconditioned conjugate
     gradients from the interpolated coarser solution. Returns the finest potential and its iterations."""
     boundary = SURFACE_POTENTIAL - np.array([SURFACE_POTENTIAL, CENTRELINE_POTENTIAL])  # the deficit on S, on C
     coarsest = levels[-1]
     dtype = coarsest.rhs.dtype
-    potential = _v_cycle(levels, len(levels) - 1, coarsest.rhs)
+    potential = _v_cycle(levels, len(levels) - 1, coarsest.rhs, threads)
     iterations = 0
     if coarsest.factor is None:  # no direct solve there: iterate
-        potential, iterations = _preconditioned_cg(levels, len(levels) - 1, potential, tolerance, max_iterations)
+        potential, iterations = _preconditioned_cg(
+            levels, len(levels) - 1, potential, tolerance, max_iterations, threads
+        )
     for index in range(len(levels) - 2, -1, -1):
         level = levels[index]
-        start = level.prolongation @ np.concatenate([potential, boundary]).astype(dtype)
+        start = level.prolongation.product(np.concatenate([potential, boundary]).astype(dtype), threads)
         finest = index == 0
         potential, iterations = _preconditioned_cg(
-            levels, index, start, tolerance, max_iterations, report=report if finest else None
+            levels, index, start, tolerance, max_iterations, threads, report=report if finest else None
         )
     return potential, iterations
-
-
-def _residual_norm(matrix: sparse.csr_array, rhs: np.ndarray, x: np.ndarray) -> float:
-    """``|rhs - matrix x|`` in float64, by blocks of rows (no float64 copy of a float32 matrix at once)."""
-    squares = 0.0
-    for start in range(0, matrix.shape[0], SYSTEM_BLOCK_ROWS):
-        stop = min(start + SYSTEM_BLOCK_ROWS, matrix.shape[0])
-        rows = matrix[start:stop].astype(np.float64)
-        squares += float(np.sum(np.square(rhs[start:stop].astype(np.float64) - rows @ x)))
-    return float(np.sqrt(squares))
 
 
 def _norm(x: np.ndarray) -> float:
@@ -548,7 +665,9 @@ def _norm(x: np.ndarray) -> float:
     return float(np.sqrt(np.sum(np.square(x, dtype=np.float64))))
 
 
-def _preconditioned_cg(levels, index, start, tolerance, max_iterations, *, report=None) -> tuple[np.ndarray, int]:
+def _preconditioned_cg(
+    levels, index, start, tolerance, max_iterations, threads: _Threads, *, report=None
+) -> tuple[np.ndarray, int]:
     """V-cycle preconditioned CG for the deficit on grid ``index``, stopped at ``tolerance`` relative to
     u's right-hand side (the residuals of u and of the deficit are the same vector, negated)."""
     level = levels[index]
@@ -560,12 +679,15 @@ def _preconditioned_cg(levels, index, start, tolerance, max_iterations, *, repor
         if report is not None:
             report(0.4 + 0.6 * counter[0] / (counter[0] + 10.0))  # about 8 iterations to go: approach 1
 
+    dtype = level.rhs.dtype
+    matrix = LinearOperator(
+        level.matrix.shape, matvec=lambda x: level.matrix.product(np.ravel(x), threads), dtype=dtype
+    )
     preconditioner = LinearOperator(
-        level.matrix.shape, matvec=lambda r: _v_cycle(levels, index, np.asarray(r).reshape(-1)), dtype=level.rhs.dtype
+        level.matrix.shape, matvec=lambda r: _v_cycle(levels, index, np.ravel(r), threads), dtype=dtype
     )
-    potential, _ = cg(
-        level.matrix, level.rhs, x0=start, rtol=tolerance, maxiter=max_iterations, M=preconditioner, callback=count
-    )
+    potential, _ = cg(matrix, level.rhs, x0=start, rtol=tolerance, maxiter=max_iterations, M=preconditioner,
+                      callback=count)  # fmt: skip
     return potential, counter[0]
 
 

@@ -115,16 +115,33 @@ def test_prolongation_interpolates_the_coarse_potential_trilinearly():
     assert np.allclose(prolongation @ np.concatenate([coarse_u, boundary]), expected, atol=1e-6)
 
 
-def test_v_cycle_is_symmetric_and_positive_definite():
-    # conjugate gradients need a symmetric positive definite preconditioner
+def test_v_cycle_is_symmetric_and_positive_definite(monkeypatch):
+    # conjugate gradients need a symmetric positive definite preconditioner; its rows are shared out
+    # among threads in blocks, and the thread count must not change a digit
+    monkeypatch.setattr(co, "SYSTEM_BLOCK_ROWS", 1000)
     domain, g = tube_domain((0.3, 0.45, 0.4))
     levels = co._multigrid_levels(domain, g, dtype=np.float64)
-    assert len(levels) >= 3
+    assert len(levels) >= 3 and len(levels[0].matrix.parts) >= 4
     rng = np.random.default_rng(1)
     x, y = rng.standard_normal((2, domain.n_unknown))
-    mx, my = co._v_cycle(levels, 0, x), co._v_cycle(levels, 0, y)
+    one, two = co._Threads(1), co._Threads(2)
+    mx, my = co._v_cycle(levels, 0, x, one), co._v_cycle(levels, 0, y, one)
     assert abs(x @ my - mx @ y) <= 1e-9 * np.linalg.norm(x) * np.linalg.norm(my)
     assert x @ mx > 0 and y @ my > 0
+    assert np.array_equal(co._v_cycle(levels, 0, x, two), mx)
+    assert np.array_equal(levels[0].matrix.product(x, two), levels[0].matrix.to_csr() @ x)
+    two.close()
+
+
+def test_the_thread_count_changes_no_digit_of_the_potential(monkeypatch):
+    monkeypatch.setattr(co, "SYSTEM_BLOCK_ROWS", 1000)
+    domain, g = tube_domain((0.5, 0.6, 0.55))
+    solved = []
+    for threads in (1, 2):
+        monkeypatch.setattr(co, "solver_threads", lambda threads=threads: threads)
+        solved.append(co.solve_laplace(domain, g))
+    assert np.array_equal(solved[0].potential, solved[1].potential)
+    assert solved[0].iterations == solved[1].iterations
 
 
 def test_unknown_solver_is_refused():
