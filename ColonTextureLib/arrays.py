@@ -7,7 +7,10 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 import sys
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import vtk
@@ -17,6 +20,7 @@ from vtk.util import numpy_support
 from .geometry import ImageGeometry
 
 __all__ = [
+    "Threads",
     "add_point_array",
     "boundary_voxels",
     "crop",
@@ -30,6 +34,7 @@ __all__ = [
     "return_free_memory",
     "unique",
     "unique_rows",
+    "worker_threads",
     "wrap",
 ]
 
@@ -235,3 +240,43 @@ def return_free_memory() -> None:
     """
     if _MALLOC_TRIM is not None:
         _MALLOC_TRIM(0)
+
+
+def worker_threads() -> int:
+    """Threads the NumPy and SciPy work shares out: SimpleITK's global default, which batch workers cap,
+    and at most the cores (their sparse products, gathers, sorts and ufuncs release the GIL)."""
+    import SimpleITK as sitk
+
+    return max(1, min(os.cpu_count() or 1, sitk.ProcessObject.GetGlobalDefaultNumberOfThreads()))
+
+
+class Threads:
+    """Runs ``function(k)`` for ``k = 0 .. count-1`` on a pool where there is more than one thread.
+
+    The results come back in order, so a sum over them is the same on any pool: split work by a
+    fixed rule (blocks of a fixed size, the axes), never by the thread count.
+
+    Examples
+    --------
+    >>> with Threads(2) as threads:
+    ...     threads.map(lambda k: k * k, 4)
+    [0, 1, 4, 9]
+    """
+
+    def __init__(self, threads: int = 1) -> None:
+        self._pool = ThreadPoolExecutor(threads, thread_name_prefix="colontexture") if threads > 1 else None
+
+    def map(self, function: Callable[[int], object], count: int) -> list:
+        if self._pool is None or count < 2:
+            return [function(k) for k in range(count)]
+        return list(self._pool.map(function, range(count)))
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+
+    def __enter__(self) -> Threads:
+        return self
+
+    def __exit__(self, *_) -> None:
+        self.close()

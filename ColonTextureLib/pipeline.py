@@ -21,7 +21,10 @@ Examples
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import os
+import sys
 import threading
 from dataclasses import dataclass, field
 
@@ -397,6 +400,17 @@ def _mesh(lumen: np.ndarray, grid: ImageGeometry, parameters: Parameters) -> vtk
 VTK_RELEASES_GIL = (vtk.vtkVersion.GetVTKMajorVersion(), vtk.vtkVersion.GetVTKMinorVersion()) >= (9, 3)
 
 
+BACKGROUND_NICE = 10  # niceness of the background thread (Linux): it takes the cores the voxel stages leave
+
+
+def _yield_to_the_caller() -> None:
+    """Lower the calling thread's priority (Linux: a thread is a task of its own there), so a background
+    stage takes only the CPU the voxel stages' threads leave idle, and all of it when they wait for it."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError):  # not permitted here: the thread keeps the caller's priority
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), BACKGROUND_NICE)
+
+
 class _Background:
     """``function(*args)`` in a daemon thread; :meth:`result` waits for it and re-raises its error.
 
@@ -415,6 +429,7 @@ class _Background:
             return
 
         def target() -> None:
+            _yield_to_the_caller()
             try:
                 self._value = function(*args)
             except BaseException as error:  # handed to the caller by result()

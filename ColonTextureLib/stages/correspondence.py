@@ -16,9 +16,7 @@ lower-triangular system and solved by one compiled triangular solve.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,7 +25,7 @@ import SimpleITK as sitk
 from scipy import ndimage, sparse
 from scipy.sparse.linalg import LinearOperator, cg, splu, spsolve, spsolve_triangular
 
-from ..arrays import return_free_memory, unique
+from ..arrays import Threads, return_free_memory, unique, worker_threads
 from ..errors import InputError
 from ..geometry import ImageGeometry
 from .centreline import Centreline
@@ -212,11 +210,11 @@ def laplace_system(
     the same matrix, and a float32 value near the wall that keeps its digits where u is nearly
     10000 V (deep pouches, where float32 u rounds to 10000 V and the ordered pass finds no way down).
     """
-    blocks, rhs = _laplace_blocks(domain, geometry, dtype, deficit, _Threads())
+    blocks, rhs = _laplace_blocks(domain, geometry, dtype, deficit, Threads())
     return blocks.to_csr(), rhs
 
 
-def _laplace_blocks(domain, geometry, dtype, deficit: bool, threads: _Threads) -> tuple[_RowBlocks, np.ndarray]:
+def _laplace_blocks(domain, geometry, dtype, deficit: bool, threads: Threads) -> tuple[_RowBlocks, np.ndarray]:
     """:func:`laplace_system`'s matrix as row blocks, built side by side on ``threads``."""
     count = domain.n_unknown
     unknown = domain.node_flat[:count]
@@ -310,7 +308,7 @@ def solve_laplace(
         msg = f"unknown Laplace solver {solver!r} (use one of {', '.join(SOLVERS)})"
         raise ValueError(msg)
     if solver == "multigrid":
-        threads, levels = _Threads(solver_threads()), []
+        threads, levels = Threads(worker_threads()), []
         try:
             levels = _multigrid_levels(domain, geometry, dtype=dtype, threads=threads)
             if report is not None:
@@ -427,29 +425,6 @@ def _coarse_potential(
 # --- geometric multigrid ----------------------------------------------------------------------------
 
 
-def solver_threads() -> int:
-    """Threads the multigrid's sparse products use: SimpleITK's global default, which batch workers cap
-    (SciPy's sparse products release the GIL; the results do not depend on the count)."""
-    return max(1, min(os.cpu_count() or 1, sitk.ProcessObject.GetGlobalDefaultNumberOfThreads()))
-
-
-class _Threads:
-    """Runs ``function(k)`` for blocks ``k = 0 .. count-1`` (of rows), on a pool where there is more than
-    one thread; the results come back in block order, so a sum over blocks is the same on any pool."""
-
-    def __init__(self, threads: int = 1) -> None:
-        self._pool = ThreadPoolExecutor(threads, thread_name_prefix="colontexture-laplace") if threads > 1 else None
-
-    def map(self, function: Callable[[int], object], count: int) -> list:
-        if self._pool is None or count < 2:
-            return [function(k) for k in range(count)]
-        return list(self._pool.map(function, range(count)))
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown()
-
-
 class _RowBlocks:
     """A sparse matrix held as blocks of :data:`SYSTEM_BLOCK_ROWS` rows, each with arrays of its own
     (SciPy copies a view of a much larger array), multiplied block by block on the threads."""
@@ -462,7 +437,7 @@ class _RowBlocks:
         self.dtype = parts[0].dtype
 
     @classmethod
-    def build(cls, block: Callable[[int, int], sparse.csr_array], count: int, column_count: int, threads: _Threads):
+    def build(cls, block: Callable[[int, int], sparse.csr_array], count: int, column_count: int, threads: Threads):
         """The matrix whose rows ``start:stop`` are ``block(start, stop)``."""
         starts = range(0, count, SYSTEM_BLOCK_ROWS)
         ranges = [(start, min(start + SYSTEM_BLOCK_ROWS, count)) for start in starts]
@@ -471,7 +446,7 @@ class _RowBlocks:
     def to_csr(self) -> sparse.csr_array:
         return sparse.csr_array(sparse.vstack(self.parts, format="csr"))
 
-    def product(self, x: np.ndarray, threads: _Threads, *, into: np.ndarray | None = None, scale: float = 1.0):
+    def product(self, x: np.ndarray, threads: Threads, *, into: np.ndarray | None = None, scale: float = 1.0):
         """``matrix @ x``, or ``into += scale matrix @ x`` (in place)."""
         out = np.empty(self.shape[0], dtype=np.result_type(self.dtype, x.dtype)) if into is None else into
 
@@ -486,7 +461,7 @@ class _RowBlocks:
         return out
 
     def __matmul__(self, x: np.ndarray) -> np.ndarray:
-        return self.product(np.asarray(x), _Threads())
+        return self.product(np.asarray(x), Threads())
 
     def sum(self, axis: int) -> np.ndarray:
         return np.concatenate([part.sum(axis=axis) for part in self.parts])
@@ -504,7 +479,7 @@ class _Level:
     prolongation: _RowBlocks | None = None  # from the next coarser grid: its unknowns, then 10000 V, then 0 V
     factor: object = None  # coarsest grid: its sparse LU factorisation
 
-    def jacobi(self, correction: np.ndarray, residual: np.ndarray, threads: _Threads) -> np.ndarray:
+    def jacobi(self, correction: np.ndarray, residual: np.ndarray, threads: Threads) -> np.ndarray:
         """One damped Jacobi sweep on ``matrix correction = residual`` (a new vector: every block reads the old)."""
         step = JACOBI_WEIGHT / self.diagonal
         out = np.empty_like(correction)
@@ -517,7 +492,7 @@ class _Level:
         threads.map(rows, len(self.matrix.parts))
         return out
 
-    def restrict(self, correction: np.ndarray, residual: np.ndarray, threads: _Threads) -> np.ndarray:
+    def restrict(self, correction: np.ndarray, residual: np.ndarray, threads: Threads) -> np.ndarray:
         """``P^T (residual - matrix correction)`` on the coarser grid's unknowns (block partial sums, in order)."""
 
         def rows(k: int) -> np.ndarray:
@@ -531,7 +506,7 @@ class _Level:
             total += partial
         return total[:-2]
 
-    def residual_norm(self, x: np.ndarray, threads: _Threads) -> float:
+    def residual_norm(self, x: np.ndarray, threads: Threads) -> float:
         """``|rhs - matrix x|`` in float64 (block by block: no float64 copy of the whole matrix)."""
         x = np.asarray(x, dtype=np.float64)  # a float64 x makes SciPy multiply a block in float64
 
@@ -543,10 +518,10 @@ class _Level:
 
 
 def _multigrid_levels(
-    domain: Domain, geometry: ImageGeometry, *, dtype, threads: _Threads | None = None
+    domain: Domain, geometry: ImageGeometry, *, dtype, threads: Threads | None = None
 ) -> list[_Level]:
     """The grids, coarsened by :func:`_coarser` until :data:`DIRECT_SOLVE_UNKNOWNS` remain."""
-    threads = threads or _Threads()
+    threads = threads or Threads()
     levels = []
     while True:
         matrix, rhs = _laplace_blocks(domain, geometry, dtype, True, threads)
@@ -574,7 +549,7 @@ def _multigrid_levels(
     return levels
 
 
-def _prolongation(fine: Domain, coarse: Domain, *, dtype, threads: _Threads | None = None) -> _RowBlocks:
+def _prolongation(fine: Domain, coarse: Domain, *, dtype, threads: Threads | None = None) -> _RowBlocks:
     """Trilinear interpolation from a :func:`_coarser` grid to the fine unknowns, as a sparse matrix.
 
     Columns are the coarse unknowns, then one column for every coarse voxel held at 10000 V (S and
@@ -607,10 +582,10 @@ def _prolongation(fine: Domain, coarse: Domain, *, dtype, threads: _Threads | No
         columns = column_of[low[:, None] + corners[None, :]]
         return _fixed_width_rows(table[(z & 1) << 2 | (y & 1) << 1 | (x & 1)], columns, coarse_count + 2)
 
-    return _RowBlocks.build(block, count, coarse_count + 2, threads or _Threads())
+    return _RowBlocks.build(block, count, coarse_count + 2, threads or Threads())
 
 
-def _v_cycle(levels: list[_Level], index: int, residual: np.ndarray, threads: _Threads) -> np.ndarray:
+def _v_cycle(levels: list[_Level], index: int, residual: np.ndarray, threads: Threads) -> np.ndarray:
     """One symmetric V-cycle from grid ``index`` down: an approximate ``A^-1 residual``."""
     level = levels[index]
     step = JACOBI_WEIGHT / level.diagonal
@@ -637,7 +612,7 @@ def _full_multigrid(
     tolerance: float,
     max_iterations: int,
     report: Callable[[float], None] | None,
-    threads: _Threads,
+    threads: Threads,
 ) -> tuple[np.ndarray, int]:
     """Solve on the coarsest grid, then on each finer one by V-cycle preconditioned conjugate
     gradients from the interpolated coarser solution. Returns the finest potential and its iterations."""
@@ -666,7 +641,7 @@ def _norm(x: np.ndarray) -> float:
 
 
 def _preconditioned_cg(
-    levels, index, start, tolerance, max_iterations, threads: _Threads, *, report=None
+    levels, index, start, tolerance, max_iterations, threads: Threads, *, report=None
 ) -> tuple[np.ndarray, int]:
     """V-cycle preconditioned CG for the deficit on grid ``index``, stopped at ``tolerance`` relative to
     u's right-hand side (the residuals of u and of the deficit are the same vector, negated)."""
@@ -769,61 +744,72 @@ def eulerian_correspondence(
     node_u = by_code[:count]
     h = geometry.spacing_zyx
     strides = _face_strides(domain.shape)
-    upwind, weights, lower = [], [], []  # per axis: code of the upwind neighbour, its weight, whether it is lower
-    for axis in range(3):
+
+    def upwind_of(axis: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Code of the upwind neighbour along ``axis``, its weight, and whether it is lower."""
         minus = code[nodes + strides[axis]]
         plus = code[nodes + strides[5 - axis]]
         u_minus, u_plus = by_code[minus], by_code[plus]
         lower_is_minus = u_minus <= u_plus
-        upwind.append(np.where(lower_is_minus, minus, plus))
-        lower.append(np.minimum(u_minus, u_plus) < node_u)
+        upwind = np.where(lower_is_minus, minus, plus)
+        lower = np.minimum(u_minus, u_plus) < node_u
         weight = np.abs(u_plus - u_minus)
         weight /= 2.0 * h[axis] * h[axis]  # |du/da| / spacing_a
-        weight[~lower[axis]] = 0.0
-        weights.append(weight)
-    del minus, plus, u_minus, u_plus, lower_is_minus
-    # zero gradient on every axis that has a lower neighbour: weigh those neighbours equally
-    stuck = np.flatnonzero(weights[0] + weights[1] + weights[2] <= 0)
-    for weight, is_lower in zip(weights, lower):
-        weight[stuck] = is_lower[stuck]
-    pits = np.flatnonzero(~(lower[0] | lower[1] | lower[2]))
-    del lower, stuck
-    isolated = _pit_upwind(pits, nodes, node_u, code, domain.shape, geometry, by_code, upwind, weights)
-    total = np.maximum(weights[0] + weights[1] + weights[2], 1e-300)
-    for weight in weights:
-        weight /= total
-    del total
+        weight[~lower] = 0.0
+        return upwind, weight, lower
 
-    # rows in order of increasing potential, so every upwind column precedes its row; equal
-    # potentials never couple (a neighbour must be strictly lower), so ties may fall in any order
-    order = np.argsort(node_u)
-    position = np.empty(count, dtype=np.int32)
-    position[order] = np.arange(count, dtype=np.int32)
-    rows = np.arange(count, dtype=np.int32)
+    threads = Threads(worker_threads())
+    try:
+        # the three axes, and the rows' order by increasing potential (every upwind column precedes its
+        # row; equal potentials never couple, a neighbour must be strictly lower, so ties fall in any order)
+        *per_axis, order = threads.map(lambda k: upwind_of(k) if k < 3 else np.argsort(node_u), 4)
+        upwind, weights, lower = (list(terms) for terms in zip(*per_axis))
+        del per_axis
+        # zero gradient on every axis that has a lower neighbour: weigh those neighbours equally
+        stuck = np.flatnonzero(weights[0] + weights[1] + weights[2] <= 0)
+        for weight, is_lower in zip(weights, lower):
+            weight[stuck] = is_lower[stuck]
+        pits = np.flatnonzero(~(lower[0] | lower[1] | lower[2]))
+        del lower, stuck
+        isolated = _pit_upwind(pits, nodes, node_u, code, domain.shape, geometry, by_code, upwind, weights)
+        total = np.maximum(weights[0] + weights[1] + weights[2], 1e-300)
+        for weight in weights:
+            weight /= total
+        del total
+
+        position = np.empty(count, dtype=np.int32)
+        position[order] = np.arange(count, dtype=np.int32)
+        rows = np.arange(count, dtype=np.int32)
+
+        # 4 entries a row: the upwind neighbours that are unknowns, and the unit diagonal; a neighbour on C
+        # goes to the right-hand side and leaves an explicit zero on the diagonal (summed there by the solve)
+        def entries(axis: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+            up, weight = np.take(upwind[axis], order), np.take(weights[axis], order)
+            upwind[axis] = weights[axis] = None
+            on_centre = np.flatnonzero((weight > 0) & (up <= -2))
+            held = weight[on_centre, None] * centre_lps[-2 - up[on_centre]]
+            free = (weight > 0) & (up >= 0)
+            up[~free] = 0
+            column = np.take(position, up)
+            column[~free] = rows[~free]
+            np.negative(weight, out=weight)
+            weight[~free] = 0.0
+            return column, weight, on_centre, held
+
+        columns, values, rhs = [], [], np.zeros((count, 3))
+        for column, weight, on_centre, held in threads.map(entries, 3):
+            columns.append(column)
+            values.append(weight)
+            rhs[on_centre] += held  # axis by axis, in order
+        del column, weight, on_centre, held
+    finally:
+        threads.close()
     index_type = np.int32 if 4 * count < np.iinfo(np.int32).max else np.int64  # avoid an int64 upcast
-    # 4 entries a row: the upwind neighbours that are unknowns, and the unit diagonal; a neighbour on C
-    # goes to the right-hand side and leaves an explicit zero on the diagonal (summed there by the solve)
-    columns, values = [], []
-    rhs = np.zeros((count, 3))
-    for axis in range(3):
-        up, weight = np.take(upwind[axis], order), np.take(weights[axis], order)
-        upwind[axis] = weights[axis] = None
-        on_centre = np.flatnonzero((weight > 0) & (up <= -2))
-        rhs[on_centre] += weight[on_centre, None] * centre_lps[-2 - up[on_centre]]
-        free = (weight > 0) & (up >= 0)
-        up[~free] = 0
-        column = np.take(position, up)
-        column[~free] = rows[~free]
-        columns.append(column)
-        np.negative(weight, out=weight)
-        weight[~free] = 0.0
-        values.append(weight)
-    del up, weight, free, on_centre, column
     columns = np.stack([*columns, rows], axis=1).astype(index_type, copy=False)
     values = np.stack([*values, np.ones(count)], axis=1)
     indptr = np.arange(0, 4 * count + 1, 4, dtype=index_type)
     matrix = sparse.csr_array((values.reshape(-1), columns.reshape(-1), indptr), shape=(count, count))
-    del columns, values, rows
+    columns = values = rows = None
     phi = _solve_unit_lower(matrix, rhs)
     phi = np.ascontiguousarray(np.asarray(phi).reshape(count, 3))[position]  # node order
     phi[isolated] = np.nan

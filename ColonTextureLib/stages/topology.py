@@ -30,7 +30,7 @@ import numpy as np
 from scipy import ndimage, sparse
 from scipy.sparse.csgraph import connected_components
 
-from ..arrays import unique
+from ..arrays import Threads, unique, worker_threads
 from ..geometry import ImageGeometry
 
 __all__ = [
@@ -148,9 +148,9 @@ def find_contacts(
     components = [np.ascontiguousarray(voxel_phi[:, k], dtype=np.float32) for k in range(3)]
     limit = np.float32(prefilter_mm**2)
     forward, _ = _steps(shape)
-    firsts, seconds = [], []
-    for step in forward:
-        other = index_of(voxel_flat + step)
+
+    def pairs(k: int) -> tuple[np.ndarray, np.ndarray]:  # the neighbour pairs along step k that map apart
+        other = index_of(voxel_flat + forward[k])
         a = np.flatnonzero(other >= 0)
         b = other[a]
         distance2 = np.zeros(a.size, dtype=np.float32)
@@ -160,9 +160,11 @@ def find_contacts(
             difference *= difference
             distance2 += difference
         apart = distance2 > limit  # NaN (unresolved) never passes, as before
-        firsts.append(a[apart])
-        seconds.append(b[apart])
-    del lookup, index_of
+        return a[apart], b[apart]
+
+    with Threads(worker_threads()) as threads:  # the 13 steps side by side, gathered in order
+        firsts, seconds = zip(*threads.map(pairs, len(forward)))
+    lookup = index_of = None  # the grid-sized table, if made here
     a, b = np.concatenate(firsts), np.concatenate(seconds)
     s = np.full(voxel_flat.size, np.nan)
     involved = unique(np.concatenate([a, b]))

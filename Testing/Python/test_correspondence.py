@@ -124,7 +124,7 @@ def test_v_cycle_is_symmetric_and_positive_definite(monkeypatch):
     assert len(levels) >= 3 and len(levels[0].matrix.parts) >= 4
     rng = np.random.default_rng(1)
     x, y = rng.standard_normal((2, domain.n_unknown))
-    one, two = co._Threads(1), co._Threads(2)
+    one, two = co.Threads(1), co.Threads(2)
     mx, my = co._v_cycle(levels, 0, x, one), co._v_cycle(levels, 0, y, one)
     assert abs(x @ my - mx @ y) <= 1e-9 * np.linalg.norm(x) * np.linalg.norm(my)
     assert x @ mx > 0 and y @ my > 0
@@ -138,7 +138,7 @@ def test_the_thread_count_changes_no_digit_of_the_potential(monkeypatch):
     domain, g = tube_domain((0.5, 0.6, 0.55))
     solved = []
     for threads in (1, 2):
-        monkeypatch.setattr(co, "solver_threads", lambda threads=threads: threads)
+        monkeypatch.setattr(co, "worker_threads", lambda threads=threads: threads)
         solved.append(co.solve_laplace(domain, g))
     assert np.array_equal(solved[0].potential, solved[1].potential)
     assert solved[0].iterations == solved[1].iterations
