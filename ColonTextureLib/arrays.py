@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import math
 import os
 import sys
 from collections.abc import Callable
@@ -40,8 +41,21 @@ __all__ = [
 
 
 def wrap(difference: np.ndarray, period: float) -> np.ndarray:
-    """A difference of circular values (U has period 2) wrapped into ``[-period/2, period/2)``."""
-    return np.mod(np.asarray(difference) + 0.5 * period, period) - 0.5 * period
+    """A difference of circular values (U has period 2) wrapped into ``[-period/2, period/2)``.
+
+    For a power-of-two period (U's 2, V's 1) ``x - period floor(x / period)`` is exact, and equals
+    ``np.mod``, which is several times slower (the map repair wraps millions of edges 36 times).
+    """
+    shifted = np.asarray(difference) + 0.5 * period
+    mantissa, _ = math.frexp(period)
+    if mantissa != 0.5 or shifted.dtype.kind != "f" or shifted.ndim == 0:  # NumPy's exact remainder
+        return np.mod(shifted, period) - 0.5 * period
+    turns = np.multiply(shifted, 1.0 / period)
+    np.floor(turns, out=turns)
+    turns *= period
+    shifted -= turns
+    shifted -= 0.5 * period
+    return shifted
 
 
 def unique(

@@ -29,7 +29,7 @@ from scipy import sparse
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.sparse.linalg import spsolve
 
-from ..arrays import wrap
+from ..arrays import Threads, worker_threads, wrap
 from ..evaluation import quality
 
 __all__ = ["defects", "edge_jumps", "limit_slope", "mean_value_weights", "repair_map"]
@@ -59,16 +59,18 @@ def defects(points, triangles, edges, u, v, centreline, *, jump_limit: float, ca
     """
     closed = bool(centreline.closed)
     radius, distance, edge_length = _measures(points, edges, v, centreline, cache)
-    chart = quality.chart_coordinates(
-        triangles, u, v, radius_mm=float(np.mean(distance)), length_mm=centreline.length, closed=closed
-    )
-    folded, degenerate, _ = quality.folded_triangles(chart)
-    torn = quality.tear_edges(
-        points, edges, u, v, radius, length_mm=centreline.length, closed=closed, edge_length_mm=edge_length
-    )
-    along, around = edge_jumps(
-        points, edges, u, v, radius, length_mm=centreline.length, closed=closed, edge_length_mm=edge_length
-    )
+    scale = {"length_mm": centreline.length, "closed": closed}
+
+    def measure(k: int):  # the triangles' folds, the torn edges and the edges' jumps: side by side
+        if k == 0:
+            chart = quality.chart_coordinates(triangles, u, v, radius_mm=float(np.mean(distance)), **scale)
+            return quality.folded_triangles(chart)[:2]
+        if k == 1:
+            return quality.tear_edges(points, edges, u, v, radius, edge_length_mm=edge_length, **scale)
+        return edge_jumps(points, edges, u, v, radius, edge_length_mm=edge_length, **scale)
+
+    with Threads(worker_threads()) as threads:
+        (folded, degenerate), torn, (along, around) = threads.map(measure, 3)
     steep = (along > jump_limit) | (around > jump_limit)
     broken_triangles, broken_edges = folded | degenerate, torn
     bad = _touched(len(points), triangles, edges, broken_triangles, broken_edges | steep)

@@ -26,7 +26,17 @@ import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
 
-from ..arrays import boundary_voxels, dilate, erode, fill_holes, looks_binary, nearest_voxel_within, unique
+from ..arrays import (
+    Threads,
+    boundary_voxels,
+    dilate,
+    erode,
+    fill_holes,
+    looks_binary,
+    nearest_voxel_within,
+    unique,
+    worker_threads,
+)
 from ..errors import CancelledError, InputError
 from ..geometry import ImageGeometry, downsample_mask
 from ..parameters import param
@@ -534,8 +544,13 @@ def _select_colon(
     where = np.nonzero(joined)
     box = _box_around(where, window, joined.shape)
     inside = tuple(w - b.start for w, b in zip(where, box))
-    weight = ndimage.uniform_filter(interior[box].astype(np.float32), size=window)[inside]
-    local = ndimage.uniform_filter(np.where(interior[box], smooth[box], 0.0).astype(np.float32), size=window)[inside]
+    with Threads(worker_threads()) as threads:  # the two window means side by side
+        weight, local = threads.map(
+            lambda k: ndimage.uniform_filter(
+                (interior[box] if k == 0 else np.where(interior[box], smooth[box], 0.0)).astype(np.float32), size=window
+            )[inside],
+            2,
+        )
     value = smooth[where]
     # no pool interior nearby (a thin layer): a joined voxel is its own level
     nearby = weight > 0.5 / np.prod(window)  # an interior voxel in the window (not rounding)
@@ -645,9 +660,10 @@ def _partial_volume_skin(keep, colon_air, pooled, smooth, body, gravity_axis: in
     flat = [2 * SKIN_CONTENT_VOXELS + 1] * 3
     flat[gravity_axis] = 1  # at the same height; where the wall is level (a roof, a floor) none is
     lumen_hu = np.full(value.shape, np.nan, dtype=np.float32)
-    for size in (flat, [2 * reach + 1] * 3):
-        count = ndimage.uniform_filter(core, size=size)[where]
-        total = ndimage.uniform_filter(content, size=size)[where]
+    sizes = (flat, [2 * reach + 1] * 3)
+    with Threads(worker_threads()) as threads:  # the four window means, two at a time
+        means = threads.map(lambda k: ndimage.uniform_filter((core, content)[k % 2], size=sizes[k // 2])[where], 4)
+    for size, count, total in zip(sizes, means[0::2], means[1::2]):
         fresh = np.isnan(lumen_hu) & (count > 0.5 / np.prod(size))  # a kept voxel in the window (not rounding)
         lumen_hu[fresh] = total[fresh] / count[fresh]
     measured = ~np.isnan(lumen_hu)

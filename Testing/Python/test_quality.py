@@ -125,3 +125,22 @@ def test_folded_area_fraction_is_the_folded_share_of_chart_area():
     folded, _, _ = quality.folded_triangles(chart)
     assert folded.tolist() == [False, True]
     assert quality.folded_area_fraction(chart, folded) == pytest.approx(2.5 / 3.0)  # areas 0.5 and 2.5
+
+
+@pytest.mark.parametrize("period", [2.0, 1.0, 0.5, 3.0])
+def test_wrap_equals_numpy_remainder(period):
+    # the power-of-two periods take a faster path that must give NumPy's remainder to the last bit
+    from ColonTextureLib.arrays import wrap
+
+    rng = np.random.default_rng(3)
+    x = np.concatenate([
+        rng.uniform(-3 * period, 3 * period, 100_000), rng.uniform(-1e-6, 1e-6, 1000),
+        [0.0, -0.0, period / 2, -period / 2, period, -period, 1e-300, -1e-17],
+    ])  # fmt: skip
+    want = np.mod(x + 0.5 * period, period) - 0.5 * period
+    assert np.array_equal(wrap(x, period), want)
+    assert np.array_equal(
+        wrap(x.astype(np.float32), period),
+        np.mod(np.float32(x) + np.float32(0.5 * period), np.float32(period)) - np.float32(0.5 * period),
+    )
+    assert np.all((wrap(x, period) >= -period / 2) & (wrap(x, period) < period / 2))
