@@ -760,9 +760,10 @@ def eulerian_correspondence(
 
     threads = Threads(worker_threads())
     try:
-        # the three axes, and the rows' order by increasing potential (every upwind column precedes its
-        # row; equal potentials never couple, a neighbour must be strictly lower, so ties fall in any order)
-        *per_axis, order = threads.map(lambda k: upwind_of(k) if k < 3 else np.argsort(node_u), 4)
+        # the rows' order by increasing potential (every upwind column precedes its row; equal potentials
+        # never couple, a neighbour must be strictly lower, so ties fall in any order) beside the three
+        # axes, one after another (two axes' temporaries at once cost 0.4 GB on a 219 M-voxel grid)
+        order, per_axis = threads.map(lambda k: np.argsort(node_u) if k == 0 else [upwind_of(a) for a in range(3)], 2)
         upwind, weights, lower = (list(terms) for terms in zip(*per_axis))
         del per_axis
         # zero gradient on every axis that has a lower neighbour: weigh those neighbours equally
@@ -804,6 +805,7 @@ def eulerian_correspondence(
         del column, weight, on_centre, held
     finally:
         threads.close()
+        return_free_memory()  # the temporaries the threads freed
     index_type = np.int32 if 4 * count < np.iinfo(np.int32).max else np.int64  # avoid an int64 upcast
     columns = np.stack([*columns, rows], axis=1).astype(index_type, copy=False)
     values = np.stack([*values, np.ones(count)], axis=1)
