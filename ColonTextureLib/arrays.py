@@ -112,7 +112,26 @@ def looks_binary(array: np.ndarray) -> bool:
 
 
 def _morphology(mask: np.ndarray, voxels: int, *, cube: bool, grow: bool) -> np.ndarray:
-    out = np.asarray(mask, dtype=bool)
+    mask = np.asarray(mask, dtype=bool)
+    if voxels <= 0:
+        return mask
+    # only the mask's bounding box (grown by the reach when growing) can change: work there
+    along = [mask.any(axis=tuple(a for a in range(3) if a != axis)) for axis in range(3)]
+    if not along[0].any():
+        return np.zeros_like(mask)
+    reach = voxels if grow else 0
+    box = tuple(
+        slice(max(int(np.argmax(a)) - reach, 0), min(len(a) - int(np.argmax(a[::-1])) + reach, len(a))) for a in along
+    )
+    if all(b.stop - b.start == n for b, n in zip(box, mask.shape)):
+        return _morphology_passes(mask, voxels, cube=cube, grow=grow)
+    out = np.zeros_like(mask)
+    out[box] = _morphology_passes(mask[box], voxels, cube=cube, grow=grow)
+    return out
+
+
+def _morphology_passes(mask: np.ndarray, voxels: int, *, cube: bool, grow: bool) -> np.ndarray:
+    out = mask
     for _ in range(voxels):
         source = out
         out = source.copy()

@@ -31,7 +31,7 @@ class Parameters:
     )
     relaxation_iterations: int = param(10, "light smoothing iterations after decimation that even out triangles")
     centreline_grid: int = param(
-        0, "trace the centreline on a grid this many times coarser (0: 2 above 4 million lumen voxels, else 1)"
+        0, "trace the centreline on a grid this many times coarser (0: 2 above 3 million lumen voxels, else 1)"
     )
     speed_power: float = param(
         2.0, "fast-marching speed is the distance map to this power (1: the paper's plain distance)"

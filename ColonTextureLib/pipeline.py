@@ -63,7 +63,7 @@ __all__ = ["CT_STAGES", "STAGES", "CaseRequest", "Parameters", "Result", "run", 
 STAGES = ("prepare", "centreline", "laplace", "correspondence", "handles", "surface", "texture", "repair", "quality")
 CT_STAGES = ("segment", *STAGES)
 CROP_MARGIN_VOXELS = 3  # empty voxels kept round the lumen (the Laplace boundary layer needs one)
-AUTO_COARSE_CENTRELINE_VOXELS = 4_000_000  # above this, the centreline is traced on a grid twice as coarse
+AUTO_COARSE_CENTRELINE_VOXELS = 3_000_000  # above this, the centreline is traced on a grid twice as coarse
 
 
 @dataclass

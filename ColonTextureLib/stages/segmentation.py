@@ -582,7 +582,8 @@ def _select_colon(
     for start, end in bridges:
         keep |= _tube_between(start, end, parameters.bridge_radius_mm, geometry, keep.shape)
     if voxels:
-        labels, _ = ndimage.label(keep)
+        if bridges:  # (without a bridge the components are those just labelled)
+            labels, _ = ndimage.label(keep)
         keep = np.isin(labels, sorted({int(labels[v]) for v in voxels if labels[v]}))
     rejected = sum(1 for label in decided if label not in kept)
     return _Selection(keep, len(chosen_air), bridges, len(kept), rejected, pools)

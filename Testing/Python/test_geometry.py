@@ -67,9 +67,12 @@ def test_dilate_and_erode_are_scipys_morphology(voxels, cube):
 
     rng = np.random.default_rng(voxels + 2 * cube)
     structure = np.ones((3, 3, 3), bool) if cube else None
-    for shape in [(17, 23, 29), (3, 40, 5)]:
+    for shape in [(17, 23, 29), (3, 40, 5), (30, 31, 32)]:
         mask = ndimage.gaussian_filter(rng.random(shape), 1.2) > 0.5
         mask[0, :, :] |= rng.random(shape[1:]) > 0.5  # something on the border
+        if shape == (30, 31, 32):  # a mask in one corner of the grid: the work is done in its box
+            mask[:, 9:] = False
+            mask[20:] = False
         expected = ndimage.binary_dilation(mask, structure=structure, iterations=voxels)
         assert np.array_equal(dilate(mask, voxels, cube=cube), expected)
         expected = ndimage.binary_erosion(mask, structure=structure, iterations=voxels)
