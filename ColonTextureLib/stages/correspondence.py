@@ -460,12 +460,6 @@ class _RowBlocks:
         threads.map(rows, len(self.parts))
         return out
 
-    def __matmul__(self, x: np.ndarray) -> np.ndarray:
-        return self.product(np.asarray(x), Threads())
-
-    def sum(self, axis: int) -> np.ndarray:
-        return np.concatenate([part.sum(axis=axis) for part in self.parts])
-
 
 @dataclass
 class _Level:

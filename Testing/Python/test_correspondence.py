@@ -101,7 +101,7 @@ def test_prolongation_interpolates_the_coarse_potential_trilinearly():
 
     domain, g = tube_domain((0.4, 0.6, 0.5))
     coarse, _ = co._coarser(domain, g)
-    prolongation = co._prolongation(domain, coarse, dtype=np.float64)
+    prolongation = co._prolongation(domain, coarse, dtype=np.float64).to_csr()
     assert np.allclose(prolongation.sum(axis=1), 1.0)  # the 8 weights of every fine unknown sum to 1
     rng = np.random.default_rng(0)
     coarse_u = rng.uniform(0, co.SURFACE_POTENTIAL, coarse.n_unknown)
