@@ -292,8 +292,8 @@ class Threads:
     Examples
     --------
     >>> with Threads(2) as threads:
-    ...     threads.map(lambda k: k * k, 4)
-    [0, 1, 4, 9]
+    ...     threads.map(lambda k: k * k, 4), threads.call(lambda: "a", lambda: "b")
+    ([0, 1, 4, 9], ['a', 'b'])
     """
 
     def __init__(self, threads: int = 1) -> None:
@@ -303,6 +303,10 @@ class Threads:
         if self._pool is None or count < 2:
             return [function(k) for k in range(count)]
         return list(self._pool.map(function, range(count)))
+
+    def call(self, *functions: Callable[[], object]) -> list:
+        """``[f() for f in functions]``, side by side: independent tasks of different kinds."""
+        return self.map(lambda k: functions[k](), len(functions))
 
     def close(self) -> None:
         if self._pool is not None:

@@ -480,8 +480,7 @@ class _Level:
 
         def rows(k: int) -> None:
             start, stop = self.matrix.ranges[k]
-            left = residual[start:stop] - self.matrix.parts[k] @ correction
-            out[start:stop] = correction[start:stop] + step * left
+            out[start:stop] = correction[start:stop] + step * self._residual_rows(k, correction, residual)
 
         threads.map(rows, len(self.matrix.parts))
         return out
@@ -490,9 +489,7 @@ class _Level:
         """``P^T (residual - matrix correction)`` on the coarser grid's unknowns (block partial sums, in order)."""
 
         def rows(k: int) -> np.ndarray:
-            start, stop = self.matrix.ranges[k]
-            left = residual[start:stop] - self.matrix.parts[k] @ correction
-            return self.prolongation.parts[k].T @ left
+            return self.prolongation.parts[k].T @ self._residual_rows(k, correction, residual)
 
         partials = threads.map(rows, len(self.matrix.parts))
         total = partials[0]
@@ -505,10 +502,14 @@ class _Level:
         x = np.asarray(x, dtype=np.float64)  # a float64 x makes SciPy multiply a block in float64
 
         def rows(k: int) -> float:
-            start, stop = self.matrix.ranges[k]
-            return float(np.sum(np.square(self.rhs[start:stop].astype(np.float64) - self.matrix.parts[k] @ x)))
+            return float(np.sum(np.square(self._residual_rows(k, x, self.rhs))))
 
         return float(np.sqrt(sum(threads.map(rows, len(self.matrix.parts)))))
+
+    def _residual_rows(self, k: int, x: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """Block ``k`` of ``rhs - matrix x``."""
+        start, stop = self.matrix.ranges[k]
+        return rhs[start:stop] - self.matrix.parts[k] @ x
 
 
 def _multigrid_levels(
@@ -757,7 +758,7 @@ def eulerian_correspondence(
         # the rows' order by increasing potential (every upwind column precedes its row; equal potentials
         # never couple, a neighbour must be strictly lower, so ties fall in any order) beside the three
         # axes, one after another (two axes' temporaries at once cost 0.4 GB on a 219 M-voxel grid)
-        order, per_axis = threads.map(lambda k: np.argsort(node_u) if k == 0 else [upwind_of(a) for a in range(3)], 2)
+        order, per_axis = threads.call(lambda: np.argsort(node_u), lambda: [upwind_of(a) for a in range(3)])
         upwind, weights, lower = (list(terms) for terms in zip(*per_axis))
         del per_axis
         # zero gradient on every axis that has a lower neighbour: weigh those neighbours equally

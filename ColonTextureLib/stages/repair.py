@@ -61,16 +61,16 @@ def defects(points, triangles, edges, u, v, centreline, *, jump_limit: float, ca
     radius, distance, edge_length = _measures(points, edges, v, centreline, cache)
     scale = {"length_mm": centreline.length, "closed": closed}
 
-    def measure(k: int):  # the triangles' folds, the torn edges and the edges' jumps: side by side
-        if k == 0:
-            chart = quality.chart_coordinates(triangles, u, v, radius_mm=float(np.mean(distance)), **scale)
-            return quality.folded_triangles(chart)[:2]
-        if k == 1:
-            return quality.tear_edges(points, edges, u, v, radius, edge_length_mm=edge_length, **scale)
-        return edge_jumps(points, edges, u, v, radius, edge_length_mm=edge_length, **scale)
+    def folds():
+        chart = quality.chart_coordinates(triangles, u, v, radius_mm=float(np.mean(distance)), **scale)
+        return quality.folded_triangles(chart)[:2]
 
-    with Threads(worker_threads()) as threads:
-        (folded, degenerate), torn, (along, around) = threads.map(measure, 3)
+    with Threads(worker_threads()) as threads:  # the triangles' folds, the torn edges and the edges' jumps
+        (folded, degenerate), torn, (along, around) = threads.call(
+            folds,
+            lambda: quality.tear_edges(points, edges, u, v, radius, edge_length_mm=edge_length, **scale),
+            lambda: edge_jumps(points, edges, u, v, radius, edge_length_mm=edge_length, **scale),
+        )
     steep = (along > jump_limit) | (around > jump_limit)
     broken_triangles, broken_edges = folded | degenerate, torn
     bad = _touched(len(points), triangles, edges, broken_triangles, broken_edges | steep)

@@ -545,11 +545,11 @@ def _select_colon(
     box = _box_around(where, window, joined.shape)
     inside = tuple(w - b.start for w, b in zip(where, box))
     with Threads(worker_threads()) as threads:  # the two window means side by side
-        weight, local = threads.map(
-            lambda k: ndimage.uniform_filter(
-                (interior[box] if k == 0 else np.where(interior[box], smooth[box], 0.0)).astype(np.float32), size=window
-            )[inside],
-            2,
+        weight, local = threads.call(
+            lambda: ndimage.uniform_filter(interior[box].astype(np.float32), size=window)[inside],
+            lambda: ndimage.uniform_filter(np.where(interior[box], smooth[box], 0.0).astype(np.float32), size=window)[
+                inside
+            ],
         )
     value = smooth[where]
     # no pool interior nearby (a thin layer): a joined voxel is its own level
