@@ -298,51 +298,54 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
         uncut = prepared.lumen
     # the surface of this lumen, meshed on the second core while the centreline and Laplace run on
     # the first; it is the surface when no cut changes the lumen, else the cut lumen is meshed again
-    meshed = _Background(_mesh, uncut, grid, parameters)
+    meshed = _mesh_beside(uncut, grid, parameters)
+    try:
+        with timer("centreline"):
+            traced = _trace_centreline(prepared, closed, parameters, cut_shortcuts=repair_handles)
+            lumen = prepared.lumen  # the shortcut cuts' lumen
+            if lumen is not uncut:
+                meshed.cancel()
+                meshed = _mesh_beside(lumen, grid, parameters)
+        meshed_lumen = lumen
 
-    with timer("centreline"):
-        traced = _trace_centreline(prepared, closed, parameters, cut_shortcuts=repair_handles)
-        lumen = prepared.lumen  # the shortcut cuts' lumen
-        if lumen is not uncut:
-            meshed.wait()
-            meshed = _Background(_mesh, lumen, grid, parameters)
-    meshed_lumen = lumen
-
-    with timer("laplace"):
-        centre_flat, centre_lps = correspondence_stage.voxelise_centreline(traced.centreline, lumen, grid)
-        domain = correspondence_stage.build_domain(lumen, centre_flat)
-        laplace = correspondence_stage.solve_laplace(
-            domain,
-            grid,
-            tolerance=parameters.laplace_tolerance,
-            solver=parameters.laplace_solver,
-            surface_distance=traced.surface_distance,
-            report=timer.within("laplace"),
-        )
-        traced.surface_distance = None
-
-    with timer("correspondence"):
-        correspondence = correspondence_stage.eulerian_correspondence(
-            domain, grid, laplace, centre_lps, keep_nodes=repair_handles
-        )
-
-    with timer("handles"):
-        handles = _HandleRepair(list(traced.cuts), traced.detached_voxels)
-        if repair_handles:
-            lumen, correspondence = _cut_contacts(
-                prepared, traced, domain, correspondence, centre_lps, handles, parameters
+        with timer("laplace"):
+            centre_flat, centre_lps = correspondence_stage.voxelise_centreline(traced.centreline, lumen, grid)
+            domain = correspondence_stage.build_domain(lumen, centre_flat)
+            laplace = correspondence_stage.solve_laplace(
+                domain,
+                grid,
+                tolerance=parameters.laplace_tolerance,
+                solver=parameters.laplace_solver,
+                surface_distance=traced.surface_distance,
+                report=timer.within("laplace"),
             )
-            prepared.lumen = lumen
-        del domain
+            traced.surface_distance = None
 
-    with timer("surface"):
-        if lumen is meshed_lumen:
-            surface = meshed.result()
-        else:
-            meshed.wait()
-            surface = _mesh(lumen, grid, parameters)
-        del meshed
-        points, triangles = polydata_points(surface), polydata_triangles(surface)
+        with timer("correspondence"):
+            correspondence = correspondence_stage.eulerian_correspondence(
+                domain, grid, laplace, centre_lps, keep_nodes=repair_handles
+            )
+
+        with timer("handles"):
+            handles = _HandleRepair(list(traced.cuts), traced.detached_voxels)
+            if repair_handles:
+                lumen, correspondence = _cut_contacts(
+                    prepared, traced, domain, correspondence, centre_lps, handles, parameters
+                )
+                prepared.lumen = lumen
+            del domain
+
+        with timer("surface"):
+            if lumen is meshed_lumen:
+                surface = meshed.result()
+            else:
+                meshed.cancel()
+                surface = _mesh(lumen, grid, parameters)
+    except BaseException:  # a failed or cancelled run: stop the mesh before the error leaves (see _Background)
+        meshed.cancel()
+        raise
+    del meshed
+    points, triangles = polydata_points(surface), polydata_triangles(surface)
 
     with timer("texture"):
         vertex = _vertex_tcoords(points, correspondence, traced.centreline, parameters, closed)
@@ -382,7 +385,9 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
     return _Textured(prepared, surface, traced, counts, laplace, v_repeats, quality, topology, repairs)
 
 
-def _mesh(lumen: np.ndarray, grid: ImageGeometry, parameters: Parameters) -> vtk.vtkPolyData:
+def _mesh(
+    lumen: np.ndarray, grid: ImageGeometry, parameters: Parameters, abort: threading.Event | None = None
+) -> vtk.vtkPolyData:
     return surface_stage.mesh_lumen(
         lumen,
         grid,
@@ -391,7 +396,14 @@ def _mesh(lumen: np.ndarray, grid: ImageGeometry, parameters: Parameters) -> vtk
         decimation_target_reduction=parameters.decimation,
         decimation_regularization=parameters.decimation_regularization,
         relaxation_iterations=parameters.relaxation_iterations,
+        abort=abort,
     )
+
+
+def _mesh_beside(lumen: np.ndarray, grid: ImageGeometry, parameters: Parameters) -> _Background:
+    """:func:`_mesh` in the background, stopped by :meth:`_Background.cancel`."""
+    abort = threading.Event()
+    return _Background(_mesh, lumen, grid, parameters, abort, abort=abort)
 
 
 # VTK's Python wrappers release the GIL while a filter runs from VTK 9.3 on (measured: Slicer 5.10's
@@ -412,18 +424,21 @@ def _yield_to_the_caller() -> None:
 
 
 class _Background:
-    """``function(*args)`` in a daemon thread; :meth:`result` waits for it and re-raises its error.
+    """``function(*args)`` in a thread of its own; :meth:`result` waits for it and re-raises its error.
 
     VTK's filters release the GIL, so a VTK stage runs on the second core beside NumPy and SciPy
-    work on the first. Daemon: a cancelled or interrupted run does not wait for it to finish.
+    work on the first. Not a daemon: a thread still inside VTK when the interpreter shuts down
+    corrupts the heap (a failed run's exit aborted), so a run that fails or is cancelled calls
+    :meth:`cancel`, which sets ``abort`` (the function stops at its next check) and waits.
     Where VTK holds the GIL (:data:`VTK_RELEASES_GIL`), nothing runs until :meth:`result`, which
-    then calls ``function`` itself, and :meth:`wait` drops the call unmade.
+    then calls ``function`` itself, and :meth:`cancel` drops the call unmade.
     """
 
-    def __init__(self, function, *args, threaded: bool | None = None) -> None:
+    def __init__(self, function, *args, abort: threading.Event | None = None, threaded: bool | None = None) -> None:
         self._value = None
         self._error: BaseException | None = None
         self._call = None
+        self._abort = abort
         if not (VTK_RELEASES_GIL if threaded is None else threaded):
             self._call, self._thread = (function, args), None
             return
@@ -435,11 +450,13 @@ class _Background:
             except BaseException as error:  # handed to the caller by result()
                 self._error = error
 
-        self._thread = threading.Thread(target=target, name=f"colontexture-{function.__name__}", daemon=True)
+        self._thread = threading.Thread(target=target, name=f"colontexture-{function.__name__}")
         self._thread.start()
 
-    def wait(self) -> None:
-        """Wait for the thread, discarding its result and any error (a deferred call is dropped)."""
+    def cancel(self) -> None:
+        """Stop the call (at its next check of ``abort``) and wait for it, discarding its result and any error."""
+        if self._abort is not None:
+            self._abort.set()
         if self._thread is not None:
             self._thread.join()
         self._value = self._error = self._call = None

@@ -7,11 +7,14 @@ that point into the lumen (the simulator's camera is inside the colon).
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import vtk
 from vtk.util import numpy_support
 
 from ..arrays import polydata_points
+from ..errors import CancelledError
 from ..geometry import ImageGeometry
 
 __all__ = ["marching_cubes", "mesh_lumen", "numpy_to_vtk_image"]
@@ -58,6 +61,7 @@ def mesh_lumen(
     decimation_target_reduction: float = 0.75,
     decimation_regularization: float = 0.05,
     relaxation_iterations: int = 10,
+    abort: threading.Event | None = None,
 ) -> vtk.vtkPolyData:
     """Closed triangle surface of a binary lumen in LPS mm, normals pointing into the lumen.
 
@@ -79,6 +83,9 @@ def mesh_lumen(
         of coarse slices) from collapsing into needle triangles; 0 disables it.
     relaxation_iterations
         Light windowed-sinc iterations after decimation that even out triangle shapes.
+    abort
+        When set (from another thread), the running VTK filter stops at its next progress report
+        and :class:`~ColonTextureLib.errors.CancelledError` is raised.
 
     Returns
     -------
@@ -99,7 +106,16 @@ def mesh_lumen(
     if not 0.0 < smoothing_passband < 2.0:
         msg = f"smoothing_passband must be in (0, 2), got {smoothing_passband}"
         raise ValueError(msg)
+    if abort is None:
+        abort = threading.Event()
+
+    def check() -> None:
+        if abort.is_set():
+            msg = "meshing was cancelled"
+            raise CancelledError(msg)
+
     surface = marching_cubes(mask)
+    check()
     if surface.GetNumberOfPoints() == 0:
         msg = "the lumen mask produced an empty surface"
         raise ValueError(msg)
@@ -107,20 +123,36 @@ def mesh_lumen(
     _transform_points(surface, geometry, (-1.0, -1.0, -1.0))
 
     if smoothing_iterations > 0:
-        surface = _windowed_sinc(surface, smoothing_iterations, smoothing_passband)
+        surface = _windowed_sinc(surface, smoothing_iterations, smoothing_passband, abort)
+        check()
     if decimation_target_reduction > 0:
-        surface = _decimate(surface, decimation_target_reduction, decimation_regularization)
+        surface = _decimate(surface, decimation_target_reduction, decimation_regularization, abort)
+        check()
     if relaxation_iterations > 0:
-        surface = _windowed_sinc(surface, relaxation_iterations, RELAXATION_PASSBAND)
-    return _largest_with_inward_normals(surface)
+        surface = _windowed_sinc(surface, relaxation_iterations, RELAXATION_PASSBAND, abort)
+        check()
+    surface = _largest_with_inward_normals(surface)
+    check()
+    return surface
 
 
 RELAXATION_PASSBAND = 0.1  # light: it evens out triangle shapes after decimation, no more
 
 
-def _windowed_sinc(surface: vtk.vtkPolyData, iterations: int, passband: float) -> vtk.vtkPolyData:
+def _stop_when(algorithm: vtk.vtkAlgorithm, abort: threading.Event | None) -> None:
+    """Make ``algorithm`` stop at its next progress report once ``abort`` is set."""
+    if abort is not None:
+        algorithm.AddObserver(
+            vtk.vtkCommand.ProgressEvent, lambda caller, _: caller.SetAbortExecute(1) if abort.is_set() else None
+        )
+
+
+def _windowed_sinc(
+    surface: vtk.vtkPolyData, iterations: int, passband: float, abort: threading.Event | None = None
+) -> vtk.vtkPolyData:
     """Windowed-sinc smoothing (Taubin's non-shrinking low-pass filter), non-manifold points included."""
     smoother = vtk.vtkWindowedSincPolyDataFilter()
+    _stop_when(smoother, abort)
     smoother.SetInputData(surface)
     smoother.SetNumberOfIterations(int(iterations))
     smoother.SetPassBand(float(passband))
@@ -132,11 +164,14 @@ def _windowed_sinc(surface: vtk.vtkPolyData, iterations: int, passband: float) -
     return smoother.GetOutput()
 
 
-def _decimate(surface: vtk.vtkPolyData, reduction: float, regularization: float) -> vtk.vtkPolyData:
+def _decimate(
+    surface: vtk.vtkPolyData, reduction: float, regularization: float, abort: threading.Event | None = None
+) -> vtk.vtkPolyData:
     """Quadric decimation keeping the volume; regularised against needle triangles where VTK can."""
     triangles = vtk.vtkTriangleFilter()
     triangles.SetInputData(surface)
     decimate = vtk.vtkQuadricDecimation()
+    _stop_when(decimate, abort)
     decimate.SetInputConnection(triangles.GetOutputPort())
     decimate.SetTargetReduction(float(reduction))
     decimate.VolumePreservationOn()

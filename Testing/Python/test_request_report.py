@@ -223,7 +223,7 @@ def test_surface_is_meshed_in_the_stage_itself_where_vtk_holds_the_gil(small_tub
 
     calls = []
     deferred = pipeline._Background(lambda x: calls.append(threading.current_thread()) or x, 7, threaded=False)
-    deferred.wait()
+    deferred.cancel()
     assert calls == []  # a mesh that a cut made useless is never made
     deferred = pipeline._Background(lambda x: calls.append(threading.current_thread()) or x, 7, threaded=False)
     assert deferred.result() == 7 and calls == [threading.current_thread()]
@@ -236,3 +236,30 @@ def test_surface_is_meshed_in_the_stage_itself_where_vtk_holds_the_gil(small_tub
         tcoords = vtk_to_numpy(result.surface.GetPointData().GetTCoords())
         results.append((polydata_points(result.surface), tcoords))
     assert np.array_equal(results[0][0], results[1][0]) and np.array_equal(results[0][1], results[1][1])
+
+
+def test_a_run_that_fails_mid_way_stops_its_background_mesh_before_the_error_leaves(small_tube, monkeypatch):
+    """A VTK thread still running when the interpreter exits corrupted the heap (a failed CLI run
+    aborted with SIGABRT or SIGSEGV instead of its exit status): the failed run waits for its mesh,
+    which the abort flag stops at the next filter's progress report."""
+    import threading
+
+    from ColonTextureLib import pipeline
+    from ColonTextureLib.stages import surface
+
+    tube, _ = small_tube
+
+    def failing_trace(*args, **kwargs):  # fails while the mesh has only begun
+        msg = "the trace failed"
+        raise RuntimeError(msg)
+
+    monkeypatch.setattr(pipeline, "VTK_RELEASES_GIL", True)
+    monkeypatch.setattr(pipeline, "_trace_centreline", failing_trace)
+    with pytest.raises(RuntimeError, match="the trace failed"):
+        run(CaseRequest(tube.mask, tube.geometry, mode="mask"))
+    assert not [t for t in threading.enumerate() if t.name.startswith("colontexture-_mesh")]
+    # a set abort flag stops the mesh with CancelledError
+    abort = threading.Event()
+    abort.set()
+    with pytest.raises(CancelledError):
+        surface.mesh_lumen(tube.mask, tube.geometry, abort=abort)
