@@ -28,6 +28,7 @@ __all__ = [
     "dilate",
     "erode",
     "fill_holes",
+    "label_components",
     "looks_binary",
     "nearest_voxel_within",
     "polydata_points",
@@ -186,12 +187,59 @@ def boundary_voxels(mask: np.ndarray) -> np.ndarray:
     return np.argwhere(mask & ~ndimage.binary_erosion(mask))
 
 
-def fill_holes(mask: np.ndarray) -> np.ndarray:
-    """The mask with enclosed cavities filled (ITK's face-connected hole filling; 4 x scipy's speed)."""
+class _ImageBuffer:
+    """Exposes a SimpleITK image's buffer to NumPy and keeps the image alive for as long as the array
+    (``sitk.GetArrayViewFromImage`` does not: a view of a freed image reads freed memory)."""
+
+    def __init__(self, image) -> None:
+        import SimpleITK as sitk
+
+        self._image = image
+        self.__array_interface__ = sitk.GetArrayViewFromImage(image).__array_interface__
+
+
+def label_components(mask: np.ndarray) -> tuple[np.ndarray, int]:
+    """Face-connected components of ``mask``: ``uint32`` labels ``1 .. count`` and ``count``.
+
+    The components are numbered as ``scipy.ndimage.label`` numbers them (by their first voxel in
+    C order; the labels are equal voxel for voxel), by ITK's multi-threaded run-length filter:
+    on a 835 x 435 x 603 colon mask 0.5 s against ndimage's 2.8 s.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> labels, count = label_components(np.array([[[1, 0, 1, 1]]]))
+    >>> labels.tolist(), count
+    ([[[1, 0, 2, 2]]], 2)
+    """
     import SimpleITK as sitk
 
-    filled = sitk.BinaryFillhole(sitk.GetImageFromArray(np.asarray(mask).astype(np.uint8)), fullyConnected=False)
-    return sitk.GetArrayFromImage(filled) != 0
+    mask = np.asarray(mask)
+    if mask.dtype == bool:
+        mask = mask.view(np.uint8)
+    elif mask.dtype != np.uint8:  # (ITK takes every nonzero voxel as foreground)
+        mask = (mask != 0).view(np.uint8)
+    components = sitk.ConnectedComponentImageFilter()
+    components.SetFullyConnected(False)
+    image = components.Execute(sitk.GetImageFromArray(mask))
+    return np.asarray(_ImageBuffer(image)), int(components.GetObjectCount())
+
+
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """The mask with its enclosed cavities filled: the face-connected parts of the background that do
+    not reach the grid's border (as ITK's ``BinaryFillhole`` with face connectivity, 2-4 x faster;
+    a mask without holes, the usual case, costs one labelling of its background)."""
+    mask = np.asarray(mask)
+    background, count = label_components(mask == 0)
+    outside = np.zeros(count + 1, dtype=bool)
+    for axis in range(3):
+        for end in (0, -1):
+            outside[background.take(end, axis=axis)] = True
+    hole = ~outside
+    hole[0] = False  # (label 0 is the mask itself)
+    if not hole.any():
+        return mask != 0
+    return (mask != 0) | hole[background]
 
 
 def crop(array: np.ndarray, lower, upper) -> np.ndarray:

@@ -30,7 +30,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import vtk
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .arrays import (
@@ -38,6 +37,7 @@ from .arrays import (
     boundary_voxels,
     crop,
     fill_holes,
+    label_components,
     nearest_voxel_within,
     polydata_points,
     polydata_triangles,
@@ -689,7 +689,7 @@ def _prepare(
     """
     mask = np.asarray(mask)
     lumen = _check_mask_values(mask, label)
-    labels, count = ndimage.label(lumen)
+    labels, count = label_components(lumen)
     chosen, endpoints = _endpoint_voxels(lumen, geometry, rectum, caecum, parameters.endpoint_snap_mm)
     component_of = {name: int(labels[tuple(v)]) for name, v in chosen.items()}
     if len(set(component_of.values())) > 1:

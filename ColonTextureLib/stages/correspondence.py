@@ -798,17 +798,26 @@ def eulerian_correspondence(
             values.append(weight)
             rhs[on_centre] += held  # axis by axis, in order
         del column, weight, on_centre, held
+        index_type = np.int32 if 4 * count < np.iinfo(np.int32).max else np.int64  # avoid an int64 upcast
+        columns = np.stack([*columns, rows], axis=1).astype(index_type, copy=False)
+        values = np.stack([*values, np.ones(count)], axis=1)
+        indptr = np.arange(0, 4 * count + 1, 4, dtype=index_type)
+        matrix = sparse.csr_array((values.reshape(-1), columns.reshape(-1), indptr), shape=(count, count))
+        columns = values = rows = None
+        solved = _solve_unit_lower(matrix, rhs)  # (count, 3)
+        del matrix, rhs
+        phi = np.empty((count, 3))  # node order: row k of phi is row position[k] of the solution
+
+        def gather(k: int, solved=solved) -> None:  # each column read whole, by halves of the rows
+            part = slice(0, count // 2) if k == 0 else slice(count // 2, count)
+            for axis in range(3):
+                phi[part, axis] = np.take(solved[:, axis], position[part])
+
+        threads.map(gather, 2)
+        solved = gather = None
     finally:
         threads.close()
         return_free_memory()  # the temporaries the threads freed
-    index_type = np.int32 if 4 * count < np.iinfo(np.int32).max else np.int64  # avoid an int64 upcast
-    columns = np.stack([*columns, rows], axis=1).astype(index_type, copy=False)
-    values = np.stack([*values, np.ones(count)], axis=1)
-    indptr = np.arange(0, 4 * count + 1, 4, dtype=index_type)
-    matrix = sparse.csr_array((values.reshape(-1), columns.reshape(-1), indptr), shape=(count, count))
-    columns = values = rows = None
-    phi = _solve_unit_lower(matrix, rhs)
-    phi = np.ascontiguousarray(np.asarray(phi).reshape(count, 3))[position]  # node order
     phi[isolated] = np.nan
 
     # surface voxels: S and the voxels of R with a face neighbour on S

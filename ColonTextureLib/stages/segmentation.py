@@ -32,6 +32,7 @@ from ..arrays import (
     dilate,
     erode,
     fill_holes,
+    label_components,
     looks_binary,
     nearest_voxel_within,
     unique,
@@ -357,7 +358,7 @@ LUNG_MIN_VOLUME_MM3 = 50_000.0  # a gas component this large whose mean is above
 def _bowel_gas(ct: np.ndarray, geometry: ImageGeometry, body: np.ndarray, parameters: SegmentationParameters):
     """Air inside the body that is not lung: ``(gas, lung, lung components)``."""
     air_raw = (ct <= parameters.air_threshold_hu) & body
-    labels, count = ndimage.label(air_raw)
+    labels, count = label_components(air_raw)
     which = labels[air_raw]  # the air voxels only: no float64 copy of the CT
     sums = np.bincount(which, weights=ct[air_raw].astype(np.float64), minlength=count + 1)[1:]
     sizes = np.bincount(which, minlength=count + 1)[1:]
@@ -417,8 +418,7 @@ def _fluid_regions(low: np.ndarray, core: np.ndarray) -> np.ndarray:
     a few millimetres apart (a rectal pool and the sacrum) touch, and the pool would be judged,
     and kept, together with the bone.
     """
-    labels, _ = ndimage.label(core & low)
-    labels = labels.astype(np.int32, copy=False)  # (ndimage.label gives int32 already: no copy)
+    labels = label_components(core & low)[0].astype(np.int32)  # (grown in place below)
     flat = labels.reshape(-1)
     # only the free voxels (low, unlabelled) can change: each round they take the largest label among
     # their six face neighbours, read before any is written (the whole-grid passes' answer, without them)
@@ -464,7 +464,7 @@ def _select_colon(
     not a strong one's).
     """
     gaseous = air | layer
-    air_labels, _ = ndimage.label(gaseous)
+    air_labels, _ = label_components(gaseous)
     fluid = fluid_labels > 0
     fluid_count = int(fluid_labels.max())
     candidates = gaseous | fluid
@@ -576,14 +576,14 @@ def _select_colon(
         })  # fmt: skip
     pools.sort(key=lambda pool: -pool["volume_ml"])
     del fluid_labels
-    labels, _ = ndimage.label(keep)
+    labels, _ = label_components(keep)
     parts = sorted({int(labels[v]) for v in voxels if labels[v]})
     bridges = _bridge(labels, parts, geometry, parameters) if len(parts) > 1 else []
     for start, end in bridges:
         keep |= _tube_between(start, end, parameters.bridge_radius_mm, geometry, keep.shape)
     if voxels:
         if bridges:  # (without a bridge the components are those just labelled)
-            labels, _ = ndimage.label(keep)
+            labels, _ = label_components(keep)
         keep = np.isin(labels, sorted({int(labels[v]) for v in voxels if labels[v]}))
     rejected = sum(1 for label in decided if label not in kept)
     return _Selection(keep, len(chosen_air), bridges, len(kept), rejected, pools)

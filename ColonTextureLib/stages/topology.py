@@ -30,7 +30,7 @@ import numpy as np
 from scipy import ndimage, sparse
 from scipy.sparse.csgraph import connected_components
 
-from ..arrays import Threads, unique, worker_threads
+from ..arrays import Threads, label_components, unique, worker_threads
 from ..geometry import ImageGeometry
 
 __all__ = [
@@ -240,7 +240,7 @@ def apply_cuts(
         return out.reshape(shape)
 
     def labelled(mask: np.ndarray) -> tuple[np.ndarray, bool]:
-        labels, _ = ndimage.label(mask)
+        labels, _ = label_components(mask)
         ids = {int(labels[e]) for e in ends}
         return labels, len(ids) > 1 or 0 in ids
 

@@ -77,3 +77,28 @@ def test_dilate_and_erode_are_scipys_morphology(voxels, cube):
         assert np.array_equal(dilate(mask, voxels, cube=cube), expected)
         expected = ndimage.binary_erosion(mask, structure=structure, iterations=voxels)
         assert np.array_equal(erode(mask, voxels, cube=cube), expected)
+
+
+@pytest.mark.parametrize("dtype", [bool, np.uint8, np.int16, np.float32])
+def test_connected_components_and_hole_filling_are_scipys(dtype):
+    """ITK's multi-threaded labelling numbers the components as scipy.ndimage.label does, voxel for
+    voxel (the pipeline and the segmentation pick components by those numbers), and the holes
+    filled are SciPy's face-connected ones; on grids several work units wide, with many parts."""
+    import gc
+
+    from scipy import ndimage
+
+    from ColonTextureLib.arrays import fill_holes, label_components
+
+    rng = np.random.default_rng(np.dtype(dtype).num)
+    for shape in [(1, 1, 7), (17, 23, 29), (3, 40, 5), (120, 90, 70)]:
+        mask = ndimage.gaussian_filter(rng.random(shape), 1.0) > 0.52
+        mask |= rng.random(shape) > 0.97  # single voxels: many small parts and holes
+        values = mask.astype(dtype) * (2 if dtype is not bool else 1)
+        expected, count = ndimage.label(mask)
+        labels, found = label_components(values)
+        gc.collect()  # the labels hold ITK's image: reading them after a collection reads live memory
+        assert found == count and np.array_equal(labels, expected)
+        assert np.array_equal(fill_holes(values), ndimage.binary_fill_holes(mask))
+    hollow = np.pad(np.pad(np.zeros((3, 3, 3), bool), 2, constant_values=True), 1)
+    assert fill_holes(hollow).sum() == 7**3  # a closed box is filled; the border's background is not
