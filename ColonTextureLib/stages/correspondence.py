@@ -147,18 +147,24 @@ def build_domain(lumen: np.ndarray, centre_flat: np.ndarray) -> Domain:
             msg = "the lumen touches the grid border; pad the grid by at least one voxel"
             raise ValueError(msg)
     flat_inside = inside.reshape(-1)
-    is_centre = np.zeros(flat_inside.size, dtype=bool)
-    is_centre[centre_flat] = True
-    unknown = np.flatnonzero(flat_inside & ~is_centre)
+    lumen_flat = np.flatnonzero(flat_inside)
+    # (the lumen's voxels only: the grid is 10-30 x larger)
+    where = np.minimum(np.searchsorted(lumen_flat, centre_flat), max(lumen_flat.size - 1, 0))
+    if lumen_flat.size == 0 or np.any(lumen_flat[where] != centre_flat):
+        msg = "the centreline voxels must lie in the lumen"
+        raise ValueError(msg)
+    on_centre = np.zeros(lumen_flat.size, dtype=bool)
+    on_centre[where] = True
+    unknown = lumen_flat[~on_centre]
     if unknown.size == 0:
         msg = "the lumen has no voxels off the centreline"
         raise InputError(msg)
     marked = np.zeros(flat_inside.size, dtype=bool)
-    lumen_flat = np.flatnonzero(flat_inside)
     for stride in _face_strides(inside.shape):
         marked[lumen_flat + stride] = True
-    shell = np.flatnonzero(marked & ~flat_inside)
-    del marked, is_centre
+    marked[lumen_flat] = False
+    shell = np.flatnonzero(marked)
+    del marked, on_centre
     code = np.full(flat_inside.size, _OUTSIDE, dtype=np.int32)
     node_flat = np.concatenate([unknown, shell])
     code[node_flat] = np.arange(node_flat.size, dtype=np.int32)

@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components, dijkstra
-from scipy.sparse.linalg import spsolve
+from scipy.sparse.linalg import splu
 
 from ..arrays import Threads, worker_threads, wrap
 from ..evaluation import quality
@@ -196,20 +196,33 @@ def _grow(mask: np.ndarray, adjacency: sparse.csr_matrix, rings: int) -> np.ndar
     return mask
 
 
-def _harmonic(free: np.ndarray, weights: sparse.csr_matrix, values: np.ndarray) -> np.ndarray:
-    """Each free vertex the weighted mean of its neighbours, the others fixed (``values`` is ``(N, k)``)."""
-    index = np.flatnonzero(free)
-    rows = weights[index]
-    degree = np.asarray(rows.sum(axis=1)).reshape(-1)
-    system = (sparse.diags(degree) - rows[:, index]).tocsc()
-    out = values.copy()
-    out[index] = np.asarray(spsolve(system, rows[:, ~free] @ values[~free])).reshape(len(index), -1)
-    return out
+class _Harmonic:
+    """Each free vertex the weighted mean of its neighbours, the others fixed: the region's system
+    factorised once, then solved for any values (``(N, k)``; U's angle and V share one factorisation)."""
+
+    def __init__(self, free: np.ndarray, weights: sparse.csr_matrix) -> None:
+        self.free, self.index = free, np.flatnonzero(free)
+        rows = weights[self.index]
+        degree = np.asarray(rows.sum(axis=1)).reshape(-1)
+        try:
+            self.factor = splu((sparse.diags(degree) - rows[:, self.index]).tocsc())
+        except RuntimeError:  # singular: a part with no fixed vertex round it (spsolve's NaN, as before)
+            self.factor = None
+        self.coupling = rows[:, ~free]
+
+    def __call__(self, values: np.ndarray) -> np.ndarray:
+        out = values.copy()
+        if self.factor is None:
+            out[self.index] = np.nan
+            return out
+        right = np.asarray(self.coupling @ values[~self.free])
+        out[self.index] = self.factor.solve(right).reshape(self.index.size, -1)
+        return out
 
 
-def _solve_u(region, weights, adjacency, u):
-    """U over a region: unwrapped about its boundary's circular mean where the boundary does not wind."""
-    angle = _harmonic(region, weights, np.stack([np.cos(np.pi * u), np.sin(np.pi * u)], axis=1))
+def _solve_u(region, weights, adjacency, u, harmonic: _Harmonic, angle: np.ndarray):
+    """U over a region from ``angle``, its harmonic (cos, sin) of pi U: unwrapped about its boundary's
+    circular mean where the boundary does not wind."""
     solved = np.mod(np.arctan2(angle[:, 1], angle[:, 0]) / np.pi, 2.0)
     index = np.flatnonzero(region)
     count, label = connected_components(adjacency[index][:, index], directed=False)
@@ -230,7 +243,9 @@ def _solve_u(region, weights, adjacency, u):
     if unwound.any():
         free = region.copy()
         free[index[~unwound[label]]] = False
-        solved[free] = np.mod(_harmonic(free, weights, lifted[:, None])[free, 0], 2.0)
+        if not unwound.all():  # a smaller system (else the region's own, already factorised)
+            harmonic = _Harmonic(free, weights)
+        solved[free] = np.mod(harmonic(lifted[:, None])[free, 0], 2.0)
     return solved
 
 
@@ -264,12 +279,16 @@ def _harmonic_rounds(points, triangles, edges, adjacency, weights, centreline, u
     for round_index in range(settings["max_rounds"]):
         if not region.any():
             break
-        solved_u = _solve_u(region, weights, adjacency, u)
+        harmonic = _Harmonic(region, weights)
+        # U's angle (cos, sin of pi U) and V (periodic: cos, sin of 2 pi V) in one solve
+        v_columns = [np.cos(2 * np.pi * v), np.sin(2 * np.pi * v)] if closed else [v]
+        solved = harmonic(np.stack([np.cos(np.pi * u), np.sin(np.pi * u), *v_columns], axis=1))
+        solved_u = _solve_u(region, weights, adjacency, u, harmonic, solved[:, :2])
         if closed:
-            turn = _harmonic(region, weights, np.stack([np.cos(2 * np.pi * v), np.sin(2 * np.pi * v)], axis=1))
-            solved_v = np.mod(np.arctan2(turn[:, 1], turn[:, 0]) / (2 * np.pi), 1.0)
+            solved_v = np.mod(np.arctan2(solved[:, 3], solved[:, 2]) / (2 * np.pi), 1.0)
         else:
-            solved_v = np.clip(_harmonic(region, weights, v[:, None])[:, 0], 0.0, 1.0)
+            solved_v = np.clip(solved[:, 2], 0.0, 1.0)
+        del harmonic, solved
         trial = defects(points, triangles, edges, solved_u, solved_v, centreline, jump_limit=jump_limit, cache=cache)
         # each region on its own: its solve is kept only where it leaves fewer defects round it (a
         # region round a cap's pole, where U is undefined, can fold more than the paper's map did)
