@@ -23,8 +23,10 @@ __all__ = [
     "TEAR_FACTOR",
     "TEAR_SLACK_MM",
     "chart_coordinates",
+    "chart_signed_areas",
     "circular_difference",
     "distortion_report",
+    "folded_by_area",
     "folded_triangles",
     "local_radius",
     "mesh_edges",
@@ -75,6 +77,23 @@ def signed_areas(chart: np.ndarray) -> np.ndarray:
     return 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
 
 
+def chart_signed_areas(
+    triangles: np.ndarray, u: np.ndarray, v: np.ndarray, *, radius_mm: float, length_mm: float, closed: bool = False
+) -> np.ndarray:
+    """``signed_areas(chart_coordinates(...))`` to the last digit, without the ``(M, 3, 2)`` chart
+    (the map repair measures its folds dozens of times)."""
+    corner_u = [u[triangles[:, k]] for k in range(3)]
+    corner_v = [v[triangles[:, k]] for k in range(3)]
+    # chart_coordinates' unwrapping about corner 0 (which it leaves as it is) and its scaling
+    x = [corner_u[0] * np.pi * radius_mm] + [
+        (corner_u[0] + circular_difference(c, corner_u[0], 2.0)) * np.pi * radius_mm for c in corner_u[1:]
+    ]
+    if closed:
+        corner_v[1:] = [corner_v[0] + circular_difference(c, corner_v[0], 1.0) for c in corner_v[1:]]
+    y = [c * length_mm for c in corner_v]
+    return 0.5 * ((x[1] - x[0]) * (y[2] - y[0]) - (y[1] - y[0]) * (x[2] - x[0]))
+
+
 def folded_triangles(chart: np.ndarray, *, relative_tolerance: float = 1e-9) -> tuple[np.ndarray, np.ndarray, int]:
     """Folded and degenerate triangles of a chart.
 
@@ -84,7 +103,11 @@ def folded_triangles(chart: np.ndarray, *, relative_tolerance: float = 1e-9) -> 
         Boolean masks (folded: non-degenerate with the minority sign; degenerate: chart area
         within ``relative_tolerance`` of the mean absolute area) and the majority sign (+1/-1).
     """
-    area = signed_areas(chart)
+    return folded_by_area(signed_areas(chart), relative_tolerance=relative_tolerance)
+
+
+def folded_by_area(area: np.ndarray, *, relative_tolerance: float = 1e-9) -> tuple[np.ndarray, np.ndarray, int]:
+    """:func:`folded_triangles` from the triangles' signed chart areas."""
     scale = float(np.mean(np.abs(area))) if area.size else 0.0
     degenerate = np.abs(area) <= relative_tolerance * max(scale, 1e-300)
     positive = int(np.count_nonzero((area > 0) & ~degenerate))

@@ -62,8 +62,8 @@ def defects(points, triangles, edges, u, v, centreline, *, jump_limit: float, ca
     scale = {"length_mm": centreline.length, "closed": closed}
 
     def folds():
-        chart = quality.chart_coordinates(triangles, u, v, radius_mm=float(np.mean(distance)), **scale)
-        return quality.folded_triangles(chart)[:2]
+        area = quality.chart_signed_areas(triangles, u, v, radius_mm=float(np.mean(distance)), **scale)
+        return quality.folded_by_area(area)[:2]
 
     with Threads(worker_threads()) as threads:  # the triangles' folds, the torn edges and the edges' jumps
         (folded, degenerate), torn, (along, around) = threads.call(

@@ -144,3 +144,22 @@ def test_wrap_equals_numpy_remainder(period):
         np.mod(np.float32(x) + np.float32(0.5 * period), np.float32(period)) - np.float32(0.5 * period),
     )
     assert np.all((wrap(x, period) >= -period / 2) & (wrap(x, period) < period / 2))
+
+
+@pytest.mark.parametrize("closed", [False, True])
+def test_chart_signed_areas_are_the_charts_to_the_last_digit(closed):
+    """The map repair's fold measure without the (M, 3, 2) chart: the same areas, digit for digit,
+    across the U seam (and the V wrap of a closed loop), so it folds the same triangles."""
+    rng = np.random.default_rng(7 + closed)
+    u, v = rng.random(5000) * 2.0, rng.random(5000)
+    u[:50], v[:50] = 1.999, 0.999  # corners either side of the seams
+    u[50:100], v[50:100] = 0.001, 0.001
+    triangles = rng.integers(0, 5000, (20000, 3))
+    scale = {"radius_mm": 13.7, "length_mm": 1530.0, "closed": closed}
+    expected = quality.signed_areas(quality.chart_coordinates(triangles, u, v, **scale))
+    area = quality.chart_signed_areas(triangles, u, v, **scale)
+    assert np.array_equal(area, expected)
+    for got, want in zip(
+        quality.folded_by_area(area), quality.folded_triangles(quality.chart_coordinates(triangles, u, v, **scale))
+    ):
+        assert np.array_equal(got, want)
