@@ -228,6 +228,7 @@ def _laplace_blocks(domain, geometry, dtype, deficit: bool, threads: Threads) ->
     offsets = np.array([*_face_strides(domain.shape)[:3], 0, *_face_strides(domain.shape)[3:]], dtype=np.int64)
     weights = _stencil_weights(geometry)
     diagonal = float(weights.sum())
+    coupling = (-weights).astype(dtype)[None, :]  # (the matrix's type from the start: no float64 block)
     index_type = np.int32 if 7 * count < np.iinfo(np.int32).max else np.int64
     rhs = np.zeros(count, dtype=np.float64)
 
@@ -237,7 +238,7 @@ def _laplace_blocks(domain, geometry, dtype, deficit: bool, threads: Threads) ->
         uncoupled = (neighbour < 0) | (neighbour >= count)
         uncoupled[:, 3] = True
         columns = np.where(uncoupled, rows[:, None], neighbour).astype(index_type, copy=False)
-        values = np.where(uncoupled, 0.0, -weights[None, :]).astype(dtype)
+        values = np.where(uncoupled, coupling.dtype.type(0), coupling)
         values[:, 3] = diagonal
         # the boundary neighbours that are not at 0 V: outside R for u, on C for 10000 V - u
         held = (neighbour <= -2) if deficit else (neighbour == _OUTSIDE) | (neighbour >= count)
