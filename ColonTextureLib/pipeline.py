@@ -429,7 +429,7 @@ class _Background:
     VTK's filters release the GIL, so a VTK stage runs on the second core beside NumPy and SciPy
     work on the first. Not a daemon: a thread still inside VTK when the interpreter shuts down
     corrupts the heap (a failed run's exit aborted), so a run that fails or is cancelled calls
-    :meth:`cancel`, which sets ``abort`` (the function stops at its next check) and waits.
+    :meth:`cancel`, which sets ``abort`` (the mesh stops as its running filter ends) and waits.
     Where VTK holds the GIL (:data:`VTK_RELEASES_GIL`), nothing runs until :meth:`result`, which
     then calls ``function`` itself, and :meth:`cancel` drops the call unmade.
     """

@@ -84,8 +84,9 @@ def mesh_lumen(
     relaxation_iterations
         Light windowed-sinc iterations after decimation that even out triangle shapes.
     abort
-        When set (from another thread), the running VTK filter stops at its next progress report
-        and :class:`~ColonTextureLib.errors.CancelledError` is raised.
+        When set (from another thread), :class:`~ColonTextureLib.errors.CancelledError` is raised
+        as the running VTK filter ends (no Python callback runs inside the filters: from a
+        background thread each would take the GIL from the voxel stages).
 
     Returns
     -------
@@ -123,13 +124,13 @@ def mesh_lumen(
     _transform_points(surface, geometry, (-1.0, -1.0, -1.0))
 
     if smoothing_iterations > 0:
-        surface = _windowed_sinc(surface, smoothing_iterations, smoothing_passband, abort)
+        surface = _windowed_sinc(surface, smoothing_iterations, smoothing_passband)
         check()
     if decimation_target_reduction > 0:
-        surface = _decimate(surface, decimation_target_reduction, decimation_regularization, abort)
+        surface = _decimate(surface, decimation_target_reduction, decimation_regularization)
         check()
     if relaxation_iterations > 0:
-        surface = _windowed_sinc(surface, relaxation_iterations, RELAXATION_PASSBAND, abort)
+        surface = _windowed_sinc(surface, relaxation_iterations, RELAXATION_PASSBAND)
         check()
     surface = _largest_with_inward_normals(surface)
     check()
@@ -139,20 +140,9 @@ def mesh_lumen(
 RELAXATION_PASSBAND = 0.1  # light: it evens out triangle shapes after decimation, no more
 
 
-def _stop_when(algorithm: vtk.vtkAlgorithm, abort: threading.Event | None) -> None:
-    """Make ``algorithm`` stop at its next progress report once ``abort`` is set."""
-    if abort is not None:
-        algorithm.AddObserver(
-            vtk.vtkCommand.ProgressEvent, lambda caller, _: caller.SetAbortExecute(1) if abort.is_set() else None
-        )
-
-
-def _windowed_sinc(
-    surface: vtk.vtkPolyData, iterations: int, passband: float, abort: threading.Event | None = None
-) -> vtk.vtkPolyData:
+def _windowed_sinc(surface: vtk.vtkPolyData, iterations: int, passband: float) -> vtk.vtkPolyData:
     """Windowed-sinc smoothing (Taubin's non-shrinking low-pass filter), non-manifold points included."""
     smoother = vtk.vtkWindowedSincPolyDataFilter()
-    _stop_when(smoother, abort)
     smoother.SetInputData(surface)
     smoother.SetNumberOfIterations(int(iterations))
     smoother.SetPassBand(float(passband))
@@ -164,14 +154,11 @@ def _windowed_sinc(
     return smoother.GetOutput()
 
 
-def _decimate(
-    surface: vtk.vtkPolyData, reduction: float, regularization: float, abort: threading.Event | None = None
-) -> vtk.vtkPolyData:
+def _decimate(surface: vtk.vtkPolyData, reduction: float, regularization: float) -> vtk.vtkPolyData:
     """Quadric decimation keeping the volume; regularised against needle triangles where VTK can."""
     triangles = vtk.vtkTriangleFilter()
     triangles.SetInputData(surface)
     decimate = vtk.vtkQuadricDecimation()
-    _stop_when(decimate, abort)
     decimate.SetInputConnection(triangles.GetOutputPort())
     decimate.SetTargetReduction(float(reduction))
     decimate.VolumePreservationOn()

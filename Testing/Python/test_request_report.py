@@ -241,7 +241,7 @@ def test_surface_is_meshed_in_the_stage_itself_where_vtk_holds_the_gil(small_tub
 def test_a_run_that_fails_mid_way_stops_its_background_mesh_before_the_error_leaves(small_tube, monkeypatch):
     """A VTK thread still running when the interpreter exits corrupted the heap (a failed CLI run
     aborted with SIGABRT or SIGSEGV instead of its exit status): the failed run waits for its mesh,
-    which the abort flag stops at the next filter's progress report."""
+    which the abort flag stops as its running filter ends."""
     import threading
 
     from ColonTextureLib import pipeline
