@@ -203,7 +203,7 @@ def label_components(mask: np.ndarray) -> tuple[np.ndarray, int]:
 
     The components are numbered as ``scipy.ndimage.label`` numbers them (by their first voxel in
     C order; the labels are equal voxel for voxel), by ITK's multi-threaded run-length filter:
-    on a 835 x 435 x 603 colon mask 0.5 s against ndimage's 2.8 s.
+    on a 835 x 435 x 603 colon mask 0.5 s against ndimage's 0.9-2.8 s.
 
     Examples
     --------

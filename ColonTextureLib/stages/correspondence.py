@@ -150,7 +150,7 @@ def build_domain(lumen: np.ndarray, centre_flat: np.ndarray) -> Domain:
     lumen_flat = np.flatnonzero(flat_inside)
     # (the lumen's voxels only: the grid is 10-30 x larger)
     where = np.minimum(np.searchsorted(lumen_flat, centre_flat), max(lumen_flat.size - 1, 0))
-    if lumen_flat.size == 0 or np.any(lumen_flat[where] != centre_flat):
+    if centre_flat.size and (lumen_flat.size == 0 or np.any(lumen_flat[where] != centre_flat)):
         msg = "the centreline voxels must lie in the lumen"
         raise ValueError(msg)
     on_centre = np.zeros(lumen_flat.size, dtype=bool)
