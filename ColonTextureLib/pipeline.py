@@ -341,11 +341,11 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
             else:
                 meshed.cancel()
                 surface = _mesh(lumen, grid, parameters)
+            points, triangles = polydata_points(surface), polydata_triangles(surface)
     except BaseException:  # a failed or cancelled run: stop the mesh before the error leaves (see _Background)
         meshed.cancel()
         raise
     del meshed
-    points, triangles = polydata_points(surface), polydata_triangles(surface)
 
     with timer("texture"):
         vertex = _vertex_tcoords(points, correspondence, traced.centreline, parameters, closed)
