@@ -483,15 +483,20 @@ def _cut_contacts(prepared, traced, domain, correspondence, centre_lps, handles:
     centreline, grid = traced.centreline, prepared.geometry
     known = np.isfinite(correspondence.centreline_lps).all(axis=1)
     phi = correspondence.centreline_lps[known]
+    arc_length = np.full(known.size, np.nan)
+    arc_length[known] = centreline.locate(phi)
     profile = topology_stage.radius_profile(
-        centreline.locate(phi), np.linalg.norm(correspondence.surface_lps[known] - phi, axis=1), centreline.length
+        arc_length[known], np.linalg.norm(correspondence.surface_lps[known] - phi, axis=1), centreline.length
     )
     n = domain.n_unknown
 
     def index_of(flat: np.ndarray) -> np.ndarray:
         """Position in the voxel list below (unknowns, then centreline voxels) from the domain's codes."""
         code = domain.code[flat]
-        return np.where((code >= 0) & (code < n), code, np.where(code <= -2, n - 2 - code, -1))
+        np.putmask(code, code >= n, -1)  # S
+        centre = np.flatnonzero(code <= -2)  # C: -2 - k is voxel n + k
+        code[centre] = n - 2 - code[centre]
+        return code
 
     flat, s_mm = topology_stage.find_contacts(
         domain.shape,
@@ -505,6 +510,7 @@ def _cut_contacts(prepared, traced, domain, correspondence, centre_lps, handles:
     )
     if flat.size == 0:
         correspondence.node_phi = None
+        correspondence.arc_length_mm = arc_length  # (the texture stage's V)
         return prepared.lumen, correspondence
     cut = topology_stage.apply_cuts(prepared.lumen, flat, s_mm, grid, list(traced.end_voxels))
     handles.cuts += cut.cuts
@@ -934,8 +940,9 @@ def _attach_field_data(surface: vtk.vtkPolyData, points: np.ndarray, centreline:
 def _vertex_tcoords(points, correspondence, centreline, parameters: Parameters, closed: bool):
     """U, V of the surface voxels (eq. 5-10), interpolated onto the mesh vertices."""
     voxel_u, voxel_v = tcoords_stage.voxel_tcoords(
-        correspondence.surface_lps, correspondence.centreline_lps, centreline
-    )
+        correspondence.surface_lps, correspondence.centreline_lps, centreline,
+        arc_length_mm=correspondence.arc_length_mm,
+    )  # fmt: skip
     return tcoords_stage.interpolate_to_vertices(
         points,
         correspondence.surface_lps,

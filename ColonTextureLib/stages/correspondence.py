@@ -708,6 +708,9 @@ class Correspondence:
     node_phi
         ``phi_0`` at every node of the :class:`Domain` (float32; only with ``keep_nodes``), so the
         correspondence of any voxel of R or S can be looked up (handle repair needs it).
+    arc_length_mm
+        The arc length of each ``centreline_lps`` on the centreline (NaN where unresolved), once a
+        stage has located them (the handle repair does; the texture stage reuses it).
     """
 
     surface_flat: np.ndarray
@@ -715,6 +718,7 @@ class Correspondence:
     centreline_lps: np.ndarray
     unresolved: int
     node_phi: np.ndarray | None = None
+    arc_length_mm: np.ndarray | None = None
 
 
 def eulerian_correspondence(

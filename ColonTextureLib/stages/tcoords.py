@@ -45,7 +45,11 @@ def u_from_frame(offset: np.ndarray, heading: np.ndarray, up: np.ndarray) -> np.
 
 
 def voxel_tcoords(
-    surface_lps: np.ndarray, centreline_lps: np.ndarray, centreline: Centreline
+    surface_lps: np.ndarray,
+    centreline_lps: np.ndarray,
+    centreline: Centreline,
+    *,
+    arc_length_mm: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """U and V of surface voxels from their correspondences (eq. 5-10).
 
@@ -57,6 +61,8 @@ def voxel_tcoords(
         ``(N, 3)`` their correspondences ``phi_0(X_0)``.
     centreline
         The spline ``f_c`` with its frame.
+    arc_length_mm
+        ``centreline.locate(centreline_lps)`` where a caller already has it (NaN where unresolved).
 
     Returns
     -------
@@ -66,7 +72,7 @@ def voxel_tcoords(
     u = np.full(len(surface_lps), np.nan)
     v = np.full(len(surface_lps), np.nan)
     known = np.isfinite(centreline_lps).all(axis=1)  # unresolved correspondences stay NaN
-    s = centreline.locate(centreline_lps[known])
+    s = centreline.locate(centreline_lps[known]) if arc_length_mm is None else arc_length_mm[known]
     position, heading, up = centreline.frame_at(s)
     u[known] = u_from_frame(surface_lps[known] - position, heading, up)
     v[known] = np.mod(s / centreline.length, 1.0) if centreline.closed else s / centreline.length
@@ -171,40 +177,50 @@ def interpolate_to_vertices(
     if method == "linear":
         offsets = voxel_lps[index] - vertices_lps[:, None, :]
         fit = hit.sum(axis=1) >= 6
-        u = _local_linear(voxel_u[index], u, offsets, weights, fit, period=2.0)
-        v = _local_linear(voxel_v[index], v, offsets, weights, fit, period=1.0 if closed else None)
+        u, v = _local_linear(
+            [voxel_u[index], voxel_v[index]], [u, v], offsets, weights, fit, periods=[2.0, 1.0 if closed else None]
+        )
     if not closed:
         v = np.clip(v, 0.0, 1.0)
     return VertexTCoords(u, v, int(np.count_nonzero(empty)))
 
 
 def _local_linear(
-    values: np.ndarray,
-    centre: np.ndarray,
+    values: list[np.ndarray],
+    centres: list[np.ndarray],
     offsets: np.ndarray,
     weights: np.ndarray,
     fit: np.ndarray,
     *,
-    period: float | None,
-) -> np.ndarray:
-    """Weighted least-squares affine fit ``value ~ a + g . offset`` evaluated at the vertex (``a``).
+    periods: list[float | None],
+) -> list[np.ndarray]:
+    """Weighted least-squares affine fits ``value ~ a + g . offset`` evaluated at the vertex (``a``),
+    one for each of ``values`` (U and V: the same neighbours and weights, so one normal matrix).
 
     Periodic values are unwrapped about ``centre`` (their circular mean) first. A small ridge on
     ``g`` keeps the fit well-posed where the voxels are nearly coplanar.
     """
-    local = values if period is None else centre[:, None] + wrap(values - centre[:, None], period)
+    local = [
+        value if period is None else centre[:, None] + wrap(value - centre[:, None], period)
+        for value, centre, period in zip(values, centres, periods)
+    ]
+    weights, offsets = weights[fit], offsets[fit]  # (only the vertices fitted)
     design = np.concatenate([np.ones((*offsets.shape[:2], 1)), offsets], axis=2)
-    weighted = design * weights[..., None]
-    normal = np.einsum("mki,mkj->mij", weighted, design)
+    weighted = np.swapaxes(design * weights[..., None], 1, 2)  # (m, 4, k)
+    normal = weighted @ design
     ridge = 1e-2 * weights.sum(axis=1)  # mm^2 x total weight
     normal[:, 1:, 1:] += ridge[:, None, None] * np.eye(3)[None]
-    rhs = np.einsum("mki,mk->mi", weighted, local)
-    result = centre.copy()
-    solved = np.linalg.solve(normal[fit], rhs[fit][..., None])[..., 0, 0]
-    lower = np.where(weights[fit] > 0, local[fit], np.inf).min(axis=1)
-    upper = np.where(weights[fit] > 0, local[fit], -np.inf).max(axis=1)
-    result[fit] = np.clip(solved, lower, upper)
-    return result if period is None else np.mod(result, period)
+    fitted = [value[fit] for value in local]
+    rhs = weighted @ np.stack(fitted, axis=2)  # (m, 4, len(values))
+    solved = np.linalg.solve(normal, rhs)[:, 0, :]
+    results = []
+    for j, (value, centre, period) in enumerate(zip(fitted, centres, periods)):
+        lower = np.where(weights > 0, value, np.inf).min(axis=1)
+        upper = np.where(weights > 0, value, -np.inf).max(axis=1)
+        result = centre.copy()
+        result[fit] = np.clip(solved[:, j], lower, upper)
+        results.append(result if period is None else np.mod(result, period))
+    return results
 
 
 def mirrored_u(u: np.ndarray) -> np.ndarray:

@@ -151,33 +151,39 @@ def find_contacts(
 
     def pairs(k: int) -> tuple[np.ndarray, np.ndarray]:  # the neighbour pairs along step k that map apart
         other = index_of(voxel_flat + forward[k])
-        a = np.flatnonzero(other >= 0)
-        b = other[a]
-        distance2 = np.zeros(a.size, dtype=np.float32)
+        # every voxel against its neighbour's position: -1 (no voxel there) reads the last voxel's
+        # correspondence, a pair the mask below drops; one gather an axis instead of two, and the
+        # same squares ((a - b)^2 and (b - a)^2 are equal in floating point)
+        distance2 = np.zeros(other.size, dtype=np.float32)
         for values in components:
-            difference = values[a]
-            difference -= values[b]
+            difference = values[other]
+            difference -= values
             difference *= difference
             distance2 += difference
         apart = distance2 > limit  # NaN (unresolved) never passes, as before
-        return a[apart], b[apart]
+        apart &= other >= 0
+        a = np.flatnonzero(apart)
+        return a, other[a]
 
     with Threads(worker_threads()) as threads:  # the 13 steps side by side, gathered in order
         firsts, seconds = zip(*threads.map(pairs, len(forward)))
     lookup = index_of = None  # the grid-sized table, if made here
     a, b = np.concatenate(firsts), np.concatenate(seconds)
-    s = np.full(voxel_flat.size, np.nan)
-    involved = unique(np.concatenate([a, b]))
-    finite = involved[np.isfinite(voxel_phi[involved]).all(axis=1)]
-    s[finite] = centreline.locate(voxel_phi[finite])
-    jump = np.abs(s[a] - s[b])
+    involved = unique(np.concatenate([a, b]))  # (sorted: the pairs' places in it by binary search)
+    s = np.full(involved.size, np.nan)
+    finite = np.isfinite(voxel_phi[involved]).all(axis=1)
+    s[finite] = centreline.locate(voxel_phi[involved[finite]])
+    a_at, b_at = np.searchsorted(involved, a), np.searchsorted(involved, b)
+    jump = np.abs(s[a_at] - s[b_at])
     if centreline.closed:
         jump = np.minimum(jump, centreline.length - jump)
-    local = np.maximum(np.interp(s[a], profile[:, 0], profile[:, 1]), np.interp(s[b], profile[:, 0], profile[:, 1]))
+    local = np.maximum(
+        np.interp(s[a_at], profile[:, 0], profile[:, 1]), np.interp(s[b_at], profile[:, 0], profile[:, 1])
+    )
     contact = (jump > min_jump_mm) & (jump > radius_factor * local)
-    chosen = unique(np.concatenate([a[contact], b[contact]]))
-    order = np.argsort(voxel_flat[chosen])
-    return voxel_flat[chosen][order], s[chosen][order]
+    chosen = unique(np.concatenate([a_at[contact], b_at[contact]]))  # places in involved
+    order = np.argsort(voxel_flat[involved[chosen]])
+    return voxel_flat[involved[chosen]][order], s[chosen][order]
 
 
 def two_sides(s_mm: np.ndarray) -> list[float]:
