@@ -242,8 +242,12 @@ def _laplace_blocks(domain, geometry, dtype, deficit: bool, threads: Threads) ->
         values[:, 3] = diagonal
         # the boundary neighbours that are not at 0 V: outside R for u, on C for 10000 V - u
         held = (neighbour <= -2) if deficit else (neighbour == _OUTSIDE) | (neighbour >= count)
-        held[:, 3] = False
-        rhs[start:stop] = (held * weights[None, :]).sum(axis=1) * SURFACE_POTENTIAL
+        # the held neighbours' weights summed slot by slot, in the order NumPy's sum along the row
+        # took them (the same digits, without a (rows, 7) float64 temporary)
+        total = np.zeros(stop - start)
+        for slot in (0, 1, 2, 4, 5, 6):
+            total += held[:, slot] * weights[slot]
+        rhs[start:stop] = total * SURFACE_POTENTIAL
         return _fixed_width_rows(values, columns, count)
 
     return _RowBlocks.build(block, count, count, threads), rhs.astype(dtype)

@@ -29,7 +29,7 @@ from scipy import sparse
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.sparse.linalg import splu
 
-from ..arrays import Threads, worker_threads, wrap
+from ..arrays import Threads, unique, worker_threads, wrap
 from ..evaluation import quality
 
 __all__ = ["defects", "edge_jumps", "limit_slope", "mean_value_weights", "repair_map"]
@@ -54,23 +54,50 @@ def edge_jumps(points, edges, u, v, radius_mm, *, length_mm: float, closed: bool
 def defects(points, triangles, edges, u, v, centreline, *, jump_limit: float, cache: dict | None = None) -> dict:
     """Folded and degenerate chart triangles, torn and steep edges, and the vertices they touch.
 
-    ``cache`` (a dict kept by the caller across calls on one mesh) holds the edge lengths and the
-    last call's local radii, so that only the vertices whose V changed are measured again.
+    ``cache`` (a dict kept by the caller across calls on one mesh) holds the edge lengths, the
+    last call's local radii and its per-element measures, so that only the vertices whose (U, V)
+    changed, and their triangles and edges, are measured again. The folds' chart is then scaled by
+    the first call's mean radius: a triangle's fold (the sign of its chart area) and its degeneracy
+    (its area against the mean area) do not depend on the scale.
     """
     closed = bool(centreline.closed)
     radius, distance, edge_length = _measures(points, edges, v, centreline, cache)
     scale = {"length_mm": centreline.length, "closed": closed}
+    measured = None if cache is None else cache.get("elements")
+    if measured is None:
+        measured = {"radius_mm": float(np.mean(distance))}
 
-    def folds():
-        area = quality.chart_signed_areas(triangles, u, v, radius_mm=float(np.mean(distance)), **scale)
-        return quality.folded_by_area(area)[:2]
+        def areas():
+            return quality.chart_signed_areas(triangles, u, v, radius_mm=measured["radius_mm"], **scale)
 
-    with Threads(worker_threads()) as threads:  # the triangles' folds, the torn edges and the edges' jumps
-        (folded, degenerate), torn, (along, around) = threads.call(
-            folds,
-            lambda: quality.tear_edges(points, edges, u, v, radius, edge_length_mm=edge_length, **scale),
-            lambda: edge_jumps(points, edges, u, v, radius, edge_length_mm=edge_length, **scale),
+        with Threads(worker_threads()) as threads:  # the triangles' areas, the torn edges and the edges' jumps
+            measured["area"], measured["torn"], (measured["along"], measured["around"]) = threads.call(
+                areas,
+                lambda: quality.tear_edges(points, edges, u, v, radius, edge_length_mm=edge_length, **scale),
+                lambda: edge_jumps(points, edges, u, v, radius, edge_length_mm=edge_length, **scale),
+            )
+        if cache is not None:
+            cache["incident"] = _incidence(len(points), triangles), _incidence(len(points), edges)
+    else:
+        measured = {key: np.copy(value) for key, value in measured.items()}  # (earlier results stay as they were)
+        moved = np.flatnonzero((measured.pop("u") != u) | (measured.pop("v") != v))  # (NaN: always measured)
+        by_triangle, by_edge = cache["incident"]
+        near = unique(by_triangle[moved].indices)
+        measured["area"][near] = quality.chart_signed_areas(
+            triangles[near], u, v, radius_mm=float(measured["radius_mm"]), **scale
         )
+        near = unique(by_edge[moved].indices)
+        near_edges, near_length = edges[near], edge_length[near]
+        measured["torn"][near] = quality.tear_edges(
+            points, near_edges, u, v, radius, edge_length_mm=near_length, **scale
+        )
+        measured["along"][near], measured["around"][near] = edge_jumps(
+            points, near_edges, u, v, radius, edge_length_mm=near_length, **scale
+        )
+    if cache is not None:
+        cache["elements"] = {**measured, "u": np.array(u, dtype=float), "v": np.array(v, dtype=float)}
+    folded, degenerate = quality.folded_by_area(measured["area"])[:2]
+    torn, along, around = measured["torn"], measured["along"], measured["around"]
     steep = (along > jump_limit) | (around > jump_limit)
     broken_triangles, broken_edges = folded | degenerate, torn
     bad = _touched(len(points), triangles, edges, broken_triangles, broken_edges | steep)
@@ -91,6 +118,14 @@ def defects(points, triangles, edges, u, v, centreline, *, jump_limit: float, ca
         "radius": radius,
         "counts": counts,
     }
+
+
+def _incidence(count: int, elements: np.ndarray) -> sparse.csr_matrix:
+    """``count x len(elements)`` CSR: row ``i`` holds the elements (triangles or edges) with vertex ``i``."""
+    width = elements.shape[1]
+    columns = np.repeat(np.arange(len(elements)), width)
+    entries = np.ones(columns.size, dtype=bool)
+    return sparse.csr_matrix((entries, (elements.reshape(-1), columns)), shape=(count, len(elements)))
 
 
 def _measures(points, edges, v, centreline, cache: dict | None):
@@ -223,8 +258,9 @@ class _Harmonic:
 def _solve_u(region, weights, adjacency, u, harmonic: _Harmonic, angle: np.ndarray):
     """U over a region from ``angle``, its harmonic (cos, sin) of pi U: unwrapped about its boundary's
     circular mean where the boundary does not wind."""
-    solved = np.mod(np.arctan2(angle[:, 1], angle[:, 0]) / np.pi, 2.0)
     index = np.flatnonzero(region)
+    solved = u.copy()  # (outside the region U stays as it is)
+    solved[index] = np.mod(np.arctan2(angle[index, 1], angle[index, 0]) / np.pi, 2.0)
     count, label = connected_components(adjacency[index][:, index], directed=False)
     rim = np.flatnonzero((adjacency @ region.astype(float) > 0) & ~region)
     link = adjacency[rim][:, index].tocoo()
@@ -255,8 +291,10 @@ def _better_parts(region, adjacency, triangles, edges, current: dict, trial: dic
     count, label = connected_components(adjacency[index][:, index], directed=False)
     part = np.full(region.size, -1)
     part[index] = label
-    triangle_part = part[triangles].max(axis=1)  # the vertices of one triangle or edge lie in one part at most
-    edge_part = part[edges].max(axis=1)
+    # the vertices of one triangle or edge lie in one part at most (column by column: NumPy's max
+    # along a row of 3 is slow)
+    triangle_part = np.maximum(np.maximum(part[triangles[:, 0]], part[triangles[:, 1]]), part[triangles[:, 2]])
+    edge_part = np.maximum(part[edges[:, 0]], part[edges[:, 1]])
 
     def score(state: dict) -> np.ndarray:
         broken = np.bincount(triangle_part[state["broken_triangles"] & (triangle_part >= 0)], minlength=count)
@@ -289,6 +327,10 @@ def _harmonic_rounds(points, triangles, edges, adjacency, weights, centreline, u
         else:
             solved_v = np.clip(solved[:, 2], 0.0, 1.0)
         del harmonic, solved
+        # outside the region the solve returns its boundary values through cos, sin and arctan2: keep
+        # them exactly (the trial then differs from the map only in the region, which is all that
+        # defects() measures again)
+        solved_u, solved_v = np.where(region, solved_u, u), np.where(region, solved_v, v)
         trial = defects(points, triangles, edges, solved_u, solved_v, centreline, jump_limit=jump_limit, cache=cache)
         # each region on its own: its solve is kept only where it leaves fewer defects round it (a
         # region round a cap's pole, where U is undefined, can fold more than the paper's map did)

@@ -115,6 +115,28 @@ def test_map_repair_removes_injected_folds_and_tears_and_keeps_the_rest(tube_res
     assert stats["max_jump_per_mm_after"]["along"] <= 3.0 and stats["max_jump_per_mm_after"]["around"] <= 3.0
 
 
+def test_defects_measured_again_where_the_map_moved_equal_a_fresh_measure(tube_result):
+    # the repair's cache re-measures only the triangles and edges of vertices whose (U, V) changed;
+    # every mask and jump must be what a measure of the whole map from scratch gives
+    points, triangles = points_of(tube_result.surface), polydata_triangles(tube_result.surface)
+    edges = quality.mesh_edges(triangles)
+    u, v = tcoords_of(tube_result.surface)
+    centreline = tube_result.centreline
+    rng = np.random.default_rng(5)
+    patch = np.linalg.norm(points - points[np.argmin(np.abs(v - 0.4))], axis=1) < 6.0
+    scrambled_u, scrambled_v = u.copy(), v.copy()
+    scrambled_u[patch] = np.mod(u[patch] + rng.uniform(-0.5, 0.5, patch.sum()), 2.0)
+    scrambled_v[patch] += rng.uniform(-10.0, 10.0, patch.sum()) / centreline.length
+    cache = {}
+    for map_u, map_v in [(u, v), (scrambled_u, scrambled_v), (u, scrambled_v), (u, v), (scrambled_u, v)]:
+        cached = repair.defects(points, triangles, edges, map_u, map_v, centreline, jump_limit=3.0, cache=cache)
+        fresh = repair.defects(points, triangles, edges, map_u, map_v, centreline, jump_limit=3.0)
+        assert cached["counts"] == fresh["counts"]
+        for key in ("vertices", "broken_triangles", "broken_edges", "steep", "along", "around", "radius"):
+            assert np.array_equal(cached[key], fresh[key]), key
+    assert fresh["counts"]["torn"] > 0 and fresh["counts"]["folded"] > 0  # the scramble broke the map
+
+
 @pytest.mark.real_data
 def test_real_colon_is_made_genus_0_and_continuous(real_colon, real_colon_result):
     from ColonTextureLib import io
