@@ -225,6 +225,22 @@ def label_components(mask: np.ndarray) -> tuple[np.ndarray, int]:
     return np.asarray(_ImageBuffer(image)), int(components.GetObjectCount())
 
 
+def in_labels(labels: np.ndarray, chosen, count: int) -> np.ndarray:
+    """``np.isin(labels, chosen)`` for labels ``0 .. count``, by one lookup in a table of ``count + 1``
+    (NumPy's ``isin`` first takes the labels' minimum and maximum and an int64 copy of the grid less
+    the minimum: on a CT's labels a third of the time is its own lookup).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> in_labels(np.array([0, 3, 1, 3, 7]), [3, 7], 7).tolist()
+    [False, True, False, True, True]
+    """
+    table = np.zeros(int(count) + 1, dtype=bool)
+    table[np.asarray(list(chosen), dtype=np.int64)] = True
+    return table[labels]
+
+
 def fill_holes(mask: np.ndarray) -> np.ndarray:
     """The mask with its enclosed cavities filled: the face-connected parts of the background that do
     not reach the grid's border (as ITK's ``BinaryFillhole`` with face connectivity, 2-4 x faster;

@@ -32,6 +32,7 @@ from ..arrays import (
     dilate,
     erode,
     fill_holes,
+    in_labels,
     label_components,
     looks_binary,
     nearest_voxel_within,
@@ -365,7 +366,7 @@ def _bowel_gas(ct: np.ndarray, geometry: ImageGeometry, body: np.ndarray, parame
     means = sums / np.maximum(sizes, 1)
     is_lung = (means > parameters.lung_mean_hu) & (sizes * geometry.voxel_volume_mm3 > LUNG_MIN_VOLUME_MM3)
     lung_labels = np.flatnonzero(is_lung) + 1
-    lung = np.isin(labels, lung_labels) if lung_labels.size else np.zeros(ct.shape, dtype=bool)
+    lung = in_labels(labels, lung_labels, count)
     if lung.any():
         lung = dilate(lung, 2)
     return air_raw & ~lung, lung, int(lung_labels.size)
@@ -464,7 +465,7 @@ def _select_colon(
     not a strong one's).
     """
     gaseous = air | layer
-    air_labels, _ = label_components(gaseous)
+    air_labels, air_count = label_components(gaseous)
     fluid = fluid_labels > 0
     fluid_count = int(fluid_labels.max())
     candidates = gaseous | fluid
@@ -488,7 +489,7 @@ def _select_colon(
         chosen_air = {int(np.argmax(sizes))}
     kept, decided = set(chosen_fluid), {}
     reach = max(gravity.gap, 1)
-    colon_air = np.isin(air_labels, sorted(chosen_air)) if chosen_air else np.zeros_like(air)
+    colon_air = in_labels(air_labels, chosen_air, air_count)
     for _ in range(MAX_CHAIN_ROUNDS):
         near_air = dilate(colon_air, cube=True)
         # a tagged lump standing in the air is parted from it by its partial-volume skin: it may be
@@ -522,19 +523,19 @@ def _select_colon(
             if rule:
                 kept.add(label)
         # the air resting on the pools just joined (beyond a drowned stretch, between two pools)
-        pooled = np.isin(fluid_labels, sorted(kept))
+        pooled = in_labels(fluid_labels, kept, fluid_count)
         above = _shift_against_gravity(pooled, gravity.axis, gravity.sign, reach)
         resting = unique(air_labels[above & gaseous & ~colon_air])
         resting = [int(t) for t in resting if t]
         if resting:
             chosen_air.update(resting)
-            colon_air = np.isin(air_labels, sorted(chosen_air))
+            colon_air = in_labels(air_labels, chosen_air, air_count)
     del air_labels
     keep = colon_air.copy()
     pools = []
     volume_ml = geometry.voxel_volume_mm3 / 1000.0
     sizes = np.bincount(fluid_labels[fluid_labels > 0], minlength=fluid_count + 1)  # (the fluid's voxels only)
-    joined = np.isin(fluid_labels, sorted(kept))
+    joined = in_labels(fluid_labels, kept, fluid_count)
     # the edge against the wall lies halfway between the wall and the fluid nearby (tagging varies
     # within and between pools); against the air the vertical filter's level decides, not this
     interior = erode(joined, 2)
@@ -564,7 +565,7 @@ def _select_colon(
     for label in kept:
         decided.setdefault(label, {"rule": "holds a point"})
     listed = [label for label in decided if sizes[label] * volume_ml >= POOL_REPORT_MIN_ML]
-    centres = _centres(fluid_labels, fluid_count)[listed] if listed else []
+    centres = _centres(fluid_labels, fluid_count, listed)[listed] if listed else []
     for label, centre in zip(listed, centres):
         region = fluid_labels == label
         pools.append({
@@ -576,15 +577,15 @@ def _select_colon(
         })  # fmt: skip
     pools.sort(key=lambda pool: -pool["volume_ml"])
     del fluid_labels
-    labels, _ = label_components(keep)
+    labels, count = label_components(keep)
     parts = sorted({int(labels[v]) for v in voxels if labels[v]})
     bridges = _bridge(labels, parts, geometry, parameters) if len(parts) > 1 else []
     for start, end in bridges:
         keep |= _tube_between(start, end, parameters.bridge_radius_mm, geometry, keep.shape)
     if voxels:
         if bridges:  # (without a bridge the components are those just labelled)
-            labels, _ = label_components(keep)
-        keep = np.isin(labels, sorted({int(labels[v]) for v in voxels if labels[v]}))
+            labels, count = label_components(keep)
+        keep = in_labels(labels, {int(labels[v]) for v in voxels if labels[v]}, count)
     rejected = sum(1 for label in decided if label not in kept)
     return _Selection(keep, len(chosen_air), bridges, len(kept), rejected, pools)
 
@@ -597,20 +598,17 @@ def _sandwiched_at(where: tuple, first: np.ndarray, second: np.ndarray, reach: i
     """At the voxels ``where`` (``np.nonzero``'s form): ``first`` within ``reach`` voxels on one side and
     ``second`` within it on the opposite side, along any of the 13 grid directions (the vertical
     filter, in every direction). Beyond the grid counts as neither."""
-    grid = first.shape
-    shape = np.asarray(grid)[:, None]
-    first, second = np.ascontiguousarray(first).reshape(-1), np.ascontiguousarray(second).reshape(-1)
-    zyx = np.stack(where)
-    base = np.ravel_multi_index(where, grid)
+    # padded by reach with neither: every step lands on the grid, no bounds check
+    grid = tuple(int(n) + 2 * reach for n in np.shape(first))
+    first, second = (np.pad(np.asarray(mask, dtype=bool), reach).reshape(-1) for mask in (first, second))
+    base = np.ravel_multi_index(tuple(w + reach for w in where), grid)
     strides = np.array([grid[1] * grid[2], grid[2], 1])
 
     def at(offset) -> tuple[np.ndarray, np.ndarray]:
-        moved = zyx + np.asarray(offset)[:, None]
-        valid = ((moved >= 0) & (moved < shape)).all(axis=0)
-        flat = np.where(valid, base + int(np.dot(offset, strides)), 0)
-        return first[flat] & valid, second[flat] & valid
+        flat = base + int(np.dot(offset, strides))
+        return first[flat], second[flat]
 
-    out = np.zeros(zyx.shape[1], dtype=bool)
+    out = np.zeros(base.size, dtype=bool)
     for direction in (d for d in np.ndindex(3, 3, 3) if d > (1, 1, 1)):
         step = np.asarray(direction) - 1
         ahead_a, ahead_b, behind_a, behind_b = (np.zeros_like(out) for _ in range(4))
@@ -678,9 +676,10 @@ def _partial_volume_skin(keep, colon_air, pooled, smooth, body, gravity_axis: in
     return skin
 
 
-def _centres(labels: np.ndarray, count: int) -> np.ndarray:
-    """``(count + 1, 3)`` mean voxel index (z, y, x) of each label (row 0 unused)."""
-    flat = np.flatnonzero(labels)
+def _centres(labels: np.ndarray, count: int, wanted) -> np.ndarray:
+    """``(count + 1, 3)`` mean voxel index (z, y, x) of each label (row 0 unused), measured for the
+    ``wanted`` labels only (the others read 0; the tagged bone would be most of the voxels)."""
+    flat = np.flatnonzero(in_labels(labels, wanted, count))
     which = labels.reshape(-1)[flat]
     sizes = np.maximum(np.bincount(which, minlength=count + 1), 1)
     axes = np.unravel_index(flat, labels.shape)
@@ -704,26 +703,26 @@ def _air_shares(fluid_labels, count: int, colon_air, near_air, around_air, axis:
     """Per fluid region: the shares of its top surface and of its contact with the colon's air that
     have that air within ``reach`` voxels above, the share of its surface within two voxels of that
     air, and whether it meets the air (a voxel next to it)."""
-    labels = np.moveaxis(fluid_labels, axis, 0)
-    gas = np.moveaxis(colon_air, axis, 0)
-    near = np.moveaxis(near_air, axis, 0)
-    around = np.moveaxis(around_air, axis, 0)
-    if sign < 0:  # make "above" the smaller index
-        labels, gas, near, around = labels[::-1], gas[::-1], near[::-1], around[::-1]
-    above = np.zeros(labels.shape, dtype=bool)
+    fluid = fluid_labels > 0
+
+    def along(k: int) -> tuple:  # index of the slab k voxels below (k > 0) or above (k < 0), along gravity
+        k *= sign
+        return tuple((slice(k, None) if k > 0 else slice(None, k)) if i == axis else slice(None) for i in range(3))
+
+    above = np.zeros(fluid.shape, dtype=bool)  # the colon's air within reach above
     for k in range(1, reach + 1):
-        above[k:] |= gas[:-k]
-    top = np.zeros(labels.shape, dtype=bool)
-    top[1:] = (labels[1:] > 0) & (labels[:-1] == 0)
-    surface = (labels > 0) & ~erode(labels > 0)
-    contact = near & (labels > 0)
+        above[along(k)] |= colon_air[along(-k)]
+    top = np.zeros(fluid.shape, dtype=bool)  # fluid with no fluid right above (the top voxel of the grid: none)
+    top[along(1)] = fluid[along(1)] & ~fluid[along(-1)]
+    surface = fluid & ~erode(fluid)
+    contact = near_air & fluid
 
     def share(where: np.ndarray, of: np.ndarray) -> np.ndarray:
-        total = np.bincount(labels[of], minlength=count + 1).astype(float)
-        return np.bincount(labels[of & where], minlength=count + 1) / np.maximum(total, 1.0)
+        total = np.bincount(fluid_labels[of], minlength=count + 1).astype(float)
+        return np.bincount(fluid_labels[of & where], minlength=count + 1) / np.maximum(total, 1.0)
 
-    met = np.bincount(labels[contact], minlength=count + 1) > 0
-    return share(above, top), share(above, contact), share(around, surface), met
+    met = np.bincount(fluid_labels[contact], minlength=count + 1) > 0
+    return share(above, top), share(above, contact), share(around_air, surface), met
 
 
 def _boundary_points(labels: np.ndarray, label: int, geometry: ImageGeometry) -> tuple[np.ndarray, np.ndarray]:

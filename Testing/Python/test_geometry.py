@@ -102,3 +102,12 @@ def test_connected_components_and_hole_filling_are_scipys(dtype):
         assert np.array_equal(fill_holes(values), ndimage.binary_fill_holes(mask))
     hollow = np.pad(np.pad(np.zeros((3, 3, 3), bool), 2, constant_values=True), 1)
     assert fill_holes(hollow).sum() == 7**3  # a closed box is filled; the border's background is not
+
+
+def test_label_membership_is_numpys_isin():
+    from ColonTextureLib.arrays import in_labels
+
+    rng = np.random.default_rng(4)
+    labels = rng.integers(0, 40, (13, 17, 19)).astype(np.uint32)
+    for chosen in ([], [0], [3, 39], list(range(0, 40, 3)), {5, 7}):
+        assert np.array_equal(in_labels(labels, chosen, 39), np.isin(labels, sorted(chosen)))
