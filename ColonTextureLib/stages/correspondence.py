@@ -141,13 +141,12 @@ class Domain:
 
 def build_domain(lumen: np.ndarray, centre_flat: np.ndarray) -> Domain:
     """Number the unknowns, the shell S and the centreline voxels of a padded lumen grid."""
-    inside = np.asarray(lumen) != 0
+    lumen = np.asarray(lumen)
     for axis in range(3):
-        if inside.shape[axis] < 3 or inside.take([0, -1], axis=axis).any():
+        if lumen.shape[axis] < 3 or lumen.take([0, -1], axis=axis).any():
             msg = "the lumen touches the grid border; pad the grid by at least one voxel"
             raise ValueError(msg)
-    flat_inside = inside.reshape(-1)
-    lumen_flat = np.flatnonzero(flat_inside)
+    lumen_flat = np.flatnonzero(lumen)  # (nonzero of any type: no boolean copy of the grid)
     # (the lumen's voxels only: the grid is 10-30 x larger)
     where = np.minimum(np.searchsorted(lumen_flat, centre_flat), max(lumen_flat.size - 1, 0))
     if centre_flat.size and (lumen_flat.size == 0 or np.any(lumen_flat[where] != centre_flat)):
@@ -159,17 +158,23 @@ def build_domain(lumen: np.ndarray, centre_flat: np.ndarray) -> Domain:
     if unknown.size == 0:
         msg = "the lumen has no voxels off the centreline"
         raise InputError(msg)
-    marked = np.zeros(flat_inside.size, dtype=bool)
-    for stride in _face_strides(inside.shape):
-        marked[lumen_flat + stride] = True
-    marked[lumen_flat] = False
-    shell = np.flatnonzero(marked)
-    del marked, on_centre
-    code = np.full(flat_inside.size, _OUTSIDE, dtype=np.int32)
+    del on_centre
+    # S: the face neighbours of R outside it, found from R's voxels on the code grid itself (marked
+    # 0 in R, 1 once found; every mark is overwritten by a number below), not by a pass over the grid
+    code = np.full(lumen.size, _OUTSIDE, dtype=np.int32)
+    code[lumen_flat] = 0
+    found = []
+    for stride in _face_strides(lumen.shape):
+        neighbour = lumen_flat + stride
+        neighbour = neighbour[code[neighbour] == _OUTSIDE]
+        code[neighbour] = 1
+        found.append(neighbour)
+    shell = np.sort(np.concatenate(found))  # (each found once: grid order, as a pass over the grid gives)
+    del found, neighbour, lumen_flat
     node_flat = np.concatenate([unknown, shell])
     code[node_flat] = np.arange(node_flat.size, dtype=np.int32)
     code[centre_flat] = -2 - np.arange(centre_flat.size, dtype=np.int32)
-    return Domain(tuple(inside.shape), code, node_flat, int(unknown.size), np.asarray(centre_flat))
+    return Domain(tuple(lumen.shape), code, node_flat, int(unknown.size), np.asarray(centre_flat))
 
 
 @dataclass
