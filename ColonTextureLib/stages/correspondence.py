@@ -16,6 +16,7 @@ lower-triangular system and solved by one compiled triangular solve.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -812,7 +813,7 @@ def eulerian_correspondence(
             weight[~free] = 0.0
             return column, weight, on_centre, held
 
-        columns, values, rhs = [], [], np.zeros((count, 3))
+        columns, values, rhs = [], [], np.zeros((count, 3), order="F")  # (a column a solve: see _solve_unit_lower)
         for column, weight, on_centre, held in threads.map(entries, 3):
             columns.append(column)
             values.append(weight)
@@ -824,7 +825,7 @@ def eulerian_correspondence(
         indptr = np.arange(0, 4 * count + 1, 4, dtype=index_type)
         matrix = sparse.csr_array((values.reshape(-1), columns.reshape(-1), indptr), shape=(count, count))
         columns = values = rows = None
-        solved = _solve_unit_lower(matrix, rhs)  # (count, 3)
+        solved = _solve_unit_lower(matrix, rhs, threads=threads)  # (count, 3)
         del matrix, rhs
         phi = np.empty((count, 3))  # node order: row k of phi is row position[k] of the solution
 
@@ -858,16 +859,26 @@ def eulerian_correspondence(
 # Python, 7x slower here than SuperLU on the triangular matrix in its own order (no pivoting happens:
 # the diagonal is 1 and no off-diagonal weight exceeds 1)
 _COMPILED_TRIANGULAR = tuple(int(p) for p in scipy.__version__.split(".")[:2]) >= (1, 14)
+try:  # the SuperLU triangular solve that spsolve_triangular calls from SciPy 1.14 on
+    from scipy.sparse.linalg._dsolve import _superlu
+except ImportError:  # pragma: no cover - SciPy moved it: the public call below still works
+    _superlu = None
 
 
-def _solve_unit_lower(matrix: sparse.csr_array, rhs: np.ndarray, *, block_rows: int = 500_000) -> np.ndarray:
+def _solve_unit_lower(
+    matrix: sparse.csr_array, rhs: np.ndarray, *, block_rows: int = 500_000, threads: Threads | None = None
+) -> np.ndarray:
     """``matrix^-1 rhs`` for a unit lower-triangular CSR ``matrix`` (the ordered pass of eq. 4).
 
-    Without the compiled solver, SuperLU solves ``block_rows`` rows at a time (its memory grows with
-    the rows it holds: the whole 7.5 M-row pass at once took 3 GB more), each block after moving the
-    columns already solved to the right-hand side.
+    With the compiled solver and ``threads``, the columns of ``rhs`` are solved one by one, side by
+    side (:func:`_columns_by_superlu`; a Fortran-ordered ``rhs`` is overwritten by the solution).
+    Without it, SuperLU solves ``block_rows`` rows at a time (its memory grows with the rows it
+    holds: the whole 7.5 M-row pass at once took 3 GB more), each block after moving the columns
+    already solved to the right-hand side.
     """
     if _COMPILED_TRIANGULAR:
+        if threads is not None and rhs.ndim == 2 and getattr(_superlu, "gstrs", None) is not None:
+            return _columns_by_superlu(matrix, rhs, threads)
         return spsolve_triangular(matrix, rhs, lower=True, unit_diagonal=True, overwrite_A=True, overwrite_b=True)
     matrix = sparse.csr_matrix(matrix)
     solution = np.empty(rhs.shape)
@@ -877,6 +888,41 @@ def _solve_unit_lower(matrix: sparse.csr_array, rhs: np.ndarray, *, block_rows: 
         right = rhs[start:stop] - rows[:, :start] @ solution[:start] if start else rhs[start:stop]
         block = sparse.csc_matrix(rows[:, start:stop])
         solution[start:stop] = np.asarray(spsolve(block, right, permc_spec="NATURAL")).reshape(stop - start, -1)
+    return solution
+
+
+def _columns_by_superlu(matrix: sparse.csr_array, rhs: np.ndarray, threads: Threads) -> np.ndarray:
+    """:func:`spsolve_triangular`'s solve (SciPy >= 1.14), its matrix prepared once and each column of
+    ``rhs`` solved on its own, on the threads: SuperLU releases the GIL, and a single right-hand side
+    takes a third of the time of three (8M-voxel lumen: 0.8 s against 1.4-1.8 s, the same digits).
+    The preparation is spsolve_triangular's for a unit lower CSR matrix: its transpose as an upper
+    CSC matrix with duplicates summed and a zero diagonal, solved transposed with L the identity
+    (every row holds its diagonal: after the sum it is each column's last entry, set to 0 there)."""
+    upper = matrix.T  # (CSC, the CSR's own arrays: the caller's matrix is not used again)
+    upper.sum_duplicates()
+    count = upper.shape[0]
+    last = upper.indptr[1:] - 1
+    if count and np.array_equal(upper.indices[last], np.arange(count)):
+        upper.data[last] = 0.0
+    else:  # (a row without its diagonal entry: SciPy's own way)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", sparse.SparseEfficiencyWarning)
+            upper.setdiag(0)
+    identity = sparse.eye_array(count, dtype=upper.dtype, format="csc")
+    lower_parts = identity.data, identity.indices.astype(np.intc), identity.indptr.astype(np.intc)
+    upper_parts = upper.data, upper.indices.astype(np.intc, copy=False), upper.indptr.astype(np.intc, copy=False)
+    solution = rhs if rhs.flags.f_contiguous and rhs.dtype == upper.dtype else np.asfortranarray(rhs, upper.dtype)
+
+    def column(k: int) -> None:  # (each solved column replaces its right-hand side: no fresh (N, 3) array)
+        solved, info = _superlu.gstrs(
+            "T", count, identity.nnz, *lower_parts, count, upper.nnz, *upper_parts, solution[:, k]
+        )
+        if info:
+            msg = "the ordered pass's triangular system is singular"
+            raise np.linalg.LinAlgError(msg)
+        solution[:, k] = solved
+
+    threads.map(column, rhs.shape[1])
     return solution
 
 

@@ -154,3 +154,30 @@ def test_domain_requires_padding():
     mask = np.ones((5, 5, 5), np.uint8)
     with pytest.raises(ValueError, match="border"):
         co.build_domain(mask, np.array([62]))
+
+
+def test_the_ordered_pass_solved_column_by_column_equals_scipys_triangular_solve():
+    # 4 entries a row as the ordered pass writes them: up to 3 earlier columns, explicit zeros on the
+    # diagonal's column (duplicates), and the unit diagonal
+    from scipy import sparse
+    from scipy.sparse.linalg import spsolve_triangular
+
+    rng = np.random.default_rng(7)
+    count = 3000
+    rows = np.arange(count)
+    earlier = np.minimum(rng.integers(0, count, (count, 3)), np.maximum(rows[:, None] - 1, 0))
+    free = (rng.random((count, 3)) < 0.8) & (rows[:, None] > 0)
+    columns = np.where(free, earlier, rows[:, None])
+    values = np.where(free, -rng.random((count, 3)) / 3.0, 0.0)
+
+    def matrix() -> sparse.csr_array:  # (a fresh one each time: the solves take it over)
+        data = np.c_[values, np.ones(count)].ravel()
+        indptr = np.arange(0, 4 * count + 1, 4, dtype=np.int32)
+        return sparse.csr_array((data, np.c_[columns, rows].ravel().astype(np.int32), indptr), shape=(count, count))
+
+    rhs = rng.standard_normal((count, 3))
+    expected = spsolve_triangular(matrix(), rhs.copy(), lower=True, unit_diagonal=True)
+    with co.Threads(2) as threads:
+        for order in ("C", "F"):
+            solved = co._solve_unit_lower(matrix(), np.array(rhs, order=order), threads=threads)
+            assert np.allclose(solved, expected, rtol=1e-13, atol=1e-13)
