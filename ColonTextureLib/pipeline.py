@@ -308,6 +308,11 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
                 meshed = _mesh_beside(lumen, grid, parameters)
         meshed_lumen = lumen
 
+        def mesh_the_cut(cut_lumen: np.ndarray) -> None:  # the cut lumen's mesh, begun as soon as it is cut
+            nonlocal meshed, meshed_lumen
+            meshed.cancel()
+            meshed, meshed_lumen = _mesh_beside(cut_lumen, grid, parameters), cut_lumen
+
         with timer("laplace"):
             centre_flat, centre_lps = correspondence_stage.voxelise_centreline(traced.centreline, lumen, grid)
             domain = correspondence_stage.build_domain(lumen, centre_flat)
@@ -330,7 +335,7 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
             handles = _HandleRepair(list(traced.cuts), traced.detached_voxels)
             if repair_handles:
                 lumen, correspondence = _cut_contacts(
-                    prepared, traced, domain, correspondence, centre_lps, handles, parameters
+                    prepared, traced, domain, correspondence, centre_lps, handles, parameters, on_cut=mesh_the_cut
                 )
                 prepared.lumen = lumen
             del domain
@@ -478,8 +483,11 @@ class _HandleRepair:
     detached_voxels: int
 
 
-def _cut_contacts(prepared, traced, domain, correspondence, centre_lps, handles: _HandleRepair, parameters):
-    """Cut where the correspondence jumps between distant stretches; the cut lumen's surface correspondence."""
+def _cut_contacts(
+    prepared, traced, domain, correspondence, centre_lps, handles: _HandleRepair, parameters, *, on_cut=None
+):
+    """Cut where the correspondence jumps between distant stretches; the cut lumen's surface correspondence.
+    ``on_cut(lumen)`` is called with the cut lumen before its correspondence is looked up."""
     centreline, grid = traced.centreline, prepared.geometry
     known = np.isfinite(correspondence.centreline_lps).all(axis=1)
     phi = correspondence.centreline_lps[known]
@@ -513,6 +521,8 @@ def _cut_contacts(prepared, traced, domain, correspondence, centre_lps, handles:
         correspondence.arc_length_mm = arc_length  # (the texture stage's V)
         return prepared.lumen, correspondence
     cut = topology_stage.apply_cuts(prepared.lumen, flat, s_mm, grid, list(traced.end_voxels))
+    if on_cut is not None and cut.lumen is not prepared.lumen:
+        on_cut(cut.lumen)
     handles.cuts += cut.cuts
     handles.detached_voxels += cut.detached_voxels
     within = correspondence_stage.surface_correspondence_within(cut.lumen, domain, correspondence, centre_lps, grid)
