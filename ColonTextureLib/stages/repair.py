@@ -79,8 +79,9 @@ def defects(points, triangles, edges, u, v, centreline, *, jump_limit: float, ca
         if cache is not None:
             cache["incident"] = _incidence(len(points), triangles), _incidence(len(points), edges)
     else:
-        measured = {key: np.copy(value) for key, value in measured.items()}  # (earlier results stay as they were)
-        moved = np.flatnonzero((measured.pop("u") != u) | (measured.pop("v") != v))  # (NaN: always measured)
+        moved = np.flatnonzero((measured["u"] != u) | (measured["v"] != v))  # (NaN: always measured)
+        # copies: the earlier calls' results stay as they were
+        measured = {key: np.copy(value) for key, value in measured.items() if key not in ("u", "v")}
         by_triangle, by_edge = cache["incident"]
         near = unique(by_triangle[moved].indices)
         measured["area"][near] = quality.chart_signed_areas(
