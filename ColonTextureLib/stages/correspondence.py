@@ -841,14 +841,19 @@ def eulerian_correspondence(
         return_free_memory()  # the temporaries the threads freed
     phi[isolated] = np.nan
 
-    # surface voxels: S and the voxels of R with a face neighbour on S
-    shell = domain.shell_flat
-    marked = np.zeros(code.size, dtype=bool)
+    # surface voxels: S and the voxels of R with a face neighbour on S, flagged by the codes of S's
+    # neighbours (a flag per unknown and per centreline voxel, not a grid-sized mask and its passes)
+    shell, unknowns = domain.shell_flat, domain.n_unknown
+    near_unknown = np.zeros(unknowns, dtype=bool)
+    near_centre = np.zeros(domain.centre_flat.size, dtype=bool)
     for stride in strides:
-        marked[shell + stride] = True
-    marked &= (code != _OUTSIDE) & (code < domain.n_unknown)
-    inner = np.flatnonzero(marked)
-    del marked
+        neighbour = code[shell + stride]
+        near_unknown[neighbour[(neighbour >= 0) & (neighbour < unknowns)]] = True
+        near_centre[-2 - neighbour[neighbour <= -2]] = True
+    inner = nodes[:unknowns][near_unknown]  # (the unknowns are numbered in grid order)
+    if near_centre.any():
+        inner = np.sort(np.concatenate([inner, domain.centre_flat[near_centre]]))
+    del near_unknown, near_centre, neighbour
     correspondence = _at_voxels(np.concatenate([inner, shell]), domain, phi, centre_lps, geometry)
     if keep_nodes:
         correspondence.node_phi = phi.astype(np.float32)

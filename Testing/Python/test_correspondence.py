@@ -181,3 +181,20 @@ def test_the_ordered_pass_solved_column_by_column_equals_scipys_triangular_solve
         for order in ("C", "F"):
             solved = co._solve_unit_lower(matrix(), np.array(rhs, order=order), threads=threads)
             assert np.allclose(solved, expected, rtol=1e-13, atol=1e-13)
+
+
+def test_surface_voxels_are_the_shell_and_the_lumen_voxels_beside_it():
+    # a thin tube, so that some centreline voxels lie next to S too; against the definition on the grid
+    from scipy import ndimage
+
+    domain, g = tube_domain((0.5, 0.5, 0.5), radius=1.1)
+    labels = domain.labels()
+    shell = np.zeros(labels.size, dtype=bool)
+    shell[domain.shell_flat] = True
+    beside = ndimage.binary_dilation(shell.reshape(labels.shape)).reshape(-1) & (labels.reshape(-1) > 0)
+    assert np.any(beside[domain.centre_flat])  # the case the flags per centreline voxel cover
+    laplace = co.solve_laplace(domain, g)
+    centre_lps = g.zyx_to_lps(np.stack(np.unravel_index(domain.centre_flat, domain.shape), axis=1))
+    found = co.eulerian_correspondence(domain, g, laplace, centre_lps)
+    expected = np.concatenate([np.flatnonzero(beside), domain.shell_flat])
+    assert np.array_equal(found.surface_flat, expected)
