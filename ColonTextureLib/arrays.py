@@ -28,6 +28,7 @@ __all__ = [
     "dilate",
     "erode",
     "fill_holes",
+    "in_labels",
     "label_components",
     "looks_binary",
     "nearest_voxel_within",

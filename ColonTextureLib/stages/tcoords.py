@@ -200,17 +200,16 @@ def _local_linear(
     Periodic values are unwrapped about ``centre`` (their circular mean) first. A small ridge on
     ``g`` keeps the fit well-posed where the voxels are nearly coplanar.
     """
-    local = [
-        value if period is None else centre[:, None] + wrap(value - centre[:, None], period)
+    weights, offsets = weights[fit], offsets[fit]  # (only the vertices fitted)
+    fitted = [
+        value[fit] if period is None else centre[fit, None] + wrap(value[fit] - centre[fit, None], period)
         for value, centre, period in zip(values, centres, periods)
     ]
-    weights, offsets = weights[fit], offsets[fit]  # (only the vertices fitted)
     design = np.concatenate([np.ones((*offsets.shape[:2], 1)), offsets], axis=2)
     weighted = np.swapaxes(design * weights[..., None], 1, 2)  # (m, 4, k)
     normal = weighted @ design
     ridge = 1e-2 * weights.sum(axis=1)  # mm^2 x total weight
     normal[:, 1:, 1:] += ridge[:, None, None] * np.eye(3)[None]
-    fitted = [value[fit] for value in local]
     rhs = weighted @ np.stack(fitted, axis=2)  # (m, 4, len(values))
     solved = np.linalg.solve(normal, rhs)[:, 0, :]
     results = []

@@ -182,8 +182,9 @@ def find_contacts(
     )
     contact = (jump > min_jump_mm) & (jump > radius_factor * local)
     chosen = unique(np.concatenate([a_at[contact], b_at[contact]]))  # places in involved
-    order = np.argsort(voxel_flat[involved[chosen]])
-    return voxel_flat[involved[chosen]][order], s[chosen][order]
+    flat = voxel_flat[involved[chosen]]
+    order = np.argsort(flat)
+    return flat[order], s[chosen][order]
 
 
 def two_sides(s_mm: np.ndarray) -> list[float]:
