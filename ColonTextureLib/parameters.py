@@ -30,6 +30,11 @@ class Parameters:
         0.05, "quadric decimation regularisation against needle triangles (0: off)"
     )
     relaxation_iterations: int = param(10, "light smoothing iterations after decimation that even out triangles")
+    surface_grid: int = param(
+        0,
+        "contour the surface on the mask's grid (1) or on its 2 x 2 x 2 block means (2), where that keeps "
+        "the full grid's topology (0: 2 above 3 million lumen voxels, else 1)",
+    )
     centreline_grid: int = param(
         0, "trace the centreline on a grid this many times coarser (0: 2 above 3 million lumen voxels, else 1)"
     )
@@ -86,6 +91,7 @@ class Parameters:
             (0 <= self.decimation_regularization <= 10, "decimation_regularization must be in 0-10"),
             (0 <= self.relaxation_iterations <= 1000, "relaxation_iterations must be in 0-1000"),
             (self.centreline_grid in (0, 1, 2, 3, 4), "centreline_grid must be 0 (auto) or 1 to 4"),
+            (self.surface_grid in (0, 1, 2), "surface_grid must be 0 (auto), 1 or 2"),
             (0 < self.speed_power <= 10, "speed_power must be in (0, 10]"),
             (0 <= self.centreline_smoothing_mm <= 200, "centreline_smoothing_mm must be in 0-200 mm"),
             (0.5 <= self.spline_control_spacing_mm <= 100, "spline_control_spacing_mm must be in 0.5-100 mm"),

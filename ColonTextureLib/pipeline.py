@@ -64,6 +64,7 @@ STAGES = ("prepare", "centreline", "laplace", "correspondence", "handles", "surf
 CT_STAGES = ("segment", *STAGES)
 CROP_MARGIN_VOXELS = 3  # empty voxels kept round the lumen (the Laplace boundary layer needs one)
 AUTO_COARSE_CENTRELINE_VOXELS = 3_000_000  # above this, the centreline is traced on a grid twice as coarse
+AUTO_COARSE_SURFACE_VOXELS = 3_000_000  # above this, the surface is contoured on a grid twice as coarse
 
 
 @dataclass
@@ -283,6 +284,7 @@ class _Textured:
     quality: dict
     topology: dict
     repairs: dict
+    meshing: dict  # the report's surface section: the grid contoured, its triangles, the decimation
 
     @property
     def centreline(self) -> centreline_stage.Centreline:
@@ -342,10 +344,10 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
 
         with timer("surface"):
             if lumen is meshed_lumen:
-                surface = meshed.result()
+                surface, meshing = meshed.result()
             else:
                 meshed.cancel()
-                surface = _mesh(lumen, grid, parameters)
+                surface, meshing = _mesh(lumen, grid, parameters)
             points, triangles = polydata_points(surface), polydata_triangles(surface)
     except BaseException:  # a failed or cancelled run: stop the mesh before the error leaves (see _Background)
         meshed.cancel()
@@ -387,13 +389,16 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
         "vertices": int(surface.GetNumberOfPoints()),
         "triangles": int(surface.GetNumberOfPolys()),
     }
-    return _Textured(prepared, surface, traced, counts, laplace, v_repeats, quality, topology, repairs)
+    return _Textured(prepared, surface, traced, counts, laplace, v_repeats, quality, topology, repairs, meshing)
 
 
 def _mesh(
     lumen: np.ndarray, grid: ImageGeometry, parameters: Parameters, abort: threading.Event | None = None
-) -> vtk.vtkPolyData:
-    return surface_stage.mesh_lumen(
+) -> tuple[vtk.vtkPolyData, dict]:
+    """The lumen's surface and how it was made (the report's ``surface`` section)."""
+    factor = parameters.surface_grid or (2 if np.count_nonzero(lumen) > AUTO_COARSE_SURFACE_VOXELS else 1)
+    details: dict = {}
+    surface = surface_stage.mesh_lumen(
         lumen,
         grid,
         smoothing_iterations=parameters.smoothing_iterations,
@@ -401,8 +406,11 @@ def _mesh(
         decimation_target_reduction=parameters.decimation,
         decimation_regularization=parameters.decimation_regularization,
         relaxation_iterations=parameters.relaxation_iterations,
+        grid_factor=factor,
         abort=abort,
+        details=details,
     )
+    return surface, {"grid_factor_requested": factor, **details}
 
 
 def _mesh_beside(lumen: np.ndarray, grid: ImageGeometry, parameters: Parameters) -> _Background:
@@ -577,6 +585,7 @@ def _build_report(
             "relative_residual": laplace.relative_residual,
             "grid_unknowns": list(laplace.levels),
         },
+        surface=textured.meshing,
         quality=textured.quality,
         topology=textured.topology,
         repairs=textured.repairs,

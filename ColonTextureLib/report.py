@@ -14,7 +14,9 @@ Schema, version :data:`REPORT_VERSION` (keys in this order; all lengths in mm, t
   ``requested_lps``, ``snapped_mm``, ``used_lps``), ``components``, ``counts`` (of the lumen as
   meshed: after the handle cuts)
 - ``centreline_length_mm``, ``centreline_grid_factor``, ``centreline_extension``,
-  ``texture_v_repeats``, ``centreline_holonomy_deg``, ``laplace``, ``quality`` (of the map written,
+  ``texture_v_repeats``, ``centreline_holonomy_deg``, ``laplace``, ``surface`` (``grid_factor``:
+  the grid contoured, 1 or 2, and ``grid_factor_requested``; ``contour_triangles``; ``decimation``,
+  the fraction of them removed), ``quality`` (of the map written,
   after the map repair; the paper's map's counts are ``repairs.map.before``), ``timings_s``,
   ``peak_rss_mb`` (each stage's largest resident memory of the process, MB; sampled every 20 ms, on
   Linux; empty elsewhere)
@@ -104,6 +106,7 @@ class Report(Mapping):
     texture_v_repeats: float
     centreline_holonomy_deg: float
     laplace: dict
+    surface: dict
     quality: dict
     timings_s: dict
     peak_rss_mb: dict = field(default_factory=dict)
@@ -147,6 +150,7 @@ class Report(Mapping):
         given = {k: v for k, v in values.items() if k in known}
         given["input"] = InputRecord(**{k: v for k, v in values.get("input", {}).items() if k in _INPUT_FIELDS})
         given.setdefault("report_version", 1)
+        given.setdefault("surface", {})  # older reports have no surface section
         return cls(**given)
 
     @classmethod

@@ -3,6 +3,12 @@
 Marching cubes (VTK's flying edges) on the mask, windowed-sinc smoothing, quadric decimation
 (regularised, so that flat terraces do not turn into needles), a light relaxation, and normals
 that point into the lumen (the simulator's camera is inside the colon).
+
+A large lumen can be contoured on a grid twice as coarse instead (``grid_factor=2``): the mask's
+2 x 2 x 2 blocks averaged, contoured at one half. That contour has about a quarter of the full
+grid's triangles, the count the default decimation (0.75) keeps, so the decimation, most of the
+stage's time, has little or nothing left to remove. It is taken only where it has the full grid
+contour's topology (the same Euler characteristic); else the full grid's contour is decimated.
 """
 
 from __future__ import annotations
@@ -13,11 +19,11 @@ import numpy as np
 import vtk
 from vtk.util import numpy_support
 
-from ..arrays import polydata_points
+from ..arrays import polydata_points, polydata_triangles, unique
 from ..errors import CancelledError
 from ..geometry import ImageGeometry
 
-__all__ = ["marching_cubes", "mesh_lumen", "numpy_to_vtk_image"]
+__all__ = ["coarse_marching_cubes", "euler_characteristic", "marching_cubes", "mesh_lumen", "numpy_to_vtk_image"]
 
 
 def numpy_to_vtk_image(array: np.ndarray) -> vtk.vtkImageData:
@@ -39,10 +45,14 @@ def _transform_points(polydata: vtk.vtkPolyData, geometry: ImageGeometry, shift_
 
 def marching_cubes(mask: np.ndarray) -> vtk.vtkPolyData:
     """The mask's iso-surface at 0.5 (flying edges) in index space, the grid padded so it closes at the border."""
-    padded = np.pad((np.asarray(mask) != 0).astype(np.uint8), 1)
+    return _flying_edges(np.pad((np.asarray(mask) != 0).astype(np.uint8), 1), 0.5)
+
+
+def _flying_edges(volume: np.ndarray, value: float) -> vtk.vtkPolyData:
+    """The iso-surface of ``volume`` at ``value``, in its index space (x, y, z), triangles only."""
     contour = vtk.vtkFlyingEdges3D()
-    contour.SetInputData(numpy_to_vtk_image(padded))
-    contour.SetValue(0, 0.5)
+    contour.SetInputData(numpy_to_vtk_image(volume))
+    contour.SetValue(0, value)
     contour.ComputeNormalsOff()
     contour.ComputeGradientsOff()
     contour.ComputeScalarsOff()
@@ -50,6 +60,53 @@ def marching_cubes(mask: np.ndarray) -> vtk.vtkPolyData:
     surface = vtk.vtkPolyData()
     surface.DeepCopy(contour.GetOutput())
     return surface
+
+
+def coarse_marching_cubes(mask: np.ndarray) -> vtk.vtkPolyData:
+    """The iso-surface at 1/2 of the mask's 2 x 2 x 2 block means, in :func:`marching_cubes`' index space.
+
+    Block ``b`` (voxels ``2 b`` and ``2 b + 1`` on each axis; an odd grid is padded with
+    background) is centred on fine index ``2 b + 0.5``; the points are given in the padded fine
+    grid's index space, as :func:`marching_cubes` gives them. The block mean is the fraction of
+    the block inside the lumen, so the contour at 1/2 is the full grid's boundary sampled at twice
+    the spacing, without the aliasing of taking every second voxel.
+
+    Examples
+    --------
+    >>> m = np.zeros((20, 20, 20), np.uint8); m[4:16, 4:16, 4:16] = 1
+    >>> coarse_marching_cubes(m).GetNumberOfPolys() < marching_cubes(m).GetNumberOfPolys()
+    True
+    """
+    block = (np.asarray(mask) != 0).view(np.uint8)
+    block = np.pad(block, [(0, n % 2) for n in block.shape])
+    # pairwise sums along x, y, z: each block's lumen voxels (0-8) in uint8
+    block = block[:, :, 0::2] + block[:, :, 1::2]
+    block = block[:, 0::2] + block[:, 1::2]
+    block = block[0::2] + block[1::2]
+    surface = _flying_edges(np.pad(block, 1), 4.0)  # half of the 8 voxels
+    if surface.GetNumberOfPoints():
+        # coarse index c (padded by 1) is block c - 1, centred on fine index 2 (c - 1) + 0.5, which is
+        # 2 c - 0.5 in the fine grid padded by 1 (marching_cubes' index space)
+        points = 2.0 * polydata_points(surface) - 0.5
+        surface.GetPoints().SetData(numpy_support.numpy_to_vtk(points, deep=True))
+    return surface
+
+
+def euler_characteristic(surface: vtk.vtkPolyData) -> int:
+    """``V - E + F`` of a triangle mesh, counting the vertices that triangles use.
+
+    Examples
+    --------
+    >>> m = np.zeros((10, 10, 10), np.uint8); m[3:7, 3:7, 3:7] = 1
+    >>> euler_characteristic(marching_cubes(m))  # a sphere
+    2
+    """
+    triangles = polydata_triangles(surface).astype(np.int64)
+    if triangles.size == 0:
+        return 0
+    first, second = triangles, np.roll(triangles, -1, axis=1)
+    edges = np.minimum(first, second) * (int(triangles.max()) + 1) + np.maximum(first, second)
+    return int(unique(triangles.reshape(-1)).size - unique(edges.reshape(-1)).size + len(triangles))
 
 
 def mesh_lumen(
@@ -61,7 +118,9 @@ def mesh_lumen(
     decimation_target_reduction: float = 0.75,
     decimation_regularization: float = 0.05,
     relaxation_iterations: int = 10,
+    grid_factor: int = 1,
     abort: threading.Event | None = None,
+    details: dict | None = None,
 ) -> vtk.vtkPolyData:
     """Closed triangle surface of a binary lumen in LPS mm, normals pointing into the lumen.
 
@@ -77,16 +136,26 @@ def mesh_lumen(
         Windowed-sinc pass band (0 < band < 2; smaller smooths more). 0.01 removes the
         voxel staircase while keeping folds of a few millimetres.
     decimation_target_reduction
-        Fraction of triangles removed by ``vtkQuadricDecimation`` (0 keeps all).
+        Fraction of the full grid's marching-cubes triangles that the decimation removes (0 keeps
+        all). On a coarser grid (``grid_factor``) the decimation removes only what is left above
+        that count.
     decimation_regularization
         Weight of the decimation's regularisation term, which keeps flat regions (the terraces
         of coarse slices) from collapsing into needle triangles; 0 disables it.
     relaxation_iterations
         Light windowed-sinc iterations after decimation that even out triangle shapes.
+    grid_factor
+        1: contour the mask's grid; 2: contour its 2 x 2 x 2 block means
+        (:func:`coarse_marching_cubes`), when that contour has the full grid contour's Euler
+        characteristic (else the full grid's is used). The smoothing pass band is then scaled by
+        4 (edges twice as long: the same low-pass in millimetres).
     abort
         When set (from another thread), :class:`~ColonTextureLib.errors.CancelledError` is raised
         as the running VTK filter ends (no Python callback runs inside the filters: from a
         background thread each would take the GIL from the voxel stages).
+    details
+        When given, filled with ``grid_factor`` (the grid contoured), ``contour_triangles`` and
+        ``decimation`` (the fraction of the contour's triangles removed).
 
     Returns
     -------
@@ -107,6 +176,9 @@ def mesh_lumen(
     if not 0.0 < smoothing_passband < 2.0:
         msg = f"smoothing_passband must be in (0, 2), got {smoothing_passband}"
         raise ValueError(msg)
+    if grid_factor not in (1, 2):
+        msg = f"grid_factor must be 1 or 2, got {grid_factor}"
+        raise ValueError(msg)
     if abort is None:
         abort = threading.Event()
 
@@ -120,14 +192,29 @@ def mesh_lumen(
     if surface.GetNumberOfPoints() == 0:
         msg = "the lumen mask produced an empty surface"
         raise ValueError(msg)
+    kept = (1.0 - decimation_target_reduction) * surface.GetNumberOfPolys()  # triangles the decimation keeps
+    reduction, passband, used_factor = decimation_target_reduction, smoothing_passband, 1
+    if grid_factor == 2:
+        coarse = coarse_marching_cubes(mask)
+        check()
+        # a coarser grid can join walls a voxel apart or lose a part a voxel thin: then it is not used
+        if coarse.GetNumberOfPolys() and euler_characteristic(coarse) == euler_characteristic(surface):
+            surface, used_factor = coarse, 2
+            reduction = max(0.0, 1.0 - kept / surface.GetNumberOfPolys())
+            passband = min(smoothing_passband * 4.0, 1.0)
+        del coarse
+        check()
+    if details is not None:
+        details.update(grid_factor=used_factor, contour_triangles=int(surface.GetNumberOfPolys()),
+                       decimation=round(float(reduction), 4))  # fmt: skip
     # physical space before smoothing so anisotropic voxels are smoothed isotropically in mm
     _transform_points(surface, geometry, (-1.0, -1.0, -1.0))
 
     if smoothing_iterations > 0:
-        surface = _windowed_sinc(surface, smoothing_iterations, smoothing_passband)
+        surface = _windowed_sinc(surface, smoothing_iterations, passband)
         check()
-    if decimation_target_reduction > 0:
-        surface = _decimate(surface, decimation_target_reduction, decimation_regularization)
+    if reduction > MINIMUM_DECIMATION:
+        surface = _decimate(surface, reduction, decimation_regularization)
         check()
     if relaxation_iterations > 0:
         surface = _windowed_sinc(surface, relaxation_iterations, RELAXATION_PASSBAND)
@@ -137,6 +224,7 @@ def mesh_lumen(
     return surface
 
 
+MINIMUM_DECIMATION = 0.01  # a smaller reduction is not worth a decimation pass (a coarse contour near its count)
 RELAXATION_PASSBAND = 0.1  # light: it evens out triangle shapes after decimation, no more
 
 
