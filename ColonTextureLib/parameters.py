@@ -33,7 +33,7 @@ class Parameters:
     surface_grid: int = param(
         0,
         "contour the surface on the mask's grid (1) or on its 2 x 2 x 2 block means (2), where that keeps "
-        "the full grid's topology (0: 2 above 3 million lumen voxels, else 1)",
+        "the full grid's parts and genus (0: 2 above 3 million lumen voxels, else 1)",
     )
     centreline_grid: int = param(
         0, "trace the centreline on a grid this many times coarser (0: 2 above 3 million lumen voxels, else 1)"

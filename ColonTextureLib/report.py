@@ -43,7 +43,9 @@ Schema, version :data:`REPORT_VERSION` (keys in this order; all lengths in mm, t
   the run folder, or absolute for files written elsewhere)
 
 Version 1 (no ``report_version``, ``topology``, ``repairs``, ``request`` or ``outputs``) reads as
-version 1 with those empty; a report without ``warnings`` (written before they were) reads with none.
+version 1 with those empty; a report without ``warnings`` (written before they were) reads with none,
+and one without ``surface`` (written before the surface could be contoured on a coarser grid) with
+that section empty.
 """
 
 from __future__ import annotations

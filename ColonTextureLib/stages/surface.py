@@ -8,7 +8,7 @@ A large lumen can be contoured on a grid twice as coarse instead (``grid_factor=
 2 x 2 x 2 blocks averaged, contoured at one half. That contour has about a quarter of the full
 grid's triangles, the count the default decimation (0.75) keeps, so the decimation, most of the
 stage's time, has little or nothing left to remove. It is taken only where it has the full grid
-contour's topology (the same Euler characteristic); else the full grid's contour is decimated.
+contour's number of parts and genus; else the full grid's contour is decimated.
 """
 
 from __future__ import annotations
@@ -19,11 +19,12 @@ import numpy as np
 import vtk
 from vtk.util import numpy_support
 
-from ..arrays import polydata_points, polydata_triangles, unique
+from ..arrays import polydata_points, polydata_triangles
 from ..errors import CancelledError
+from ..evaluation.quality import surface_topology
 from ..geometry import ImageGeometry
 
-__all__ = ["coarse_marching_cubes", "euler_characteristic", "marching_cubes", "mesh_lumen", "numpy_to_vtk_image"]
+__all__ = ["coarse_marching_cubes", "marching_cubes", "mesh_lumen", "numpy_to_vtk_image"]
 
 
 def numpy_to_vtk_image(array: np.ndarray) -> vtk.vtkImageData:
@@ -63,13 +64,14 @@ def _flying_edges(volume: np.ndarray, value: float) -> vtk.vtkPolyData:
 
 
 def coarse_marching_cubes(mask: np.ndarray) -> vtk.vtkPolyData:
-    """The iso-surface at 1/2 of the mask's 2 x 2 x 2 block means, in :func:`marching_cubes`' index space.
+    """The iso-surface at one half of the mask's 2 x 2 x 2 block means, in :func:`marching_cubes`' index space.
 
-    Block ``b`` (voxels ``2 b`` and ``2 b + 1`` on each axis; an odd grid is padded with
-    background) is centred on fine index ``2 b + 0.5``; the points are given in the padded fine
-    grid's index space, as :func:`marching_cubes` gives them. The block mean is the fraction of
-    the block inside the lumen, so the contour at 1/2 is the full grid's boundary sampled at twice
-    the spacing, without the aliasing of taking every second voxel.
+    Block ``b`` (voxels ``2 b`` and ``2 b + 1`` on each axis; on an odd axis the last block has
+    only its first voxel) is centred on fine index ``2 b + 0.5``; the points are given in the
+    padded fine grid's index space, as :func:`marching_cubes` gives them. The block mean is the
+    fraction of the block inside the lumen, so the contour at one half is the full grid's
+    boundary sampled at twice the spacing, without the aliasing of taking every second voxel. A
+    block exactly half full counts as inside (:data:`COARSE_CONTOUR_LEVEL`).
 
     Examples
     --------
@@ -77,13 +79,14 @@ def coarse_marching_cubes(mask: np.ndarray) -> vtk.vtkPolyData:
     >>> coarse_marching_cubes(m).GetNumberOfPolys() < marching_cubes(m).GetNumberOfPolys()
     True
     """
-    block = (np.asarray(mask) != 0).view(np.uint8)
-    block = np.pad(block, [(0, n % 2) for n in block.shape])
-    # pairwise sums along x, y, z: each block's lumen voxels (0-8) in uint8
-    block = block[:, :, 0::2] + block[:, :, 1::2]
-    block = block[:, 0::2] + block[:, 1::2]
-    block = block[0::2] + block[1::2]
-    surface = _flying_edges(np.pad(block, 1), 4.0)  # half of the 8 voxels
+    mask = np.asarray(mask)
+    # pairwise sums along x, then y, then z: each block's lumen voxels (0-8) in uint8, in arrays of
+    # half the size and smaller (no grid-sized copy of the mask)
+    block = _pair_sums(mask, 2, lumen=True)
+    block = _pair_sums(block, 1)
+    block = _pair_sums(block, 0)
+    surface = _flying_edges(np.pad(block, 1), COARSE_CONTOUR_LEVEL)
+    del block
     if surface.GetNumberOfPoints():
         # coarse index c (padded by 1) is block c - 1, centred on fine index 2 (c - 1) + 0.5, which is
         # 2 c - 0.5 in the fine grid padded by 1 (marching_cubes' index space)
@@ -92,21 +95,28 @@ def coarse_marching_cubes(mask: np.ndarray) -> vtk.vtkPolyData:
     return surface
 
 
-def euler_characteristic(surface: vtk.vtkPolyData) -> int:
-    """``V - E + F`` of a triangle mesh, counting the vertices that triangles use.
+# Half of a block's 8 voxels, less a little: a block exactly half full is inside (as in the Laplace
+# solve's coarser grids), and no vertex sits exactly on the level (a half-full vertex on it would put
+# the crossings of all its edges on one point: zero-area triangles that cleaning merges into
+# non-manifold edges). The crossing moves by at most 1/64 of a coarse cell, next to such vertices.
+COARSE_CONTOUR_LEVEL = 4.0 - 1.0 / 64.0
 
-    Examples
-    --------
-    >>> m = np.zeros((10, 10, 10), np.uint8); m[3:7, 3:7, 3:7] = 1
-    >>> euler_characteristic(marching_cubes(m))  # a sphere
-    2
-    """
-    triangles = polydata_triangles(surface).astype(np.int64)
-    if triangles.size == 0:
-        return 0
-    first, second = triangles, np.roll(triangles, -1, axis=1)
-    edges = np.minimum(first, second) * (int(triangles.max()) + 1) + np.maximum(first, second)
-    return int(unique(triangles.reshape(-1)).size - unique(edges.reshape(-1)).size + len(triangles))
+
+def _pair_sums(values: np.ndarray, axis: int, *, lumen: bool = False) -> np.ndarray:
+    """Sums of voxels ``2 b`` and ``2 b + 1`` along ``axis`` (uint8; the last alone on an odd axis);
+    ``lumen``: of ``values != 0``."""
+    count = values.shape[axis]
+
+    def part(start: int, stop: int | None = None) -> np.ndarray:
+        index = [slice(None)] * values.ndim
+        index[axis] = slice(start, stop, 2)
+        return values[tuple(index)]
+
+    total = (part(0) != 0).view(np.uint8) if lumen else part(0).copy()
+    index = [slice(None)] * values.ndim
+    index[axis] = slice(0, count // 2)
+    total[tuple(index)] += (part(1) != 0) if lumen else part(1)
+    return total
 
 
 def mesh_lumen(
@@ -146,9 +156,10 @@ def mesh_lumen(
         Light windowed-sinc iterations after decimation that even out triangle shapes.
     grid_factor
         1: contour the mask's grid; 2: contour its 2 x 2 x 2 block means
-        (:func:`coarse_marching_cubes`), when that contour has the full grid contour's Euler
-        characteristic (else the full grid's is used). The smoothing pass band is then scaled by
-        4 (edges twice as long: the same low-pass in millimetres).
+        (:func:`coarse_marching_cubes`), where that contour has the full grid contour's number of
+        parts and genus and at least 0.9 of the triangles the decimation keeps (a decimation of
+        about 0.75 or more); else the full grid's is used. The smoothing pass band is then scaled
+        by 4 (edges twice as long: the same low-pass in millimetres), at most to 1.
     abort
         When set (from another thread), :class:`~ColonTextureLib.errors.CancelledError` is raised
         as the running VTK filter ends (no Python callback runs inside the filters: from a
@@ -194,14 +205,16 @@ def mesh_lumen(
         raise ValueError(msg)
     kept = (1.0 - decimation_target_reduction) * surface.GetNumberOfPolys()  # triangles the decimation keeps
     reduction, passband, used_factor = decimation_target_reduction, smoothing_passband, 1
-    if grid_factor == 2:
+    if grid_factor > 1:
         coarse = coarse_marching_cubes(mask)
         check()
-        # a coarser grid can join walls a voxel apart or lose a part a voxel thin: then it is not used
-        if coarse.GetNumberOfPolys() and euler_characteristic(coarse) == euler_characteristic(surface):
-            surface, used_factor = coarse, 2
-            reduction = max(0.0, 1.0 - kept / surface.GetNumberOfPolys())
-            passband = min(smoothing_passband * 4.0, 1.0)
+        if _coarse_contour_serves(coarse, surface, kept):
+            surface, used_factor = coarse, grid_factor
+            reduction = 1.0 - kept / surface.GetNumberOfPolys()
+            if reduction < MINIMUM_DECIMATION:  # the contour is at the count already
+                reduction = 0.0
+            # edges grid_factor times as long: the same low-pass in mm takes a band grid_factor^2 as wide
+            passband = min(smoothing_passband * grid_factor**2, MAXIMUM_COARSE_PASSBAND)
         del coarse
         check()
     if details is not None:
@@ -213,7 +226,7 @@ def mesh_lumen(
     if smoothing_iterations > 0:
         surface = _windowed_sinc(surface, smoothing_iterations, passband)
         check()
-    if reduction > MINIMUM_DECIMATION:
+    if reduction > 0:
         surface = _decimate(surface, reduction, decimation_regularization)
         check()
     if relaxation_iterations > 0:
@@ -224,7 +237,25 @@ def mesh_lumen(
     return surface
 
 
-MINIMUM_DECIMATION = 0.01  # a smaller reduction is not worth a decimation pass (a coarse contour near its count)
+MINIMUM_DECIMATION = 0.05  # a coarse contour within 5 % of the count to keep is not decimated (the pass costs seconds)
+COARSE_TRIANGLE_SHORTFALL = 0.9  # a coarse contour with fewer than this share of the triangles to keep is not used
+MAXIMUM_COARSE_PASSBAND = 1.0  # the scaled smoothing pass band stays a low-pass (the band must be below 2)
+
+
+def _coarse_contour_serves(coarse: vtk.vtkPolyData, full: vtk.vtkPolyData, kept: float) -> bool:
+    """Whether the coarse contour can stand for the full grid's: the same number of parts and the same
+    Euler characteristic (so the same genus: a coarser grid can join walls a voxel or two apart, a
+    handle the repair cut, or lose a part a voxel thin), no non-manifold edge, and at least
+    :data:`COARSE_TRIANGLE_SHORTFALL` of the triangles the decimation is to keep (a decimation below
+    about 0.75 asks for more triangles than the coarse grid has)."""
+    if coarse.GetNumberOfPolys() < COARSE_TRIANGLE_SHORTFALL * kept:
+        return False
+    mine = surface_topology(polydata_triangles(coarse), coarse.GetNumberOfPoints())
+    theirs = surface_topology(polydata_triangles(full), full.GetNumberOfPoints())
+    same = all(mine[key] == theirs[key] for key in ("components", "euler_characteristic"))
+    return same and mine["non_manifold_edges"] == 0
+
+
 RELAXATION_PASSBAND = 0.1  # light: it evens out triangle shapes after decimation, no more
 
 

@@ -61,9 +61,26 @@ def test_the_coarse_contour_counts_the_blocks_lumen_voxels():
     mask[2:10, 4:8, 2:6] = 1  # blocks 1-4, 2-3, 1-2: on block boundaries
     coarse = surface.coarse_marching_cubes(mask)
     zyx = polydata_points(coarse)[:, ::-1] - 1.0  # marching_cubes' space is the grid padded by 1
-    # the faces lie where the voxels' faces do: half a voxel outside the lumen's outer voxel centres
-    assert np.allclose(zyx.min(axis=0), [1.5, 3.5, 1.5]) and np.allclose(zyx.max(axis=0), [9.5, 7.5, 5.5])
-    assert surface.euler_characteristic(coarse) == 2
+    # the faces lie where the voxels' faces do: half a voxel outside the lumen's outer voxel centres (to
+    # 1/256 of a voxel: the level is 1/64 below 4 of the 8 voxels, the crossing 1/512 of a block off)
+    low, high = zyx.min(axis=0), zyx.max(axis=0)
+    assert np.allclose(low, [1.5, 3.5, 1.5], atol=0.005) and np.allclose(high, [9.5, 7.5, 5.5], atol=0.005)
+    assert surface_topology(polydata_triangles(coarse))["euler_characteristic"] == 2
+
+
+def test_half_full_blocks_leave_no_point_on_the_level():
+    """A lumen a voxel thick makes half-full blocks: unsmoothed, the coarse contour is still a closed
+    manifold (on the level, the crossings of a vertex's edges would coincide and merge when cleaned)."""
+    mask = np.zeros((14, 14, 14), np.uint8)
+    mask[3:11, 3:11, 3:11] = 1
+    mask[3:11, 3:11, 11] = 1  # one voxel more on x: blocks half full along the far face
+    details: dict = {}
+    mesh = surface.mesh_lumen(mask, ImageGeometry(mask.shape), grid_factor=2, smoothing_iterations=0,
+                              relaxation_iterations=0, decimation_target_reduction=0.8, details=details)  # fmt: skip
+    topology = surface_topology(polydata_triangles(mesh), mesh.GetNumberOfPoints())
+    assert details["grid_factor"] == 2
+    assert topology["euler_characteristic"] == 2 and topology["non_manifold_edges"] == 0
+    assert topology["boundary_edges"] == 0
 
 
 @pytest.mark.parametrize(("slit_at", "width"), [(5, 1), (6, 1), (5, 2)])
@@ -73,11 +90,42 @@ def test_a_coarse_contour_that_joins_walls_is_not_used(slit_at, width):
     mask = np.zeros((12, 30, 40), np.uint8)
     mask[2:10, 2:28, 2 : slit_at + width + 5] = 1
     mask[2:10, 6:24, slit_at : slit_at + width] = 0
-    assert surface.euler_characteristic(surface.coarse_marching_cubes(mask)) == 2  # the slit closed
+    coarse = surface.coarse_marching_cubes(mask)
+    assert surface_topology(polydata_triangles(coarse))["euler_characteristic"] == 2  # the slit closed
     details: dict = {}
     mesh = surface.mesh_lumen(mask, ImageGeometry(mask.shape), grid_factor=2, details=details)
     assert details["grid_factor"] == 1 and details["decimation"] == 0.75
     assert surface_topology(polydata_triangles(mesh))["genus"] == 1.0
+
+
+def test_a_coarse_contour_whose_gained_handle_and_lost_part_cancel_is_not_used():
+    """The coarse blocks bridge a slit a voxel wide (a handle) and cut a neck a voxel thin (a part):
+    the Euler characteristic is unchanged, the number of parts is not."""
+    mask = np.zeros((28, 26, 40), np.uint8)
+    mask[4:12, 4:22, 4:36] = 1  # a slab split into a U by a gap 3 voxels wide ...
+    mask[4:12, 11:14, 8:16] = 0
+    mask[4:12, 12, 16:24] = 0  # ... 1 voxel wide here
+    mask[4:12, 11:14, 24:36] = 0
+    mask[12:16, 6, 10] = 1  # a neck a voxel thin
+    mask[16:24, 4:12, 4:12] = 1  # to a bulb
+    full, coarse = surface.marching_cubes(mask), surface.coarse_marching_cubes(mask)
+    full_topology, coarse_topology = (surface_topology(polydata_triangles(m)) for m in (full, coarse))
+    assert coarse_topology["euler_characteristic"] == full_topology["euler_characteristic"]
+    assert coarse_topology["components"] != full_topology["components"]
+    details: dict = {}
+    mesh = surface.mesh_lumen(mask, ImageGeometry(mask.shape), grid_factor=2, details=details)
+    assert details["grid_factor"] == 1
+    assert surface_topology(polydata_triangles(mesh))["genus"] == 0.0
+
+
+def test_a_decimation_that_keeps_more_than_the_coarse_grid_has_contours_the_full_grid(torus):
+    """The decimation keeps its meaning: half of the full grid's triangles is more than the coarse
+    contour's quarter, so the full grid is contoured and decimated by half."""
+    details: dict = {}
+    mesh = surface.mesh_lumen(torus.mask, torus.geometry, grid_factor=2, decimation_target_reduction=0.5,
+                              details=details)  # fmt: skip
+    assert details["grid_factor"] == 1 and details["decimation"] == 0.5
+    assert abs(mesh.GetNumberOfPolys() / (0.5 * details["contour_triangles"]) - 1.0) < 0.02
 
 
 def test_a_run_reports_the_grid_its_surface_was_contoured_on():
