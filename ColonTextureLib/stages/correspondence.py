@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy
@@ -331,13 +331,16 @@ def solve_laplace(
             if report is not None:
                 report(0.3)  # the grids and their stencils: about a third of the time
             deficit, iterations = _full_multigrid(levels, tolerance, max_iterations, report, threads)
+            grid_unknowns = tuple(level.domain.n_unknown for level in levels)
+            finest = levels[0]
+            finest.prolongation, levels = None, []  # only the finest stencil is left to use
             deficit = deficit.astype(np.float64)
             # u's residual is the deficit's, negated; the tolerance is relative to u's right-hand side
-            relative = levels[0].residual_norm(deficit, threads) / levels[0].rhs_norm
-            grid_unknowns = tuple(level.domain.n_unknown for level in levels)
+            relative = finest.residual_norm(deficit, threads) / finest.rhs_norm
+            finest = None
         finally:
             threads.close()
-            levels = []
+            levels = finest = []
             return_free_memory()  # the threads' freed row blocks
         potential = SURFACE_POTENTIAL - deficit
     else:
@@ -551,14 +554,24 @@ def _multigrid_levels(
         except InputError:  # nothing is left off the centreline on the coarser grid
             break
         level.prolongation = _prolongation(domain, coarse, dtype=dtype, threads=threads)
+        if len(levels) > 1:  # a coarser grid's code has served (its stencil, its coarser grid and interpolation)
+            level.domain = _without_code(domain)
         domain, geometry = coarse, coarse_geometry
     coarsest = levels[-1]
+    if len(levels) > 1:
+        coarsest.domain = _without_code(coarsest.domain)
     if coarsest.domain.n_unknown <= 4 * DIRECT_SOLVE_UNKNOWNS:
         canonical = sparse.csc_matrix(coarsest.matrix.to_csr().astype(np.float64))
         canonical.sum_duplicates()
         canonical.eliminate_zeros()
         coarsest.factor = splu(canonical)
     return levels
+
+
+def _without_code(domain: Domain) -> Domain:
+    """``domain`` without its grid of codes (the iterations need only the matrices; 110 MB on the
+    first coarser grid of a 219 M-voxel box)."""
+    return replace(domain, code=np.empty(0, dtype=domain.code.dtype))
 
 
 def _prolongation(fine: Domain, coarse: Domain, *, dtype, threads: Threads | None = None) -> _RowBlocks:
@@ -819,6 +832,7 @@ def eulerian_correspondence(
             values.append(weight)
             rhs[on_centre] += held  # axis by axis, in order
         del column, weight, on_centre, held
+        order = by_code = node_u = None  # (done with: 16 bytes a node less through the solve)
         index_type = np.int32 if 4 * count < np.iinfo(np.int32).max else np.int64  # avoid an int64 upcast
         columns = np.stack([*columns, rows], axis=1).astype(index_type, copy=False)
         values = np.stack([*values, np.ones(count)], axis=1)
@@ -914,8 +928,10 @@ def _columns_by_superlu(matrix: sparse.csr_array, rhs: np.ndarray, threads: Thre
             warnings.simplefilter("ignore", sparse.SparseEfficiencyWarning)
             upper.setdiag(0)
     identity = sparse.eye_array(count, dtype=upper.dtype, format="csc")
-    lower_parts = identity.data, identity.indices.astype(np.intc), identity.indptr.astype(np.intc)
-    upper_parts = upper.data, upper.indices.astype(np.intc, copy=False), upper.indptr.astype(np.intc, copy=False)
+    lower_parts, upper_parts = (
+        (part.data, part.indices.astype(np.intc, copy=False), part.indptr.astype(np.intc, copy=False))
+        for part in (identity, upper)
+    )  # (no copies of arrays already C ints)
     solution = rhs if rhs.flags.f_contiguous and rhs.dtype == upper.dtype else np.asfortranarray(rhs, upper.dtype)
 
     def column(k: int) -> None:  # (each solved column replaces its right-hand side: no fresh (N, 3) array)
