@@ -505,10 +505,11 @@ def _cut_contacts(
         arc_length[known], np.linalg.norm(correspondence.surface_lps[known] - phi, axis=1), centreline.length
     )
     n = domain.n_unknown
+    numbered = domain.code  # (numbered again here if the correspondence released it: not on each thread)
 
     def index_of(flat: np.ndarray) -> np.ndarray:
         """Position in the voxel list below (unknowns, then centreline voxels) from the domain's codes."""
-        code = domain.code[flat]
+        code = numbered[flat]
         np.putmask(code, code >= n, -1)  # S
         centre = np.flatnonzero(code <= -2)  # C: -2 - k is voxel n + k
         code[centre] = n - 2 - code[centre]

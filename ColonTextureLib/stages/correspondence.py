@@ -16,9 +16,10 @@ lower-triangular system and solved by one compiled triangular solve.
 
 from __future__ import annotations
 
+import threading
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy
@@ -103,6 +104,9 @@ def _face_strides(shape) -> list[int]:
     return [-strides[0], -strides[1], -strides[2], strides[2], strides[1], strides[0]]
 
 
+_NUMBERING = threading.Lock()  # Domain.code's numbering, once however many threads read it
+
+
 @dataclass
 class Domain:
     """The voxel problem: R \\ C (unknowns), S (shell) and C on one grid.
@@ -111,22 +115,44 @@ class Domain:
     ----------
     shape
         Grid shape ``[z, y, x]``.
-    code
-        ``int32`` per voxel: node number (unknowns ``0 .. n_unknown-1``, then S), ``-1`` for
-        other voxels outside R, ``-2 - k`` for centreline voxel ``k``.
     node_flat
         Flat grid index of each node.
     n_unknown
         Number of voxels of R \\ C.
     centre_flat
         Flat grid indices of C.
+    code
+        ``int32`` per voxel: node number (unknowns ``0 .. n_unknown-1``, then S), ``-1`` for
+        other voxels outside R, ``-2 - k`` for centreline voxel ``k``. It is 4 bytes a voxel of
+        the whole box (0.9 GB for a colon at 0.4 mm), so the stages that no longer read it
+        :meth:`release_code` while they hold large arrays of their own; it is numbered again
+        from the nodes, the same integers, when next read.
     """
 
     shape: tuple[int, int, int]
-    code: np.ndarray
     node_flat: np.ndarray
     n_unknown: int
     centre_flat: np.ndarray
+    numbered: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def size(self) -> int:
+        """Voxels of the grid."""
+        return int(np.prod(self.shape))
+
+    @property
+    def code(self) -> np.ndarray:
+        with _NUMBERING:  # (threads that read it at once number it once)
+            if self.numbered is None:
+                code = np.full(self.size, _OUTSIDE, dtype=np.int32)
+                code[self.node_flat] = np.arange(self.node_flat.size, dtype=np.int32)
+                code[self.centre_flat] = -2 - np.arange(self.centre_flat.size, dtype=np.int32)
+                self.numbered = code
+            return self.numbered
+
+    def release_code(self) -> None:
+        """Free the code grid until it is next read (a read numbers it again: 0.16 s for 219 M voxels)."""
+        self.numbered = None
 
     @property
     def shell_flat(self) -> np.ndarray:
@@ -134,7 +160,7 @@ class Domain:
 
     def labels(self) -> np.ndarray:
         """``uint8`` grid: 0 outside R, 1 in R \\ C, 2 on C."""
-        labels = np.zeros(self.code.size, dtype=np.uint8)
+        labels = np.zeros(self.size, dtype=np.uint8)
         labels[self.node_flat[: self.n_unknown]] = 1
         labels[self.centre_flat] = 2
         return labels.reshape(self.shape)
@@ -175,7 +201,8 @@ def build_domain(lumen: np.ndarray, centre_flat: np.ndarray) -> Domain:
     node_flat = np.concatenate([unknown, shell])
     code[node_flat] = np.arange(node_flat.size, dtype=np.int32)
     code[centre_flat] = -2 - np.arange(centre_flat.size, dtype=np.int32)
-    return Domain(tuple(lumen.shape), code, node_flat, int(unknown.size), np.asarray(centre_flat))
+    # (every mark above is overwritten: this is Domain.code's numbering of the nodes)
+    return Domain(tuple(lumen.shape), node_flat, int(unknown.size), np.asarray(centre_flat), code)
 
 
 @dataclass
@@ -237,10 +264,11 @@ def _laplace_blocks(domain, geometry, dtype, deficit: bool, threads: Threads) ->
     coupling = (-weights).astype(dtype)[None, :]  # (the matrix's type from the start: no float64 block)
     index_type = np.int32 if 7 * count < np.iinfo(np.int32).max else np.int64
     rhs = np.zeros(count, dtype=np.float64)
+    code = domain.code  # (read once here: the blocks run on threads)
 
     def block(start: int, stop: int) -> sparse.csr_array:  # the (rows, 7) writes stay contiguous
         rows = np.arange(start, stop, dtype=index_type)
-        neighbour = domain.code[unknown[start:stop, None] + offsets[None, :]]
+        neighbour = code[unknown[start:stop, None] + offsets[None, :]]
         uncoupled = (neighbour < 0) | (neighbour >= count)
         uncoupled[:, 3] = True
         columns = np.where(uncoupled, rows[:, None], neighbour).astype(index_type, copy=False)
@@ -400,7 +428,7 @@ def _coarser(domain: Domain, geometry: ImageGeometry) -> tuple[Domain, ImageGeom
     """
     # each voxel counts 1 if in R and 16 more if on C; summed over a block of 8, the low 4 bits are
     # the block's lumen voxels and the rest its centreline voxels (pairwise sums along x, y, z)
-    weight = np.zeros(domain.code.size, dtype=np.uint8)
+    weight = np.zeros(domain.size, dtype=np.uint8)
     weight[domain.node_flat[: domain.n_unknown]] = 1
     weight[domain.centre_flat] = 17
     weight = weight.reshape(domain.shape)
@@ -430,7 +458,7 @@ def _coarse_potential(
     """
     coarse, coarse_geometry = _coarser(domain, geometry)
     solution = solve_laplace(coarse, coarse_geometry, tolerance=tolerance, dtype=dtype, solver=solver)
-    field = np.full(coarse.code.size, SURFACE_POTENTIAL, dtype=np.float32)
+    field = np.full(coarse.size, SURFACE_POTENTIAL, dtype=np.float32)
     field[coarse.centre_flat] = CENTRELINE_POTENTIAL
     field[coarse.node_flat[: coarse.n_unknown]] = solution.potential
     field = field.reshape(coarse.shape)
@@ -540,6 +568,9 @@ def _multigrid_levels(
     levels = []
     while True:
         matrix, rhs = _laplace_blocks(domain, geometry, dtype, True, threads)
+        # the grid's codes have served: its coarser grid needs only its nodes, and the interpolation
+        # from that grid reads the coarser codes (the finest grid's are numbered again when next read)
+        domain.release_code()
         # A (10000 V everywhere) = b_u + b_deficit gives u's right-hand side (A 1 in the matrix's own
         # type: a float64 vector would make SciPy copy the matrix to float64)
         ones = np.ones(matrix.shape[0], dtype=matrix.dtype)
@@ -554,24 +585,14 @@ def _multigrid_levels(
         except InputError:  # nothing is left off the centreline on the coarser grid
             break
         level.prolongation = _prolongation(domain, coarse, dtype=dtype, threads=threads)
-        if len(levels) > 1:  # a coarser grid's code has served (its stencil, its coarser grid and interpolation)
-            level.domain = _without_code(domain)
         domain, geometry = coarse, coarse_geometry
     coarsest = levels[-1]
-    if len(levels) > 1:
-        coarsest.domain = _without_code(coarsest.domain)
     if coarsest.domain.n_unknown <= 4 * DIRECT_SOLVE_UNKNOWNS:
         canonical = sparse.csc_matrix(coarsest.matrix.to_csr().astype(np.float64))
         canonical.sum_duplicates()
         canonical.eliminate_zeros()
         coarsest.factor = splu(canonical)
     return levels
-
-
-def _without_code(domain: Domain) -> Domain:
-    """``domain`` without its grid of codes (the iterations need only the matrices; 110 MB on the
-    first coarser grid of a 219 M-voxel box)."""
-    return replace(domain, code=np.empty(0, dtype=domain.code.dtype))
 
 
 def _prolongation(fine: Domain, coarse: Domain, *, dtype, threads: Threads | None = None) -> _RowBlocks:
@@ -586,7 +607,7 @@ def _prolongation(fine: Domain, coarse: Domain, *, dtype, threads: Threads | Non
     column_of = coarse.code.copy()
     column_of[(column_of == _OUTSIDE) | (column_of >= coarse_count)] = coarse_count
     column_of[column_of <= -2] = coarse_count + 1
-    small = max(8 * count, fine.code.size) < np.iinfo(np.int32).max
+    small = max(8 * count, fine.size) < np.iinfo(np.int32).max
     index_type = np.int32 if small else np.int64
     plane, row = fine.shape[1] * fine.shape[2], fine.shape[2]
     coarse_plane, coarse_row = coarse.shape[1] * coarse.shape[2], coarse.shape[2]
@@ -704,7 +725,7 @@ def _initial_potential(
         )
         return np.maximum(sitk.GetArrayFromImage(signed).reshape(-1)[unknown], 0.0)
 
-    centre = np.zeros(domain.code.size, dtype=bool)
+    centre = np.zeros(domain.size, dtype=bool)
     centre[domain.centre_flat] = True
     to_centre = distance_to(centre)
     if surface_distance is None:
@@ -802,6 +823,10 @@ def eulerian_correspondence(
         pits = np.flatnonzero(~(lower[0] | lower[1] | lower[2]))
         del lower, stuck
         isolated = _pit_upwind(pits, nodes, node_u, code, domain.shape, geometry, by_code, upwind, weights)
+        surface_flat = _surface_voxels(domain)
+        surface_code = code[surface_flat]
+        code = None
+        domain.release_code()  # (0.9 GB of a 219 M-voxel box less through the solve)
         total = np.maximum(weights[0] + weights[1] + weights[2], 1e-300)
         for weight in weights:
             weight /= total
@@ -841,6 +866,9 @@ def eulerian_correspondence(
         columns = values = rows = None
         solved = _solve_unit_lower(matrix, rhs, threads=threads)  # (count, 3)
         del matrix, rhs
+        # numbered again for the stages after this one at once, in the memory the solve has just freed
+        # (pages freed seconds ago are slower to touch again: 0.1 s here against 0.5-0.9 s a stage later)
+        domain.code  # noqa: B018
         phi = np.empty((count, 3))  # node order: row k of phi is row position[k] of the solution
 
         def gather(k: int, solved=solved) -> None:  # each column read whole, by halves of the rows
@@ -854,21 +882,7 @@ def eulerian_correspondence(
         threads.close()
         return_free_memory()  # the temporaries the threads freed
     phi[isolated] = np.nan
-
-    # surface voxels: S and the voxels of R with a face neighbour on S, flagged by the codes of S's
-    # neighbours (a flag per unknown and per centreline voxel, not a grid-sized mask and its passes)
-    shell, unknowns = domain.shell_flat, domain.n_unknown
-    near_unknown = np.zeros(unknowns, dtype=bool)
-    near_centre = np.zeros(domain.centre_flat.size, dtype=bool)
-    for stride in strides:
-        neighbour = code[shell + stride]
-        near_unknown[neighbour[(neighbour >= 0) & (neighbour < unknowns)]] = True
-        near_centre[-2 - neighbour[neighbour <= -2]] = True
-    inner = nodes[:unknowns][near_unknown]  # (the unknowns are numbered in grid order)
-    if near_centre.any():
-        inner = np.sort(np.concatenate([inner, domain.centre_flat[near_centre]]))
-    del near_unknown, near_centre, neighbour
-    correspondence = _at_voxels(np.concatenate([inner, shell]), domain, phi, centre_lps, geometry)
+    correspondence = _at_voxels(surface_flat, domain, phi, centre_lps, geometry, voxel_code=surface_code)
     if keep_nodes:
         correspondence.node_phi = phi.astype(np.float32)
     return correspondence
@@ -947,9 +961,31 @@ def _columns_by_superlu(matrix: sparse.csr_array, rhs: np.ndarray, threads: Thre
     return solution
 
 
-def _at_voxels(flat: np.ndarray, domain: Domain, node_phi: np.ndarray, centre_lps: np.ndarray, geometry):
-    """The correspondence at voxels of R or S (flat indices), looked up in the nodes' ``phi_0``."""
-    voxel_code = domain.code[flat]
+def _surface_voxels(domain: Domain) -> np.ndarray:
+    """Flat indices of the surface voxels: the voxels of R with a face neighbour on S, then S.
+
+    They are flagged by the codes of S's neighbours (a flag per unknown and per centreline voxel,
+    not a grid-sized mask and its passes).
+    """
+    code, shell, unknowns = domain.code, domain.shell_flat, domain.n_unknown
+    near_unknown = np.zeros(unknowns, dtype=bool)
+    near_centre = np.zeros(domain.centre_flat.size, dtype=bool)
+    for stride in _face_strides(domain.shape):
+        neighbour = code[shell + stride]
+        near_unknown[neighbour[(neighbour >= 0) & (neighbour < unknowns)]] = True
+        near_centre[-2 - neighbour[neighbour <= -2]] = True
+    inner = domain.node_flat[:unknowns][near_unknown]  # (the unknowns are numbered in grid order)
+    if near_centre.any():
+        inner = np.sort(np.concatenate([inner, domain.centre_flat[near_centre]]))
+    return np.concatenate([inner, shell])
+
+
+def _at_voxels(
+    flat: np.ndarray, domain: Domain, node_phi: np.ndarray, centre_lps: np.ndarray, geometry, *, voxel_code=None
+):
+    """The correspondence at voxels of R or S (flat indices), looked up in the nodes' ``phi_0``
+    (``voxel_code``: their codes, when already read)."""
+    voxel_code = domain.code[flat] if voxel_code is None else voxel_code
     if np.any(voxel_code == _OUTSIDE):
         msg = "a voxel outside R and S has no correspondence"
         raise ValueError(msg)

@@ -198,3 +198,17 @@ def test_surface_voxels_are_the_shell_and_the_lumen_voxels_beside_it():
     found = co.eulerian_correspondence(domain, g, laplace, centre_lps)
     expected = np.concatenate([np.flatnonzero(beside), domain.shell_flat])
     assert np.array_equal(found.surface_flat, expected)
+
+
+def test_the_released_code_grid_is_numbered_again_the_same():
+    # the solve and the ordered pass free the grid-sized codes while they hold their own arrays; a read
+    # after them numbers the same codes (the handle repair and the surface voxels look them up)
+    domain, g = tube_domain((0.6, 0.5, 0.7), radius=4.0)
+    built = domain.code.copy()
+    assert set(np.unique(built[built < 0])) >= {-1, -2}  # outside R, and the centreline's codes
+    laplace = co.solve_laplace(domain, g)
+    assert domain.numbered is None  # released by the solve
+    assert np.array_equal(domain.code, built)
+    centre_lps = g.zyx_to_lps(np.stack(np.unravel_index(domain.centre_flat, domain.shape), axis=1))
+    co.eulerian_correspondence(domain, g, laplace, centre_lps)
+    assert domain.numbered is not None and np.array_equal(domain.code, built)
