@@ -259,17 +259,25 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
     return (mask != 0) | hole[background]
 
 
-def crop(array: np.ndarray, lower, upper) -> np.ndarray:
-    """``array[lower:upper]`` with zeros where the window leaves the array."""
+def crop(array: np.ndarray, lower, upper, *, equal_to=None) -> np.ndarray:
+    """``array[lower:upper]`` with zeros where the window leaves the array.
+
+    ``equal_to``: the ``bool`` window ``array[lower:upper] == equal_to`` instead, False outside the
+    array (one label of a label map, compared straight into the window: no grid-sized comparison
+    and copy of it).
+    """
     lower, upper = np.asarray(lower), np.asarray(upper)
     shape = np.asarray(array.shape)
     source_lo, source_hi = np.maximum(lower, 0), np.minimum(upper, shape)
-    out = np.zeros(tuple(upper - lower), dtype=array.dtype)
+    out = np.zeros(tuple(upper - lower), dtype=array.dtype if equal_to is None else bool)
     target_lo = source_lo - lower
     target_hi = target_lo + (source_hi - source_lo)
-    out[target_lo[0] : target_hi[0], target_lo[1] : target_hi[1], target_lo[2] : target_hi[2]] = array[
-        source_lo[0] : source_hi[0], source_lo[1] : source_hi[1], source_lo[2] : source_hi[2]
-    ]
+    target = out[target_lo[0] : target_hi[0], target_lo[1] : target_hi[1], target_lo[2] : target_hi[2]]
+    source = array[source_lo[0] : source_hi[0], source_lo[1] : source_hi[1], source_lo[2] : source_hi[2]]
+    if equal_to is None:
+        target[...] = source
+    else:
+        np.equal(source, equal_to, out=target)
     return out
 
 

@@ -162,6 +162,40 @@ class ImageGeometry:
         }
 
 
+def block_counts(mask: np.ndarray) -> np.ndarray:
+    """The nonzero voxels of each 2 x 2 x 2 block of ``mask`` (``uint8``, 0-8; zero-extended on odd axes).
+
+    Block ``k`` covers voxels ``2 k`` and ``2 k + 1`` on every axis. Pairwise sums along x, then y,
+    then z, in arrays of half the size and smaller: no grid-sized copy of the mask (a 219 M-voxel
+    box's boolean copy and its padded copy took 0.4-0.7 s to allocate and fill).
+
+    Examples
+    --------
+    >>> block_counts(np.ones((3, 2, 2), np.uint8))[:, 0, 0].tolist()
+    [8, 4]
+    """
+    block = _pair_sums(np.asarray(mask), 2, nonzero=True)
+    block = _pair_sums(block, 1)
+    return _pair_sums(block, 0)
+
+
+def _pair_sums(values: np.ndarray, axis: int, *, nonzero: bool = False) -> np.ndarray:
+    """Sums of voxels ``2 b`` and ``2 b + 1`` along ``axis`` (uint8; the last alone on an odd axis);
+    ``nonzero``: of ``values != 0``."""
+    count = values.shape[axis]
+
+    def part(start: int) -> np.ndarray:
+        index = [slice(None)] * values.ndim
+        index[axis] = slice(start, None, 2)
+        return values[tuple(index)]
+
+    total = (part(0) != 0).view(np.uint8) if nonzero else part(0).copy()
+    index = [slice(None)] * values.ndim
+    index[axis] = slice(0, count // 2)
+    total[tuple(index)] += (part(1) != 0) if nonzero else part(1)
+    return total
+
+
 def downsample_mask(
     mask: np.ndarray, geometry: ImageGeometry, *, factor: int = 2, pad: int = 0
 ) -> tuple[np.ndarray, ImageGeometry]:
@@ -175,6 +209,8 @@ def downsample_mask(
     mask, geometry
         ``bool`` coarse mask and its grid (spacing times ``factor``, same direction).
     """
+    if factor == 2:
+        return _padded_coarse(block_counts(mask) >= 4, geometry, factor, pad)
     inside = np.asarray(mask) != 0
     shape = [n + (-n % factor) for n in inside.shape]
     padded = np.zeros(shape, dtype=bool)
@@ -184,7 +220,11 @@ def downsample_mask(
     count = padded.view(np.uint8) if factor**3 < 256 else padded.astype(np.uint16)
     for axis in range(3):
         count = sum(count[(slice(None),) * axis + (slice(k, None, factor),)] for k in range(factor))
-    coarse = count.astype(np.int32) * 2 >= factor**3
+    return _padded_coarse(count.astype(np.int32) * 2 >= factor**3, geometry, factor, pad)
+
+
+def _padded_coarse(coarse: np.ndarray, geometry: ImageGeometry, factor: int, pad: int):
+    """:func:`downsample_mask`'s coarse mask with ``pad`` empty voxels round it, and its grid."""
     if pad:
         coarse = np.pad(coarse, pad)
     centre = 0.5 * (factor - 1) - pad * factor

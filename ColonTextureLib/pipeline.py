@@ -638,7 +638,8 @@ def _check_mask_values(mask: np.ndarray, label: int | None = None) -> np.ndarray
     if np.issubdtype(mask.dtype, np.floating) and not np.all(np.isfinite(mask)):
         msg = "the mask has NaN or infinite voxels"
         raise InputError(msg)
-    low = mask.min()
+    unsigned = mask.dtype == bool or np.issubdtype(mask.dtype, np.unsignedinteger)
+    low = 0 if unsigned else mask.min()  # (a pass over the box only where a value can be negative)
     if low < -100:
         msg = (
             f"the mask has values down to {low:g}: it looks like a CT, not a segmentation; "
@@ -726,16 +727,23 @@ def _prepare(
             "or put both points in one part"
         )
         raise InputError(msg)
-    sizes = np.bincount(labels[lumen], minlength=count + 1)[1:]  # (the lumen's voxels only: a tenth of the box)
+    # the lumen's voxels only (a tenth of the box or less): their labels, the sizes, and the kept part's box
+    flat = np.flatnonzero(lumen)
+    del lumen
+    flat_labels = labels.reshape(-1)[flat]
+    sizes = np.bincount(flat_labels, minlength=count + 1)[1:]
     keep = next(iter(component_of.values())) if component_of else int(np.argmax(sizes)) + 1
     warnings = _mask_warnings(mask, label, sizes, keep)
-    component = labels == keep
+    kept = flat[flat_labels == keep]  # (in grid order: the first and last voxels bound z)
+    del flat, flat_labels
+    row, plane = mask.shape[2], mask.shape[1] * mask.shape[2]
+    low = [kept[0] // plane, *(np.min(along) for along in ((kept // row) % mask.shape[1], kept % row))]
+    high = [kept[-1] // plane, *(np.max(along) for along in ((kept // row) % mask.shape[1], kept % row))]
+    del kept
+    lower = np.array(low, dtype=np.int64) - CROP_MARGIN_VOXELS
+    upper = np.array(high, dtype=np.int64) + 1 + CROP_MARGIN_VOXELS
+    cropped = crop(labels, lower, upper, equal_to=keep)  # (the part kept, its window compared straight in)
     del labels
-    nonzero = [np.nonzero(component.any(axis=tuple(a for a in range(3) if a != k)))[0] for k in range(3)]
-    lower = np.array([n[0] for n in nonzero]) - CROP_MARGIN_VOXELS
-    upper = np.array([n[-1] + 1 for n in nonzero]) + CROP_MARGIN_VOXELS
-    cropped = crop(component, lower, upper)
-    del component
     filled = 0
     if parameters.fill_holes:
         solid = fill_holes(cropped)
@@ -748,7 +756,8 @@ def _prepare(
         "holes_filled_voxels": filled,
     }
     voxels = {name: v - lower for name, v in chosen.items()}
-    return _Prepared(cropped.astype(np.uint8), geometry.crop(lower, upper), voxels, endpoints, components, warnings)
+    # (a new bool array: its uint8 view is the 0/1 lumen, no copy)
+    return _Prepared(cropped.view(np.uint8), geometry.crop(lower, upper), voxels, endpoints, components, warnings)
 
 
 # --- centreline (2.3) ----------------------------------------------------------------------------------

@@ -22,7 +22,7 @@ from vtk.util import numpy_support
 from ..arrays import polydata_points, polydata_triangles
 from ..errors import CancelledError
 from ..evaluation.quality import surface_topology
-from ..geometry import ImageGeometry
+from ..geometry import ImageGeometry, block_counts
 
 __all__ = ["coarse_marching_cubes", "marching_cubes", "mesh_lumen", "numpy_to_vtk_image"]
 
@@ -79,12 +79,7 @@ def coarse_marching_cubes(mask: np.ndarray) -> vtk.vtkPolyData:
     >>> coarse_marching_cubes(m).GetNumberOfPolys() < marching_cubes(m).GetNumberOfPolys()
     True
     """
-    mask = np.asarray(mask)
-    # pairwise sums along x, then y, then z: each block's lumen voxels (0-8) in uint8, in arrays of
-    # half the size and smaller (no grid-sized copy of the mask)
-    block = _pair_sums(mask, 2, lumen=True)
-    block = _pair_sums(block, 1)
-    block = _pair_sums(block, 0)
+    block = block_counts(mask)  # each 2 x 2 x 2 block's lumen voxels (0-8)
     surface = _flying_edges(np.pad(block, 1), COARSE_CONTOUR_LEVEL)
     del block
     if surface.GetNumberOfPoints():
@@ -100,23 +95,6 @@ def coarse_marching_cubes(mask: np.ndarray) -> vtk.vtkPolyData:
 # the crossings of all its edges on one point: zero-area triangles that cleaning merges into
 # non-manifold edges). The crossing moves by at most 1/64 of a coarse cell, next to such vertices.
 COARSE_CONTOUR_LEVEL = 4.0 - 1.0 / 64.0
-
-
-def _pair_sums(values: np.ndarray, axis: int, *, lumen: bool = False) -> np.ndarray:
-    """Sums of voxels ``2 b`` and ``2 b + 1`` along ``axis`` (uint8; the last alone on an odd axis);
-    ``lumen``: of ``values != 0``."""
-    count = values.shape[axis]
-
-    def part(start: int, stop: int | None = None) -> np.ndarray:
-        index = [slice(None)] * values.ndim
-        index[axis] = slice(start, stop, 2)
-        return values[tuple(index)]
-
-    total = (part(0) != 0).view(np.uint8) if lumen else part(0).copy()
-    index = [slice(None)] * values.ndim
-    index[axis] = slice(0, count // 2)
-    total[tuple(index)] += (part(1) != 0) if lumen else part(1)
-    return total
 
 
 def mesh_lumen(

@@ -111,3 +111,35 @@ def test_label_membership_is_numpys_isin():
     labels = rng.integers(0, 40, (13, 17, 19)).astype(np.uint32)
     for chosen in ([], [0], [3, 39], list(range(0, 40, 3)), {5, 7}):
         assert np.array_equal(in_labels(labels, chosen, 39), np.isin(labels, sorted(chosen)))
+
+
+@pytest.mark.parametrize("shape", [(5, 6, 7), (8, 9, 3), (7, 7, 7), (2, 2, 2)])
+@pytest.mark.parametrize("factor", [2, 3])
+def test_block_downsampling_is_the_block_mean_at_one_half(shape, factor):
+    # the definition on a label-valued mask with odd sides (zero-extended): the pairwise sums of
+    # factor 2 and the general strided sums both give it
+    from ColonTextureLib.geometry import block_counts, downsample_mask
+
+    rng = np.random.default_rng(sum(shape) + factor)
+    mask = (rng.random(shape) < 0.5) * rng.integers(1, 5, shape).astype(np.uint8)
+    geometry = ImageGeometry(shape, spacing=(0.7, 0.8, 0.9), origin=(1.0, -2.0, 3.0))
+    extended = np.zeros([n + (-n % factor) for n in shape])
+    extended[: shape[0], : shape[1], : shape[2]] = mask != 0
+    blocks = [n // factor for n in extended.shape]
+    mean = extended.reshape(blocks[0], factor, blocks[1], factor, blocks[2], factor).mean(axis=(1, 3, 5))
+    coarse, grid = downsample_mask(mask, geometry, factor=factor, pad=1)
+    assert coarse.dtype == bool and np.array_equal(coarse, np.pad(mean >= 0.5, 1))
+    # coarse voxel 1 (after the pad) is the centre of fine voxels 0 .. factor - 1
+    centre = geometry.zyx_to_lps(np.array([[0.5 * (factor - 1)] * 3]))[0]
+    assert np.allclose(grid.zyx_to_lps(np.array([[1.0, 1.0, 1.0]]))[0], centre)
+    if factor == 2:
+        assert np.array_equal(block_counts(mask), np.rint(8 * mean).astype(np.uint8))
+
+
+def test_crop_of_one_label_is_the_window_compared():
+    from ColonTextureLib.arrays import crop
+
+    labels = np.random.default_rng(3).integers(0, 4, (6, 7, 8)).astype(np.uint32)
+    lower, upper = np.array([-2, 1, 3]), np.array([5, 9, 8])
+    assert np.array_equal(crop(labels, lower, upper, equal_to=2), crop(labels, lower, upper) == 2)
+    assert crop(labels, lower, upper, equal_to=2).dtype == bool
