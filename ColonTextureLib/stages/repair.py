@@ -227,8 +227,16 @@ def mean_value_weights(points: np.ndarray, triangles: np.ndarray) -> sparse.csr_
 
 
 def _grow(mask: np.ndarray, adjacency: sparse.csr_matrix, rings: int) -> np.ndarray:
+    """``mask`` and every vertex within ``rings`` edges of it, ring by ring from the last ring's new
+    vertices only (the regions are a few thousand of the mesh's vertices: no product over all)."""
+    mask = mask.copy()
+    frontier = np.flatnonzero(mask)
     for _ in range(rings):
-        mask = mask | (adjacency @ mask.astype(np.float64) > 0)
+        if frontier.size == 0:
+            break
+        neighbours = adjacency[frontier].indices
+        frontier = unique(neighbours[~mask[neighbours]])
+        mask[frontier] = True
     return mask
 
 

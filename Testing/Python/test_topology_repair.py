@@ -244,3 +244,28 @@ def test_cuts_that_together_would_disconnect_the_ends_are_not_both_made():
     made = [c for c in cut.cuts if "voxels" in c]
     assert len(made) == 1 and cut.cuts[-1]["refused"] == 1
     assert cut.lumen[tuple(ends[0])] and cut.lumen[tuple(ends[1])] and cut.detached_voxels == 0
+
+
+def test_region_growth_is_the_rings_of_the_mesh_graph():
+    # against the definition: every vertex within k edges of the seeds (the graph's hop distance)
+    import vtk
+    from scipy import sparse
+    from scipy.sparse.csgraph import shortest_path
+
+    source = vtk.vtkSphereSource()
+    source.SetThetaResolution(24)
+    source.SetPhiResolution(16)
+    source.Update()
+    triangles = polydata_triangles(source.GetOutput())
+    n = source.GetOutput().GetNumberOfPoints()
+    edges = quality.mesh_edges(triangles)
+    adjacency = sparse.coo_matrix(
+        (np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])), shape=(n, n)
+    ).tocsr()
+    seeds = np.zeros(n, dtype=bool)
+    seeds[[3, 40, 41]] = True
+    hops = shortest_path(adjacency, unweighted=True, indices=np.flatnonzero(seeds)).min(axis=0)
+    for rings in (0, 1, 2, 5):
+        grown = repair._grow(seeds, adjacency, rings)
+        assert np.array_equal(grown, hops <= rings)
+    assert not repair._grow(np.zeros(n, dtype=bool), adjacency, 3).any()
