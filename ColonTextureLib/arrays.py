@@ -28,6 +28,7 @@ __all__ = [
     "dilate",
     "erode",
     "fill_holes",
+    "flat_nonzero",
     "in_labels",
     "label_components",
     "looks_binary",
@@ -58,6 +59,29 @@ def wrap(difference: np.ndarray, period: float) -> np.ndarray:
     shifted -= turns
     shifted -= 0.5 * period
     return shifted
+
+
+NONZERO_CHUNK_VOXELS = 1 << 22  # voxels compared at a time by flat_nonzero (a 4 MB boolean chunk, in cache)
+
+
+def flat_nonzero(mask: np.ndarray) -> np.ndarray:
+    """``np.flatnonzero(mask)`` of a grid of any type, by boolean chunks.
+
+    NumPy finds the nonzero elements of a ``bool`` array several times faster than of ``uint8``
+    ones (0.06 s against 0.45 s on a 219 M-voxel colon box), so other types are compared with 0
+    a chunk at a time: the boolean speed without a boolean copy of the grid.
+
+    Examples
+    --------
+    >>> flat_nonzero(np.array([[0, 3], [0, 1]], np.uint8)).tolist()
+    [1, 3]
+    """
+    flat = np.asarray(mask).reshape(-1)
+    if flat.dtype == bool:
+        return np.flatnonzero(flat)
+    step = NONZERO_CHUNK_VOXELS
+    parts = [np.flatnonzero(flat[start : start + step] != 0) + start for start in range(0, flat.size, step)]
+    return np.concatenate(parts) if parts else np.zeros(0, dtype=np.intp)
 
 
 def unique(
@@ -242,10 +266,13 @@ def in_labels(labels: np.ndarray, chosen, count: int) -> np.ndarray:
     return table[labels]
 
 
-def fill_holes(mask: np.ndarray) -> np.ndarray:
+def fill_holes(mask: np.ndarray, *, in_place: bool = False) -> np.ndarray:
     """The mask with its enclosed cavities filled: the face-connected parts of the background that do
     not reach the grid's border (as ITK's ``BinaryFillhole`` with face connectivity, 2-4 x faster;
-    a mask without holes, the usual case, costs one labelling of its background)."""
+    a mask without holes, the usual case, costs one labelling of its background).
+
+    ``in_place``: a ``bool`` mask is filled itself and returned (no boolean copy of the grid).
+    """
     mask = np.asarray(mask)
     background, count = label_components(mask == 0)
     outside = np.zeros(count + 1, dtype=bool)
@@ -254,6 +281,10 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
             outside[background.take(end, axis=axis)] = True
     hole = ~outside
     hole[0] = False  # (label 0 is the mask itself)
+    if in_place and mask.dtype == bool:
+        if hole.any():
+            mask |= hole[background]
+        return mask
     if not hole.any():
         return mask != 0
     return (mask != 0) | hole[background]

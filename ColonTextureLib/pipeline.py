@@ -37,6 +37,7 @@ from .arrays import (
     boundary_voxels,
     crop,
     fill_holes,
+    flat_nonzero,
     label_components,
     nearest_voxel_within,
     polydata_points,
@@ -646,7 +647,10 @@ def _check_mask_values(mask: np.ndarray, label: int | None = None) -> np.ndarray
             "run without --mask to segment the CT"
         )
         raise InputError(msg)
-    lumen = mask != 0 if label is None else mask == label
+    if label is None and mask.dtype in (np.uint8, np.bool_):
+        lumen = mask  # (every reader takes nonzero as the lumen: no boolean copy of the box)
+    else:
+        lumen = mask != 0 if label is None else mask == label
     count = int(np.count_nonzero(lumen))
     if count == 0 and label is not None:
         shown = ", ".join(f"{v:g}" for v in _label_values(mask)[:10]) or "none"
@@ -728,7 +732,7 @@ def _prepare(
         )
         raise InputError(msg)
     # the lumen's voxels only (a tenth of the box or less): their labels, the sizes, and the kept part's box
-    flat = np.flatnonzero(lumen)
+    flat = flat_nonzero(lumen)
     del lumen
     flat_labels = labels.reshape(-1)[flat]
     sizes = np.bincount(flat_labels, minlength=count + 1)[1:]
@@ -745,10 +749,9 @@ def _prepare(
     cropped = crop(labels, lower, upper, equal_to=keep)  # (the part kept, its window compared straight in)
     del labels
     filled = 0
-    if parameters.fill_holes:
-        solid = fill_holes(cropped)
-        filled = int(np.count_nonzero(solid) - np.count_nonzero(cropped))
-        cropped = solid
+    if parameters.fill_holes:  # (the window holds every voxel of the part kept, and only those)
+        cropped = fill_holes(cropped, in_place=True)
+        filled = int(np.count_nonzero(cropped)) - int(sizes[keep - 1])
     components = {
         "count": int(count),
         "kept_voxels": int(sizes[keep - 1]),
@@ -782,7 +785,7 @@ def _trace_centreline(prepared: _Prepared, closed: bool, parameters: Parameters,
             lumen, grid, prepared.voxels, prepared.endpoints, closed, parameters, factor
         )
         ends = [
-            _nearest_inside(lumen != 0, np.rint(grid.lps_to_zyx(p[None, :])[0]).astype(int)) for p in voxels.values()
+            _nearest_inside(lumen, np.rint(grid.lps_to_zyx(p[None, :])[0]).astype(int)) for p in voxels.values()
         ]
         if not cut_shortcuts or closed or attempt == MAX_SHORTCUT_ROUNDS:
             break  # (the last path is always traced on the lumen as it now is)

@@ -27,7 +27,7 @@ import SimpleITK as sitk
 from scipy import ndimage, sparse
 from scipy.sparse.linalg import LinearOperator, cg, splu, spsolve, spsolve_triangular
 
-from ..arrays import Threads, return_free_memory, unique, worker_threads
+from ..arrays import Threads, flat_nonzero, return_free_memory, unique, worker_threads
 from ..errors import InputError
 from ..geometry import ImageGeometry
 from .centreline import Centreline
@@ -173,7 +173,7 @@ def build_domain(lumen: np.ndarray, centre_flat: np.ndarray) -> Domain:
         if lumen.shape[axis] < 3 or lumen.take([0, -1], axis=axis).any():
             msg = "the lumen touches the grid border; pad the grid by at least one voxel"
             raise ValueError(msg)
-    lumen_flat = np.flatnonzero(lumen)  # (nonzero of any type: no boolean copy of the grid)
+    lumen_flat = flat_nonzero(lumen)  # (of any type, no boolean copy of the grid)
     # (the lumen's voxels only: the grid is 10-30 x larger)
     where = np.minimum(np.searchsorted(lumen_flat, centre_flat), max(lumen_flat.size - 1, 0))
     if centre_flat.size and (lumen_flat.size == 0 or np.any(lumen_flat[where] != centre_flat)):

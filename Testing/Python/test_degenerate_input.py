@@ -107,3 +107,30 @@ def test_endpoints_close_together_warn(tube, tmp_path, capsys):
 
 def test_the_real_colon_gives_no_warning(real_colon_result):
     assert real_colon_result.report.warnings == []
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.int16])
+def test_a_cavity_inside_the_lumen_is_filled_and_counted(tube, dtype):
+    # a label-valued mask (nonzero is the lumen, read in place for uint8) with a closed bubble of
+    # background inside the lumen and a second, separate part: the report counts the voxels filled and
+    # discarded, and the caller's mask is left as it was
+    from scipy import ndimage
+
+    from ColonTextureLib import pipeline
+
+    mask = tube.mask.astype(dtype) * 3
+    depth = ndimage.distance_transform_edt(tube.mask)
+    z, y, x = np.unravel_index(int(np.argmax(depth)), mask.shape)  # the deepest voxel of the lumen
+    assert depth[z, y, x] > 3
+    bubble = (slice(z - 1, z + 2), slice(y - 1, y + 2), slice(x - 1, x + 2))
+    assert mask[bubble].all()  # deep inside: the bubble is enclosed by lumen
+    mask[bubble] = 0
+    mask[1:3, 1:3, 1:3] = 3  # a separate part in a corner
+    before = mask.copy()
+    ends = {"rectum": tube.truth["rectum_lps"], "caecum": tube.truth["caecum_lps"]}
+    result = pipeline.texture_mask(mask, tube.geometry, **ends)
+    components = result.report["components"]
+    assert components["holes_filled_voxels"] == 27
+    assert components["discarded_voxels"] == 8 and components["count"] == 2
+    assert components["kept_voxels"] == int(np.count_nonzero(tube.mask)) - 27
+    assert np.array_equal(mask, before)

@@ -100,6 +100,10 @@ def test_connected_components_and_hole_filling_are_scipys(dtype):
         gc.collect()  # the labels hold ITK's image: reading them after a collection reads live memory
         assert found == count and np.array_equal(labels, expected)
         assert np.array_equal(fill_holes(values), ndimage.binary_fill_holes(mask))
+        if dtype is bool:  # filled in place: the mask itself, filled
+            filled = mask.copy()
+            assert fill_holes(filled, in_place=True) is filled
+            assert np.array_equal(filled, ndimage.binary_fill_holes(mask))
     hollow = np.pad(np.pad(np.zeros((3, 3, 3), bool), 2, constant_values=True), 1)
     assert fill_holes(hollow).sum() == 7**3  # a closed box is filled; the border's background is not
 
@@ -143,3 +147,15 @@ def test_crop_of_one_label_is_the_window_compared():
     lower, upper = np.array([-2, 1, 3]), np.array([5, 9, 8])
     assert np.array_equal(crop(labels, lower, upper, equal_to=2), crop(labels, lower, upper) == 2)
     assert crop(labels, lower, upper, equal_to=2).dtype == bool
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.int16, np.float32, bool])
+def test_flat_nonzero_is_numpys_across_chunks(dtype):
+    from ColonTextureLib import arrays
+
+    rng = np.random.default_rng(7)
+    step = arrays.NONZERO_CHUNK_VOXELS
+    for size in (0, 1, step - 1, step, step + 1, 3 * step - 7):
+        values = ((rng.random(size) < 0.3) * rng.integers(1, 200, size)).astype(dtype)
+        grid = values.reshape(1, 1, -1)
+        assert np.array_equal(arrays.flat_nonzero(grid), np.flatnonzero(values))
