@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..arrays import wrap
+from ..arrays import Threads, worker_threads, wrap
 from .centreline import Centreline
 
 __all__ = [
@@ -156,13 +156,33 @@ def interpolate_to_vertices(
         raise ValueError(msg)
     tree = cKDTree(voxel_lps)
     k = min(neighbours, len(voxel_lps))
-    distance, index = tree.query(vertices_lps, k=k, distance_upper_bound=cutoff_mm, workers=-1)
+    vertices_lps = np.asarray(vertices_lps, dtype=float).reshape(-1, 3)
+    starts = range(0, len(vertices_lps), INTERPOLATION_BLOCK_VERTICES)
+
+    def block(start: int) -> tuple[np.ndarray, np.ndarray, int]:  # (every vertex on its own: any split)
+        rows = vertices_lps[start : start + INTERPOLATION_BLOCK_VERTICES]
+        return _interpolate_block(rows, tree, voxel_lps, voxel_u, voxel_v, k, cutoff_mm, power, closed, method)
+
+    with Threads(worker_threads()) as threads:
+        parts = threads.map(lambda n: block(starts[n]), len(starts))
+    if not parts:
+        return VertexTCoords(np.zeros(0), np.zeros(0), 0)
+    u, v, empty = (list(column) for column in zip(*parts))
+    return VertexTCoords(np.concatenate(u), np.concatenate(v), int(sum(empty)))
+
+
+INTERPOLATION_BLOCK_VERTICES = 32_768  # vertices interpolated at a time by a thread (temporaries of 16 neighbours)
+
+
+def _interpolate_block(vertices_lps, tree, voxel_lps, voxel_u, voxel_v, k, cutoff_mm, power, closed, method):
+    """:func:`interpolate_to_vertices` for some of the vertices: their U, V and how many had no voxel in reach."""
+    distance, index = tree.query(vertices_lps, k=k, distance_upper_bound=cutoff_mm, workers=1)
     distance = distance.reshape(len(vertices_lps), k)
     index = index.reshape(len(vertices_lps), k)
     hit = np.isfinite(distance)
     empty = ~hit.any(axis=1)
     if np.any(empty):
-        _, nearest = tree.query(vertices_lps[empty], k=1, workers=-1)
+        _, nearest = tree.query(vertices_lps[empty], k=1, workers=1)
         distance[empty, 0] = 0.0
         index[empty, 0] = nearest
         hit[empty, 0] = True
@@ -182,7 +202,7 @@ def interpolate_to_vertices(
         )
     if not closed:
         v = np.clip(v, 0.0, 1.0)
-    return VertexTCoords(u, v, int(np.count_nonzero(empty)))
+    return u, v, int(np.count_nonzero(empty))
 
 
 def _local_linear(
