@@ -18,6 +18,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 from vtk.util import numpy_support
 
+from ..arrays import Threads, worker_threads
 from ..errors import InputError
 from ..geometry import ImageGeometry
 
@@ -39,6 +40,7 @@ __all__ = [
     "speed_term",
 ]
 
+LOCATE_BLOCK_POINTS = 131_072  # points located at a time by a thread (Centreline.locate)
 ANTERIOR_LPS = np.array([0.0, -1.0, 0.0])  # patient anterior is -Y in LPS
 SUPERIOR_LPS = np.array([0.0, 0.0, 1.0])
 UNREACHED = 1e10  # arrival times above this were not reached through the lumen
@@ -495,9 +497,22 @@ class Centreline:
         return nearest
 
     def locate(self, points) -> np.ndarray:
-        """Arc length (mm) of the closest point of ``f_c`` to each of ``points`` (eq. 7-8)."""
+        """Arc length (mm) of the closest point of ``f_c`` to each of ``points`` (eq. 7-8).
+
+        Large sets are located in fixed blocks on the worker threads (every point on its own:
+        the same digits however they are split).
+        """
         points = np.asarray(points, dtype=float).reshape(-1, 3)
-        nearest = self.nearest_sample(points)
+        block = LOCATE_BLOCK_POINTS
+        if len(points) <= block:
+            return self._locate(points)
+        with Threads(worker_threads()) as threads:
+            parts = threads.map(lambda k: self._locate(points[k * block : (k + 1) * block], workers=1),
+                                -(-len(points) // block))  # fmt: skip
+        return np.concatenate(parts)
+
+    def _locate(self, points: np.ndarray, *, workers: int = -1) -> np.ndarray:
+        _, nearest = self._tree.query(points, workers=workers)
         count = len(self.points)
         best_s = self.arc_length[nearest].copy()
         best_d = np.full(len(points), np.inf)

@@ -151,3 +151,16 @@ def test_recentre_moves_a_path_cutting_a_turn_onto_the_medial_axis():
     assert np.median(off_axis[limbs]) < 0.15
     assert abs(np.median(turn_radius) - 9.5) < 0.25
     assert np.allclose(moved[[0, -1]], path[[0, -1]])  # the ends stay put
+
+
+def test_locating_many_points_in_blocks_is_locating_each(monkeypatch):
+    # the blocks located side by side give every point the arc length it has on its own
+    s = np.linspace(0.0, 3.0 * np.pi, 400)
+    helix = np.stack([20.0 * np.cos(s), 20.0 * np.sin(s), 8.0 * s], axis=1)
+    c = cl.build_centreline(helix, smoothing_window_mm=0)
+    points = c.points[np.random.default_rng(5).integers(0, len(c.points), 1000)]
+    points = points + np.random.default_rng(6).normal(scale=3.0, size=points.shape)
+    whole = c.locate(points)
+    monkeypatch.setattr(cl, "LOCATE_BLOCK_POINTS", 64)
+    assert np.array_equal(c.locate(points), whole)
+    assert np.array_equal(whole, np.concatenate([c.locate(p[None, :]) for p in points]))
