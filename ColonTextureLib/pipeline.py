@@ -633,6 +633,8 @@ def _component_gap(labels: np.ndarray, a: int, b: int, geometry: ImageGeometry) 
 
 
 def _check_mask_values(mask: np.ndarray, label: int | None = None) -> np.ndarray:
+    """The lumen of a valid mask: nonzero where it is (or equals ``label``); the caller's own array
+    where it is ``uint8`` or ``bool`` and no label is given, so only read it."""
     if mask.ndim != 3 or min(mask.shape) < 2:
         msg = f"the mask must be a 3D volume, got shape {mask.shape}"
         raise InputError(msg)
@@ -784,9 +786,7 @@ def _trace_centreline(prepared: _Prepared, closed: bool, parameters: Parameters,
         path_lps, voxels, distance, distance_grid = _centreline_path(
             lumen, grid, prepared.voxels, prepared.endpoints, closed, parameters, factor
         )
-        ends = [
-            _nearest_inside(lumen, np.rint(grid.lps_to_zyx(p[None, :])[0]).astype(int)) for p in voxels.values()
-        ]
+        ends = [_nearest_inside(lumen, np.rint(grid.lps_to_zyx(p[None, :])[0]).astype(int)) for p in voxels.values()]
         if not cut_shortcuts or closed or attempt == MAX_SHORTCUT_ROUNDS:
             break  # (the last path is always traced on the lumen as it now is)
         necks = topology_stage.necks_along_path(distance, path_lps, distance_grid)

@@ -133,7 +133,7 @@ class Domain:
     node_flat: np.ndarray
     n_unknown: int
     centre_flat: np.ndarray
-    numbered: np.ndarray | None = field(default=None, repr=False)
+    numbered: np.ndarray | None = field(default=None, repr=False)  # the code grid, while it is held
 
     @property
     def size(self) -> int:
@@ -866,9 +866,10 @@ def eulerian_correspondence(
         columns = values = rows = None
         solved = _solve_unit_lower(matrix, rhs, threads=threads)  # (count, 3)
         del matrix, rhs
-        # numbered again for the stages after this one at once, in the memory the solve has just freed
-        # (pages freed seconds ago are slower to touch again: 0.1 s here against 0.5-0.9 s a stage later)
-        domain.code  # noqa: B018
+        if keep_nodes:  # (the handle repair reads the codes next: numbered again at once, in the memory
+            # the solve has just freed; pages freed seconds ago are slower to touch again, 0.1 s here
+            # against 0.5-0.9 s a stage later)
+            domain.code  # noqa: B018
         phi = np.empty((count, 3))  # node order: row k of phi is row position[k] of the solution
 
         def gather(k: int, solved=solved) -> None:  # each column read whole, by halves of the rows

@@ -211,4 +211,7 @@ def test_the_released_code_grid_is_numbered_again_the_same():
     assert np.array_equal(domain.code, built)
     centre_lps = g.zyx_to_lps(np.stack(np.unravel_index(domain.centre_flat, domain.shape), axis=1))
     co.eulerian_correspondence(domain, g, laplace, centre_lps)
-    assert domain.numbered is not None and np.array_equal(domain.code, built)
+    assert domain.numbered is None  # nothing reads them next: left to be numbered when read
+    co.eulerian_correspondence(domain, g, laplace, centre_lps, keep_nodes=True)
+    assert domain.numbered is not None  # the handle repair reads them next: numbered at once
+    assert np.array_equal(domain.code, built)

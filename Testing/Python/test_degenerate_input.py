@@ -109,23 +109,24 @@ def test_the_real_colon_gives_no_warning(real_colon_result):
     assert real_colon_result.report.warnings == []
 
 
-@pytest.mark.parametrize("dtype", [np.uint8, np.int16])
+@pytest.mark.parametrize("dtype", [np.uint8, np.int16, bool])
 def test_a_cavity_inside_the_lumen_is_filled_and_counted(tube, dtype):
-    # a label-valued mask (nonzero is the lumen, read in place for uint8) with a closed bubble of
+    # a label-valued or boolean mask (nonzero is the lumen, read in place for uint8 and bool) with a closed bubble of
     # background inside the lumen and a second, separate part: the report counts the voxels filled and
     # discarded, and the caller's mask is left as it was
     from scipy import ndimage
 
     from ColonTextureLib import pipeline
 
-    mask = tube.mask.astype(dtype) * 3
+    mask = (tube.mask != 0) if dtype is bool else tube.mask.astype(dtype) * 3
+    assert mask.dtype == dtype
     depth = ndimage.distance_transform_edt(tube.mask)
     z, y, x = np.unravel_index(int(np.argmax(depth)), mask.shape)  # the deepest voxel of the lumen
     assert depth[z, y, x] > 3
     bubble = (slice(z - 1, z + 2), slice(y - 1, y + 2), slice(x - 1, x + 2))
     assert mask[bubble].all()  # deep inside: the bubble is enclosed by lumen
     mask[bubble] = 0
-    mask[1:3, 1:3, 1:3] = 3  # a separate part in a corner
+    mask[1:3, 1:3, 1:3] = 1 if dtype is bool else 3  # a separate part in a corner
     before = mask.copy()
     ends = {"rectum": tube.truth["rectum_lps"], "caecum": tube.truth["caecum_lps"]}
     result = pipeline.texture_mask(mask, tube.geometry, **ends)
