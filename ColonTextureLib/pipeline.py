@@ -743,11 +743,10 @@ def _prepare(
     kept = flat[flat_labels == keep]  # (in grid order: the first and last voxels bound z)
     del flat, flat_labels
     row, plane = mask.shape[2], mask.shape[1] * mask.shape[2]
-    low = [kept[0] // plane, *(np.min(along) for along in ((kept // row) % mask.shape[1], kept % row))]
-    high = [kept[-1] // plane, *(np.max(along) for along in ((kept // row) % mask.shape[1], kept % row))]
-    del kept
-    lower = np.array(low, dtype=np.int64) - CROP_MARGIN_VOXELS
-    upper = np.array(high, dtype=np.int64) + 1 + CROP_MARGIN_VOXELS
+    y, x = (kept // row) % mask.shape[1], kept % row
+    lower = np.array([kept[0] // plane, y.min(), x.min()], dtype=np.int64) - CROP_MARGIN_VOXELS
+    upper = np.array([kept[-1] // plane, y.max(), x.max()], dtype=np.int64) + 1 + CROP_MARGIN_VOXELS
+    del kept, y, x
     cropped = crop(labels, lower, upper, equal_to=keep)  # (the part kept, its window compared straight in)
     del labels
     filled = 0
