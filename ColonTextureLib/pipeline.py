@@ -33,6 +33,7 @@ import vtk
 from scipy.spatial import cKDTree
 
 from .arrays import (
+    Threads,
     add_point_array,
     boundary_voxels,
     crop,
@@ -42,8 +43,9 @@ from .arrays import (
     nearest_voxel_within,
     polydata_points,
     polydata_triangles,
+    worker_threads,
 )
-from .errors import InputError
+from .errors import CancelledError, InputError
 from .evaluation import quality as quality_stage
 from .geometry import ImageGeometry, downsample_mask
 from .outputs.normal_map import BakeOptions, NormalMap
@@ -345,11 +347,11 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
 
         with timer("surface"):
             if lumen is meshed_lumen:
-                surface, meshing = meshed.result()
+                mesh = meshed.result()
             else:
                 meshed.cancel()
-                surface, meshing = _mesh(lumen, grid, parameters)
-            points, triangles = polydata_points(surface), polydata_triangles(surface)
+                mesh = _mesh_analysed(lumen, grid, parameters)
+            surface, meshing, points, triangles = mesh.surface, mesh.meshing, mesh.points, mesh.triangles
     except BaseException:  # a failed or cancelled run: stop the mesh before the error leaves (see _Background)
         meshed.cancel()
         raise
@@ -363,17 +365,18 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
         map_repair = None
         if parameters.map_repair:
             u, v, map_repair = repair_stage.repair_map(
-                points, triangles, u, v, traced.centreline, jump_limit=parameters.repair_jump_limit
+                points, triangles, u, v, traced.centreline, jump_limit=parameters.repair_jump_limit, graph=mesh.graph
             )
         tcoords_stage.attach_tcoords(surface, u, v)
         tcoords_stage.attach_tangents(surface)
         v_repeats = _attach_field_data(surface, points, traced.centreline)
 
     with timer("quality"):
-        quality = quality_stage.parameterisation_quality(points, triangles, u, v, traced.centreline)
+        edges = None if mesh.graph is None else mesh.graph.edges
+        quality = quality_stage.parameterisation_quality(points, triangles, u, v, traced.centreline, edges=edges)
         quality["filled_by_nearest"] = vertex.filled_by_nearest
         quality["unresolved_surface_voxels"] = correspondence.unresolved
-        after = quality_stage.surface_topology(triangles, surface.GetNumberOfPoints())
+        after = mesh.topology
         before = after
         if handles.cuts:  # the surface the mask had before the cuts (its marching-cubes mesh: same topology)
             before = quality_stage.surface_topology(polydata_triangles(surface_stage.marching_cubes(uncut)))
@@ -414,10 +417,37 @@ def _mesh(
     return surface, {"grid_factor_requested": factor, **details}
 
 
+@dataclass
+class _Meshed:
+    """The lumen's surface and what the later stages read of the mesh alone."""
+
+    surface: vtk.vtkPolyData
+    meshing: dict  # the report's surface section
+    points: np.ndarray
+    triangles: np.ndarray
+    graph: repair_stage.MeshGraph | None  # (with the map repair only)
+    topology: dict  # quality_stage.surface_topology of the mesh
+
+
+def _mesh_analysed(
+    lumen: np.ndarray, grid: ImageGeometry, parameters: Parameters, abort: threading.Event | None = None
+) -> _Meshed:
+    """:func:`_mesh`, then the mesh's graph for the map repair and its topology (in the background,
+    they are ready long before the repair: 0.8 s of it on a 439 k-triangle colon)."""
+    surface, meshing = _mesh(lumen, grid, parameters, abort)
+    if abort is not None and abort.is_set():  # (a cut made this mesh useless: no graph for it)
+        msg = "meshing was cancelled"
+        raise CancelledError(msg)
+    points, triangles = polydata_points(surface), polydata_triangles(surface)
+    graph = repair_stage.mesh_graph(points, triangles) if parameters.map_repair else None
+    topology = quality_stage.surface_topology(triangles, surface.GetNumberOfPoints())
+    return _Meshed(surface, meshing, points, triangles, graph, topology)
+
+
 def _mesh_beside(lumen: np.ndarray, grid: ImageGeometry, parameters: Parameters) -> _Background:
-    """:func:`_mesh` in the background, stopped by :meth:`_Background.cancel`."""
+    """:func:`_mesh_analysed` in the background, stopped by :meth:`_Background.cancel`."""
     abort = threading.Event()
-    return _Background(_mesh, lumen, grid, parameters, abort, abort=abort)
+    return _Background(_mesh_analysed, lumen, grid, parameters, abort, abort=abort)
 
 
 # VTK's Python wrappers release the GIL while a filter runs from VTK 9.3 on (measured: Slicer 5.10's
@@ -970,10 +1000,17 @@ def _attach_field_data(surface: vtk.vtkPolyData, points: np.ndarray, centreline:
 
 def _vertex_tcoords(points, correspondence, centreline, parameters: Parameters, closed: bool):
     """U, V of the surface voxels (eq. 5-10), interpolated onto the mesh vertices."""
-    voxel_u, voxel_v = tcoords_stage.voxel_tcoords(
-        correspondence.surface_lps, correspondence.centreline_lps, centreline,
-        arc_length_mm=correspondence.arc_length_mm,
-    )  # fmt: skip
+    # the voxels' search tree beside their U, V (it takes those with a correspondence: the ones U, V
+    # will be finite at; interpolate_to_vertices checks it)
+    known = np.isfinite(correspondence.centreline_lps).all(axis=1)
+    with Threads(worker_threads()) as threads:
+        (voxel_u, voxel_v), tree = threads.call(
+            lambda: tcoords_stage.voxel_tcoords(
+                correspondence.surface_lps, correspondence.centreline_lps, centreline,
+                arc_length_mm=correspondence.arc_length_mm,
+            ),
+            lambda: cKDTree(correspondence.surface_lps[known]),
+        )  # fmt: skip
     return tcoords_stage.interpolate_to_vertices(
         points,
         correspondence.surface_lps,
@@ -984,4 +1021,5 @@ def _vertex_tcoords(points, correspondence, centreline, parameters: Parameters, 
         power=parameters.interpolation_power,
         closed=closed,
         method=parameters.interpolation,
+        tree=tree,
     )

@@ -248,7 +248,7 @@ def local_radius(points: np.ndarray, v: np.ndarray, centreline) -> tuple[np.ndar
 
 
 def parameterisation_quality(
-    points: np.ndarray, triangles: np.ndarray, u: np.ndarray, v: np.ndarray, centreline
+    points: np.ndarray, triangles: np.ndarray, u: np.ndarray, v: np.ndarray, centreline, *, edges=None
 ) -> dict:
     """Folds, tears and distortion of a (U, V) parameterisation of a mesh (numbers for ``report.json``).
 
@@ -261,6 +261,8 @@ def parameterisation_quality(
     centreline
         The :class:`~ColonTextureLib.stages.centreline.Centreline` (its length L scales V; its frame gives
         each vertex's local radius for the tear test).
+    edges
+        The mesh's :func:`mesh_edges`, when already known.
     """
     radius_in_plane, distance = local_radius(points, v, centreline)
     mean_radius = float(np.mean(distance))
@@ -268,9 +270,8 @@ def parameterisation_quality(
         triangles, u, v, radius_mm=mean_radius, length_mm=centreline.length, closed=centreline.closed
     )
     folded, degenerate, majority = folded_triangles(chart)
-    torn = tear_edges(
-        points, mesh_edges(triangles), u, v, radius_in_plane, length_mm=centreline.length, closed=centreline.closed
-    )
+    edges = mesh_edges(triangles) if edges is None else edges
+    torn = tear_edges(points, edges, u, v, radius_in_plane, length_mm=centreline.length, closed=centreline.closed)
     report = {
         "folded_triangles": int(np.count_nonzero(folded)),
         "folded_fraction": float(np.mean(folded)) if folded.size else 0.0,

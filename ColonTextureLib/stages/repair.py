@@ -24,6 +24,8 @@ remove) is given a vertex of its own by moving single vertices within their fans
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components, dijkstra
@@ -32,7 +34,67 @@ from scipy.sparse.linalg import splu
 from ..arrays import Threads, unique, worker_threads, wrap
 from ..evaluation import quality
 
-__all__ = ["defects", "edge_jumps", "limit_slope", "mean_value_weights", "repair_map"]
+__all__ = ["MeshGraph", "defects", "edge_jumps", "limit_slope", "mean_value_weights", "mesh_graph", "repair_map"]
+
+
+@dataclass(frozen=True)
+class MeshGraph:
+    """What the repair reads of the mesh alone, whatever its map (:func:`mesh_graph`).
+
+    Attributes
+    ----------
+    edges
+        Unique undirected edges ``(E, 2)``.
+    adjacency
+        ``N x N`` vertex adjacency (CSR, 1 on each edge, both ways).
+    weights
+        :func:`mean_value_weights` of the mesh.
+    edge_length_mm
+        The edges' lengths.
+    by_triangle, by_edge
+        ``N x M`` incidence (CSR): row ``i`` holds the triangles, the edges, with vertex ``i``.
+    """
+
+    edges: np.ndarray
+    adjacency: sparse.csr_matrix
+    weights: sparse.csr_matrix
+    edge_length_mm: np.ndarray
+    by_triangle: sparse.csr_matrix
+    by_edge: sparse.csr_matrix
+
+    @property
+    def vertex_count(self) -> int:
+        return int(self.adjacency.shape[0])
+
+
+def mesh_graph(points: np.ndarray, triangles: np.ndarray) -> MeshGraph:
+    """The mesh's edges, adjacency, mean-value weights, edge lengths and incidence, for :func:`repair_map`.
+
+    They depend on the mesh only, so the pipeline builds them as soon as the mesh is made, on the
+    core the voxel stages leave idle (0.7 s for a 439 k-triangle colon), and hands them to the repair.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> points = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    >>> graph = mesh_graph(points, np.array([[0, 1, 2], [0, 3, 1], [1, 3, 2], [2, 3, 0]]))
+    >>> len(graph.edges), graph.vertex_count
+    (6, 4)
+    """
+    points, triangles = np.asarray(points, dtype=float), np.asarray(triangles)
+    edges = quality.mesh_edges(triangles)
+    n = len(points)
+    adjacency = sparse.coo_matrix(
+        (np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])), shape=(n, n)
+    ).tocsr()
+    return MeshGraph(
+        edges=edges,
+        adjacency=adjacency,
+        weights=mean_value_weights(points, triangles),
+        edge_length_mm=np.linalg.norm(points[edges[:, 0]] - points[edges[:, 1]], axis=1),
+        by_triangle=_incidence(n, triangles),
+        by_edge=_incidence(n, edges),
+    )
 
 
 def edge_jumps(points, edges, u, v, radius_mm, *, length_mm: float, closed: bool = False, edge_length_mm=None):
@@ -76,7 +138,7 @@ def defects(points, triangles, edges, u, v, centreline, *, jump_limit: float, ca
                 lambda: quality.tear_edges(points, edges, u, v, radius, edge_length_mm=edge_length, **scale),
                 lambda: edge_jumps(points, edges, u, v, radius, edge_length_mm=edge_length, **scale),
             )
-        if cache is not None:
+        if cache is not None and "incident" not in cache:
             cache["incident"] = _incidence(len(points), triangles), _incidence(len(points), edges)
     else:
         moved = np.flatnonzero((measured["u"] != u) | (measured["v"] != v))  # (NaN: always measured)
@@ -464,6 +526,7 @@ def repair_map(
     rings: int = 2,
     grow_per_round: int = 1,
     max_rounds: int = 8,
+    graph: MeshGraph | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Re-solve U, V over the defective regions of a mesh.
 
@@ -497,6 +560,8 @@ def repair_map(
         Slope limit + harmonic rounds, repeated while they improve the map.
     rings, grow_per_round, max_rounds
         Region growth before the first solve and after each, and the number of solves per pass.
+    graph
+        The mesh's :func:`mesh_graph`, when already built (else it is built here).
 
     Returns
     -------
@@ -515,15 +580,16 @@ def repair_map(
         "max_rounds": max_rounds,
         "cache": {},  # edge lengths and local radii of this mesh, measured again only where V changes
     }
-    cache = settings["cache"]
     slope_limit = 2.0 / 3.0 * jump_limit if slope_limit is None else slope_limit
     u, v = np.asarray(u, dtype=float), np.asarray(v, dtype=float)
-    edges = quality.mesh_edges(triangles)
-    n = len(points)
-    adjacency = sparse.coo_matrix(
-        (np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])), shape=(n, n)
-    ).tocsr()
-    weights = mean_value_weights(points, triangles)
+    if graph is None:
+        graph = mesh_graph(points, triangles)
+    elif graph.vertex_count != len(points) or graph.by_triangle.shape[1] != len(triangles):
+        msg = f"the mesh graph is of another mesh ({graph.vertex_count} vertices, {len(points)} given)"
+        raise ValueError(msg)
+    edges, adjacency, weights = graph.edges, graph.adjacency, graph.weights
+    cache = settings["cache"]
+    cache.update(edge_length=graph.edge_length_mm, incident=(graph.by_triangle, graph.by_edge))
     first = defects(points, triangles, edges, u, v, centreline, jump_limit=jump_limit, cache=cache)
     current, new_u, new_v = first, u, v
     history = []

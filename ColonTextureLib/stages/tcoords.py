@@ -114,6 +114,7 @@ def interpolate_to_vertices(
     power: float = 2.0,
     closed: bool = False,
     method: str = "linear",
+    tree: cKDTree | None = None,
 ) -> VertexTCoords:
     """Inverse-distance interpolation of voxel U, V onto vertices within ``cutoff_mm``.
 
@@ -138,6 +139,9 @@ def interpolate_to_vertices(
         voxels lie unevenly round a vertex, which keeps thin triangles from folding; it is
         clipped to the range of the neighbours' values, and falls back to ``"idw"`` where fewer
         than 6 voxels are in reach.
+    tree
+        A ``cKDTree`` of the voxels whose U and V are finite, when already built (a caller builds
+        it beside :func:`voxel_tcoords`); it is used only if it holds exactly those voxels.
 
     Returns
     -------
@@ -154,7 +158,8 @@ def interpolate_to_vertices(
     if voxel_lps.shape[0] == 0:
         msg = "no surface voxel has texture coordinates"
         raise ValueError(msg)
-    tree = cKDTree(voxel_lps)
+    if tree is None or tree.n != len(voxel_lps) or not np.array_equal(tree.data, voxel_lps):
+        tree = cKDTree(voxel_lps)
     k = min(neighbours, len(voxel_lps))
     vertices_lps = np.asarray(vertices_lps, dtype=float).reshape(-1, 3)
     starts = range(0, len(vertices_lps), INTERPOLATION_BLOCK_VERTICES)

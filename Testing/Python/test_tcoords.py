@@ -68,3 +68,18 @@ def test_vertices_out_of_reach_take_the_nearest_voxel():
     )
     assert result.filled_by_nearest == 1
     assert np.isclose(result.u[0], 0.4) and np.isclose(result.v[0], 0.3)
+
+
+def test_a_tree_built_beforehand_gives_the_same_values_and_a_wrong_one_is_not_used():
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(4)
+    voxels = rng.uniform(-5, 5, size=(400, 3))
+    u, v = rng.uniform(0, 2, 400), rng.uniform(0, 1, 400)
+    u[:7] = np.nan  # unresolved voxels: the tree holds the others
+    vertices = rng.uniform(-4, 4, size=(50, 3))
+    plain = tcoords.interpolate_to_vertices(vertices, voxels, u, v, cutoff_mm=2.0)
+    given = tcoords.interpolate_to_vertices(vertices, voxels, u, v, cutoff_mm=2.0, tree=cKDTree(voxels[7:]))
+    wrong = tcoords.interpolate_to_vertices(vertices, voxels, u, v, cutoff_mm=2.0, tree=cKDTree(voxels[:-7]))
+    for other in (given, wrong):
+        assert np.array_equal(other.u, plain.u) and np.array_equal(other.v, plain.v)

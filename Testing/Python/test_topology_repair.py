@@ -115,6 +115,26 @@ def test_map_repair_removes_injected_folds_and_tears_and_keeps_the_rest(tube_res
     assert stats["max_jump_per_mm_after"]["along"] <= 3.0 and stats["max_jump_per_mm_after"]["around"] <= 3.0
 
 
+def test_a_mesh_graph_built_beforehand_repairs_the_same_and_one_of_another_mesh_is_refused(tube_result):
+    points, triangles = points_of(tube_result.surface), polydata_triangles(tube_result.surface)
+    u, v = tcoords_of(tube_result.surface)
+    broken_v = v.copy()
+    patch = np.linalg.norm(points - points[np.argmin(np.abs(v - 0.5))], axis=1) < 4.0
+    broken_v[patch] += np.random.default_rng(8).uniform(-10.0, 10.0, patch.sum()) / tube_result.centreline.length
+    centreline = tube_result.centreline
+    graph = repair.mesh_graph(points, triangles)
+    assert np.array_equal(graph.edges, quality.mesh_edges(triangles))
+    assert (graph.adjacency != graph.adjacency.T).nnz == 0 and graph.adjacency.nnz == 2 * len(graph.edges)
+    ends = points[graph.edges]
+    assert np.allclose(graph.edge_length_mm, np.linalg.norm(ends[:, 0] - ends[:, 1], axis=1))
+    plain = repair.repair_map(points, triangles, u, broken_v, centreline)
+    given = repair.repair_map(points, triangles, u, broken_v, centreline, graph=graph)
+    assert np.array_equal(plain[0], given[0]) and np.array_equal(plain[1], given[1])
+    assert plain[2]["after"] == given[2]["after"] and plain[2]["changed_vertices"] > 0
+    with pytest.raises(ValueError, match="another mesh"):
+        repair.repair_map(points[:-1], triangles[:-1], u[:-1], broken_v[:-1], centreline, graph=graph)
+
+
 def test_defects_measured_again_where_the_map_moved_equal_a_fresh_measure(tube_result):
     # the repair's cache re-measures only the triangles and edges of vertices whose (U, V) changed;
     # every mask and jump must be what a measure of the whole map from scratch gives
