@@ -549,7 +549,8 @@ def _cut_contacts(
     flat, s_mm = topology_stage.find_contacts(
         domain.shape,
         np.concatenate([domain.node_flat[:n], domain.centre_flat]),
-        np.concatenate([correspondence.node_phi[:n].astype(float), centre_lps]),
+        # (float32, the nodes' own precision: the centreline voxels' points rounded to it, 1e-5 mm)
+        np.concatenate([correspondence.node_phi[:n], centre_lps.astype(np.float32)]),
         centreline,
         profile,
         radius_factor=parameters.contact_radius_factor,

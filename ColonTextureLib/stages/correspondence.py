@@ -870,22 +870,32 @@ def eulerian_correspondence(
             # the solve has just freed; pages freed seconds ago are slower to touch again, 0.1 s here
             # against 0.5-0.9 s a stage later)
             domain.code  # noqa: B018
-        phi = np.empty((count, 3))  # node order: row k of phi is row position[k] of the solution
+        unresolved_node = np.zeros(count, dtype=bool)
+        unresolved_node[isolated] = True
 
-        def gather(k: int, solved=solved) -> None:  # each column read whole, by halves of the rows
-            part = slice(0, count // 2) if k == 0 else slice(count // 2, count)
-            for axis in range(3):
-                phi[part, axis] = np.take(solved[:, axis], position[part])
+        def phi_at(codes: np.ndarray) -> np.ndarray:  # phi_0 (float64) of nodes: rows position[code] of the solution
+            at, rows = position[codes], np.empty((codes.size, 3))
+            for axis in range(3):  # (column by column: the solution is Fortran-ordered)
+                rows[:, axis] = np.take(solved[:, axis], at)
+            rows[unresolved_node[codes]] = np.nan
+            return rows
 
-        threads.map(gather, 2)
-        solved = gather = None
+        correspondence = _at_voxels(surface_flat, domain, phi_at, centre_lps, geometry, voxel_code=surface_code)
+        if keep_nodes:  # every node's phi_0, in float32 only (no float64 copy of the (count, 3) solution)
+            node_phi = np.empty((count, 3), dtype=np.float32)
+
+            def gather(k: int) -> None:  # each column read whole, by halves of the rows
+                part = slice(0, count // 2) if k == 0 else slice(count // 2, count)
+                for axis in range(3):
+                    node_phi[part, axis] = np.take(solved[:, axis], position[part])
+
+            threads.map(gather, 2)
+            node_phi[isolated] = np.nan
+            correspondence.node_phi = node_phi
+        solved = phi_at = None
     finally:
         threads.close()
         return_free_memory()  # the temporaries the threads freed
-    phi[isolated] = np.nan
-    correspondence = _at_voxels(surface_flat, domain, phi, centre_lps, geometry, voxel_code=surface_code)
-    if keep_nodes:
-        correspondence.node_phi = phi.astype(np.float32)
     return correspondence
 
 
@@ -981,11 +991,9 @@ def _surface_voxels(domain: Domain) -> np.ndarray:
     return np.concatenate([inner, shell])
 
 
-def _at_voxels(
-    flat: np.ndarray, domain: Domain, node_phi: np.ndarray, centre_lps: np.ndarray, geometry, *, voxel_code=None
-):
+def _at_voxels(flat: np.ndarray, domain: Domain, phi_at, centre_lps: np.ndarray, geometry, *, voxel_code=None):
     """The correspondence at voxels of R or S (flat indices), looked up in the nodes' ``phi_0``
-    (``voxel_code``: their codes, when already read)."""
+    (``phi_at(codes)``: the nodes' ``(k, 3)`` rows; ``voxel_code``: the voxels' codes, when already read)."""
     voxel_code = domain.code[flat] if voxel_code is None else voxel_code
     if np.any(voxel_code == _OUTSIDE):
         msg = "a voxel outside R and S has no correspondence"
@@ -993,7 +1001,7 @@ def _at_voxels(
     voxel_phi = np.empty((flat.size, 3))
     on_centre = voxel_code <= -2
     voxel_phi[on_centre] = centre_lps[-2 - voxel_code[on_centre]]
-    voxel_phi[~on_centre] = node_phi[voxel_code[~on_centre]]
+    voxel_phi[~on_centre] = phi_at(voxel_code[~on_centre])
     lps = geometry.zyx_to_lps(np.stack(np.unravel_index(flat, domain.shape), axis=1))
     unresolved = int(np.count_nonzero(~np.isfinite(voxel_phi).all(axis=1)))
     return Correspondence(flat, lps, voxel_phi, unresolved)
@@ -1024,7 +1032,7 @@ def surface_correspondence_within(
         inner[voxels[outside]] = True
         shell[voxels[outside] + stride] = True
     flat = np.concatenate([np.flatnonzero(inner), np.flatnonzero(shell)])
-    return _at_voxels(flat, domain, correspondence.node_phi, centre_lps, geometry)
+    return _at_voxels(flat, domain, correspondence.node_phi.__getitem__, centre_lps, geometry)
 
 
 def _pit_upwind(

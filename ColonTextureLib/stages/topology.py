@@ -116,7 +116,8 @@ def find_contacts(
     shape
         Grid shape ``[z, y, x]`` (the lumen must not touch its border).
     voxel_flat, voxel_phi
-        Flat indices of the lumen voxels and their correspondences ``phi_0`` (``(N, 3)`` LPS mm).
+        Flat indices of the lumen voxels and their correspondences ``phi_0`` (``(N, 3)`` LPS mm;
+        float32 or float64).
     centreline
         The :class:`~ColonTextureLib.stages.centreline.Centreline`.
     profile
@@ -172,7 +173,7 @@ def find_contacts(
     involved = unique(np.concatenate([a, b]))  # (sorted: the pairs' places in it by binary search)
     s = np.full(involved.size, np.nan)
     finite = np.isfinite(voxel_phi[involved]).all(axis=1)
-    s[finite] = centreline.locate(voxel_phi[involved[finite]])
+    s[finite] = centreline.locate(voxel_phi[involved[finite]].astype(float))
     a_at, b_at = np.searchsorted(involved, a), np.searchsorted(involved, b)
     jump = np.abs(s[a_at] - s[b_at])
     if centreline.closed:
