@@ -108,12 +108,14 @@ def folded_triangles(chart: np.ndarray, *, relative_tolerance: float = 1e-9) -> 
 
 def folded_by_area(area: np.ndarray, *, relative_tolerance: float = 1e-9) -> tuple[np.ndarray, np.ndarray, int]:
     """:func:`folded_triangles` from the triangles' signed chart areas."""
-    scale = float(np.mean(np.abs(area))) if area.size else 0.0
-    degenerate = np.abs(area) <= relative_tolerance * max(scale, 1e-300)
-    positive = int(np.count_nonzero((area > 0) & ~degenerate))
-    negative = int(np.count_nonzero((area < 0) & ~degenerate))
+    size = np.abs(area)
+    scale = float(np.mean(size)) if area.size else 0.0
+    limit = relative_tolerance * max(scale, 1e-300)
+    degenerate = size <= limit
+    # (a non-degenerate area of either sign is one beyond the limit: no masks combined)
+    positive, negative = int(np.count_nonzero(area > limit)), int(np.count_nonzero(area < -limit))
     majority = 1 if positive >= negative else -1
-    folded = ~degenerate & (np.sign(area) == -majority)
+    folded = area < -limit if majority == 1 else area > limit
     return folded, degenerate, majority
 
 

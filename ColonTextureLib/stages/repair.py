@@ -263,9 +263,9 @@ def limit_slope(
 
 def _touched(count: int, triangles, edges, bad_triangles, bad_edges) -> np.ndarray:
     """Vertices of the given triangles and edges."""
-    touched = np.zeros(count, dtype=bool)
-    touched[triangles[bad_triangles].reshape(-1)] = True
-    touched[edges[bad_edges].reshape(-1)] = True
+    touched = np.zeros(count, dtype=bool)  # (by index: a boolean row mask of the (M, 3) array is slower)
+    touched[triangles[np.flatnonzero(bad_triangles)].reshape(-1)] = True
+    touched[edges[np.flatnonzero(bad_edges)].reshape(-1)] = True
     return touched
 
 
@@ -304,7 +304,11 @@ def _grow(mask: np.ndarray, adjacency: sparse.csr_matrix, rings: int) -> np.ndar
 
 class _Harmonic:
     """Each free vertex the weighted mean of its neighbours, the others fixed: the region's system
-    factorised once, then solved for any values (``(N, k)``; U's angle and V share one factorisation)."""
+    factorised once, then solved for any values (``(N, k)``; U's angle and V share one factorisation).
+
+    Only the free vertices and the fixed ones they read (``rim``) enter: :meth:`solve` takes the
+    values at ``rim`` and gives those at ``index`` (no pass over the whole mesh a round).
+    """
 
     def __init__(self, free: np.ndarray, weights: sparse.csr_matrix) -> None:
         self.free, self.index = free, np.flatnonzero(free)
@@ -314,26 +318,28 @@ class _Harmonic:
             self.factor = splu((sparse.diags(degree) - rows[:, self.index]).tocsc())
         except RuntimeError:  # singular: a part with no fixed vertex round it (spsolve's NaN, as before)
             self.factor = None
-        self.coupling = rows[:, ~free]
+        read = unique(rows.indices)
+        self.rim = read[~free[read]]
+        # (the rows' entries on the rim in their own order: the products summed as over all fixed columns)
+        self.coupling = rows[:, self.rim]
 
-    def __call__(self, values: np.ndarray) -> np.ndarray:
-        out = values.copy()
+    def solve(self, rim_values: np.ndarray) -> np.ndarray:
+        """The free vertices' values (``(len(index), k)``) from the rim's (``(len(rim), k)``)."""
         if self.factor is None:
-            out[self.index] = np.nan
-            return out
-        right = np.asarray(self.coupling @ values[~self.free])
-        out[self.index] = self.factor.solve(right).reshape(self.index.size, -1)
-        return out
+            return np.full((self.index.size, rim_values.shape[1]), np.nan)
+        right = np.asarray(self.coupling @ rim_values)
+        return self.factor.solve(right).reshape(self.index.size, -1)
 
 
-def _solve_u(region, weights, adjacency, u, harmonic: _Harmonic, angle: np.ndarray):
-    """U over a region from ``angle``, its harmonic (cos, sin) of pi U: unwrapped about its boundary's
-    circular mean where the boundary does not wind."""
-    index = np.flatnonzero(region)
+def _solve_u(region, adjacency, u, harmonic: _Harmonic, weights, angle: np.ndarray):
+    """U over a region from ``angle`` (the region's harmonic (cos, sin) of pi U, a row a vertex of
+    ``harmonic.index``): unwrapped about its boundary's circular mean where the boundary does not wind."""
+    index = harmonic.index
     solved = u.copy()  # (outside the region U stays as it is)
-    solved[index] = np.mod(np.arctan2(angle[index, 1], angle[index, 0]) / np.pi, 2.0)
+    solved[index] = np.mod(np.arctan2(angle[:, 1], angle[:, 0]) / np.pi, 2.0)
     count, label = connected_components(adjacency[index][:, index], directed=False)
-    rim = np.flatnonzero((adjacency @ region.astype(float) > 0) & ~region)
+    near = unique(adjacency[index].indices)
+    rim = near[~region[near]]
     link = adjacency[rim][:, index].tocoo()
     rim_part = np.full(rim.size, -1)
     rim_part[link.row] = label[link.col]
@@ -348,29 +354,37 @@ def _solve_u(region, weights, adjacency, u, harmonic: _Harmonic, angle: np.ndarr
             unwound[k] = True
             lifted[members] = mean + offset
     if unwound.any():
-        free = region.copy()
-        free[index[~unwound[label]]] = False
-        if not unwound.all():  # a smaller system (else the region's own, already factorised)
-            harmonic = _Harmonic(free, weights)
-        solved[free] = np.mod(harmonic(lifted[:, None])[free, 0], 2.0)
+        # the parts are not coupled (the system is block diagonal): the region's factorisation solves
+        # the unwound parts from their lifted rims, whatever the other parts' rows give; where it is
+        # singular (a part with no rim at all, never unwound), the unwound parts' own system
+        free = unwound[label]
+        if harmonic.factor is None and not unwound.all():
+            own = region.copy()
+            own[index[~free]] = False
+            harmonic, index, free = _Harmonic(own, weights), index[free], np.ones(free.sum(), dtype=bool)
+        values = np.mod(harmonic.solve(lifted[harmonic.rim][:, None])[:, 0], 2.0)
+        solved[index[free]] = values[free]
     return solved
 
 
-def _better_parts(region, adjacency, triangles, edges, current: dict, trial: dict) -> np.ndarray:
+def _better_parts(region, adjacency, triangles, edges, incident, current: dict, trial: dict) -> np.ndarray:
     """Vertices of the region's connected parts whose trial solve leaves fewer defects round them."""
     index = np.flatnonzero(region)
     count, label = connected_components(adjacency[index][:, index], directed=False)
     part = np.full(region.size, -1)
     part[index] = label
-    # the vertices of one triangle or edge lie in one part at most (column by column: NumPy's max
-    # along a row of 3 is slow)
-    triangle_part = np.maximum(np.maximum(part[triangles[:, 0]], part[triangles[:, 1]]), part[triangles[:, 2]])
-    edge_part = np.maximum(part[edges[:, 0]], part[edges[:, 1]])
+    # the triangles and edges with a vertex in the region (the others are in no part); the vertices of
+    # one triangle or edge lie in one part at most (column by column: NumPy's max along a row of 3 is slow)
+    by_triangle, by_edge = incident
+    near_triangles, near_edges = unique(by_triangle[index].indices), unique(by_edge[index].indices)
+    corners, ends = triangles[near_triangles], edges[near_edges]
+    triangle_part = np.maximum(np.maximum(part[corners[:, 0]], part[corners[:, 1]]), part[corners[:, 2]])
+    edge_part = np.maximum(part[ends[:, 0]], part[ends[:, 1]])
 
     def score(state: dict) -> np.ndarray:
-        broken = np.bincount(triangle_part[state["broken_triangles"] & (triangle_part >= 0)], minlength=count)
-        broken += np.bincount(edge_part[state["broken_edges"] & (edge_part >= 0)], minlength=count)
-        steep = np.bincount(edge_part[state["steep"] & (edge_part >= 0)], minlength=count)
+        broken = np.bincount(triangle_part[state["broken_triangles"][near_triangles]], minlength=count)
+        broken += np.bincount(edge_part[state["broken_edges"][near_edges]], minlength=count)
+        steep = np.bincount(edge_part[state["steep"][near_edges]], minlength=count)
         return broken * (len(edges) + 1) + steep  # lexicographic: folds and tears first, then steep edges
 
     kept = score(trial) < score(current)
@@ -389,23 +403,23 @@ def _harmonic_rounds(points, triangles, edges, adjacency, weights, centreline, u
         if not region.any():
             break
         harmonic = _Harmonic(region, weights)
-        # U's angle (cos, sin of pi U) and V (periodic: cos, sin of 2 pi V) in one solve
-        v_columns = [np.cos(2 * np.pi * v), np.sin(2 * np.pi * v)] if closed else [v]
-        solved = harmonic(np.stack([np.cos(np.pi * u), np.sin(np.pi * u), *v_columns], axis=1))
-        solved_u = _solve_u(region, weights, adjacency, u, harmonic, solved[:, :2])
+        # U's angle (cos, sin of pi U) and V (periodic: cos, sin of 2 pi V) in one solve, from the rim
+        rim_u, rim_v = u[harmonic.rim], v[harmonic.rim]
+        v_columns = [np.cos(2 * np.pi * rim_v), np.sin(2 * np.pi * rim_v)] if closed else [rim_v]
+        solved = harmonic.solve(np.stack([np.cos(np.pi * rim_u), np.sin(np.pi * rim_u), *v_columns], axis=1))
+        # (outside the region U and V stay exactly as they are: the trial differs from the map only in
+        # the region, which is all that defects() measures again)
+        solved_u = _solve_u(region, adjacency, u, harmonic, weights, solved[:, :2])
+        solved_v = v.copy()
         if closed:
-            solved_v = np.mod(np.arctan2(solved[:, 3], solved[:, 2]) / (2 * np.pi), 1.0)
+            solved_v[harmonic.index] = np.mod(np.arctan2(solved[:, 3], solved[:, 2]) / (2 * np.pi), 1.0)
         else:
-            solved_v = np.clip(solved[:, 2], 0.0, 1.0)
+            solved_v[harmonic.index] = np.clip(solved[:, 2], 0.0, 1.0)
         del harmonic, solved
-        # outside the region the solve returns its boundary values through cos, sin and arctan2: keep
-        # them exactly (the trial then differs from the map only in the region, which is all that
-        # defects() measures again)
-        solved_u, solved_v = np.where(region, solved_u, u), np.where(region, solved_v, v)
         trial = defects(points, triangles, edges, solved_u, solved_v, centreline, jump_limit=jump_limit, cache=cache)
         # each region on its own: its solve is kept only where it leaves fewer defects round it (a
         # region round a cap's pole, where U is undefined, can fold more than the paper's map did)
-        better = _better_parts(region, adjacency, triangles, edges, current, trial)
+        better = _better_parts(region, adjacency, triangles, edges, cache["incident"], current, trial)
         u = np.where(better, solved_u, u)
         v = np.where(better, solved_v, v)
         current = defects(points, triangles, edges, u, v, centreline, jump_limit=jump_limit, cache=cache)
