@@ -421,3 +421,28 @@ class Threads:
 
     def __exit__(self, *_) -> None:
         self.close()
+
+
+FILL_CHUNK_ELEMENTS = 1 << 24  # elements filled at a time by a thread (64 MB of int32)
+THREADED_FILL_ELEMENTS = 1 << 26  # from this size on, a new array is filled on the worker threads
+
+
+def full(size: int, value, dtype) -> np.ndarray:
+    """``np.full(size, value, dtype)``, a large array filled by the worker threads, a chunk each.
+
+    The kernel hands a new array its pages as it is first written, and on the 2-core machines
+    measured that is most of the time of filling a box-sized grid: 0.9 GB of int32 (the Laplace
+    domain's codes of the colon at 0.4 mm) took 0.56-0.6 s by one thread, 0.18-0.24 s by two.
+
+    Examples
+    --------
+    >>> full(5, -1, np.int32).tolist()
+    [-1, -1, -1, -1, -1]
+    """
+    if size < THREADED_FILL_ELEMENTS:
+        return np.full(size, value, dtype=dtype)
+    out = np.empty(size, dtype=dtype)
+    step = FILL_CHUNK_ELEMENTS
+    with Threads(worker_threads()) as threads:
+        threads.map(lambda k: out[k * step : (k + 1) * step].fill(value), -(-size // step))
+    return out

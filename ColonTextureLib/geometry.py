@@ -179,6 +179,18 @@ def block_counts(mask: np.ndarray) -> np.ndarray:
     return _pair_sums(block, 0)
 
 
+def block_sums(values: np.ndarray) -> np.ndarray:
+    """The sum over each 2 x 2 x 2 block of a ``uint8`` grid (zero-extended on odd axes; the caller
+    keeps each block's sum within ``uint8``), by :func:`block_counts`' pairwise sums.
+
+    Examples
+    --------
+    >>> block_sums(np.full((3, 2, 2), 3, np.uint8))[:, 0, 0].tolist()
+    [24, 12]
+    """
+    return _pair_sums(_pair_sums(_pair_sums(np.asarray(values), 2), 1), 0)
+
+
 def _pair_sums(values: np.ndarray, axis: int, *, nonzero: bool = False) -> np.ndarray:
     """Sums of voxels ``2 b`` and ``2 b + 1`` along ``axis`` (uint8; the last alone on an odd axis);
     ``nonzero``: of ``values != 0``."""

@@ -27,9 +27,9 @@ import SimpleITK as sitk
 from scipy import ndimage, sparse
 from scipy.sparse.linalg import LinearOperator, cg, splu, spsolve, spsolve_triangular
 
-from ..arrays import Threads, flat_nonzero, return_free_memory, unique, worker_threads
+from ..arrays import Threads, flat_nonzero, full, return_free_memory, unique, worker_threads
 from ..errors import InputError
-from ..geometry import ImageGeometry
+from ..geometry import ImageGeometry, block_sums
 from .centreline import Centreline
 
 __all__ = [
@@ -144,7 +144,7 @@ class Domain:
     def code(self) -> np.ndarray:
         with _NUMBERING:  # (threads that read it at once number it once)
             if self.numbered is None:
-                code = np.full(self.size, _OUTSIDE, dtype=np.int32)
+                code = full(self.size, _OUTSIDE, np.int32)
                 code[self.node_flat] = np.arange(self.node_flat.size, dtype=np.int32)
                 code[self.centre_flat] = -2 - np.arange(self.centre_flat.size, dtype=np.int32)
                 self.numbered = code
@@ -188,7 +188,7 @@ def build_domain(lumen: np.ndarray, centre_flat: np.ndarray) -> Domain:
     del on_centre
     # S: the face neighbours of R outside it, found from R's voxels on the code grid itself (marked
     # 0 in R, 1 once found; every mark is overwritten by a number below), not by a pass over the grid
-    code = np.full(lumen.size, _OUTSIDE, dtype=np.int32)
+    code = full(lumen.size, _OUTSIDE, np.int32)
     code[lumen_flat] = 0
     found = []
     for stride in _face_strides(lumen.shape):
@@ -428,14 +428,10 @@ def _coarser(domain: Domain, geometry: ImageGeometry) -> tuple[Domain, ImageGeom
     """
     # each voxel counts 1 if in R and 16 more if on C; summed over a block of 8, the low 4 bits are
     # the block's lumen voxels and the rest its centreline voxels (pairwise sums along x, y, z)
-    weight = np.zeros(domain.size, dtype=np.uint8)
+    weight = full(domain.size, 0, np.uint8)
     weight[domain.node_flat[: domain.n_unknown]] = 1
     weight[domain.centre_flat] = 17
-    weight = weight.reshape(domain.shape)
-    weight = np.pad(weight, [(0, n % 2) for n in domain.shape])
-    weight = weight[:, :, 0::2] + weight[:, :, 1::2]
-    weight = weight[:, 0::2] + weight[:, 1::2]
-    weight = weight[0::2] + weight[1::2]
+    weight = block_sums(weight.reshape(domain.shape))  # (no padded copy of the grid)
     lumen_count, centre_any = weight & 15, weight >= 16
     del weight
     coarse_lumen = np.pad((lumen_count >= 4) | centre_any, 1)  # keep a boundary layer round the lumen

@@ -159,3 +159,24 @@ def test_flat_nonzero_is_numpys_across_chunks(dtype):
         values = ((rng.random(size) < 0.3) * rng.integers(1, 200, size)).astype(dtype)
         grid = values.reshape(1, 1, -1)
         assert np.array_equal(arrays.flat_nonzero(grid), np.flatnonzero(values))
+
+
+def test_threaded_fill_is_numpys_full(monkeypatch):
+    from ColonTextureLib import arrays
+
+    monkeypatch.setattr(arrays, "THREADED_FILL_ELEMENTS", 10)
+    monkeypatch.setattr(arrays, "FILL_CHUNK_ELEMENTS", 7)  # chunks that do not divide the size
+    for size, value, dtype in ((9, -1, np.int32), (10, -1, np.int32), (101, 3, np.uint8), (64, np.nan, float)):
+        filled = arrays.full(size, value, dtype)
+        assert filled.dtype == dtype and np.array_equal(filled, np.full(size, value, dtype=dtype), equal_nan=True)
+
+
+@pytest.mark.parametrize("shape", [(4, 6, 8), (5, 7, 9), (1, 2, 3)])
+def test_block_sums_are_the_sums_of_the_zero_extended_blocks(shape):
+    from ColonTextureLib.geometry import block_sums
+
+    values = np.random.default_rng(2).integers(0, 32, shape).astype(np.uint8)  # block sums below 256
+    extended = np.pad(values, [(0, n % 2) for n in shape])
+    half = [n // 2 for n in extended.shape]
+    expected = extended.reshape(half[0], 2, half[1], 2, half[2], 2).sum(axis=(1, 3, 5))
+    assert np.array_equal(block_sums(values), expected)
