@@ -926,9 +926,9 @@ def _open_endpoints(
     inside: np.ndarray, distance: np.ndarray, grid: ImageGeometry, voxels: dict, endpoints: dict
 ) -> dict:
     """Fill in missing open-curve endpoints with geodesically farthest lumen points."""
-    speed = inside.astype(np.float32)
     if "rectum" in voxels and "caecum" in voxels:
         return voxels
+    speed = inside.astype(np.float32)
     if voxels:
         ((given, voxel),) = voxels.items()
         times = centreline_stage.arrival_times(speed, grid, [voxel])

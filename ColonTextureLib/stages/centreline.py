@@ -164,7 +164,10 @@ def speed_term(lumen: np.ndarray, distance: np.ndarray, power: float = 2.0) -> n
     lumen's wide channel (on the real colon in ``shared/data`` it is the difference between a
     path 10 mm and 1.5 mm from the reference midline on average).
     """
-    return np.where(lumen, np.power(distance, power, dtype=np.float32), 0.0).astype(np.float32)
+    speed = np.power(distance, power, dtype=np.float32)
+    lumen = np.asarray(lumen)
+    speed *= lumen if lumen.dtype == bool else lumen != 0  # (in place: no float64 grid from np.where)
+    return speed
 
 
 def open_path(

@@ -164,3 +164,17 @@ def test_locating_many_points_in_blocks_is_locating_each(monkeypatch):
     monkeypatch.setattr(cl, "LOCATE_BLOCK_POINTS", 64)
     assert np.array_equal(c.locate(points), whole)
     assert np.array_equal(whole, np.concatenate([c.locate(p[None, :]) for p in points]))
+
+
+def test_speed_term_is_the_powered_distance_in_the_lumen_and_zero_outside():
+    from ColonTextureLib.stages.centreline import speed_term
+
+    rng = np.random.default_rng(1)
+    distance = rng.random((6, 7, 8)).astype(np.float32) * 5.0
+    inside = rng.random(distance.shape) < 0.5
+    distance[~inside] = 0.0
+    for lumen in (inside, inside.astype(np.uint8) * 3, inside.astype(np.int16)):
+        for power in (0.0, 1.0, 2.0):
+            speed = speed_term(lumen, distance, power)
+            expected = np.where(inside, distance.astype(np.float64) ** power, 0.0)
+            assert speed.dtype == np.float32 and np.allclose(speed, expected, rtol=1e-6, atol=0)
