@@ -304,6 +304,13 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
     # the surface of this lumen, meshed on the second core while the centreline and Laplace run on
     # the first; it is the surface when no cut changes the lumen, else the cut lumen is meshed again
     meshed = _mesh_beside(uncut, grid, parameters)
+    uncut_topology = texture = None  # (begun beside the other stages when they are known to be needed)
+
+    def cut_made() -> None:  # the report's topology before the cuts, found beside the cut lumen's mesh
+        nonlocal uncut_topology
+        if uncut_topology is None:
+            uncut_topology = _Background(_marching_cubes_topology, uncut)
+
     try:
         with timer("centreline"):
             traced = _trace_centreline(prepared, closed, parameters, cut_shortcuts=repair_handles)
@@ -311,12 +318,14 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
             if lumen is not uncut:
                 meshed.cancel()
                 meshed = _mesh_beside(lumen, grid, parameters)
+                cut_made()
         meshed_lumen = lumen
 
         def mesh_the_cut(cut_lumen: np.ndarray) -> None:  # the cut lumen's mesh, begun as soon as it is cut
             nonlocal meshed, meshed_lumen
             meshed.cancel()
             meshed, meshed_lumen = _mesh_beside(cut_lumen, grid, parameters), cut_lumen
+            cut_made()
 
         with timer("laplace"):
             centre_flat, centre_lps = correspondence_stage.voxelise_centreline(traced.centreline, lumen, grid)
@@ -344,6 +353,9 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
                 )
                 prepared.lumen = lumen
             del domain
+        # the surface voxels' U, V (eq. 5-10) and their search tree need no mesh: made while a cut
+        # lumen's mesh is still being made (at once where the mesh is ready)
+        texture = _Background(_voxel_tcoords, correspondence, traced.centreline, threaded=True)
 
         with timer("surface"):
             if lumen is meshed_lumen:
@@ -352,39 +364,43 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
                 meshed.cancel()
                 mesh = _mesh_analysed(lumen, grid, parameters)
             surface, meshing, points, triangles = mesh.surface, mesh.meshing, mesh.points, mesh.triangles
-    except BaseException:  # a failed or cancelled run: stop the mesh before the error leaves (see _Background)
-        meshed.cancel()
+        meshed = None
+
+        with timer("texture"):
+            vertex = _vertex_tcoords(points, correspondence, texture.result(), parameters, closed)
+            u, v = vertex.u, vertex.v
+
+        with timer("repair"):
+            map_repair = None
+            if parameters.map_repair:
+                u, v, map_repair = repair_stage.repair_map(
+                    points, triangles, u, v, traced.centreline,
+                    jump_limit=parameters.repair_jump_limit, graph=mesh.graph,
+                )  # fmt: skip
+            tcoords_stage.attach_tcoords(surface, u, v)
+            tcoords_stage.attach_tangents(surface)
+            v_repeats = _attach_field_data(surface, points, traced.centreline)
+
+        with timer("quality"):
+            edges = None if mesh.graph is None else mesh.graph.edges
+            quality = quality_stage.parameterisation_quality(points, triangles, u, v, traced.centreline, edges=edges)
+            quality["filled_by_nearest"] = vertex.filled_by_nearest
+            quality["unresolved_surface_voxels"] = correspondence.unresolved
+            after = mesh.topology
+            before, found = after, None if uncut_topology is None else uncut_topology.result()
+            if handles.cuts:  # the surface the mask had before the cuts (its marching-cubes mesh: same topology)
+                before = _marching_cubes_topology(uncut) if found is None else found
+            topology = {**after, "before_repair": before, "target_genus": 1.0 if closed else 0.0}
+            repairs = {
+                "handles": _handle_report(handles, traced.centreline, repair_handles),
+                "map": map_repair if map_repair is not None else {"applied": False},
+            }
+
+    except BaseException:  # a failed or cancelled run: stop the jobs beside it before the error (see _Background)
+        for job in (meshed, uncut_topology, texture):
+            if job is not None:
+                job.cancel()
         raise
-    del meshed
-
-    with timer("texture"):
-        vertex = _vertex_tcoords(points, correspondence, traced.centreline, parameters, closed)
-        u, v = vertex.u, vertex.v
-
-    with timer("repair"):
-        map_repair = None
-        if parameters.map_repair:
-            u, v, map_repair = repair_stage.repair_map(
-                points, triangles, u, v, traced.centreline, jump_limit=parameters.repair_jump_limit, graph=mesh.graph
-            )
-        tcoords_stage.attach_tcoords(surface, u, v)
-        tcoords_stage.attach_tangents(surface)
-        v_repeats = _attach_field_data(surface, points, traced.centreline)
-
-    with timer("quality"):
-        edges = None if mesh.graph is None else mesh.graph.edges
-        quality = quality_stage.parameterisation_quality(points, triangles, u, v, traced.centreline, edges=edges)
-        quality["filled_by_nearest"] = vertex.filled_by_nearest
-        quality["unresolved_surface_voxels"] = correspondence.unresolved
-        after = mesh.topology
-        before = after
-        if handles.cuts:  # the surface the mask had before the cuts (its marching-cubes mesh: same topology)
-            before = quality_stage.surface_topology(polydata_triangles(surface_stage.marching_cubes(uncut)))
-        topology = {**after, "before_repair": before, "target_genus": 1.0 if closed else 0.0}
-        repairs = {
-            "handles": _handle_report(handles, traced.centreline, repair_handles),
-            "map": map_repair if map_repair is not None else {"applied": False},
-        }
 
     counts = {
         "lumen_voxels": int(np.count_nonzero(lumen)),
@@ -999,10 +1015,14 @@ def _attach_field_data(surface: vtk.vtkPolyData, points: np.ndarray, centreline:
 # --- texture (2.5) -------------------------------------------------------------------------------------
 
 
-def _vertex_tcoords(points, correspondence, centreline, parameters: Parameters, closed: bool):
-    """U, V of the surface voxels (eq. 5-10), interpolated onto the mesh vertices."""
-    # the voxels' search tree beside their U, V (it takes those with a correspondence: the ones U, V
-    # will be finite at; interpolate_to_vertices checks it)
+def _marching_cubes_topology(lumen: np.ndarray) -> dict:
+    """The topology of a lumen's marching-cubes surface."""
+    return quality_stage.surface_topology(polydata_triangles(surface_stage.marching_cubes(lumen)))
+
+
+def _voxel_tcoords(correspondence, centreline) -> tuple[np.ndarray, np.ndarray, cKDTree]:
+    """U, V of the surface voxels (eq. 5-10), and the search tree of those with a correspondence
+    (the ones U, V are finite at; interpolate_to_vertices checks it), side by side."""
     known = np.isfinite(correspondence.centreline_lps).all(axis=1)
     with Threads(worker_threads()) as threads:
         (voxel_u, voxel_v), tree = threads.call(
@@ -1012,6 +1032,12 @@ def _vertex_tcoords(points, correspondence, centreline, parameters: Parameters, 
             ),
             lambda: cKDTree(correspondence.surface_lps[known]),
         )  # fmt: skip
+    return voxel_u, voxel_v, tree
+
+
+def _vertex_tcoords(points, correspondence, voxels, parameters: Parameters, closed: bool):
+    """The surface voxels' U, V (``voxels``: :func:`_voxel_tcoords`) interpolated onto the mesh vertices."""
+    voxel_u, voxel_v, tree = voxels
     return tcoords_stage.interpolate_to_vertices(
         points,
         correspondence.surface_lps,
