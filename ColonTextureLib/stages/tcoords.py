@@ -309,14 +309,17 @@ def tangent_frames(
     along_u = (e1 * dv2[:, None] - e2 * dv1[:, None]) * inverse
     along_v = (e2 * du1[:, None] - e1 * du2[:, None]) * inverse
     area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)[:, None]
+    corners = triangles.T.reshape(-1)  # corner 0 of every triangle, then corner 1, then corner 2
 
     def accumulate(per_triangle: np.ndarray) -> np.ndarray:
         # weight each triangle by its area, with its derivative normalised, so tiny or steep ones do not dominate
         length = np.linalg.norm(per_triangle, axis=1, keepdims=True)
         unit = np.where(length > 0, per_triangle / np.maximum(length, 1e-300), 0.0) * area
-        total = np.zeros_like(points)
-        for k in range(3):
-            np.add.at(total, triangles[:, k], unit)
+        # the corners' sums by one bincount a component, in np.add.at's order (corner 0 of every
+        # triangle, then corner 1, then 2): the same sums, several times faster
+        total = np.empty_like(points)
+        for j in range(3):
+            total[:, j] = np.bincount(corners, weights=np.tile(unit[:, j], 3), minlength=len(points))
         total -= np.sum(total * normals, axis=1, keepdims=True) * normals
         norm = np.linalg.norm(total, axis=1, keepdims=True)
         return np.where(norm > 0, total / np.maximum(norm, 1e-300), 0.0)
