@@ -600,9 +600,7 @@ def _prolongation(fine: Domain, coarse: Domain, *, dtype, threads: Threads | Non
     zeros there, the interpolated coarse-grid correction (the error vanishes on the boundary).
     """
     count, coarse_count = fine.n_unknown, coarse.n_unknown
-    column_of = coarse.code.copy()
-    column_of[(column_of == _OUTSIDE) | (column_of >= coarse_count)] = coarse_count
-    column_of[column_of <= -2] = coarse_count + 1
+    coarse_code = coarse.code  # (read once here: the blocks run on threads)
     small = max(8 * count, fine.size) < np.iinfo(np.int32).max
     index_type = np.int32 if small else np.int64
     plane, row = fine.shape[1] * fine.shape[2], fine.shape[2]
@@ -621,7 +619,13 @@ def _prolongation(fine: Domain, coarse: Domain, *, dtype, threads: Threads | Non
         z, rest = np.divmod(fine.node_flat[start:stop].astype(index_type), plane)
         y, x = np.divmod(rest, row)
         low = ((z + 1) >> 1) * coarse_plane + ((y + 1) >> 1) * coarse_row + ((x + 1) >> 1)
-        columns = column_of[low[:, None] + corners[None, :]]
+        columns = coarse_code[low[:, None] + corners[None, :]]
+        # the coarse codes as columns: unknowns as they are, S and beyond 10000 V, C 0 V (block by block,
+        # not a copy of the coarse grid's codes)
+        held = columns >= coarse_count
+        held |= columns == _OUTSIDE
+        columns[held] = coarse_count
+        columns[columns <= -2] = coarse_count + 1
         return _fixed_width_rows(table[(z & 1) << 2 | (y & 1) << 1 | (x & 1)], columns, coarse_count + 2)
 
     return _RowBlocks.build(block, count, coarse_count + 2, threads or Threads())
