@@ -354,8 +354,9 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
                 prepared.lumen = lumen
             del domain
         # the surface voxels' U, V (eq. 5-10) and their search tree need no mesh: made while a cut
-        # lumen's mesh is still being made (at once where the mesh is ready)
-        texture = _Background(_voxel_tcoords, correspondence, traced.centreline, threaded=True)
+        # lumen's mesh is still being made (at once where the mesh is ready: the run waits on them,
+        # so at its own priority)
+        texture = _Background(_voxel_tcoords, correspondence, traced.centreline, threaded=True, low=False)
 
         with timer("surface"):
             if lumen is meshed_lumen:
@@ -491,10 +492,14 @@ class _Background:
     corrupts the heap (a failed run's exit aborted), so a run that fails or is cancelled calls
     :meth:`cancel`, which sets ``abort`` (the mesh stops as its running filter ends) and waits.
     Where VTK holds the GIL (:data:`VTK_RELEASES_GIL`), nothing runs until :meth:`result`, which
-    then calls ``function`` itself, and :meth:`cancel` drops the call unmade.
+    then calls ``function`` itself, and :meth:`cancel` drops the call unmade. ``threaded=True``
+    runs it in a thread whatever VTK does (NumPy and SciPy work); ``low`` runs the thread at
+    :data:`BACKGROUND_NICE` (``False`` for work the caller will soon wait on).
     """
 
-    def __init__(self, function, *args, abort: threading.Event | None = None, threaded: bool | None = None) -> None:
+    def __init__(
+        self, function, *args, abort: threading.Event | None = None, threaded: bool | None = None, low: bool = True
+    ) -> None:
         self._value = None
         self._error: BaseException | None = None
         self._call = None
@@ -504,7 +509,8 @@ class _Background:
             return
 
         def target() -> None:
-            _yield_to_the_caller()
+            if low:  # (at the lower priority: it takes the cores the caller's work leaves)
+                _yield_to_the_caller()
             try:
                 self._value = function(*args)
             except BaseException as error:  # handed to the caller by result()
