@@ -338,8 +338,7 @@ def _solve_u(region, adjacency, u, harmonic: _Harmonic, weights, angle: np.ndarr
     solved = u.copy()  # (outside the region U stays as it is)
     solved[index] = np.mod(np.arctan2(angle[:, 1], angle[:, 0]) / np.pi, 2.0)
     count, label = connected_components(adjacency[index][:, index], directed=False)
-    near = unique(adjacency[index].indices)
-    rim = near[~region[near]]
+    rim = harmonic.rim  # (the region's fixed neighbours: the weights' pattern is the mesh's edges)
     link = adjacency[rim][:, index].tocoo()
     rim_part = np.full(rim.size, -1)
     rim_part[link.row] = label[link.col]
@@ -466,10 +465,8 @@ def _settle_vertices(points, triangles, edges, u, v, centreline, state, *, jump_
     _, _, majority = quality.folded_triangles(chart)
     tolerance = 1e-9 * float(np.mean(np.abs(quality.signed_areas(chart))))  # as folded_triangles' degenerate
     u, v = u.copy(), v.copy()
-    incident = sparse.csr_matrix(
-        (np.ones(triangles.size), (triangles.reshape(-1), np.repeat(np.arange(len(triangles)), 3))),
-        shape=(len(points), len(triangles)),
-    )
+    # the triangles of each vertex (the mesh graph's incidence, when the cache holds it)
+    incident = cache["incident"][0] if cache and "incident" in cache else _incidence(len(points), triangles)
     angles = np.linspace(0.0, 2.0, 72, endpoint=False)
     radius = state["radius"]
     for _ in range(sweeps):
