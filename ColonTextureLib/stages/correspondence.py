@@ -144,11 +144,14 @@ class Domain:
     def code(self) -> np.ndarray:
         with _NUMBERING:  # (threads that read it at once number it once)
             if self.numbered is None:
-                code = full(self.size, _OUTSIDE, np.int32)
-                code[self.node_flat] = np.arange(self.node_flat.size, dtype=np.int32)
-                code[self.centre_flat] = -2 - np.arange(self.centre_flat.size, dtype=np.int32)
-                self.numbered = code
+                self.numbered = self._number(full(self.size, _OUTSIDE, np.int32))
             return self.numbered
+
+    def _number(self, code: np.ndarray) -> np.ndarray:
+        """``code`` with the nodes and the centreline voxels numbered (every other voxel as it was)."""
+        code[self.node_flat] = np.arange(self.node_flat.size, dtype=np.int32)
+        code[self.centre_flat] = -2 - np.arange(self.centre_flat.size, dtype=np.int32)
+        return code
 
     def release_code(self) -> None:
         """Free the code grid until it is next read (a read numbers it again: 0.16 s for 219 M voxels)."""
@@ -198,11 +201,9 @@ def build_domain(lumen: np.ndarray, centre_flat: np.ndarray) -> Domain:
         found.append(neighbour)
     shell = np.sort(np.concatenate(found))  # (each found once: grid order, as a pass over the grid gives)
     del found, neighbour, lumen_flat
-    node_flat = np.concatenate([unknown, shell])
-    code[node_flat] = np.arange(node_flat.size, dtype=np.int32)
-    code[centre_flat] = -2 - np.arange(centre_flat.size, dtype=np.int32)
-    # (every mark above is overwritten: this is Domain.code's numbering of the nodes)
-    return Domain(tuple(lumen.shape), node_flat, int(unknown.size), np.asarray(centre_flat), code)
+    domain = Domain(tuple(lumen.shape), np.concatenate([unknown, shell]), int(unknown.size), np.asarray(centre_flat))
+    domain.numbered = domain._number(code)  # (every mark above is overwritten: Domain.code's own numbering)
+    return domain
 
 
 @dataclass
