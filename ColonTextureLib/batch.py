@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import InputError, out_of_memory_message
+from .memory import huge_page_environment
 
 __all__ = ["Case", "case_request", "local_workers", "read_cases", "run_batch", "run_case", "summarise"]
 
@@ -366,6 +367,7 @@ def run_batch(
 def _cluster(cases: list[Case], workers: int | None, scheduler: str | None):
     """A Dask client: on ``scheduler``, or on a local cluster sized for the largest case; with the
     ITK thread cap per case and the cluster's description for the summary."""
+    import dask
     from dask.distributed import Client, LocalCluster
 
     cluster, threads, memory = None, None, None
@@ -382,14 +384,18 @@ def _cluster(cases: list[Case], workers: int | None, scheduler: str | None):
     else:
         count, memory = local_workers(cases, workers)
         threads = max(1, (os.cpu_count() or 1) // count)
-        cluster = LocalCluster(
-            n_workers=count,
-            threads_per_worker=1,
-            processes=True,
-            memory_limit=memory,
-            dashboard_address=None,
-            silence_logs=50,
-        )
+        # the workers' malloc on huge pages, as the colontexture command's (glibc reads it at their start)
+        environ = huge_page_environment()
+        key = "distributed.nanny.pre-spawn-environ.GLIBC_TUNABLES"
+        with dask.config.set({} if environ is None else {key: environ["GLIBC_TUNABLES"]}):
+            cluster = LocalCluster(
+                n_workers=count,
+                threads_per_worker=1,
+                processes=True,
+                memory_limit=memory,
+                dashboard_address=None,
+                silence_logs=50,
+            )
         client = Client(cluster)
     info = {
         "scheduler": scheduler or "local",

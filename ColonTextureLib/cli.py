@@ -20,6 +20,7 @@ import numpy as np
 
 from . import __version__
 from .errors import CancelledError, InputError, out_of_memory_message
+from .memory import restart_with_huge_pages
 from .outputs import METHODS, USER_TEXTURES, VIEWS
 from .position import POSITIONS
 
@@ -1024,6 +1025,13 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     return 1 if counts["failed"] else 0
 
 
+def entry() -> int:
+    """The ``colontexture`` command: :func:`main` in a process whose ``malloc`` uses huge pages
+    (:func:`~ColonTextureLib.memory.restart_with_huge_pages`; the same results, less time)."""
+    restart_with_huge_pages()
+    return main()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -1140,4 +1148,4 @@ def _clear_progress() -> None:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(entry())

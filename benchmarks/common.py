@@ -18,12 +18,25 @@ print(_json.dumps({'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_ma
 """
 
 
-def run_child(code: str, *, python: str | None = None) -> dict:
+def run_child(code: str, *, python: str | None = None, huge_pages: bool | None = None) -> dict:
     """Run ``code`` in a fresh Python (so peak memory is the case's own); it sets ``RESULT``, a dict.
 
     ``python``: another interpreter (a Slicer release's venv); the checkout is put first on its path.
+    ``huge_pages``: start it as the ``colontexture`` command starts itself, with glibc's ``malloc``
+    on transparent huge pages (:mod:`ColonTextureLib.memory`); default: on for this interpreter,
+    off for another (Slicer starts its own process without it).
     """
-    env = None if python is None else {**os.environ, "PYTHONPATH": str(REPO)}
+    from ColonTextureLib.memory import huge_page_environment
+
+    env = dict(os.environ) if python is None else {**os.environ, "PYTHONPATH": str(REPO)}
+    if huge_pages is None:
+        huge_pages = python is None
+    if huge_pages:
+        env = huge_page_environment(env) or env
+    else:  # (the child as a process started without the tunable)
+        env["GLIBC_TUNABLES"] = ":".join(
+            t for t in env.get("GLIBC_TUNABLES", "").split(":") if t and not t.startswith("glibc.malloc.hugetlb")
+        )
     command = [python or sys.executable, "-c", code + _REPORT]
     completed = subprocess.run(command, capture_output=True, text=True, cwd=REPO, env=env)
     if completed.returncode != 0:

@@ -105,7 +105,7 @@ def slicer_python(release: str) -> str:
     return str(release_venv(release) / "bin" / "python")
 
 
-def main(selected: list[str], *, python: str | None = None, plot: str | None = None) -> None:
+def main(selected: list[str], *, python: str | None = None, plot: str | None = None, huge_pages=None) -> None:
     rows = []
     for name, code in CASES.items():
         if selected and not any(s in name for s in selected):
@@ -113,10 +113,12 @@ def main(selected: list[str], *, python: str | None = None, plot: str | None = N
         if "real" in name and not (SHARED / "data" / "gca-edin-00090").is_dir():
             print(f"skipping {name}: ../shared is absent")
             continue
-        result = run_child(code + SUFFIX, python=python)
+        result = run_child(code + SUFFIX, python=python, huge_pages=huge_pages)
         rows.append({"case": name, **result, "peak_gb": result["peak_rss_mb"] / 1024})
         print(f"{name}: {result['total_s']:.1f} s, peak {result['peak_rss_mb'] / 1024:.2f} GB", flush=True)
     stages = pipeline_stages()
+    on = python is None if huge_pages is None else huge_pages
+    print(f"(each case's process: glibc malloc on transparent huge pages {'on' if on else 'off'})")
     for row in rows:
         row["s_per_million"] = row["total_s"] / (row["voxels"] / 1e6)
         for stage in stages:
@@ -182,6 +184,10 @@ if __name__ == "__main__":
     parser.add_argument("--python", help="run the cases under this interpreter")
     parser.add_argument("--slicer", choices=["5.8", "5.10", "5.12"], help="run under this Slicer release's packages")
     parser.add_argument("--plot", help="write the scaling plot of the N-M-voxel lumens to this PNG")
+    parser.add_argument("--huge-pages", choices=["on", "off"],
+                        help="glibc malloc on huge pages in the case's process (default: on as the colontexture "
+                             "command runs, off under --slicer/--python as Slicer runs)")  # fmt: skip
     arguments = parser.parse_args()
     interpreter = slicer_python(arguments.slicer) if arguments.slicer else arguments.python
-    main(arguments.cases, python=interpreter, plot=arguments.plot)
+    chosen = None if arguments.huge_pages is None else arguments.huge_pages == "on"
+    main(arguments.cases, python=interpreter, plot=arguments.plot, huge_pages=chosen)

@@ -9,18 +9,22 @@ byte-identical to a single ``colontexture run``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 from test_cli import EXECUTABLE, colontexture
 
+from ColonTextureLib import memory
 from ColonTextureLib.batch import Case, local_workers, read_cases
 
 KILL_CASE = "slow"
+WORKER_ENVIRON: dict[str, bytes] = {}  # the killed worker's environment, read just before the kill
 
 
 def _points(truth: dict, name: str) -> str:
@@ -67,6 +71,8 @@ def killed_batch(cases, tmp_path_factory):
         except (OSError, ValueError, KeyError):
             time.sleep(0.02)
     assert killed_pid is not None, "the slow case never started"
+    with contextlib.suppress(OSError):
+        WORKER_ENVIRON["environ"] = Path(f"/proc/{killed_pid}/environ").read_bytes()
     os.kill(killed_pid, signal.SIGKILL)
     _, stderr = process.communicate(timeout=600)
     summary = json.loads((root / "summary.json").read_text())
@@ -98,6 +104,14 @@ def test_failures_are_isolated_and_recorded(killed_batch):
         if case["status"] == "done":
             assert case["triangles"] > 1000 and case["centreline_length_mm"] > 100
             assert case["folded_triangles"] is not None
+
+
+@pytest.mark.skipif(memory.huge_page_environment({}) is None, reason="no glibc huge-page tunable on this machine")
+def test_workers_start_with_huge_pages(killed_batch):
+    assert "environ" in WORKER_ENVIRON, "the worker's environment could not be read"
+    entries = WORKER_ENVIRON["environ"].decode().split("\0")
+    tunables = [e for e in entries if e.startswith("GLIBC_TUNABLES=")]
+    assert tunables and memory.HUGE_PAGE_TUNABLE in tunables[0].split("=", 1)[1].split(":")
 
 
 def test_a_case_lost_with_its_worker_is_retried(killed_batch):

@@ -1,0 +1,118 @@
+"""How the process's large buffers are backed: glibc's ``malloc`` and transparent huge pages.
+
+NumPy asks the kernel for transparent huge pages for its own large arrays (``madvise``). The
+buffers that ITK, VTK and SciPy's SuperLU allocate come from ``malloc``, and glibc asks for huge
+pages only when the process starts with ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1`` (glibc 2.35 and
+later, on a kernel whose huge pages are ``madvise`` or ``always``). The real colon at 0.4 mm
+touches about 5 GB of such fresh memory. In 4 KiB pages the kernel's page faults cost 0.7-0.8 s a
+GB on the 2-core machine; in huge pages they cost 0.15-0.2 s (``benchmarks/core.py``). Which
+blocks are allocated, and when they are freed, is the same either way, so the peak is too.
+
+glibc reads the tunable only when a process starts. The command line therefore starts itself
+once more with it (:func:`restart_with_huge_pages`), and batch workers are started with it. A
+script that calls the library sets it for its own interpreter:
+``GLIBC_TUNABLES=glibc.malloc.hugetlb=1 python script.py``. Slicer starts its own process, so it
+runs without it.
+
+This module imports only the standard library: the command line calls it before anything heavy.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Mapping
+
+__all__ = ["HUGE_PAGE_TUNABLE", "huge_page_environment", "restart_with_huge_pages"]
+
+HUGE_PAGE_TUNABLE = "glibc.malloc.hugetlb=1"
+_TUNABLE_NAME = HUGE_PAGE_TUNABLE.split("=")[0]
+_GLIBC_WITH_TUNABLE = (2, 35)
+_THP_SETTING = "/sys/kernel/mm/transparent_hugepage/enabled"
+
+
+def _glibc_version() -> tuple[int, int] | None:
+    try:
+        name, version = os.confstr("CS_GNU_LIBC_VERSION").split()  # "glibc 2.36"
+        major, minor = version.split(".")[:2]
+        return (int(major), int(minor)) if name == "glibc" else None
+    except (AttributeError, OSError, ValueError):  # not glibc (musl, macOS, Windows)
+        return None
+
+
+def _huge_pages_on_request() -> bool:
+    """Whether the kernel gives transparent huge pages to the memory that asks (``madvise``) or all."""
+    try:
+        with open(_THP_SETTING) as setting:
+            chosen = setting.read()
+    except OSError:
+        return False
+    return "[madvise]" in chosen or "[always]" in chosen
+
+
+def huge_page_environment(environ: Mapping[str, str] | None = None) -> dict[str, str] | None:
+    """``environ`` with glibc's huge-page tunable added, or None where it would change nothing.
+
+    None: not Linux with glibc 2.35 or later, the kernel gives no huge pages on request, or
+    ``GLIBC_TUNABLES`` already sets ``glibc.malloc.hugetlb`` (a user's own choice, ``=0`` included,
+    is kept). Other tunables are kept, and the huge-page tunable is added after them.
+
+    Parameters
+    ----------
+    environ
+        The environment to extend (default: this process's).
+
+    Returns
+    -------
+    dict or None
+        The new environment.
+
+    Examples
+    --------
+    >>> huge_page_environment({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}) is None
+    True
+    """
+    environ = dict(os.environ if environ is None else environ)
+    tunables = environ.get("GLIBC_TUNABLES", "")
+    named = (entry.split("=")[0].strip() for entry in tunables.split(":"))
+    if _TUNABLE_NAME in named or not sys.platform.startswith("linux"):
+        return None
+    version = _glibc_version()
+    if version is None or version < _GLIBC_WITH_TUNABLE or not _huge_pages_on_request():
+        return None
+    environ["GLIBC_TUNABLES"] = f"{tunables}:{HUGE_PAGE_TUNABLE}" if tunables else HUGE_PAGE_TUNABLE
+    return environ
+
+
+def _own_command() -> list[str] | None:
+    """The command line that started this interpreter, to run again (None where it is not known)."""
+    if not sys.executable:
+        return None
+    if getattr(sys, "orig_argv", None):  # (Python 3.10 and later: the interpreter's own options too)
+        return [sys.executable, *sys.orig_argv[1:]]
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    if spec is not None and spec.name:  # python -m package.module
+        module = spec.name[: -len(".__main__")] if spec.name.endswith(".__main__") else spec.name
+        return [sys.executable, "-m", module, *sys.argv[1:]]
+    if sys.argv and os.path.isfile(sys.argv[0]):  # a script (the console script's wrapper)
+        return [sys.executable, *sys.argv]
+    return None
+
+
+def restart_with_huge_pages() -> None:
+    """Run this process's own command again with :data:`HUGE_PAGE_TUNABLE`, where it would help.
+
+    Called first by the command line, before anything is read or written; returns where nothing
+    changes (see :func:`huge_page_environment`) or the command cannot be run again. The new
+    process has the same process id, standard streams and arguments, and finds the tunable set.
+    """
+    environ = huge_page_environment()
+    command = _own_command()
+    if environ is None or command is None:
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    try:
+        os.execve(sys.executable, command, environ)
+    except OSError:  # (the interpreter cannot be run again: go on as it is)
+        return
