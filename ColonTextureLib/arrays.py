@@ -24,6 +24,7 @@ __all__ = [
     "Threads",
     "add_point_array",
     "boundary_voxels",
+    "count_components",
     "crop",
     "dilate",
     "erode",
@@ -250,6 +251,39 @@ def label_components(mask: np.ndarray) -> tuple[np.ndarray, int]:
     return np.asarray(_ImageBuffer(image)), int(components.GetObjectCount())
 
 
+def count_components(mask: np.ndarray, *, foreground: int = 1) -> int:
+    """The number of face-connected components of the voxels of ``mask`` that are ``foreground``
+    (1: the nonzero voxels; 0: the zero ones), with no label grid made.
+
+    ITK's run-length ``BinaryImageToLabelMap`` holds each part as its runs along x: on the
+    219 M-voxel box of the real colon at 0.4 mm 0.25 s, against 0.5-0.9 s for
+    :func:`label_components`, whose uint32 grid is 0.9 GB of fresh memory. The count equals
+    :func:`label_components`' (tested), so a mask of one part needs no labelling at all.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> count_components(np.array([[[1, 0, 1, 1]]])), count_components(np.array([[[1, 0, 1, 1]]]), foreground=0)
+    (2, 1)
+    """
+    import SimpleITK as sitk
+
+    if foreground not in (0, 1):
+        msg = f"foreground must be 0 or 1, not {foreground!r}"
+        raise ValueError(msg)
+    mask = np.asarray(mask)
+    if mask.dtype == bool:
+        mask = mask.view(np.uint8)
+    elif mask.dtype != np.uint8 or (foreground == 1 and mask.size and int(mask.max()) > 1):
+        mask = (mask != 0).view(np.uint8)  # (ITK takes the voxels equal to one value: 0 and 1 only)
+    runs = sitk.BinaryImageToLabelMapFilter()
+    runs.SetFullyConnected(False)
+    runs.SetInputForegroundValue(foreground)
+    runs.SetOutputBackgroundValue(0)
+    runs.Execute(sitk.GetImageFromArray(mask))
+    return int(runs.GetNumberOfObjects())
+
+
 def in_labels(labels: np.ndarray, chosen, count: int) -> np.ndarray:
     """``np.isin(labels, chosen)`` for labels ``0 .. count``, by one lookup in a table of ``count + 1``
     (NumPy's ``isin`` first takes the labels' minimum and maximum and an int64 copy of the grid less
@@ -272,8 +306,13 @@ def fill_holes(mask: np.ndarray, *, in_place: bool = False) -> np.ndarray:
     a mask without holes, the usual case, costs one labelling of its background).
 
     ``in_place``: a ``bool`` mask is filled itself and returned (no boolean copy of the grid).
+
+    A background of one part that reaches the border, the usual case, holds no hole: it is only
+    counted (:func:`count_components`, no label grid).
     """
     mask = np.asarray(mask)
+    if count_components(mask, foreground=0) <= 1 and (mask.size == 0 or _border_has_zero(mask)):
+        return mask if in_place and mask.dtype == bool else mask != 0
     background, count = label_components(mask == 0)
     outside = np.zeros(count + 1, dtype=bool)
     for axis in range(3):
@@ -290,25 +329,33 @@ def fill_holes(mask: np.ndarray, *, in_place: bool = False) -> np.ndarray:
     return (mask != 0) | hole[background]
 
 
-def crop(array: np.ndarray, lower, upper, *, equal_to=None) -> np.ndarray:
+def _border_has_zero(mask: np.ndarray) -> bool:
+    """Whether a voxel on the grid's border (any of its faces) is 0."""
+    return any(not np.all(mask.take(end, axis=axis)) for axis in range(mask.ndim) for end in (0, -1))
+
+
+def crop(array: np.ndarray, lower, upper, *, equal_to=None, nonzero: bool = False) -> np.ndarray:
     """``array[lower:upper]`` with zeros where the window leaves the array.
 
     ``equal_to``: the ``bool`` window ``array[lower:upper] == equal_to`` instead, False outside the
     array (one label of a label map, compared straight into the window: no grid-sized comparison
-    and copy of it).
+    and copy of it); ``nonzero``: the ``bool`` window ``array[lower:upper] != 0`` likewise.
     """
     lower, upper = np.asarray(lower), np.asarray(upper)
     shape = np.asarray(array.shape)
     source_lo, source_hi = np.maximum(lower, 0), np.minimum(upper, shape)
-    out = np.zeros(tuple(upper - lower), dtype=array.dtype if equal_to is None else bool)
+    as_bool = equal_to is not None or nonzero
+    out = np.zeros(tuple(upper - lower), dtype=bool if as_bool else array.dtype)
     target_lo = source_lo - lower
     target_hi = target_lo + (source_hi - source_lo)
     target = out[target_lo[0] : target_hi[0], target_lo[1] : target_hi[1], target_lo[2] : target_hi[2]]
     source = array[source_lo[0] : source_hi[0], source_lo[1] : source_hi[1], source_lo[2] : source_hi[2]]
-    if equal_to is None:
-        target[...] = source
-    else:
+    if equal_to is not None:
         np.equal(source, equal_to, out=target)
+    elif nonzero:
+        np.not_equal(source, 0, out=target)
+    else:
+        target[...] = source
     return out
 
 

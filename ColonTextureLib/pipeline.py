@@ -36,6 +36,7 @@ from .arrays import (
     Threads,
     add_point_array,
     boundary_voxels,
+    count_components,
     crop,
     fill_holes,
     flat_nonzero,
@@ -775,9 +776,10 @@ def _prepare(
     """
     mask = np.asarray(mask)
     lumen = _check_mask_values(mask, label)
-    labels, count = label_components(lumen)
+    # a lumen of one part, the usual case, is only counted: no label grid (0.9 GB on a 219 M-voxel box)
+    labels, count = (None, 1) if count_components(lumen) == 1 else label_components(lumen)
     chosen, endpoints = _endpoint_voxels(lumen, geometry, rectum, caecum, parameters.endpoint_snap_mm)
-    component_of = {name: int(labels[tuple(v)]) for name, v in chosen.items()}
+    component_of = {name: 1 if labels is None else int(labels[tuple(v)]) for name, v in chosen.items()}
     if len(set(component_of.values())) > 1:
         gap, where = _component_gap(labels, component_of["rectum"], component_of["caecum"], geometry)
         msg = (
@@ -788,20 +790,28 @@ def _prepare(
         raise InputError(msg)
     # the lumen's voxels only (a tenth of the box or less): their labels, the sizes, and the kept part's box
     flat = flat_nonzero(lumen)
-    del lumen
-    flat_labels = labels.reshape(-1)[flat]
-    sizes = np.bincount(flat_labels, minlength=count + 1)[1:]
-    keep = next(iter(component_of.values())) if component_of else int(np.argmax(sizes)) + 1
+    if labels is None:
+        sizes, keep, kept = np.array([flat.size]), 1, flat
+    else:
+        del lumen
+        flat_labels = labels.reshape(-1)[flat]
+        sizes = np.bincount(flat_labels, minlength=count + 1)[1:]
+        keep = next(iter(component_of.values())) if component_of else int(np.argmax(sizes)) + 1
+        kept = flat[flat_labels == keep]  # (in grid order: the first and last voxels bound z)
+        del flat_labels
     warnings = _mask_warnings(mask, label, sizes, keep)
-    kept = flat[flat_labels == keep]  # (in grid order: the first and last voxels bound z)
-    del flat, flat_labels
+    del flat
     row, plane = mask.shape[2], mask.shape[1] * mask.shape[2]
     y, x = (kept // row) % mask.shape[1], kept % row
     lower = np.array([kept[0] // plane, y.min(), x.min()], dtype=np.int64) - CROP_MARGIN_VOXELS
     upper = np.array([kept[-1] // plane, y.max(), x.max()], dtype=np.int64) + 1 + CROP_MARGIN_VOXELS
     del kept, y, x
-    cropped = crop(labels, lower, upper, equal_to=keep)  # (the part kept, its window compared straight in)
-    del labels
+    if labels is None:  # (the lumen's window, as bool)
+        cropped = crop(lumen, lower, upper, nonzero=True)
+        del lumen
+    else:  # (the part kept, its window compared straight in)
+        cropped = crop(labels, lower, upper, equal_to=keep)
+        del labels
     filled = 0
     if parameters.fill_holes:  # (the window holds every voxel of the part kept, and only those)
         cropped = fill_holes(cropped, in_place=True)

@@ -88,7 +88,7 @@ def test_connected_components_and_hole_filling_are_scipys(dtype):
 
     from scipy import ndimage
 
-    from ColonTextureLib.arrays import fill_holes, label_components
+    from ColonTextureLib.arrays import count_components, fill_holes, label_components
 
     rng = np.random.default_rng(np.dtype(dtype).num)
     for shape in [(1, 1, 7), (17, 23, 29), (3, 40, 5), (120, 90, 70)]:
@@ -99,6 +99,8 @@ def test_connected_components_and_hole_filling_are_scipys(dtype):
         labels, found = label_components(values)
         gc.collect()  # the labels hold ITK's image: reading them after a collection reads live memory
         assert found == count and np.array_equal(labels, expected)
+        assert count_components(values) == count  # (counted from ITK's runs, no label grid)
+        assert count_components(values, foreground=0) == ndimage.label(~mask)[1]
         assert np.array_equal(fill_holes(values), ndimage.binary_fill_holes(mask))
         if dtype is bool:  # filled in place: the mask itself, filled
             filled = mask.copy()
@@ -106,6 +108,12 @@ def test_connected_components_and_hole_filling_are_scipys(dtype):
             assert np.array_equal(filled, ndimage.binary_fill_holes(mask))
     hollow = np.pad(np.pad(np.zeros((3, 3, 3), bool), 2, constant_values=True), 1)
     assert fill_holes(hollow).sum() == 7**3  # a closed box is filled; the border's background is not
+    # a background of one part is a hole where the mask covers the whole border, else there is none
+    walled = np.pad(np.zeros((3, 3, 3), bool), 2, constant_values=True)
+    assert fill_holes(walled).all()
+    blob = np.pad(np.ones((4, 5, 6), bool), 2)
+    assert fill_holes(blob, in_place=True) is blob and blob.sum() == 120
+    assert np.array_equal(fill_holes(blob.astype(np.uint8) * 255), blob)
 
 
 def test_label_membership_is_numpys_isin():
