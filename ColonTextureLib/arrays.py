@@ -23,8 +23,9 @@ from .geometry import ImageGeometry
 __all__ = [
     "Threads",
     "add_point_array",
+    "border_has_zero",
     "boundary_voxels",
-    "count_components",
+    "component_counts",
     "crop",
     "dilate",
     "erode",
@@ -251,37 +252,50 @@ def label_components(mask: np.ndarray) -> tuple[np.ndarray, int]:
     return np.asarray(_ImageBuffer(image)), int(components.GetObjectCount())
 
 
-def count_components(mask: np.ndarray, *, foreground: int = 1) -> int:
-    """The number of face-connected components of the voxels of ``mask`` that are ``foreground``
-    (1: the nonzero voxels; 0: the zero ones), with no label grid made.
+def component_counts(mask: np.ndarray, *, foreground: bool = True, background: bool = True) -> tuple[int, int]:
+    """The numbers of face-connected parts of the nonzero voxels of ``mask`` and of its zero
+    voxels, with no label grid made (``foreground=False`` or ``background=False``: that one is not
+    counted, 0).
 
-    ITK's run-length ``BinaryImageToLabelMap`` holds each part as its runs along x: on the
-    219 M-voxel box of the real colon at 0.4 mm 0.25 s, against 0.5-0.9 s for
-    :func:`label_components`, whose uint32 grid is 0.9 GB of fresh memory. The count equals
+    ITK's run-length ``BinaryImageToLabelMap`` holds each part as its runs along x, and the two
+    counts run side by side on one image (SimpleITK releases the GIL): on the 219 M-voxel box of
+    the real colon at 0.4 mm 0.25-0.3 s for both, against 0.5-0.9 s for one
+    :func:`label_components`, whose uint32 grid is 0.9 GB of fresh memory. The counts equal
     :func:`label_components`' (tested), so a mask of one part needs no labelling at all.
 
     Examples
     --------
     >>> import numpy as np
-    >>> count_components(np.array([[[1, 0, 1, 1]]])), count_components(np.array([[[1, 0, 1, 1]]]), foreground=0)
-    (2, 1)
+    >>> component_counts(np.array([[[1, 0, 1, 1, 0]]]))
+    (2, 2)
     """
     import SimpleITK as sitk
 
-    if foreground not in (0, 1):
-        msg = f"foreground must be 0 or 1, not {foreground!r}"
-        raise ValueError(msg)
     mask = np.asarray(mask)
     if mask.dtype == bool:
         mask = mask.view(np.uint8)
-    elif mask.dtype != np.uint8 or (foreground == 1 and mask.size and int(mask.max()) > 1):
+    elif mask.dtype != np.uint8 or (foreground and mask.size and int(mask.max()) > 1):
         mask = (mask != 0).view(np.uint8)  # (ITK takes the voxels equal to one value: 0 and 1 only)
-    runs = sitk.BinaryImageToLabelMapFilter()
-    runs.SetFullyConnected(False)
-    runs.SetInputForegroundValue(foreground)
-    runs.SetOutputBackgroundValue(0)
-    runs.Execute(sitk.GetImageFromArray(mask))
-    return int(runs.GetNumberOfObjects())
+    image = sitk.GetImageFromArray(mask)
+
+    def count(foreground: int) -> int:
+        runs = sitk.BinaryImageToLabelMapFilter()
+        runs.SetFullyConnected(False)
+        runs.SetInputForegroundValue(foreground)
+        runs.SetOutputBackgroundValue(0)
+        runs.Execute(image)
+        return int(runs.GetNumberOfObjects())
+
+    if not (foreground and background):
+        return (count(1), 0) if foreground else (0, count(0) if background else 0)
+    with Threads(worker_threads()) as threads:
+        parts, background_parts = threads.call(lambda: count(1), lambda: count(0))
+    return parts, background_parts
+
+
+def border_has_zero(mask: np.ndarray) -> bool:
+    """Whether a voxel on the grid's border (on any of its faces) is 0."""
+    return any(not np.all(mask.take(end, axis=axis)) for axis in range(mask.ndim) for end in (0, -1))
 
 
 def in_labels(labels: np.ndarray, chosen, count: int) -> np.ndarray:
@@ -308,10 +322,10 @@ def fill_holes(mask: np.ndarray, *, in_place: bool = False) -> np.ndarray:
     ``in_place``: a ``bool`` mask is filled itself and returned (no boolean copy of the grid).
 
     A background of one part that reaches the border, the usual case, holds no hole: it is only
-    counted (:func:`count_components`, no label grid).
+    counted (:func:`component_counts`, no label grid).
     """
     mask = np.asarray(mask)
-    if count_components(mask, foreground=0) <= 1 and (mask.size == 0 or _border_has_zero(mask)):
+    if component_counts(mask, foreground=False)[1] <= 1 and (mask.size == 0 or border_has_zero(mask)):
         return mask if in_place and mask.dtype == bool else mask != 0
     background, count = label_components(mask == 0)
     outside = np.zeros(count + 1, dtype=bool)
@@ -327,11 +341,6 @@ def fill_holes(mask: np.ndarray, *, in_place: bool = False) -> np.ndarray:
     if not hole.any():
         return mask != 0
     return (mask != 0) | hole[background]
-
-
-def _border_has_zero(mask: np.ndarray) -> bool:
-    """Whether a voxel on the grid's border (any of its faces) is 0."""
-    return any(not np.all(mask.take(end, axis=axis)) for axis in range(mask.ndim) for end in (0, -1))
 
 
 def crop(array: np.ndarray, lower, upper, *, equal_to=None, nonzero: bool = False) -> np.ndarray:

@@ -35,8 +35,9 @@ from scipy.spatial import cKDTree
 from .arrays import (
     Threads,
     add_point_array,
+    border_has_zero,
     boundary_voxels,
-    count_components,
+    component_counts,
     crop,
     fill_holes,
     flat_nonzero,
@@ -777,7 +778,11 @@ def _prepare(
     mask = np.asarray(mask)
     lumen = _check_mask_values(mask, label)
     # a lumen of one part, the usual case, is only counted: no label grid (0.9 GB on a 219 M-voxel box)
-    labels, count = (None, 1) if count_components(lumen) == 1 else label_components(lumen)
+    parts, background_parts = component_counts(lumen, background=parameters.fill_holes)
+    labels, count = (None, 1) if parts == 1 else label_components(lumen)
+    # then its holes are the box's (the window below holds the lumen with a margin): none where the
+    # background is one part that reaches the border
+    no_holes = labels is None and background_parts == 1 and border_has_zero(lumen)
     chosen, endpoints = _endpoint_voxels(lumen, geometry, rectum, caecum, parameters.endpoint_snap_mm)
     component_of = {name: 1 if labels is None else int(labels[tuple(v)]) for name, v in chosen.items()}
     if len(set(component_of.values())) > 1:
@@ -813,7 +818,7 @@ def _prepare(
         cropped = crop(labels, lower, upper, equal_to=keep)
         del labels
     filled = 0
-    if parameters.fill_holes:  # (the window holds every voxel of the part kept, and only those)
+    if parameters.fill_holes and not no_holes:  # (the window holds every voxel of the part kept, and only those)
         cropped = fill_holes(cropped, in_place=True)
         filled = int(np.count_nonzero(cropped)) - int(sizes[keep - 1])
     components = {

@@ -135,3 +135,7 @@ def test_a_cavity_inside_the_lumen_is_filled_and_counted(tube, dtype):
     assert components["discarded_voxels"] == 8 and components["count"] == 2
     assert components["kept_voxels"] == int(np.count_nonzero(tube.mask)) - 27
     assert np.array_equal(mask, before)
+    if dtype is bool:  # a lumen of one part (only counted, not labelled) with the same bubble: filled too
+        mask[1:3, 1:3, 1:3] = 0
+        components = pipeline.texture_mask(mask, tube.geometry, **ends).report["components"]
+        assert components == {**components, "count": 1, "discarded_voxels": 0, "holes_filled_voxels": 27}

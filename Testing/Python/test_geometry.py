@@ -88,7 +88,7 @@ def test_connected_components_and_hole_filling_are_scipys(dtype):
 
     from scipy import ndimage
 
-    from ColonTextureLib.arrays import count_components, fill_holes, label_components
+    from ColonTextureLib.arrays import component_counts, fill_holes, label_components
 
     rng = np.random.default_rng(np.dtype(dtype).num)
     for shape in [(1, 1, 7), (17, 23, 29), (3, 40, 5), (120, 90, 70)]:
@@ -99,8 +99,10 @@ def test_connected_components_and_hole_filling_are_scipys(dtype):
         labels, found = label_components(values)
         gc.collect()  # the labels hold ITK's image: reading them after a collection reads live memory
         assert found == count and np.array_equal(labels, expected)
-        assert count_components(values) == count  # (counted from ITK's runs, no label grid)
-        assert count_components(values, foreground=0) == ndimage.label(~mask)[1]
+        # counted from ITK's runs, no label grid
+        assert component_counts(values) == (count, ndimage.label(~mask)[1])
+        assert component_counts(values, background=False) == (count, 0)
+        assert component_counts(values, foreground=False) == (0, ndimage.label(~mask)[1])
         assert np.array_equal(fill_holes(values), ndimage.binary_fill_holes(mask))
         if dtype is bool:  # filled in place: the mask itself, filled
             filled = mask.copy()
