@@ -56,13 +56,14 @@ def distance_map(lumen: np.ndarray, geometry: ImageGeometry) -> np.ndarray:
     Zero outside the lumen. Computed with ITK's signed Maurer distance of the background, which
     is exact, honours anisotropic spacing and stores float32.
     """
-    background = geometry.to_sitk((np.asarray(lumen) == 0).astype(np.uint8))
+    background = geometry.to_sitk(np.logical_not(lumen).view(np.uint8))
     signed = sitk.SignedMaurerDistanceMap(
         background, insideIsPositive=True, squaredDistance=False, useImageSpacing=True
     )
-    distance = -sitk.GetArrayFromImage(signed)
+    # negated straight from ITK's buffer into the one new array (no copy of the image first)
+    distance = np.negative(sitk.GetArrayViewFromImage(signed), dtype=np.float32)
     distance[distance < 0] = 0.0
-    return distance.astype(np.float32, copy=False)
+    return distance
 
 
 def arrival_times(speed: np.ndarray, geometry: ImageGeometry, seeds_zyx) -> np.ndarray:

@@ -250,12 +250,14 @@ def limit_slope(
     )
     rows = np.r_[edges[:, 0], edges[:, 1], np.full(n, n)]
     cols = np.r_[edges[:, 1], edges[:, 0], np.arange(n)]
+    # a source vertex n reaches every vertex at the cost of its value: its row (columns 0 .. n-1 in
+    # order) is the one part of the graph that differs between the two envelopes
+    graph = sparse.csr_matrix((np.r_[step, step, np.ones(n)], (rows, cols)), shape=(n + 1, n + 1))
+    source = slice(int(graph.indptr[n]), int(graph.indptr[n + 1]))
 
     def lower_envelope(values: np.ndarray) -> np.ndarray:
-        # a source vertex n reaches every vertex at the cost of its value (shifted positive: Dijkstra
-        # reads a stored zero as a missing edge)
-        base = values.min() - 1.0
-        graph = sparse.csr_matrix((np.r_[step, step, values - base], (rows, cols)), shape=(n + 1, n + 1))
+        base = values.min() - 1.0  # (the costs shifted positive: Dijkstra reads a stored zero as no edge)
+        graph.data[source] = values - base
         return dijkstra(graph, directed=True, indices=n)[:n] + base
 
     return 0.5 * (lower_envelope(v) - lower_envelope(-v))
