@@ -306,7 +306,7 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
     # the surface of this lumen, meshed on the second core while the centreline and Laplace run on
     # the first; it is the surface when no cut changes the lumen, else the cut lumen is meshed again
     meshed = _mesh_beside(uncut, grid, parameters)
-    uncut_topology = texture = None  # (begun beside the other stages when they are known to be needed)
+    uncut_topology = texture = radius = measured = None  # (begun beside the other stages when needed)
 
     def cut_made() -> None:  # the report's topology before the cuts, found beside the cut lumen's mesh
         nonlocal uncut_topology
@@ -374,19 +374,24 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
             u, v = vertex.u, vertex.v
 
         with timer("repair"):
+            # the mesh's mean radius needs no map: measured on the core the repair (one thread) leaves idle
+            radius = _Background(_mean_radius, points, traced.centreline, threaded=True, low=False)
             map_repair = None
             if parameters.map_repair:
                 u, v, map_repair = repair_stage.repair_map(
                     points, triangles, u, v, traced.centreline,
                     jump_limit=parameters.repair_jump_limit, graph=mesh.graph,
                 )  # fmt: skip
+            # the map's quality measured beside its tangent frames (both only read the map)
+            edges = None if mesh.graph is None else mesh.graph.edges
+            map_now = (points, triangles, u, v, traced.centreline, edges)
+            measured = _Background(_quality, *map_now, threaded=True, low=False)
             tcoords_stage.attach_tcoords(surface, u, v)
             tcoords_stage.attach_tangents(surface)
-            v_repeats = _attach_field_data(surface, points, traced.centreline)
+            v_repeats = _attach_field_data(surface, traced.centreline, radius.result())
 
         with timer("quality"):
-            edges = None if mesh.graph is None else mesh.graph.edges
-            quality = quality_stage.parameterisation_quality(points, triangles, u, v, traced.centreline, edges=edges)
+            quality = measured.result()
             quality["filled_by_nearest"] = vertex.filled_by_nearest
             quality["unresolved_surface_voxels"] = correspondence.unresolved
             after = mesh.topology
@@ -400,7 +405,7 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
             }
 
     except BaseException:  # a failed or cancelled run: stop the jobs beside it before the error (see _Background)
-        for job in (meshed, uncut_topology, texture):
+        for job in (meshed, uncut_topology, texture, radius, measured):
             if job is not None:
                 job.cancel()
         raise
@@ -1014,15 +1019,24 @@ def _centreline_warnings(textured: _Textured, closed: bool) -> list[str]:
     return warnings
 
 
-def _attach_field_data(surface: vtk.vtkPolyData, points: np.ndarray, centreline: centreline_stage.Centreline) -> float:
-    """Store ``CentrelineLengthMM``, ``MeanRadiusMM`` and ``VRepeats`` with the mesh.
+def _quality(points, triangles, u, v, centreline, edges) -> dict:
+    """:func:`~ColonTextureLib.evaluation.quality.parameterisation_quality` of the final map."""
+    return quality_stage.parameterisation_quality(points, triangles, u, v, centreline, edges=edges)
+
+
+def _mean_radius(points: np.ndarray, centreline: centreline_stage.Centreline) -> float:
+    """The mesh vertices' mean distance (mm) to their nearest sample of the centreline."""
+    nearest = centreline.nearest_sample(points)
+    return float(np.mean(np.linalg.norm(points - centreline.points[nearest], axis=1)))
+
+
+def _attach_field_data(surface: vtk.vtkPolyData, centreline: centreline_stage.Centreline, mean_radius: float) -> float:
+    """Store ``CentrelineLengthMM``, ``MeanRadiusMM`` (:func:`_mean_radius`) and ``VRepeats`` with the mesh.
 
     ``VRepeats`` is how often a texture repeats along V so that its texels are about square: the
     texture's width spans half the circumference (U1 from 0 to 1), so one repeat is
     ``pi * r_mean`` long. Renderers and exporters read it from the mesh.
     """
-    nearest = centreline.nearest_sample(points)
-    mean_radius = float(np.mean(np.linalg.norm(points - centreline.points[nearest], axis=1)))
     v_repeats = float(max(1, round(centreline.length / (np.pi * max(mean_radius, 1e-6)))))
     for name, value in (
         ("CentrelineLengthMM", centreline.length),
