@@ -839,29 +839,32 @@ def eulerian_correspondence(
 
         # 4 entries a row: the upwind neighbours that are unknowns, and the unit diagonal; a neighbour on C
         # goes to the right-hand side and leaves an explicit zero on the diagonal (summed there by the solve)
-        def entries(axis: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-            up, weight = np.take(upwind[axis], order), np.take(weights[axis], order)
-            upwind[axis] = weights[axis] = None
+        index_type = np.int32 if 4 * count < np.iinfo(np.int32).max else np.int64  # avoid an int64 upcast
+        columns, values = np.empty((count, 4), dtype=index_type), np.empty((count, 4))
+        columns[:, 3], values[:, 3] = rows, 1.0
+        rhs = np.zeros((count, 3), order="F")  # (a column a solve: see _solve_unit_lower)
+        halves = (slice(0, count // 2), slice(count // 2, count))
+
+        def entries(axis: int, part: slice) -> tuple[np.ndarray, np.ndarray]:
+            """Rows ``part`` of the axis's column and value; the rows, and the terms, that C gives them."""
+            up, weight = np.take(upwind[axis], order[part]), np.take(weights[axis], order[part])
             on_centre = np.flatnonzero((weight > 0) & (up <= -2))
             held = weight[on_centre, None] * centre_lps[-2 - up[on_centre]]
             free = (weight > 0) & (up >= 0)
             up[~free] = 0
             column = np.take(position, up)
-            column[~free] = rows[~free]
+            column[~free] = rows[part][~free]
             np.negative(weight, out=weight)
             weight[~free] = 0.0
-            return column, weight, on_centre, held
+            columns[part, axis], values[part, axis] = column, weight
+            return on_centre + part.start, held
 
-        columns, values, rhs = [], [], np.zeros((count, 3), order="F")  # (a column a solve: see _solve_unit_lower)
-        for column, weight, on_centre, held in threads.map(entries, 3):
-            columns.append(column)
-            values.append(weight)
-            rhs[on_centre] += held  # axis by axis, in order
-        del column, weight, on_centre, held
+        for axis in range(3):  # (an axis at a time, by halves of the rows on the threads)
+            for on_centre, held in threads.map(lambda k, axis=axis: entries(axis, halves[k]), 2):
+                rhs[on_centre] += held  # axis by axis, in order
+            upwind[axis] = weights[axis] = None
+        del on_centre, held
         order = by_code = node_u = None  # (done with: 16 bytes a node less through the solve)
-        index_type = np.int32 if 4 * count < np.iinfo(np.int32).max else np.int64  # avoid an int64 upcast
-        columns = np.stack([*columns, rows], axis=1).astype(index_type, copy=False)
-        values = np.stack([*values, np.ones(count)], axis=1)
         indptr = np.arange(0, 4 * count + 1, 4, dtype=index_type)
         matrix = sparse.csr_array((values.reshape(-1), columns.reshape(-1), indptr), shape=(count, count))
         columns = values = rows = None
