@@ -190,17 +190,27 @@ def build_domain(lumen: np.ndarray, centre_flat: np.ndarray) -> Domain:
         raise InputError(msg)
     del on_centre
     # S: the face neighbours of R outside it, found from R's voxels on the code grid itself (marked
-    # 0 in R, 1 once found; every mark is overwritten by a number below), not by a pass over the grid
+    # 0 in R, 1 once found; every mark is overwritten by a number below), not by a pass over the grid;
+    # three directions a thread (a voxel both find at once is found twice: the sort drops the repeat)
     code = full(lumen.size, _OUTSIDE, np.int32)
     code[lumen_flat] = 0
-    found = []
-    for stride in _face_strides(lumen.shape):
-        neighbour = lumen_flat + stride
-        neighbour = neighbour[code[neighbour] == _OUTSIDE]
-        code[neighbour] = 1
-        found.append(neighbour)
-    shell = np.sort(np.concatenate(found))  # (each found once: grid order, as a pass over the grid gives)
-    del found, neighbour, lumen_flat
+    strides = _face_strides(lumen.shape)
+
+    def find(k: int) -> list[np.ndarray]:
+        found = []
+        for stride in strides[3 * k : 3 * k + 3]:
+            neighbour = lumen_flat + stride
+            neighbour = neighbour[code[neighbour] == _OUTSIDE]
+            code[neighbour] = 1
+            found.append(neighbour)
+        return found
+
+    with Threads(worker_threads()) as threads:
+        found = [part for parts in threads.map(find, 2) for part in parts]
+    shell = np.sort(np.concatenate(found))  # (grid order, as a pass over the grid gives)
+    if shell.size > 1:
+        shell = shell[np.r_[True, shell[1:] != shell[:-1]]]
+    found = lumen_flat = None
     domain = Domain(tuple(lumen.shape), np.concatenate([unknown, shell]), int(unknown.size), np.asarray(centre_flat))
     domain.numbered = domain._number(code)  # (every mark above is overwritten: Domain.code's own numbering)
     return domain

@@ -215,3 +215,17 @@ def test_the_released_code_grid_is_numbered_again_the_same():
     co.eulerian_correspondence(domain, g, laplace, centre_lps, keep_nodes=True)
     assert domain.numbered is not None  # the handle repair reads them next: numbered at once
     assert np.array_equal(domain.code, built)
+
+
+def test_the_shell_is_every_face_neighbour_of_the_lumen_outside_it_once():
+    # a lumen of many small parts (found by three directions a thread: repeats must be dropped)
+    from scipy import ndimage
+
+    rng = np.random.default_rng(5)
+    lumen = np.pad(ndimage.gaussian_filter(rng.random((30, 40, 50)), 1.0) > 0.5, 1)
+    flat = np.flatnonzero(lumen)
+    domain = co.build_domain(lumen, flat[::97])
+    expected = np.flatnonzero(ndimage.binary_dilation(lumen) & ~lumen)  # (the default structure: faces)
+    assert np.array_equal(domain.shell_flat, expected)
+    assert np.array_equal(np.sort(domain.node_flat[: domain.n_unknown]), np.setdiff1d(flat, flat[::97]))
+    assert np.array_equal(domain.code[domain.node_flat], np.arange(domain.node_flat.size))
