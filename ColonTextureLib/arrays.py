@@ -272,9 +272,11 @@ def component_counts(mask: np.ndarray, *, foreground: bool = True, background: b
     import SimpleITK as sitk
 
     mask = np.asarray(mask)
+    if mask.size == 0:  # (no voxel, no part: ITK takes no empty image)
+        return 0, 0
     if mask.dtype == bool:
         mask = mask.view(np.uint8)
-    elif mask.dtype != np.uint8 or (foreground and mask.size and int(mask.max()) > 1):
+    elif mask.dtype != np.uint8 or (foreground and int(mask.max()) > 1):
         mask = (mask != 0).view(np.uint8)  # (ITK takes the voxels equal to one value: 0 and 1 only)
     image = sitk.GetImageFromArray(mask)
 
@@ -325,7 +327,7 @@ def fill_holes(mask: np.ndarray, *, in_place: bool = False) -> np.ndarray:
     counted (:func:`component_counts`, no label grid).
     """
     mask = np.asarray(mask)
-    if component_counts(mask, foreground=False)[1] <= 1 and (mask.size == 0 or border_has_zero(mask)):
+    if mask.size == 0 or (component_counts(mask, foreground=False)[1] <= 1 and border_has_zero(mask)):
         return mask if in_place and mask.dtype == bool else mask != 0
     background, count = label_components(mask == 0)
     outside = np.zeros(count + 1, dtype=bool)

@@ -364,10 +364,33 @@ def run_batch(
 
 
 @contextlib.contextmanager
+def _huge_page_workers():
+    """Local workers started (and restarted) with malloc on huge pages, as the colontexture command
+    (:mod:`ColonTextureLib.memory`; glibc reads it when a worker starts). Dask's nanny takes the
+    pre-spawn value from this process's environment where it has the variable, so both are set
+    while the cluster is made; the environment is then put back as it was."""
+    import dask
+
+    environ = huge_page_environment()
+    if environ is None:
+        yield
+        return
+    before = os.environ.get("GLIBC_TUNABLES")
+    os.environ["GLIBC_TUNABLES"] = environ["GLIBC_TUNABLES"]
+    try:
+        with dask.config.set({"distributed.nanny.pre-spawn-environ.GLIBC_TUNABLES": environ["GLIBC_TUNABLES"]}):
+            yield
+    finally:
+        if before is None:
+            os.environ.pop("GLIBC_TUNABLES", None)
+        else:
+            os.environ["GLIBC_TUNABLES"] = before
+
+
+@contextlib.contextmanager
 def _cluster(cases: list[Case], workers: int | None, scheduler: str | None):
     """A Dask client: on ``scheduler``, or on a local cluster sized for the largest case; with the
     ITK thread cap per case and the cluster's description for the summary."""
-    import dask
     from dask.distributed import Client, LocalCluster
 
     cluster, threads, memory = None, None, None
@@ -384,10 +407,7 @@ def _cluster(cases: list[Case], workers: int | None, scheduler: str | None):
     else:
         count, memory = local_workers(cases, workers)
         threads = max(1, (os.cpu_count() or 1) // count)
-        # the workers' malloc on huge pages, as the colontexture command's (glibc reads it at their start)
-        environ = huge_page_environment()
-        key = "distributed.nanny.pre-spawn-environ.GLIBC_TUNABLES"
-        with dask.config.set({} if environ is None else {key: environ["GLIBC_TUNABLES"]}):
+        with _huge_page_workers():
             cluster = LocalCluster(
                 n_workers=count,
                 threads_per_worker=1,

@@ -14,7 +14,8 @@ script that calls the library sets it for its own interpreter:
 ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1 python script.py``. Slicer starts its own process, so it
 runs without it.
 
-This module imports only the standard library: the command line calls it before anything heavy.
+This module imports only the standard library; the command line calls it before it reads or
+writes anything.
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ HUGE_PAGE_TUNABLE = "glibc.malloc.hugetlb=1"
 _TUNABLE_NAME = HUGE_PAGE_TUNABLE.split("=")[0]
 _GLIBC_WITH_TUNABLE = (2, 35)
 _THP_SETTING = "/sys/kernel/mm/transparent_hugepage/enabled"
+# set in the restarted process: it never restarts again, even where glibc drops the tunable
+# (a secure-mode process: setuid, or file capabilities)
+_RESTARTED = "COLONTEXTURE_HUGE_PAGES_RESTARTED"
 
 
 def _glibc_version() -> tuple[int, int] | None:
@@ -85,18 +89,21 @@ def huge_page_environment(environ: Mapping[str, str] | None = None) -> dict[str,
 
 
 def _own_command() -> list[str] | None:
-    """The command line that started this interpreter, to run again (None where it is not known)."""
-    if not sys.executable:
+    """The command line that started this interpreter, to run again: only a script file or a
+    ``-m`` module (None for ``-c``, standard input, an interactive session, or an unknown start)."""
+    if not sys.executable or sys.flags.interactive:
+        return None
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    module = spec.name if spec is not None and spec.name else None
+    script = sys.argv[0] if sys.argv and os.path.isfile(sys.argv[0]) else None
+    if module is None and script is None:  # (-c, -, or an embedding interpreter)
         return None
     if getattr(sys, "orig_argv", None):  # (Python 3.10 and later: the interpreter's own options too)
         return [sys.executable, *sys.orig_argv[1:]]
-    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
-    if spec is not None and spec.name:  # python -m package.module
-        module = spec.name[: -len(".__main__")] if spec.name.endswith(".__main__") else spec.name
+    if module is not None:  # python -m package.module
+        module = module[: -len(".__main__")] if module.endswith(".__main__") else module
         return [sys.executable, "-m", module, *sys.argv[1:]]
-    if sys.argv and os.path.isfile(sys.argv[0]):  # a script (the console script's wrapper)
-        return [sys.executable, *sys.argv]
-    return None
+    return [sys.executable, *sys.argv]  # a script (the console script's wrapper)
 
 
 def restart_with_huge_pages() -> None:
@@ -106,10 +113,13 @@ def restart_with_huge_pages() -> None:
     changes (see :func:`huge_page_environment`) or the command cannot be run again. The new
     process has the same process id, standard streams and arguments, and finds the tunable set.
     """
+    if os.environ.get(_RESTARTED):
+        return
     environ = huge_page_environment()
     command = _own_command()
     if environ is None or command is None:
         return
+    environ[_RESTARTED] = "1"
     sys.stdout.flush()
     sys.stderr.flush()
     try:

@@ -36,27 +36,55 @@ PROBE = """
 import os, sys
 print('GLIBC_TUNABLES=' + os.environ.get('GLIBC_TUNABLES', ''), flush=True)
 from ColonTextureLib.cli import entry
-sys.argv = ['colontexture', '--version']
 raise SystemExit(entry())
 """
 
 
+def run_probe(tmp_path, environ: dict, *, as_code: bool = False) -> list[str]:
+    """The probe run as a script file (as the console script runs), or as ``python -c``."""
+    script = tmp_path / "probe.py"
+    script.write_text(PROBE)
+    command = [sys.executable, "-c", PROBE] if as_code else [sys.executable, str(script)]
+    command.append("--version")
+    result = subprocess.run(command, capture_output=True, text=True, env=environ)
+    assert result.returncode == 0, result.stderr
+    return result.stdout.splitlines()
+
+
+VERSION = f"colontexture {__import__('ColonTextureLib').__version__}"  # (the parser's own name)
+
+
 @NEEDS_HUGE_PAGES
-def test_command_starts_itself_again_with_the_tunable():
-    result = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, env=without_tunables())
-    assert result.returncode == 0, result.stderr
-    lines = result.stdout.splitlines()
+def test_command_starts_itself_again_with_the_tunable(tmp_path):
+    lines = run_probe(tmp_path, without_tunables())
     # the first start, then the same command again with the tunable, which runs it once
-    assert lines[:2] == ["GLIBC_TUNABLES=", f"GLIBC_TUNABLES={memory.HUGE_PAGE_TUNABLE}"]
-    assert lines[2:] == [f"colontexture {__import__('ColonTextureLib').__version__}"]
+    assert lines == ["GLIBC_TUNABLES=", f"GLIBC_TUNABLES={memory.HUGE_PAGE_TUNABLE}", VERSION]
 
 
-def test_command_keeps_a_users_opt_out():
+@NEEDS_HUGE_PAGES
+def test_command_never_restarts_twice_nor_what_it_cannot_run_again(tmp_path):
+    # a process glibc ran in secure mode drops the tunable: the restarted one must not restart again
+    restarted = {**without_tunables(), "COLONTEXTURE_HUGE_PAGES_RESTARTED": "1"}
+    assert run_probe(tmp_path, restarted) == ["GLIBC_TUNABLES=", VERSION]
+    # python -c (or standard input) cannot be run again as it was: it runs on as it is
+    assert run_probe(tmp_path, without_tunables(), as_code=True) == ["GLIBC_TUNABLES=", VERSION]
+
+
+def test_command_keeps_a_users_opt_out(tmp_path):
     environ = {**without_tunables(), "GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}
-    result = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, env=environ)
-    assert result.returncode == 0, result.stderr
-    assert result.stdout.splitlines()[0] == "GLIBC_TUNABLES=glibc.malloc.hugetlb=0"
-    assert len(result.stdout.splitlines()) == 2  # started once
+    assert run_probe(tmp_path, environ) == ["GLIBC_TUNABLES=glibc.malloc.hugetlb=0", VERSION]  # started once
+
+
+@NEEDS_HUGE_PAGES
+def test_library_batch_workers_start_with_the_tunable_and_the_users_own(monkeypatch):
+    # a script calling the library's batch (no restarted command above it), with a tunable of its own
+    from ColonTextureLib import batch
+
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.arena_max=8")
+    with batch._cluster([], 1, None) as (client, _, _):
+        seen = list(client.run(lambda: os.environ.get("GLIBC_TUNABLES")).values())
+    assert seen == [f"glibc.malloc.arena_max=8:{memory.HUGE_PAGE_TUNABLE}"]
+    assert os.environ["GLIBC_TUNABLES"] == "glibc.malloc.arena_max=8"  # this process's as it was
 
 
 # an ITK image of 128 MiB, zero-filled by ITK's own malloc'd buffer, and the process's huge pages
