@@ -318,8 +318,7 @@ def in_labels(labels: np.ndarray, chosen, count: int) -> np.ndarray:
 
 def fill_holes(mask: np.ndarray, *, in_place: bool = False) -> np.ndarray:
     """The mask with its enclosed cavities filled: the face-connected parts of the background that do
-    not reach the grid's border (as ITK's ``BinaryFillhole`` with face connectivity, 2-4 x faster;
-    a mask without holes, the usual case, costs one labelling of its background).
+    not reach the grid's border (as ITK's ``BinaryFillhole`` with face connectivity, 2-4 x faster).
 
     ``in_place``: a ``bool`` mask is filled itself and returned (no boolean copy of the grid).
 

@@ -883,8 +883,8 @@ def eulerian_correspondence(
         # what the solve freed on the threads (SuperLU's work arrays) stays in their arenas until given back:
         # 0.9 GB on the real colon at 0.4 mm, which the code grid below would have come on top of
         return_free_memory()
-        if keep_nodes:  # (the handle repair reads the codes next: numbered again at once, in the memory
-            # the solve has just freed; pages freed seconds ago are slower to touch again, 0.1 s here
+        if keep_nodes:  # (the handle repair reads the codes next: numbered again at once, while the pages
+            # just given back are at hand; pages freed seconds ago are slower to touch again, 0.1 s here
             # against 0.5-0.9 s a stage later)
             domain.code  # noqa: B018
         unresolved_node = np.zeros(count, dtype=bool)
