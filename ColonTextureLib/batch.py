@@ -342,6 +342,9 @@ def run_batch(
     """Run every case of a manifest (or folder) and write the summary; returns the case records."""
     try:
         import dask
+        import distributed  # noqa: F401  (its config defaults loaded before some are set below: a
+        # first import inside dask.config.set drops them all when the set ends, so a second batch in
+        # the same Python failed to make its cluster)
     except ImportError as error:
         msg = "batch processing needs Dask: pip install 'colontexture[batch]'"
         raise InputError(msg) from error

@@ -408,6 +408,35 @@ def test_an_unreachable_scheduler_is_named(tube_mask, tmp_path, capsys, monkeypa
     assert len(lines) == 1 and lines[0].startswith("error: cannot reach the Dask scheduler at tcp://127.0.0.1:9")
 
 
+BATCH_TWICE = """
+import sys
+from ColonTextureLib import batch
+from ColonTextureLib.errors import InputError
+batch.SCHEDULER_TIMEOUT_S = 1.0
+for _ in range(2):  # the first batch of a fresh Python, then another
+    try:
+        batch.run_batch(sys.argv[1], sys.argv[2], scheduler="tcp://127.0.0.1:9", progress=False)
+    except InputError as error:
+        print("refused:", str(error).startswith("cannot reach the Dask scheduler at tcp://127.0.0.1:9"))
+import dask
+print(dask.config.get("distributed.comm.timeouts.connect"))
+"""
+
+
+def test_a_second_batch_in_one_python_finds_dasks_settings(tube_mask, tmp_path):
+    # the first batch of a process imports distributed inside its dask.config.set: that must not drop
+    # distributed's own settings (a second batch, or any cluster, then failed with a KeyError)
+    import subprocess
+    import sys
+
+    manifest = tmp_path / "cases.csv"
+    manifest.write_text(f"id,input,mode\na,{tube_mask},mask\n", encoding="utf-8")
+    result = subprocess.run([sys.executable, "-c", BATCH_TWICE, str(manifest), str(tmp_path / "lib")],
+                            capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.splitlines() == ["refused: True"] * 2 + ["30s"]
+
+
 def test_running_out_of_memory_says_how_much_and_what_helps(tube_mask, tmp_path, capsys, monkeypatch):
     import numpy as np
 
