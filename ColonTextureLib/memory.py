@@ -3,10 +3,11 @@
 NumPy asks the kernel for transparent huge pages for its own large arrays (``madvise``). The
 buffers that ITK, VTK and SciPy's SuperLU allocate come from ``malloc``, and glibc asks for huge
 pages only when the process starts with ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1`` (glibc 2.35 and
-later, on a kernel whose huge pages are ``madvise`` or ``always``). The real colon at 0.4 mm
-touches about 5 GB of such fresh memory. In 4 KiB pages the kernel's page faults cost 0.7-0.8 s a
-GB on the 2-core machine; in huge pages they cost 0.15-0.2 s (``benchmarks/core.py``). Which
-blocks are allocated, and when they are freed, is the same either way, so the peak is too.
+later, on a kernel whose huge pages are ``madvise`` or ``always``). A run of the real colon at
+0.4 mm touches about 14 GB of fresh memory over its course (2.5 GB at most at once). On the 2-core
+machine, filling a new 876 MB ``malloc`` block took 0.85 s in 4 KiB pages and 0.19 s in huge pages,
+and the run about 1.5 s less (``benchmarks/core.py --huge-pages on|off``). Which blocks are
+allocated, and when they are freed, is the same either way; the outputs are the same bytes.
 
 glibc reads the tunable only when a process starts. The command line therefore starts itself
 once more with it (:func:`restart_with_huge_pages`), and batch workers are started with it. A
@@ -24,7 +25,7 @@ import os
 import sys
 from collections.abc import Mapping
 
-__all__ = ["HUGE_PAGE_TUNABLE", "huge_page_environment", "restart_with_huge_pages"]
+__all__ = ["HUGE_PAGE_TUNABLE", "huge_page_environment", "restart_with_huge_pages", "without_huge_pages"]
 
 HUGE_PAGE_TUNABLE = "glibc.malloc.hugetlb=1"
 _TUNABLE_NAME = HUGE_PAGE_TUNABLE.split("=")[0]
@@ -54,6 +55,11 @@ def _huge_pages_on_request() -> bool:
     return "[madvise]" in chosen or "[always]" in chosen
 
 
+def _name(entry: str) -> str:
+    """The tunable an entry of ``GLIBC_TUNABLES`` sets (``name=value``)."""
+    return entry.split("=")[0].strip()
+
+
 def huge_page_environment(environ: Mapping[str, str] | None = None) -> dict[str, str] | None:
     """``environ`` with glibc's huge-page tunable added, or None where it would change nothing.
 
@@ -78,13 +84,26 @@ def huge_page_environment(environ: Mapping[str, str] | None = None) -> dict[str,
     """
     environ = dict(os.environ if environ is None else environ)
     tunables = environ.get("GLIBC_TUNABLES", "")
-    named = (entry.split("=")[0].strip() for entry in tunables.split(":"))
-    if _TUNABLE_NAME in named or not sys.platform.startswith("linux"):
+    if _TUNABLE_NAME in map(_name, tunables.split(":")) or not sys.platform.startswith("linux"):
         return None
     version = _glibc_version()
     if version is None or version < _GLIBC_WITH_TUNABLE or not _huge_pages_on_request():
         return None
     environ["GLIBC_TUNABLES"] = f"{tunables}:{HUGE_PAGE_TUNABLE}" if tunables else HUGE_PAGE_TUNABLE
+    return environ
+
+
+def without_huge_pages(environ: Mapping[str, str]) -> dict[str, str]:
+    """``environ`` as a process started without the huge-page tunable sees it (others kept).
+
+    Examples
+    --------
+    >>> without_huge_pages({"GLIBC_TUNABLES": "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"})
+    {'GLIBC_TUNABLES': 'glibc.malloc.arena_max=2'}
+    """
+    environ = dict(environ)
+    kept = [entry for entry in environ.get("GLIBC_TUNABLES", "").split(":") if entry and _name(entry) != _TUNABLE_NAME]
+    environ["GLIBC_TUNABLES"] = ":".join(kept)
     return environ
 
 

@@ -26,17 +26,15 @@ def run_child(code: str, *, python: str | None = None, huge_pages: bool | None =
     on transparent huge pages (:mod:`ColonTextureLib.memory`); default: on for this interpreter,
     off for another (Slicer starts its own process without it).
     """
-    from ColonTextureLib.memory import huge_page_environment
+    from ColonTextureLib.memory import huge_page_environment, without_huge_pages
 
     env = dict(os.environ) if python is None else {**os.environ, "PYTHONPATH": str(REPO)}
     if huge_pages is None:
         huge_pages = python is None
     if huge_pages:
         env = huge_page_environment(env) or env
-    else:  # (the child as a process started without the tunable)
-        env["GLIBC_TUNABLES"] = ":".join(
-            t for t in env.get("GLIBC_TUNABLES", "").split(":") if t and not t.startswith("glibc.malloc.hugetlb")
-        )
+    else:
+        env = without_huge_pages(env)
     command = [python or sys.executable, "-c", code + _REPORT]
     completed = subprocess.run(command, capture_output=True, text=True, cwd=REPO, env=env)
     if completed.returncode != 0:

@@ -27,6 +27,17 @@ def test_tunable_is_added_after_the_users_own():
     assert memory.huge_page_environment({})["GLIBC_TUNABLES"] == memory.HUGE_PAGE_TUNABLE
 
 
+def test_without_huge_pages_drops_only_that_tunable():
+    assert memory.without_huge_pages({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=1", "HOME": "/x"}) == {
+        "GLIBC_TUNABLES": "",
+        "HOME": "/x",
+    }
+    given = {"GLIBC_TUNABLES": "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1:glibc.malloc.tcache_count=0"}
+    assert memory.without_huge_pages(given) == {
+        "GLIBC_TUNABLES": "glibc.malloc.arena_max=2:glibc.malloc.tcache_count=0"
+    }
+
+
 @pytest.mark.parametrize("given", ["glibc.malloc.hugetlb=0", "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1"])
 def test_a_users_own_choice_is_kept(given):
     assert memory.huge_page_environment({"GLIBC_TUNABLES": given}) is None
