@@ -127,15 +127,18 @@ def registerSampleData(*args) -> None:
 class ColonTextureParameterNode:
     """The module's state, saved with the scene.
 
+    Every node field admits None (a node not chosen yet): the wrapper writes each default when it
+    makes the node, and a union without None cannot be written empty.
+
     inputNode - CT volume, label map or colon segmentation.
     segmentId - the colon segment of a segmentation ("": the one named like "colon", else the only one).
     pointsNode - rectum (1st point), caecum (2nd), seeds (further points).
     bakeNormalMap - also bake the normal map (paper 2.2) and shade the model with it.
     """
 
-    inputNode: Union[vtkMRMLScalarVolumeNode, vtkMRMLSegmentationNode]
+    inputNode: Union[vtkMRMLScalarVolumeNode, vtkMRMLSegmentationNode, None]
     segmentId: str = ""
-    pointsNode: vtkMRMLMarkupsFiducialNode
+    pointsNode: Optional[vtkMRMLMarkupsFiducialNode]
     position: Annotated[str, Choice(POSITIONS)] = "supine"
     decimation: Annotated[float, WithinRange(0.0, 0.95)] = 0.75
     interpolationCutoffMm: Annotated[float, WithinRange(0.5, 10.0)] = 2.0
@@ -146,9 +149,9 @@ class ColonTextureParameterNode:
     extendEnds: bool = True
     texture: Annotated[str, Choice(TEXTURES)] = "mucosa"
     bakeNormalMap: bool = False
-    outputModel: vtkMRMLModelNode
-    outputCentreline: vtkMRMLMarkupsCurveNode
-    outputSegmentation: vtkMRMLSegmentationNode
+    outputModel: Optional[vtkMRMLModelNode]
+    outputCentreline: Optional[vtkMRMLMarkupsCurveNode]
+    outputSegmentation: Optional[vtkMRMLSegmentationNode]
 
 
 #
@@ -199,10 +202,7 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.initializeParameterNode()
 
     def exit(self) -> None:
-        if self._parameterNode:
-            self._parameterNode.disconnectGui(self._parameterNodeGuiTag)
-            self._parameterNodeGuiTag = None
-            self.removeObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._checkCanApply)
+        self.setParameterNode(None)
 
     def onSceneStartClose(self, caller, event) -> None:
         self.setParameterNode(None)
@@ -212,7 +212,13 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             self.initializeParameterNode()
 
     def onSceneEndImport(self, caller, event) -> None:
-        """Views made since start-up (a loaded layout) get their shading keeper too."""
+        """A loaded scene's parameter node is read afresh; views made since start-up get their shading keeper.
+
+        The wrapper caches node references when the parameter node is modified, which during an import
+        happens before the loaded nodes' references are resolved: only a new wrapper sees them.
+        """
+        if self.parent.isEntered:
+            self.initializeParameterNode()
         watchThreeDViews()
 
     def initializeParameterNode(self) -> None:
@@ -229,6 +235,8 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self._parameterNode = inputParameterNode
         if self._parameterNode:
             self._parameterNodeGuiTag = self._parameterNode.connectGui(self.ui)
+            if self._parameterNodeGuiTag is None:  # Slicer 5.8 returns no tag: a new wrapper's first GUI is tag 0
+                self._parameterNodeGuiTag = 0
             self.addObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._checkCanApply)
             self._checkCanApply()
 

@@ -18,6 +18,7 @@ slicer = pytest.importorskip("slicer", reason="slicer-core (Slicer's MRML librar
 vtk = pytest.importorskip("vtk")
 
 from conftest import REPO  # noqa: E402
+from slicer_harness import make_scene  # noqa: E402
 from vtk.util import numpy_support  # noqa: E402
 
 from ColonTextureLib import mrml  # noqa: E402
@@ -32,23 +33,7 @@ class Scene:
     """A scene with the application logic and the Volumes, Markups and Segmentations module logics."""
 
     def __init__(self) -> None:
-        self.scene = slicer.vtkMRMLScene()
-        self.app = slicer.vtkSlicerApplicationLogic()
-        self.app.SetMRMLScene(self.scene)
-        self.app.GetColorLogic().SetMRMLScene(self.scene)
-        self.app.GetColorLogic().AddDefaultColorNodes()
-        self.logics = {}
-        for name, kind in (
-            ("Volumes", slicer.vtkSlicerVolumesLogic),
-            ("Markups", slicer.vtkSlicerMarkupsLogic),
-            ("Segmentations", slicer.vtkSlicerSegmentationsModuleLogic),
-            ("Models", slicer.vtkSlicerModelsLogic),
-        ):
-            logic = kind()
-            logic.SetMRMLApplicationLogic(self.app)
-            logic.SetMRMLScene(self.scene)
-            self.app.SetModuleLogic(name, logic)
-            self.logics[name] = logic
+        self.scene, self.app, self.logics = make_scene()
 
 
 def rotation(angle_deg: float, axis) -> np.ndarray:

@@ -1,0 +1,179 @@
+"""``slicer.app`` and the module objects Slicer's C++ side gives a scripted module.
+
+:class:`ScriptedModule` is what ``qSlicerScriptedLoadableModule`` does with a module file: load the
+file as a Python module named after it, make ``<Name>(parent)`` with itself as ``parent``, and on first
+use of the panel make ``<Name>Widget(parent)`` in a ``qSlicerScriptedLoadableModuleWidget`` and call
+its ``setup()``; entering and leaving the module call ``enter()`` and ``exit()``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import sys
+
+import slicer
+
+from .qt import QIcon, QObject, QSettings, QTimer, QVBoxLayout, QWidget, Signal
+
+
+class ModuleManager(QObject):
+    moduleAboutToBeUnloaded = Signal()
+    moduleLoaded = Signal()
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.modules: dict[str, ScriptedModule] = {}
+
+    def module(self, name: str):
+        return self.modules.get(name)
+
+    def modulesNames(self) -> list[str]:
+        return list(self.modules)
+
+
+class ScriptedModuleWidget(QWidget):
+    """``qSlicerScriptedLoadableModuleWidget``: the panel's parent widget, holding the Python widget."""
+
+    def __init__(self, module) -> None:
+        super().__init__(None)
+        self.module = module
+        self.setLayout(QVBoxLayout())
+        self.isEntered = False
+        self._python = None
+
+    def self(self):
+        return self._python
+
+    def setMRMLScene(self, scene) -> None:
+        pass
+
+
+class ScriptedModule(QObject):
+    """``qSlicerScriptedLoadableModule`` for one module file."""
+
+    def __init__(self, path: str, app) -> None:
+        super().__init__()
+        self.path = os.path.abspath(path)
+        self.name = os.path.splitext(os.path.basename(path))[0]
+        self.title = ""
+        self.categories: list[str] = []
+        self.dependencies: list[str] = []
+        self.contributors: list[str] = []
+        self.helpText = ""
+        self.acknowledgementText = ""
+        self.icon = QIcon()
+        self.hidden = False
+        self.index = -1
+        self._app = app
+        self._widget = None
+        self.added_path = None
+        self.python_module = self._load_source()
+        self.instance = getattr(self.python_module, self.name)(self)
+        setattr(slicer.modules, self.name.lower(), self)
+        setattr(slicer.modules, self.name + "Instance", self.instance)
+
+    def _load_source(self):
+        """``qSlicerScriptedUtils::loadSourceAsModule``: the file run as the module ``<Name>``."""
+        folder = os.path.dirname(self.path)
+        if folder not in sys.path:
+            sys.path.append(folder)  # Slicer puts each scripted module's folder on sys.path
+            self.added_path = folder
+        spec = importlib.util.spec_from_file_location(self.name, self.path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[self.name] = module
+        spec.loader.exec_module(module)
+        return module
+
+    def widgetRepresentation(self):
+        if self._widget is None:
+            self._widget = ScriptedModuleWidget(self)
+            widget_class = getattr(self.python_module, self.name + "Widget")
+            self._widget._python = widget_class(self._widget)
+            setattr(slicer.modules, self.name + "Widget", self._widget._python)
+            self._widget._python.setup()
+        return self._widget
+
+    def createNewWidgetRepresentation(self):
+        return self.widgetRepresentation()
+
+    def logic(self):
+        return None
+
+    def isHidden(self) -> bool:
+        return self.hidden
+
+
+class Application(QObject):
+    """The parts of ``qSlicerApplication`` a scripted module reaches through ``slicer.app``."""
+
+    startupCompleted = Signal()
+    layoutChanged = Signal()
+
+    applicationName = "3D Slicer"
+    documentationBaseUrl = "https://slicer.readthedocs.io/en/latest"
+
+    def __init__(self, release: str) -> None:
+        super().__init__()
+        self.release = release
+        self.majorVersion, self.minorVersion = (int(part) for part in release.split(".")[:2])
+        self.applicationVersion = release
+        self._modules = ModuleManager()
+        self._settings = QSettings()
+        self.cursor_overrides = 0
+        self.process_events_hooks: list = []
+        self.process_events_calls = 0
+        self.testing = True
+        self.paused_renders = 0
+
+    def moduleManager(self) -> ModuleManager:
+        return self._modules
+
+    def layoutManager(self):
+        return None  # no views: the module copes, as it does in Slicer started with --no-main-window
+
+    def mainWindow(self):
+        return None
+
+    def topLevelWidgets(self) -> list:
+        return []  # no main window: dialogs have no parent, message boxes only log in testing mode
+
+    def translate(self, context: str, text: str) -> str:
+        return text
+
+    def processEvents(self, *arguments) -> None:
+        """One turn of the event loop: queued timers, then what a test does meanwhile (presses Cancel)."""
+        self.process_events_calls += 1
+        QTimer.run_queued()
+        for hook in list(self.process_events_hooks):
+            hook()
+
+    def testingEnabled(self) -> bool:
+        return self.testing
+
+    def setOverrideCursor(self, cursor) -> None:
+        self.cursor_overrides += 1
+
+    def restoreOverrideCursor(self) -> None:
+        self.cursor_overrides -= 1
+
+    def settings(self) -> QSettings:
+        return self._settings
+
+    def userSettings(self) -> QSettings:
+        return self._settings
+
+    def moduleDocumentationUrl(self, name: str) -> str:
+        return f"{self.documentationBaseUrl}/user_guide/modules/{name.lower()}.html"
+
+    def pauseRender(self) -> None:
+        self.paused_renders += 1
+
+    def resumeRender(self) -> None:
+        self.paused_renders -= 1
+
+    def slicerHome(self) -> str:
+        return os.path.dirname(os.path.dirname(sys.executable))
+
+    def keyboardModifiers(self) -> int:
+        return 0
