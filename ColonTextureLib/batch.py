@@ -210,7 +210,7 @@ def case_request(case: Case):
 def _up_to_date(request, folder: Path) -> bool:
     """Whether ``folder`` holds a complete run of this very request (same input checksum, every option)."""
     from .io import input_sha256
-    from .runner import read_complete_run
+    from .runfolder import read_complete_run
 
     try:
         report = read_complete_run(folder)

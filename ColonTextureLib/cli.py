@@ -536,9 +536,10 @@ def _unfold_ct(args: argparse.Namespace):
 
 
 def _cmd_unfold(args: argparse.Namespace) -> int:
-    from .io import atomic_file, check_output_file
+    from .io import atomic_file
     from .markers import place_markers, read_markers
     from .outputs import dissection
+    from .runfolder import check_output_file
     from .unfold import CT_WINDOW_HU, unfold
 
     targets = [("--png", args.png), *([("--nrrd", args.nrrd)] if args.nrrd is not None else [])]
@@ -585,7 +586,7 @@ def _cmd_unfold(args: argparse.Namespace) -> int:
 def _read_run(folder: Path, *, centreline: bool = False):
     """A complete run folder's surface (and centreline); an incomplete one is refused."""
     from .io import read_polydata
-    from .runner import read_complete_run
+    from .runfolder import read_complete_run
 
     read_complete_run(folder)
     colon = folder / "colon.vtp"
@@ -603,8 +604,8 @@ def _read_run(folder: Path, *, centreline: bool = False):
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
-    from .io import check_output_file
     from .outputs.render import render_png
+    from .runfolder import check_output_file
 
     if not 0.0 <= args.v <= 1.0:
         msg = f"--v must be between 0 and 1, got {args.v}"
@@ -649,8 +650,8 @@ def _run_normal_map(folder: Path):
 
 
 def _cmd_bake(args: argparse.Namespace) -> int:
-    from .outputs.normal_map import bake_run_folder
     from .report import Report
+    from .runner import bake_run_folder
 
     options = _bake_options(args)
     start = time.perf_counter()
@@ -666,7 +667,7 @@ def _cmd_bake(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     from .evaluation.qc import write_qc_report
     from .report import Report
-    from .runner import record_outputs
+    from .runfolder import record_outputs
 
     _read_run(args.dir, centreline=True)
     report = Report.read(args.dir)
@@ -677,9 +678,9 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from .io import check_output_file
     from .markers import MARKER_RADIUS_MM
     from .outputs.export import write_obj
+    from .runfolder import check_output_file
 
     if args.glb is None and args.obj is None:
         msg = "say what to write: --glb FILE and/or --obj FILE"
@@ -764,7 +765,7 @@ def _write_glb_set(args: argparse.Namespace, surface, normals, atlas, atlas_png:
 def _record_outputs(folder: Path, files: dict, *, by: str) -> None:
     """Name files a later command wrote in the run's report (a run folder from before reports named outputs
     is left as it is)."""
-    from .runner import record_outputs
+    from .runfolder import record_outputs
 
     try:
         record_outputs(folder, files, by=by)
@@ -941,11 +942,11 @@ DEMO_FILES = ("ct.nrrd", "colon.png", "colon_two_texture.png", "endoscopic.png")
 def _cmd_demo(args: argparse.Namespace) -> int:
     import SimpleITK as sitk
 
-    from .io import atomic_output_dir
     from .outputs.render import render_png
     from .pipeline import run
     from .request import CaseRequest
-    from .runner import RUN_FILES, prepare_output_folder, previous_outputs, write_run
+    from .runfolder import RUN_FILES, atomic_output_dir, prepare_output_folder, previous_outputs
+    from .runner import write_run
     from .synthetic.ct_phantom import abdomen_phantom
 
     start = time.perf_counter()

@@ -60,6 +60,7 @@ from pathlib import Path
 
 from . import __version__
 from .errors import InputError
+from .files import input_sha256
 
 __all__ = ["REPORT_NAME", "REPORT_VERSION", "InputRecord", "Report", "file_record", "json_default"]
 
@@ -214,8 +215,6 @@ _INPUT_FIELDS = {f.name for f in dataclasses.fields(InputRecord)}
 
 def file_record(path: str | os.PathLike) -> dict:
     """``{"sha256", "bytes"}`` of a file."""
-    from .io import input_sha256
-
     return {"sha256": input_sha256(path), "bytes": Path(path).stat().st_size}
 
 

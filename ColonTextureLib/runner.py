@@ -7,160 +7,28 @@ folder atomically, ``report.json`` last, naming every file it wrote with its che
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 
 import numpy as np
 
 from .errors import CancelledError, InputError
-from .report import REPORT_NAME, Report
+from .files import input_sha256
+from .report import Report
 from .request import CaseRequest
+from .runfolder import (
+    CT_FILES,
+    RUN_FILES,
+    atomic_output_dir,
+    check_targets,
+    folder_lock,
+    prepare_output_folder,
+    previous_outputs,
+    read_complete_run,
+)
 
-__all__ = [
-    "RUN_FILES",
-    "check_targets",
-    "prepare_output_folder",
-    "previous_outputs",
-    "read_complete_run",
-    "record_outputs",
-    "run_to_folder",
-    "write_run",
-]
-
-RUN_FILES = ("colon.vtp", "centreline.vtp", REPORT_NAME)  # every run writes these
-CT_FILES = ("segmentation.nrrd",)
-VERSION_1_FILES = (*RUN_FILES, *CT_FILES)  # what a run wrote before reports named their outputs
-
-
-def check_targets(out_dir: str | os.PathLike, names) -> None:
-    """Refuse to replace anything in ``out_dir`` that this tool did not write.
-
-    A target taken by a folder, or by a file that the folder's ``report.json`` does not name as
-    one of the tool's outputs, stops the run before any work (the user's files stay as they are).
-
-    Raises
-    ------
-    InputError
-        Naming the file or folder in the way.
-    """
-    out_dir = Path(out_dir)
-    if not out_dir.is_dir():
-        return
-    owned = {REPORT_NAME, *previous_outputs(out_dir, check=False)}
-    for name in names:
-        target = out_dir / name
-        if target.is_dir() and not target.is_symlink():
-            msg = f"'{target}' is a folder, where the run would write its {name}; move it or choose another --out"
-            raise InputError(msg)
-        if (target.exists() or target.is_symlink()) and name not in owned:
-            msg = (
-                f"'{target}' exists and was not written by colontexture (no report.json in '{out_dir}' names it); "
-                "move it or choose another --out"
-            )
-            raise InputError(msg)
-
-
-def prepare_output_folder(out_dir: str | os.PathLike, names) -> Path:
-    """Everything checked about ``out_dir`` before a run computes (its absolute path).
-
-    The folder must be writable with names that fit (:func:`~ColonTextureLib.io.check_output_folder`);
-    what killed runs left there is cleaned up (:func:`~ColonTextureLib.io.recover_output_dir`); and
-    no target ``names`` may be taken by something the tool did not write (:func:`check_targets`).
-    """
-    from .io import check_output_folder, recover_output_dir
-
-    out_dir = check_output_folder(out_dir)
-    recover_output_dir(out_dir)
-    check_targets(out_dir, names)
-    return out_dir
-
-
-def previous_outputs(out_dir: str | os.PathLike, *, check: bool = True) -> dict[str, str | None]:
-    """The output set a run in ``out_dir`` recorded: ``{name inside out_dir: sha256 or None}``.
-
-    From ``out_dir/report.json`` (a version-1 report, which named no outputs, owns the files every
-    run then wrote); files written outside ``out_dir`` are not part of it. With ``check`` the
-    recorded checksums are returned (a file changed since is then not the tool's to remove).
-    """
-    out_dir = Path(out_dir)
-    try:
-        report = Report.read(out_dir)
-    except InputError:
-        return {}
-    if report.report_version < 2:
-        return dict.fromkeys(name for name in VERSION_1_FILES if name != REPORT_NAME)
-    owned = {}
-    for name, record in report.outputs.items():
-        relative = Path(name)
-        if relative.is_absolute() or ".." in relative.parts:
-            continue
-        owned[name] = record.get("sha256") if check and isinstance(record, dict) else None
-    return owned
-
-
-SET_WRITERS = ("run", "slicer")  # the commands that write a whole set (later ones only add files)
-
-
-def read_complete_run(folder: str | os.PathLike) -> Report:
-    """The report of a complete run folder; a folder whose set is incomplete reads as absent.
-
-    Complete: ``report.json`` reads, and the set's data files it names (``colon.vtp``,
-    ``centreline.vtp``, ``segmentation.nrrd``, written by ``run`` or the Slicer export; the QC page
-    can be made again) are there with the recorded size and sha256 (``run`` writes ``report.json``
-    last, so a run cut short never names a set it did not finish). Stale staging folders of killed
-    runs are cleaned up (or finished) first, where the folder is writable.
-
-    Raises
-    ------
-    InputError
-        When the folder holds no complete run, saying what is wrong.
-    """
-    from .io import input_sha256, recover_output_dir
-
-    folder = Path(folder)
-    if not (folder / "colon.vtp").is_file():
-        msg = f"'{folder}' has no colon.vtp; give a folder written by 'colontexture run'"
-        raise InputError(msg)
-    recover_output_dir(folder)
-    report = Report.read(folder)
-    own = {  # (none in a version-1 report, or one written by hand with the API: nothing to check against)
-        name: record
-        for name, record in report.outputs.items()
-        if isinstance(record, dict) and record.get("by") in SET_WRITERS and name in VERSION_1_FILES
-    }
-    for name, record in own.items():
-        path = folder / name
-        if not (
-            path.is_file() and path.stat().st_size == record.get("bytes") and input_sha256(path) == record.get("sha256")
-        ):
-            msg = (
-                f"'{folder}' holds an incomplete run: {name} is missing or not the file its report.json names "
-                "(an interrupted or changed run); run 'colontexture run' again"
-            )
-            raise InputError(msg)
-    return report
-
-
-def record_outputs(folder: str | os.PathLike, files: dict, *, by: str) -> Report | None:
-    """Name ``files`` (``{name: path}``) that a later command (``export``, ``report``) wrote in a run
-    folder's ``report.json``; returns the report written.
-
-    Holds the lock a run's install holds (a ``flock`` on the folder), and reads the report under
-    it, so a run installing its set meanwhile is neither mixed with nor undone. A folder without a
-    ``report.json``, or with a version-1 report (which named no outputs), is left as it is (None).
-    """
-    from .io import folder_lock
-
-    folder = Path(folder)
-    if not (folder / REPORT_NAME).is_file():
-        return None
-    with folder_lock(folder):
-        report = Report.read(folder)
-        if report.report_version < 2:
-            return None
-        report = report.with_outputs(files, by=by, base=folder)
-        report.write(folder)
-    return report
+__all__ = ["bake_run_folder", "run_to_folder", "write_run"]
 
 
 def write_run(result, folder: Path, *, report_html: bool = False, extra: dict[str, Path] | None = None) -> Report:
@@ -216,7 +84,6 @@ def run_to_folder(request: CaseRequest, out_dir: str | os.PathLike, *, report_ht
     InputError
         For input the user can fix; nothing is written then.
     """
-    from .io import atomic_output_dir
     from .pipeline import run
 
     if not isinstance(request, CaseRequest):
@@ -239,3 +106,69 @@ def run_to_folder(request: CaseRequest, out_dir: str | os.PathLike, *, report_ht
             msg = "cancelled"
             raise CancelledError(msg)
         return report
+
+
+def _run_lumen(folder: Path, report: Report):
+    """The lumen a run folder's mesh was made from, read again: a CT run's ``segmentation.nrrd``, else
+    the mask file its report names (checked against the recorded sha256), label, ROI and hole filling
+    as the run had them: ``(lumen, geometry, source)``."""
+    from .arrays import fill_holes
+    from .request import load
+
+    request = report.request or {}
+    if report.input.mode == "ct":
+        path = folder / "segmentation.nrrd"
+        label = None
+        if not path.is_file():
+            msg = f"'{folder}' has no segmentation.nrrd, which baking a CT run needs; run 'colontexture run' again"
+            raise InputError(msg)
+    else:
+        path = Path(report.input.path or "")
+        label = request.get("label")
+        if not report.input.path or not path.is_file():
+            msg = (
+                f"the run's input mask '{report.input.path}' is not there any more; bake with "
+                "'colontexture run ... --bake-normal-map' instead"
+            )
+            raise InputError(msg)
+        if report.input.sha256 and input_sha256(path) != report.input.sha256:
+            msg = f"'{path}' changed since the run (its sha256 differs); run 'colontexture run' again"
+            raise InputError(msg)
+    case = load(CaseRequest(str(path), mode="mask", roi=request.get("roi") if report.input.mode != "ct" else None))
+    lumen = case.array != 0 if label is None else case.array == label
+    if (report.parameters or {}).get("fill_holes", True):
+        lumen = fill_holes(lumen)
+    return lumen, case.geometry, f"'{path.name}'"
+
+
+def bake_run_folder(folder: str | os.PathLike, options=None) -> Path:
+    """``colontexture bake DIR``: bake a run folder's normal map into ``DIR/normal_map.png``.
+
+    ``options`` is a :class:`~ColonTextureLib.outputs.normal_map.BakeOptions` (its defaults if None).
+
+    The lumen is read again (:func:`_run_lumen`); ``report.json`` gains ``normal_map`` and names the
+    file among its outputs, under the lock a run's install holds. Returns the PNG's path.
+
+    Raises
+    ------
+    InputError
+        When the folder holds no complete run, the run's input is gone or changed, or the atlas
+        would exceed ``options.max_size``; nothing is written then.
+    """
+    from .io import read_polydata
+    from .outputs.normal_map import NORMAL_MAP_NAME, BakeOptions, atlas_size, bake_for_surface, write_normal_map
+
+    options = options or BakeOptions()
+    folder = Path(folder)
+    report = read_complete_run(folder)
+    check_targets(folder, [NORMAL_MAP_NAME])  # a normal_map.png this tool did not write stays
+    surface = read_polydata(folder / "colon.vtp")
+    atlas_size(surface, options.texel_mm, int(options.max_size))  # refuse before reading anything big
+    lumen, geometry, source = _run_lumen(folder, report)
+    baked = bake_for_surface(surface, lumen, geometry, options, source=source)
+    path = write_normal_map(baked, folder / NORMAL_MAP_NAME)
+    with folder_lock(folder):
+        current = Report.read(folder)
+        current = dataclasses.replace(current, normal_map={**baked.record, "by": "bake"})
+        current.with_outputs({NORMAL_MAP_NAME: path}, by="bake", base=folder).write(folder)
+    return path

@@ -43,7 +43,8 @@ RESULT = {{}}
 
 CHILD_BAKE = """
 import time, json
-from ColonTextureLib.outputs.normal_map import BakeOptions, bake_run_folder
+from ColonTextureLib.outputs.normal_map import BakeOptions
+from ColonTextureLib.runner import bake_run_folder
 start = time.perf_counter()
 bake_run_folder({out!r}, BakeOptions(texel_mm=0.25))
 seconds = time.perf_counter() - start

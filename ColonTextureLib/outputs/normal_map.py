@@ -49,7 +49,6 @@ File
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -71,8 +70,8 @@ __all__ = [
     "BakeOptions",
     "NormalMap",
     "atlas_size",
+    "bake_for_surface",
     "bake_normal_map",
-    "bake_run_folder",
     "decode",
     "encode",
     "mesh_frames",
@@ -798,40 +797,6 @@ def sample_normal_map(
     return world / np.linalg.norm(world, axis=1, keepdims=True)
 
 
-def _run_lumen(folder: Path, report) -> tuple[np.ndarray, ImageGeometry, str]:
-    """The lumen a run folder's mesh was made from, read again: a CT run's ``segmentation.nrrd``, else
-    the mask file its report names (checked against the recorded sha256), label, ROI and hole filling
-    as the run had them."""
-    from ..arrays import fill_holes
-    from ..io import input_sha256
-    from ..request import CaseRequest, load
-
-    request = report.request or {}
-    if report.input.mode == "ct":
-        path = folder / "segmentation.nrrd"
-        label = None
-        if not path.is_file():
-            msg = f"'{folder}' has no segmentation.nrrd, which baking a CT run needs; run 'colontexture run' again"
-            raise InputError(msg)
-    else:
-        path = Path(report.input.path or "")
-        label = request.get("label")
-        if not report.input.path or not path.is_file():
-            msg = (
-                f"the run's input mask '{report.input.path}' is not there any more; bake with "
-                "'colontexture run ... --bake-normal-map' instead"
-            )
-            raise InputError(msg)
-        if report.input.sha256 and input_sha256(path) != report.input.sha256:
-            msg = f"'{path}' changed since the run (its sha256 differs); run 'colontexture run' again"
-            raise InputError(msg)
-    case = load(CaseRequest(str(path), mode="mask", roi=request.get("roi") if report.input.mode != "ct" else None))
-    lumen = case.array != 0 if label is None else case.array == label
-    if (report.parameters or {}).get("fill_holes", True):
-        lumen = fill_holes(lumen)
-    return lumen, case.geometry, f"'{path.name}'"
-
-
 def _crop_to_surface(lumen: np.ndarray, geometry: ImageGeometry, surface: vtk.vtkPolyData, margin_mm: float):
     """The lumen's grid cut down to the mesh's bounding box plus ``margin_mm`` (what the rays can reach)."""
     points = numpy_support.vtk_to_numpy(surface.GetPoints().GetData()).astype(float)
@@ -843,35 +808,10 @@ def _crop_to_surface(lumen: np.ndarray, geometry: ImageGeometry, surface: vtk.vt
     return lumen[window], geometry.crop(lower, upper)
 
 
-def bake_run_folder(folder: str | Path, options: BakeOptions | None = None) -> Path:
-    """``colontexture bake DIR``: bake a run folder's normal map into ``DIR/normal_map.png``.
-
-    The lumen is read again (:func:`_run_lumen`); ``report.json`` gains ``normal_map`` and names the
-    file among its outputs, under the lock a run's install holds. Returns the PNG's path.
-
-    Raises
-    ------
-    InputError
-        When the folder holds no complete run, the run's input is gone or changed, or the atlas
-        would exceed ``options.max_size``; nothing is written then.
-    """
-    from ..io import folder_lock, read_polydata
-    from ..report import Report
-    from ..runner import check_targets, read_complete_run
-
-    options = options or BakeOptions()
-    folder = Path(folder)
-    report = read_complete_run(folder)
-    check_targets(folder, [NORMAL_MAP_NAME])  # a normal_map.png this tool did not write stays
-    surface = read_polydata(folder / "colon.vtp")
-    atlas_size(surface, options.texel_mm, int(options.max_size))  # refuse before reading anything big
-    lumen, geometry, source = _run_lumen(folder, report)
+def bake_for_surface(
+    surface: vtk.vtkPolyData, lumen: np.ndarray, geometry: ImageGeometry, options: BakeOptions, *, source: str
+) -> NormalMap:
+    """Bake ``surface``'s normal map from a whole lumen grid, cut first to what the rays can reach."""
     margin = options.ray_mm + 4.0 * BASE_SMOOTHING_VOXELS * max(geometry.spacing) + 2.0 * max(geometry.spacing)
     lumen, geometry = _crop_to_surface(lumen, geometry, surface, margin)
-    baked = options.bake(surface, lumen, geometry, source=source)
-    path = write_normal_map(baked, folder / NORMAL_MAP_NAME)
-    with folder_lock(folder):
-        current = Report.read(folder)
-        current = dataclasses.replace(current, normal_map={**baked.record, "by": "bake"})
-        current.with_outputs({NORMAL_MAP_NAME: path}, by="bake", base=folder).write(folder)
-    return path
+    return options.bake(surface, lumen, geometry, source=source)

@@ -290,9 +290,8 @@ def test_stale_staging_folders_are_cleaned_or_finished(tube_run, tube_mask, tmp_
     import shutil
     import time
 
-    from ColonTextureLib.io import COMMIT_NAME, LOCK_NAME, STAGING_PREFIX
     from ColonTextureLib.report import Report
-    from ColonTextureLib.runner import read_complete_run
+    from ColonTextureLib.runfolder import COMMIT_NAME, LOCK_NAME, STAGING_PREFIX, read_complete_run
 
     out = tmp_path / "out"
     shutil.copytree(tube_run, out)
@@ -478,8 +477,7 @@ def test_export_and_report_wait_for_a_run_installing_its_set(tube_run, tmp_path)
     import shutil
     import threading
 
-    from ColonTextureLib.io import folder_lock
-    from ColonTextureLib.runner import record_outputs
+    from ColonTextureLib.runfolder import folder_lock, record_outputs
 
     tube_run = shutil.copytree(tube_run, tmp_path / "run")
     before = (tube_run / "report.json").read_bytes()

@@ -22,9 +22,8 @@ from pathlib import Path
 
 import pytest
 
-from ColonTextureLib.io import STAGING_PREFIX
 from ColonTextureLib.report import Report
-from ColonTextureLib.runner import read_complete_run
+from ColonTextureLib.runfolder import STAGING_PREFIX, read_complete_run
 from ColonTextureLib.synthetic import phantoms
 
 EXECUTABLE = Path(sys.executable).parent / "colontexture"
