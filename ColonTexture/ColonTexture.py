@@ -37,6 +37,7 @@ if os.path.isdir(os.path.join(_CHECKOUT, "ColonTextureLib")) and _CHECKOUT not i
     sys.path.append(_CHECKOUT)
 
 from ColonTextureLib.outputs import USER_TEXTURES as TEXTURES  # noqa: E402 - numpy-free choice lists, no VTK
+from ColonTextureLib.parameters import default, gui_range  # noqa: E402 - the one source of defaults and ranges
 from ColonTextureLib.position import POSITIONS  # noqa: E402
 
 #
@@ -140,13 +141,17 @@ class ColonTextureParameterNode:
     segmentId: str = ""
     pointsNode: Optional[vtkMRMLMarkupsFiducialNode]
     position: Annotated[str, Choice(POSITIONS)] = "supine"
-    decimation: Annotated[float, WithinRange(0.0, 0.95)] = 0.75
-    interpolationCutoffMm: Annotated[float, WithinRange(0.5, 10.0)] = 2.0
-    smoothingIterations: Annotated[int, WithinRange(0, 100)] = 20
-    laplaceTolerance: Annotated[float, WithinRange(1e-8, 1e-2)] = 1e-6
-    airThresholdHu: Annotated[float, WithinRange(-1000.0, -300.0)] = -800.0
-    fluidThresholdHu: Annotated[float, WithinRange(50.0, 1500.0)] = 200.0
-    extendEnds: bool = True
+    decimation: Annotated[float, WithinRange(*gui_range("decimation"))] = default("decimation")
+    interpolationCutoffMm: Annotated[float, WithinRange(*gui_range("interpolation_cutoff_mm"))] = default(
+        "interpolation_cutoff_mm"
+    )
+    smoothingIterations: Annotated[int, WithinRange(*gui_range("smoothing_iterations"))] = default(
+        "smoothing_iterations"
+    )
+    laplaceTolerance: Annotated[float, WithinRange(*gui_range("laplace_tolerance"))] = default("laplace_tolerance")
+    airThresholdHu: Annotated[float, WithinRange(*gui_range("air_threshold_hu"))] = default("air_threshold_hu")
+    fluidThresholdHu: Annotated[float, WithinRange(*gui_range("fluid_threshold_hu"))] = default("fluid_threshold_hu")
+    extendEnds: bool = default("extend_ends")
     texture: Annotated[str, Choice(TEXTURES)] = "mucosa"
     bakeNormalMap: bool = False
     outputModel: Optional[vtkMRMLModelNode]
@@ -456,13 +461,13 @@ class ColonTextureLogic(ScriptedLoadableModuleLogic):
         outputSegmentation=None,
         segmentId="",
         position="supine",
-        decimation=0.75,
-        interpolationCutoffMm=2.0,
-        smoothingIterations=20,
-        laplaceTolerance=1e-6,
-        airThresholdHu=-800.0,
-        fluidThresholdHu=200.0,
-        extendEnds=True,
+        decimation=None,
+        interpolationCutoffMm=None,
+        smoothingIterations=None,
+        laplaceTolerance=None,
+        airThresholdHu=None,
+        fluidThresholdHu=None,
+        extendEnds=None,
         texture="mucosa",
         bakeNormalMap=False,
         progress=None,
@@ -474,22 +479,24 @@ class ColonTextureLogic(ScriptedLoadableModuleLogic):
         segmentation), which can be edited and given back as ``inputNode``. ``cancel()`` returning True
         stops the run (``ColonTextureLib.errors.CancelledError``) with nothing added to the scene.
         ``bakeNormalMap`` also bakes the normal map, which the model's shading then uses in the 3D views.
+        A parameter left None takes the library's default (``ColonTextureLib.parameters``).
         Raises ``ColonTextureLib.InputError`` with a one-line message on bad input.
         """
         self.ensureDependencies()  # texturing needs nothing beyond Slicer's packages: installs nothing
         from ColonTextureLib import mrml
-        from ColonTextureLib.pipeline import Parameters
-        from ColonTextureLib.stages.segmentation import SegmentationParameters
+        from ColonTextureLib.parameters import Parameters, SegmentationParameters
 
-        parameters = Parameters(
-            decimation=decimation,
-            interpolation_cutoff_mm=interpolationCutoffMm,
-            smoothing_iterations=smoothingIterations,
-            laplace_tolerance=laplaceTolerance,
-            extend_ends=extendEnds,
-        )
+        given = {
+            "decimation": decimation,
+            "interpolation_cutoff_mm": interpolationCutoffMm,
+            "smoothing_iterations": smoothingIterations,
+            "laplace_tolerance": laplaceTolerance,
+            "extend_ends": extendEnds,
+        }
+        parameters = Parameters(**{name: value for name, value in given.items() if value is not None})
+        given = {"air_threshold_hu": airThresholdHu, "fluid_threshold_hu": fluidThresholdHu}
         segmentationParameters = SegmentationParameters(
-            air_threshold_hu=airThresholdHu, fluid_threshold_hu=fluidThresholdHu
+            **{name: value for name, value in given.items() if value is not None}
         )
         logging.info("ColonTexture: processing %s", inputNode.GetName() if inputNode else None)
         return mrml.texture_colon(

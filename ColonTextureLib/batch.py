@@ -179,9 +179,8 @@ def _boolean(value, name: str) -> bool:
 
 def case_request(case: Case):
     """The :class:`~ColonTextureLib.request.CaseRequest` of a manifest row (what ``colontexture run`` would get)."""
-    from .parameters import Parameters
+    from .parameters import Parameters, SegmentationParameters
     from .request import CaseRequest
-    from .stages.segmentation import SegmentationParameters
 
     pipeline_names = {f.name for f in dataclasses.fields(Parameters)}
     segmentation_names = {f.name for f in dataclasses.fields(SegmentationParameters)}

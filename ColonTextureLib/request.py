@@ -25,10 +25,9 @@ from . import __version__, position
 from .arrays import looks_binary
 from .errors import InputError
 from .geometry import ImageGeometry
-from .parameters import Parameters
+from .parameters import Parameters, SegmentationParameters
 from .progress import Progress
 from .report import InputRecord
-from .stages.segmentation import SegmentationParameters
 
 __all__ = [
     "BYTES_PER_VOXEL",

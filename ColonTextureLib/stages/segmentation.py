@@ -20,7 +20,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import SimpleITK as sitk
@@ -41,57 +41,11 @@ from ..arrays import (
 )
 from ..errors import CancelledError, InputError
 from ..geometry import ImageGeometry, downsample_mask
-from ..parameters import param
+from ..parameters import SegmentationParameters
 from ..position import canonical, gravity_lps
 from ..progress import StageTimer
 
 __all__ = ["SegmentationParameters", "SegmentationResult", "segment_colon", "stable_time_step"]
-
-
-@dataclass
-class SegmentationParameters:
-    """The CT front end's parameters (all recorded in ``report.json``)."""
-
-    air_threshold_hu: float = param(-800.0, "air: smoothed CT at or below this", "HU")
-    fluid_threshold_hu: float = param(200.0, "tagged fluid: smoothed CT at or above this", "HU")
-    fluid_low_hu: float = param(
-        100.0, "tagged fluid grows from voxels above fluid_threshold_hu into connected voxels above this", "HU"
-    )
-    wall_hu: float = param(40.0, "the colon wall's HU, from which a pool's edge is measured", "HU")
-    fluid_edge_fraction: float = param(
-        0.42, "a pool's edge against the wall: this share of the way from wall_hu to the fluid nearby"
-    )
-    air_edge_fraction: float = param(
-        0.5, "the lumen's edge against the wall where air is nearby: this share of the way from wall_hu to that air"
-    )
-    diffusion_iterations: int = param(3, "curvature anisotropic diffusion iterations (0: none)")
-    diffusion_conductance: float = param(1.5, "curvature anisotropic diffusion conductance")
-    interface_gap_mm: float = param(5.0, "thickest air-fluid partial-volume layer the vertical filter merges", "mm")
-    body_threshold_hu: float = param(-500.0, "outside air and body are told apart at this level", "HU")
-    lung_mean_hu: float = param(-930.0, "air components whose mean is above this are lung, not bowel gas", "HU")
-    point_snap_mm: float = param(10.0, "a point outside the lumen candidates snaps to one within this", "mm")
-    fluid_level_fraction: float = param(
-        0.5, "fluid joins the colon when this share of its top surface, or of its contact with colon air, has air above"
-    )
-    bridge_radius_mm: float = param(3.0, "radius of the tube that joins colon parts split by a collapsed segment", "mm")
-    max_bridge_mm: float = param(60.0, "longest gap between colon parts that is bridged", "mm")
-
-    def __post_init__(self) -> None:
-        if not self.air_threshold_hu < self.wall_hu < self.fluid_low_hu <= self.fluid_threshold_hu:
-            msg = "thresholds must satisfy air_threshold_hu < wall_hu < fluid_low_hu <= fluid_threshold_hu"
-            raise InputError(msg)
-        if self.diffusion_iterations < 0 or self.interface_gap_mm < 0 or self.point_snap_mm < 0:
-            msg = "diffusion_iterations, interface_gap_mm and point_snap_mm must be >= 0"
-            raise InputError(msg)
-        if not (0.0 < self.fluid_edge_fraction < 1.0 and 0.0 < self.air_edge_fraction < 1.0):
-            msg = "fluid_edge_fraction and air_edge_fraction must be between 0 and 1"
-            raise InputError(msg)
-        if self.diffusion_conductance <= 0:
-            msg = "diffusion_conductance must be > 0"
-            raise InputError(msg)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 @dataclass

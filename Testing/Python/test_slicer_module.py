@@ -114,6 +114,35 @@ def test_the_panel_opens_with_a_parameter_node_bound_to_its_widgets(app):
     assert ui.textureComboBox.currentText == "checker" and ui.extendEndsCheckBox.checked is False
 
 
+# the panel's numeric fields, their widgets and the library parameters they set
+LIBRARY_FIELDS = {
+    "decimation": ("decimationSlider", "decimation"),
+    "interpolationCutoffMm": ("cutoffSlider", "interpolation_cutoff_mm"),
+    "smoothingIterations": ("smoothingSpinBox", "smoothing_iterations"),
+    "laplaceTolerance": ("toleranceSpinBox", "laplace_tolerance"),
+    "airThresholdHu": ("airThresholdSlider", "air_threshold_hu"),
+    "fluidThresholdHu": ("fluidThresholdSlider", "fluid_threshold_hu"),
+}
+
+
+def test_the_panels_defaults_and_ranges_are_the_librarys(app):
+    from ColonTextureLib.parameters import default, gui_range
+
+    widget = app.open_module("ColonTexture")
+    node = widget._parameterNode
+    for field, (name, library) in LIBRARY_FIELDS.items():
+        control = getattr(widget.ui, name)
+        assert getattr(node, field) == pytest.approx(default(library)), field
+        assert (control.minimum, control.maximum) == pytest.approx(gui_range(library)), field
+        assert control.value == pytest.approx(default(library)), field
+    assert node.extendEnds is default("extend_ends")
+    import inspect
+
+    process = inspect.signature(app.modules["ColonTexture"].python_module.ColonTextureLogic.process).parameters
+    for field in (*LIBRARY_FIELDS, "extendEnds"):
+        assert process[field].default is None, f"the Logic's {field} default is not the library's"
+
+
 def test_every_node_field_writes_none_and_a_node_and_reads_them_back(app):
     widget = app.open_module("ColonTexture")
     node = widget._parameterNode
