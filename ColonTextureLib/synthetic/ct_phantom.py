@@ -186,37 +186,74 @@ def abdomen_phantom(
     origin = direction @ (-(extent - np.asarray(spacing)) / 2.0)
     geometry = ImageGeometry((size[2], size[1], size[0]), spacing, tuple(origin), tuple(direction.reshape(-1)))
     gravity = gravity_lps(position)
-    frame_points, frame_radius = colon_frame_centreline(1.0, 1.0)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(frame_points, axis=0), axis=1))])
-    # haustral folds: indentations every ~28 mm outside the rectum and sigmoid
-    control_arc = np.interp(np.arange(len(COLON_FRAME)), np.linspace(0, len(COLON_FRAME) - 1, len(arc)), arc)
-    haustra = arc > control_arc[9]
-    phase = rng.uniform(0, 2 * np.pi)
-    folds = np.where(haustra, 0.12 * np.clip(np.cos(2 * np.pi * arc / 28.0 + phase), 0, None) ** 4, 0.0)
-    radius = frame_radius * (1.0 - folds)
-    tree = cKDTree(frame_points)
-
-    pool_levels = []
-    for pool in _POOLS[canonical(position)]:
-        lo = np.searchsorted(arc, control_arc[pool.first])
-        hi = np.searchsorted(arc, control_arc[pool.last])
-        along = frame_points[lo:hi] @ gravity
-        # a flat level: the pool's deepest cross-section filled to `depth` of its calibre
-        deepest = int(np.argmax(along + radius[lo:hi]))
-        level = along[deepest] + radius[lo + deepest] * (1 - 2 * pool.depth)
-        pool_levels.append((lo, hi, level))
-
+    frame = _haustral_frame(rng)
+    pool_levels = _pool_levels(frame, gravity, position)
     hu = np.empty(geometry.shape, dtype=np.float32)
     _, ny, nx = geometry.shape
     yy, xx = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
     for z in range(geometry.shape[0]):
         zyx = np.stack([np.full(yy.size, z), yy.ravel(), xx.ravel()], axis=1)
         hu[z] = _tissues(geometry.zyx_to_lps(zyx)).reshape(ny, nx)
-    # colon: voxels near the frame, with partial volume from the distance to the wall and to the fluid level
-    flat, signed, index, normal, points = _tube(geometry, tree, radius)
+    lumen, fluid = _paint_colon(hu, geometry, frame, gravity, pool_levels, collapse)
+    ct = _scan(hu, blur_mm, geometry.spacing_zyx, noise_hu, rng)
+    arc = frame.arc
+    truth = {
+        "kind": "abdomen",
+        "position": canonical(position),
+        "gravity_lps": gravity.tolist(),
+        "closed": False,
+        "lumen_mask": lumen,
+        "fluid_mask": fluid,
+        "centreline_lps": frame.points.tolist(),
+        "radius_mm": frame.radius.tolist(),
+        "rectum_lps": frame.points[int(np.searchsorted(arc, 15.0))].tolist(),
+        "caecum_lps": frame.points[int(np.searchsorted(arc, arc[-1] - 20.0))].tolist(),
+        "seed": seed,
+    }
+    return Phantom(ct, geometry, truth)
+
+
+@dataclass
+class _Frame:
+    """The synthetic colon's centreline: points, arc length, the control points' arc, the radius."""
+
+    points: np.ndarray
+    arc: np.ndarray
+    control_arc: np.ndarray
+    radius: np.ndarray
+
+
+def _haustral_frame(rng) -> _Frame:
+    """The colon frame with haustral folds: indentations every ~28 mm outside the rectum and sigmoid."""
+    frame_points, frame_radius = colon_frame_centreline(1.0, 1.0)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(frame_points, axis=0), axis=1))])
+    control_arc = np.interp(np.arange(len(COLON_FRAME)), np.linspace(0, len(COLON_FRAME) - 1, len(arc)), arc)
+    haustra = arc > control_arc[9]
+    phase = rng.uniform(0, 2 * np.pi)
+    folds = np.where(haustra, 0.12 * np.clip(np.cos(2 * np.pi * arc / 28.0 + phase), 0, None) ** 4, 0.0)
+    return _Frame(frame_points, arc, control_arc, frame_radius * (1.0 - folds))
+
+
+def _pool_levels(frame: _Frame, gravity: np.ndarray, position: str) -> list[tuple[int, int, float]]:
+    """``(first, last sample, level)`` of each pool: its deepest cross-section filled to its depth."""
+    levels = []
+    for pool in _POOLS[canonical(position)]:
+        lo = np.searchsorted(frame.arc, frame.control_arc[pool.first])
+        hi = np.searchsorted(frame.arc, frame.control_arc[pool.last])
+        along = frame.points[lo:hi] @ gravity
+        deepest = int(np.argmax(along + frame.radius[lo:hi]))
+        level = along[deepest] + frame.radius[lo + deepest] * (1 - 2 * pool.depth)
+        levels.append((lo, hi, level))
+    return levels
+
+
+def _paint_colon(hu: np.ndarray, geometry: ImageGeometry, frame: _Frame, gravity, pool_levels, collapse):
+    """The colon into ``hu``: voxels near the frame, with partial volume from the distance to the wall
+    and to the fluid level. Returns the truth ``(lumen, fluid)`` masks (voxel centre inside the wall)."""
+    flat, signed, index, normal, points = _tube(geometry, cKDTree(frame.points), frame.radius)
     if collapse is not None:
         start, length = collapse
-        collapsed = (arc[index] >= start) & (arc[index] <= start + length)
+        collapsed = (frame.arc[index] >= start) & (frame.arc[index] <= start + length)
         flat, signed, index, normal, points = (a[~collapsed] for a in (flat, signed, index, normal, points))
     inside_fraction = np.clip(0.5 - signed / _extent_along(normal, geometry), 0.0, 1.0)
     height = points @ gravity
@@ -230,24 +267,10 @@ def abdomen_phantom(
     tissue = hu.reshape(-1)[flat]
     hu.reshape(-1)[flat] = (tissue * (1.0 - inside_fraction) + content * inside_fraction).astype(np.float32)
     lumen = np.zeros(geometry.shape, dtype=np.uint8)
-    lumen.reshape(-1)[flat[signed < 0]] = 1  # the truth: voxel centre inside the wall
+    lumen.reshape(-1)[flat[signed < 0]] = 1
     fluid = np.zeros(geometry.shape, dtype=np.uint8)
     fluid.reshape(-1)[flat[(signed < 0) & (height > level)]] = 1
-    ct = _scan(hu, blur_mm, geometry.spacing_zyx, noise_hu, rng)
-    truth = {
-        "kind": "abdomen",
-        "position": canonical(position),
-        "gravity_lps": gravity.tolist(),
-        "closed": False,
-        "lumen_mask": lumen,
-        "fluid_mask": fluid,
-        "centreline_lps": frame_points.tolist(),
-        "radius_mm": radius.tolist(),
-        "rectum_lps": frame_points[int(np.searchsorted(arc, 15.0))].tolist(),
-        "caecum_lps": frame_points[int(np.searchsorted(arc, arc[-1] - 20.0))].tolist(),
-        "seed": seed,
-    }
-    return Phantom(ct, geometry, truth)
+    return lumen, fluid
 
 
 @dataclass
@@ -329,9 +352,47 @@ def colon_mask_ct_phantom(
     """
     rng = np.random.default_rng(seed)
     spacing = np.asarray(lumen_geometry.spacing_zyx)
+    mask, lumen_fraction, geometry = _smooth_lumen(lumen, lumen_geometry, margin_mm)
+    shape = mask.shape
+    zyx = np.indices(shape, dtype=np.float32).reshape(3, -1).T
+    lps = geometry.zyx_to_lps(zyx).reshape(*shape, 3).astype(np.float32)
+    del zyx
+    gravity = _tilted_gravity(position, tilt_deg, rng)
+    height = lps @ gravity.astype(np.float32)  # larger is lower (dependent)
+    hu, contrast = _body_and_contrast(lps, mask, spacing, margin_mm, rng)
+    midline = np.asarray(midline_lps, dtype=float)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(midline, axis=0), axis=1))])
+    pools_found = _fluid_pools(mask, lps, height, midline, arc, geometry, pools, rng)
+    content, stool = _lumen_content(mask, lps, height, gravity, geometry, lumen_fraction, pools_found, stool_lumps, rng)
+    del lps, height
+    hu = hu * (1.0 - lumen_fraction) + content * lumen_fraction
+    del content, lumen_fraction
+    ct = _scan(hu, blur_fwhm_mm / 2.3548, spacing, noise_hu, rng)
+    truth = {
+        "kind": "colon-mask-ct",
+        "position": canonical(position),
+        "gravity_lps": gravity.tolist(),
+        "closed": False,
+        "lumen_mask": mask.astype(np.uint8),
+        "fluid_mask": ((pools_found.labels > 0) | stool).astype(np.uint8),
+        "pool_labels": pools_found.labels,
+        "contrast_mask": contrast.astype(np.uint8),
+        "pools": pools_found.records,
+        "rectum_lps": midline[int(np.searchsorted(arc, 15.0))].tolist(),
+        "caecum_lps": midline[int(np.searchsorted(arc, arc[-1] - 20.0))].tolist(),
+        "seed": seed,
+        "noise_hu": noise_hu,
+        "blur_fwhm_mm": blur_fwhm_mm,
+    }
+    return Phantom(ct, geometry, truth)
+
+
+def _smooth_lumen(lumen: np.ndarray, lumen_geometry: ImageGeometry, margin_mm: float):
+    """A smooth wall: the mask's staircase blurred (1 mm) is the occupancy, its half level the truth,
+    and the partial volume of a voxel rises with the occupancy across about one voxel.
+    ``(mask, lumen fraction, the grid widened by margin_mm)``."""
+    spacing = np.asarray(lumen_geometry.spacing_zyx)
     pad = np.ceil(margin_mm / spacing).astype(int)
-    # a smooth wall: the mask's staircase blurred (1 mm) is the occupancy, its half level the truth,
-    # and the partial volume of a voxel rises with the occupancy across about one voxel
     occupancy = ndimage.gaussian_filter(
         np.pad(np.asarray(lumen) != 0, [(p, p) for p in pad]).astype(np.float32),
         sigma=[1.0 / s for s in spacing],
@@ -340,21 +401,27 @@ def colon_mask_ct_phantom(
     mask = occupancy > 0.5
     lumen_fraction = np.clip(0.5 + (occupancy - 0.5) * 2.5, 0.0, 1.0)
     del occupancy
-    geometry = lumen_geometry.crop(-pad, np.asarray(lumen.shape) + pad)
-    shape = mask.shape
-    zyx = np.indices(shape, dtype=np.float32).reshape(3, -1).T
-    lps = geometry.zyx_to_lps(zyx).reshape(*shape, 3).astype(np.float32)
-    del zyx
-    # true gravity: the nominal one tilted about a random axis normal to it
+    return mask, lumen_fraction, lumen_geometry.crop(-pad, np.asarray(lumen.shape) + pad)
+
+
+def _tilted_gravity(position: str, tilt_deg: float, rng) -> np.ndarray:
+    """True gravity: the nominal position's tilted by ``tilt_deg`` about a random axis normal to it."""
     nominal = gravity_lps(position)
     axis = np.cross(nominal, rng.normal(size=3))
     axis /= np.linalg.norm(axis)
     angle = np.radians(tilt_deg)
-    gravity = nominal * np.cos(angle) + np.cross(axis, nominal) * np.sin(angle)
-    height = lps @ gravity.astype(np.float32)  # larger is lower (dependent)
+    return nominal * np.cos(angle) + np.cross(axis, nominal) * np.sin(angle)
 
-    # body: a rounded box (superellipse, power 6) round the colon along z, wide enough that the
-    # whole colon lies in its soft tissue; fat under the skin
+
+def _body_and_contrast(lps: np.ndarray, mask: np.ndarray, spacing, margin_mm: float, rng):
+    """The body's HU round the colon, and the contrast structures placed in it: ``(hu, contrast)``.
+
+    The body is a rounded box (superellipse, power 6) round the colon along z, wide enough that the
+    whole colon lies in its soft tissue, with fat under the skin. Contrast structures (kidneys, a
+    bladder, a vessel along z, a vertebral column behind the colon) stay at least 4 mm from the
+    lumen, so they never touch it.
+    """
+    shape = mask.shape
     centre = lps[mask].mean(axis=0)
     semi = 0.5 * (np.ptp(lps[mask], axis=0)[:2]) + margin_mm * 0.8
 
@@ -366,11 +433,9 @@ def colon_mask_ct_phantom(
     hu = np.full(shape, HU["air"], dtype=np.float32)
     hu[radial <= 1.0] = HU["fat"]
     hu[radial <= 0.85] = HU["soft"]
-    # contrast structures away from the lumen (>= 4 mm), so they never touch it
     clearance = ndimage.distance_transform_edt(~mask, sampling=spacing) >= 4.0
     contrast = np.zeros(shape, dtype=bool)
     low, high = lps[mask].min(axis=0), lps[mask].max(axis=0)
-
     allowed = clearance & (radial <= 0.85)
     free = np.argwhere(clearance & (radial <= 0.7))
     del clearance, radial
@@ -385,22 +450,34 @@ def colon_mask_ct_phantom(
     for kind, size_mm in organs:  # centred on a random free point, clipped by the clearance
         point = lps[tuple(free[rng.integers(len(free))])]
         place(kind, (((lps - point) / np.asarray(size_mm)) ** 2).sum(axis=-1) <= 1.0)
-    # a vessel running along z, and a vertebral column behind (posterior to) the colon
     vessel_x, vessel_y = mid[0] + rng.uniform(-20, 20), mid[1] + rng.uniform(-10, 10)
     place("vessel", np.hypot(lps[..., 0] - vessel_x, lps[..., 1] - vessel_y) <= 8.0)
     place("bone", np.hypot((lps[..., 0] - mid[0]) / 20.0, (lps[..., 1] - high[1] - 5.0) / 18.0) <= 1.0)
+    return hu, contrast
 
-    # fluid pools along the midline
-    midline = np.asarray(midline_lps, dtype=float)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(midline, axis=0), axis=1))])
+
+@dataclass
+class _Pools:
+    """The fluid pools of the mask-based phantom: a label grid, a record and a level (height) each."""
+
+    labels: np.ndarray
+    records: list
+    levels: list
+    distance_to_wall: np.ndarray
+
+
+_POOL_KINDS = ("rectum", "caecum", "thin", "thin", "weak", "drowned", "ordinary", "ordinary", "ordinary")
+
+
+def _fluid_pools(mask, lps, height, midline, arc, geometry: ImageGeometry, pools: int, rng) -> _Pools:
+    """Fluid pools along the midline, each the connected lumen below a flat level (at most 60 mL)."""
+    spacing = np.asarray(geometry.spacing_zyx)
     distance_to_wall = ndimage.distance_transform_edt(mask, sampling=spacing)
-    kinds = ["rectum", "caecum", "thin", "thin", "weak", "drowned", "ordinary", "ordinary", "ordinary"]
+    kinds = list(_POOL_KINDS)
     kinds = (kinds * (pools // len(kinds) + 1))[:pools]
-    fluid_labels = np.zeros(shape, dtype=np.int16)
-    records, levels = [], []
-    tree = cKDTree(midline)
+    found = _Pools(np.zeros(mask.shape, dtype=np.int16), [], [], distance_to_wall)
     lumen_points = np.argwhere(mask)
-    near_index = tree.query(lps[mask], workers=-1)[1]
+    near_index = cKDTree(midline).query(lps[mask], workers=-1)[1]
     for k, kind in enumerate(kinds):
         where = {"rectum": 0.02, "caecum": 0.97}.get(kind, rng.uniform(0.08, 0.92))
         target = int(np.searchsorted(arc, where * arc[-1]))
@@ -409,48 +486,58 @@ def colon_mask_ct_phantom(
         if not stretch.any():
             continue
         candidates = lumen_points[stretch]
-        candidates = candidates[fluid_labels[tuple(candidates.T)] == 0]  # not in an earlier pool
+        candidates = candidates[found.labels[tuple(candidates.T)] == 0]  # not in an earlier pool
         if not len(candidates):
             continue
-        deepest = candidates[np.argmax(height[tuple(candidates.T)])]
-        lowest = float(height[tuple(deepest)])
-        depth = {
-            "thin": rng.uniform(2.0, 3.0),
-            "drowned": 60.0,
-            "rectum": rng.uniform(6.0, 12.0),
-            "caecum": rng.uniform(8.0, 15.0),
-        }.get(kind, rng.uniform(5.0, 14.0))
-        tagging = rng.uniform(200.0, 300.0) if kind in ("weak", "thin") or rng.random() < 0.3 else rng.uniform(400, 800)
-        # the connected lumen below the level, bounded (no more than 60 mL: a stretch, not the colon)
-        for _ in range(10):
-            below = mask & (height >= lowest - depth) & (fluid_labels == 0)
-            labels, _ = ndimage.label(below)
-            pool = labels == labels[tuple(deepest)]
-            volume_ml = pool.sum() * geometry.voxel_volume_mm3 / 1000.0
-            if volume_ml <= 60.0:
-                break
-            depth *= 0.7
-        if not pool.any() or volume_ml > 60.0:
-            continue
-        fluid_labels[pool] = k + 1
-        records.append(
-            {"label": k + 1, "kind": kind, "volume_ml": round(float(volume_ml), 2), "tagging_hu": round(tagging, 1)}
-        )
-        levels.append(lowest - depth)
-    # what fills the lumen: air, and each pool's fluid mixed with the air above its level by how
-    # much of the voxel lies below it
+        _add_pool(found, k + 1, kind, candidates, mask, height, geometry, rng)
+    return found
+
+
+def _add_pool(found: _Pools, label: int, kind: str, candidates, mask, height, geometry: ImageGeometry, rng) -> None:
+    """One pool of ``kind`` filled from the lowest of ``candidates`` up to its depth (shallower if too big)."""
+    deepest = candidates[np.argmax(height[tuple(candidates.T)])]
+    lowest = float(height[tuple(deepest)])
+    depth = {
+        "thin": rng.uniform(2.0, 3.0),
+        "drowned": 60.0,
+        "rectum": rng.uniform(6.0, 12.0),
+        "caecum": rng.uniform(8.0, 15.0),
+    }.get(kind, rng.uniform(5.0, 14.0))
+    tagging = rng.uniform(200.0, 300.0) if kind in ("weak", "thin") or rng.random() < 0.3 else rng.uniform(400, 800)
+    # the connected lumen below the level, bounded (no more than 60 mL: a stretch, not the colon)
+    for _ in range(10):
+        below = mask & (height >= lowest - depth) & (found.labels == 0)
+        labels, _ = ndimage.label(below)
+        pool = labels == labels[tuple(deepest)]
+        volume_ml = pool.sum() * geometry.voxel_volume_mm3 / 1000.0
+        if volume_ml <= 60.0:
+            break
+        depth *= 0.7
+    if not pool.any() or volume_ml > 60.0:
+        return
+    found.labels[pool] = label
+    found.records.append(
+        {"label": label, "kind": kind, "volume_ml": round(float(volume_ml), 2), "tagging_hu": round(tagging, 1)}
+    )
+    found.levels.append(lowest - depth)
+
+
+def _lumen_content(mask, lps, height, gravity, geometry, lumen_fraction, pools: _Pools, stool_lumps: int, rng):
+    """What fills the lumen, ``(content HU, stool mask)``: air, each pool's fluid mixed with the air
+    above its level by how much of the voxel lies below it, and tagged stool lumps on the wall."""
+    shape = mask.shape
+    spacing = np.asarray(geometry.spacing_zyx)
     content = np.full(shape, HU["air"], dtype=np.float32)
     texture = _smooth_field(rng, shape, spacing, 4.0)
     across_level = float(_extent_along(gravity[None, :], geometry)[0])
-    for record, level in zip(records, levels):
-        pool = fluid_labels == record["label"]
-        zone = ndimage.binary_dilation(pool, iterations=2) & (lumen_fraction > 0) & ((fluid_labels == 0) | pool)
+    for record, level in zip(pools.records, pools.levels):
+        pool = pools.labels == record["label"]
+        zone = ndimage.binary_dilation(pool, iterations=2) & (lumen_fraction > 0) & ((pools.labels == 0) | pool)
         below = np.clip(0.5 + (height[zone] - level) / across_level, 0.0, 1.0)
         fluid_hu = record["tagging_hu"] * (1.0 + 0.15 * texture[zone])
         content[zone] = HU["air"] * (1.0 - below) + fluid_hu * below
-    del height, texture
-    # tagged stool lumps on the dependent wall: small blobs in the lumen, tagged
-    wall = np.argwhere(mask & (distance_to_wall < 2.0) & (fluid_labels == 0))
+    del texture
+    wall = np.argwhere(mask & (pools.distance_to_wall < 2.0) & (pools.labels == 0))
     stool = np.zeros(shape, dtype=bool)
     for _ in range(stool_lumps):
         if not len(wall):
@@ -459,24 +546,4 @@ def colon_mask_ct_phantom(
         blob = (((lps - point) / rng.uniform(2.0, 4.0)) ** 2).sum(axis=-1) <= 1.0
         stool |= blob & mask
     content[stool] = rng.uniform(300.0, 600.0)
-    del lps
-    hu = hu * (1.0 - lumen_fraction) + content * lumen_fraction
-    del content, lumen_fraction
-    ct = _scan(hu, blur_fwhm_mm / 2.3548, spacing, noise_hu, rng)
-    truth = {
-        "kind": "colon-mask-ct",
-        "position": canonical(position),
-        "gravity_lps": gravity.tolist(),
-        "closed": False,
-        "lumen_mask": mask.astype(np.uint8),
-        "fluid_mask": ((fluid_labels > 0) | stool).astype(np.uint8),
-        "pool_labels": fluid_labels,
-        "contrast_mask": contrast.astype(np.uint8),
-        "pools": records,
-        "rectum_lps": midline[int(np.searchsorted(arc, 15.0))].tolist(),
-        "caecum_lps": midline[int(np.searchsorted(arc, arc[-1] - 20.0))].tolist(),
-        "seed": seed,
-        "noise_hu": noise_hu,
-        "blur_fwhm_mm": blur_fwhm_mm,
-    }
-    return Phantom(ct, geometry, truth)
+    return content, stool

@@ -20,6 +20,7 @@ __all__ = [
     "Phantom",
     "colon_frame_phantom",
     "curve_tube_mask",
+    "grid_around",
     "torus_phantom",
     "tube_centreline",
     "tube_phantom",
@@ -50,7 +51,7 @@ class Phantom:
     truth: dict = field(default_factory=dict)
 
 
-def _grid_around(points: np.ndarray, pad_mm: float, spacing, direction=None) -> ImageGeometry:
+def grid_around(points: np.ndarray, pad_mm: float, spacing, direction=None) -> ImageGeometry:
     """Axis-aligned grid (in the image frame) that covers ``points`` plus ``pad_mm``."""
     spacing = np.asarray(spacing, dtype=float)
     direction = np.eye(3) if direction is None else np.asarray(direction, dtype=float).reshape(3, 3)
@@ -182,7 +183,7 @@ def torus_phantom(
             for sz in (-tube_radius_mm, tube_radius_mm)
         ]
     )
-    geometry = _grid_around(corners, margin_mm, spacing, direction)
+    geometry = grid_around(corners, margin_mm, spacing, direction)
     mask = np.zeros(geometry.shape, dtype=np.uint8)
     for z in range(geometry.shape[0]):
         p = _voxel_centres(geometry, z) - centre
@@ -277,7 +278,7 @@ def tube_phantom(
     """
     points, radius = tube_centreline(radius_range_mm=radius_range_mm, **curve)
     points = points + np.asarray(centre_lps, dtype=float)
-    geometry = _grid_around(points, float(radius.max()) + margin_mm, spacing, direction)
+    geometry = grid_around(points, float(radius.max()) + margin_mm, spacing, direction)
     return _open_tube(points, radius, geometry, "tube")
 
 
@@ -391,7 +392,7 @@ def colon_frame_phantom(
     0.8 x 0.8 x 0.7 mm, the size of an insufflated CT colonography colon; the benchmarks use it.
     """
     points, radius = colon_frame_centreline(scale, radius_scale)
-    geometry = _grid_around(points, float(radius.max()) + margin_mm, spacing)
+    geometry = grid_around(points, float(radius.max()) + margin_mm, spacing)
     return _open_tube(points, radius, geometry, "colon-frame")
 
 
@@ -452,7 +453,7 @@ def touching_limbs_phantom(
     swell = 1.0 / (1.0 + np.exp(-(height - patch_mm[0]) / edge)) / (1.0 + np.exp((height - patch_mm[1]) / edge))
     swell[first.shape[0] : first.shape[0] + bend.shape[0]] = 0.0
     radius = radius_mm + bulge_mm * swell
-    geometry = _grid_around(points, float(radius.max()) + margin_mm, spacing)
+    geometry = grid_around(points, float(radius.max()) + margin_mm, spacing)
     overlap = 2.0 * (radius_mm + bulge_mm) - limb_gap_mm
     return _open_tube(
         points, radius, geometry, "touching-limbs", limb_gap_mm=limb_gap_mm, patch_mm=list(patch_mm), overlap_mm=overlap
@@ -484,5 +485,5 @@ def haustra_phantom(
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
     phase = np.mod(arc, fold_period_mm) / fold_period_mm
     radius = radius * (1.0 - fold_depth * np.exp(-0.5 * ((phase - 0.5) / fold_width) ** 2))
-    geometry = _grid_around(points, float(radius.max()) + margin_mm, spacing)
+    geometry = grid_around(points, float(radius.max()) + margin_mm, spacing)
     return _open_tube(points, radius, geometry, "haustra", fold_depth=fold_depth, fold_period_mm=fold_period_mm)

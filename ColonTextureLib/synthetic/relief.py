@@ -17,7 +17,7 @@ import numpy as np
 
 from ..arrays import wrap
 from ..geometry import ImageGeometry
-from .phantoms import Phantom, _grid_around
+from .phantoms import Phantom, grid_around
 
 __all__ = ["Bump", "bumpy_torus_phantom", "bumpy_tube_phantom", "random_bumps", "relief_normals"]
 
@@ -183,7 +183,7 @@ def bumpy_tube_phantom(
     bumps = random_bumps(12, length_mm) if bumps is None else list(bumps)
     extent = radius_mm + max([0.0, *(-b.height_mm for b in bumps)])
     corners = np.array([[sx, sy, sz] for sx in (-extent, extent) for sy in (-extent, extent) for sz in (0, length_mm)])
-    geometry = _grid_around(corners, margin_mm, spacing)
+    geometry = grid_around(corners, margin_mm, spacing)
     truth = {
         "kind": "bumpy-tube",
         "closed": False,
@@ -234,7 +234,7 @@ def bumpy_torus_phantom(
     corners = np.array(
         [[sx, sy, sz] for sx in (-extent, extent) for sy in (-extent, extent) for sz in (-height, height)]
     )
-    geometry = _grid_around(corners, margin_mm, spacing)
+    geometry = grid_around(corners, margin_mm, spacing)
     truth = {
         "kind": "bumpy-torus",
         "closed": True,

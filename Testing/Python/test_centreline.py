@@ -136,7 +136,7 @@ def test_recentre_moves_a_path_cutting_a_turn_onto_the_medial_axis():
     from ColonTextureLib.synthetic import phantoms
 
     curve = _half_turn(9.5, 30.0)
-    geometry = phantoms._grid_around(curve, 10.0, (0.7, 0.7, 1.0))
+    geometry = phantoms.grid_around(curve, 10.0, (0.7, 0.7, 1.0))
     mask = phantoms.curve_tube_mask(curve, np.full(len(curve), 8.0), geometry)
     distance = cl.distance_map(mask, geometry)
     path = curve[::20].copy()
