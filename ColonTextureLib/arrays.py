@@ -70,7 +70,7 @@ def flat_nonzero(mask: np.ndarray) -> np.ndarray:
     """``np.flatnonzero(mask)`` of a grid of any type, by boolean chunks.
 
     NumPy finds the nonzero elements of a ``bool`` array several times faster than of ``uint8``
-    ones (0.06 s against 0.45 s on a 219 M-voxel colon box), so other types are compared with 0
+    ones, so other types are compared with 0
     a chunk at a time: the boolean speed without a boolean copy of the grid.
 
     Examples
@@ -91,8 +91,8 @@ def unique(
 ):
     """``np.unique`` of a flattened array, by one sort.
 
-    NumPy 2.4's ``np.unique`` takes 50-100x longer than a sort on millions of distinct integers (6 M
-    int64 keys: 7 s against 0.08 s here); this gives the same sorted values, and ``return_index``
+    NumPy 2.4's ``np.unique`` takes far longer than a sort on millions of distinct integers; this
+    gives the same sorted values, and ``return_index``
     (first occurrence), ``return_inverse`` and ``return_counts`` as ``np.unique`` does.
 
     Examples
@@ -229,8 +229,8 @@ def label_components(mask: np.ndarray) -> tuple[np.ndarray, int]:
     """Face-connected components of ``mask``: ``uint32`` labels ``1 .. count`` and ``count``.
 
     The components are numbered as ``scipy.ndimage.label`` numbers them (by their first voxel in
-    C order; the labels are equal voxel for voxel), by ITK's multi-threaded run-length filter:
-    on a 835 x 435 x 603 colon mask 0.5 s against ndimage's 0.9-2.8 s.
+    C order; the labels are equal voxel for voxel), by ITK's multi-threaded run-length filter,
+    faster than ndimage's on a colon-sized mask.
 
     Examples
     --------
@@ -258,9 +258,8 @@ def component_counts(mask: np.ndarray, *, foreground: bool = True, background: b
     counted, 0).
 
     ITK's run-length ``BinaryImageToLabelMap`` holds each part as its runs along x, and the two
-    counts run side by side on one image (SimpleITK releases the GIL): on the 219 M-voxel box of
-    the real colon at 0.4 mm 0.25-0.3 s for both, against 0.5-0.9 s for one
-    :func:`label_components`, whose uint32 grid is 0.9 GB of fresh memory. The counts equal
+    counts run side by side on one image (SimpleITK releases the GIL), in less time than one
+    :func:`label_components`, whose uint32 grid is four bytes of fresh memory a voxel. The counts equal
     :func:`label_components`' (tested), so a mask of one part needs no labelling at all.
 
     Examples
@@ -430,7 +429,7 @@ def return_free_memory() -> None:
     """Give the memory freed by worker threads back to the system (glibc's ``malloc_trim``; elsewhere nothing).
 
     glibc keeps each thread's freed blocks in that thread's arena: after the Laplace threads' row
-    blocks are freed, 0.5-0.7 GB stayed resident through the later stages of an 8M-voxel lumen.
+    blocks are freed, they would stay resident through the later stages of a run.
     """
     if _MALLOC_TRIM is not None:
         _MALLOC_TRIM(0)
@@ -487,9 +486,9 @@ THREADED_FILL_ELEMENTS = 1 << 26  # from this size on, a new array is filled on 
 def full(size: int, value, dtype) -> np.ndarray:
     """``np.full(size, value, dtype)``, a large array filled by the worker threads, a chunk each.
 
-    The kernel hands a new array its pages as it is first written, and on the 2-core machines
-    measured that is most of the time of filling a box-sized grid: 0.9 GB of int32 (the Laplace
-    domain's codes of the colon at 0.4 mm) took 0.56-0.6 s by one thread, 0.18-0.24 s by two.
+    The kernel hands a new array its pages as it is first written, and that is most of the time of
+    filling a box-sized grid (the Laplace domain's codes): two threads fill it in well under half
+    the time of one.
 
     Examples
     --------

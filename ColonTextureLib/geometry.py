@@ -166,8 +166,8 @@ def block_counts(mask: np.ndarray) -> np.ndarray:
     """The nonzero voxels of each 2 x 2 x 2 block of ``mask`` (``uint8``, 0-8; zero-extended on odd axes).
 
     Block ``k`` covers voxels ``2 k`` and ``2 k + 1`` on every axis. Pairwise sums along x, then y,
-    then z, in arrays of half the size and smaller: no grid-sized copy of the mask (a 219 M-voxel
-    box's boolean copy and its padded copy took 0.4-0.7 s to allocate and fill).
+    then z, in arrays of half the size and smaller: no grid-sized copy of the mask (allocating and
+    filling a boolean and a padded copy of a large box costs more than the sums).
 
     Examples
     --------
@@ -227,8 +227,8 @@ def downsample_mask(
     shape = [n + (-n % factor) for n in inside.shape]
     padded = np.zeros(shape, dtype=bool)
     padded[: inside.shape[0], : inside.shape[1], : inside.shape[2]] = inside
-    # the block counts by strided sums along one axis at a time: NumPy 1.26 (Slicer 5.8) takes 9 s for
-    # one 3-axis reduction of a 57 M-voxel reshaped view, these take 0.03 s (the same integers)
+    # the block counts by strided sums along one axis at a time: NumPy 1.26 (Slicer 5.8) reduces a
+    # large reshaped view over three axes at once hundreds of times slower (the same integers)
     count = padded.view(np.uint8) if factor**3 < 256 else padded.astype(np.uint16)
     for axis in range(3):
         count = sum(count[(slice(None),) * axis + (slice(k, None, factor),)] for k in range(factor))

@@ -3,11 +3,11 @@
 NumPy asks the kernel for transparent huge pages for its own large arrays (``madvise``). The
 buffers that ITK, VTK and SciPy's SuperLU allocate come from ``malloc``, and glibc asks for huge
 pages only when the process starts with ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1`` (glibc 2.35 and
-later, on a kernel whose huge pages are ``madvise`` or ``always``). A run of the real colon at
-0.4 mm touches about 14 GB of fresh memory over its course (2.5 GB at most at once). On the 2-core
-machine, filling a new 876 MB ``malloc`` block took 0.85 s in 4 KiB pages and 0.19 s in huge pages,
-and the run about 1.5 s less (``benchmarks/core.py --huge-pages on|off``). Which blocks are
-allocated, and when they are freed, is the same either way; the outputs are the same bytes.
+later, on a kernel whose huge pages are ``madvise`` or ``always``). A large run touches many times
+its peak in fresh memory over its course, and the kernel hands fresh memory over several times
+faster in huge pages than in 4 KiB ones (the measurements are ``benchmarks/core.py --huge-pages
+on|off``, quoted on the performance page). Which blocks are allocated, and when they are freed, is
+the same either way; the outputs are the same bytes.
 
 glibc reads the tunable only when a process starts. The command line therefore starts itself
 once more with it (:func:`restart_with_huge_pages`), and batch workers are started with it. A

@@ -21,32 +21,18 @@ Examples
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import os
-import sys
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import vtk
 from scipy.spatial import cKDTree
 
-from .arrays import (
-    Threads,
-    add_point_array,
-    border_has_zero,
-    boundary_voxels,
-    component_counts,
-    crop,
-    fill_holes,
-    flat_nonzero,
-    label_components,
-    nearest_voxel_within,
-    polydata_points,
-    polydata_triangles,
-    worker_threads,
-)
+from . import fielddata
+from .arrays import Threads, add_point_array, polydata_points, polydata_triangles, worker_threads
+from .compat import VTK_RELEASES_GIL
+from .concurrency import Background
 from .errors import CancelledError, InputError
 from .evaluation import quality as quality_stage
 from .geometry import ImageGeometry, downsample_mask
@@ -57,6 +43,7 @@ from .report import Report
 from .request import CaseRequest, LoadedCase, load
 from .stages import centreline as centreline_stage
 from .stages import correspondence as correspondence_stage
+from .stages import prepare as prepare_stage
 from .stages import repair as repair_stage
 from .stages import surface as surface_stage
 from .stages import tcoords as tcoords_stage
@@ -67,9 +54,9 @@ __all__ = ["CT_STAGES", "STAGES", "CaseRequest", "Parameters", "Result", "run", 
 
 STAGES = ("prepare", "centreline", "laplace", "correspondence", "handles", "surface", "texture", "repair", "quality")
 CT_STAGES = ("segment", *STAGES)
-CROP_MARGIN_VOXELS = 3  # empty voxels kept round the lumen (the Laplace boundary layer needs one)
 AUTO_COARSE_CENTRELINE_VOXELS = 3_000_000  # above this, the centreline is traced on a grid twice as coarse
 AUTO_COARSE_SURFACE_VOXELS = 3_000_000  # above this, the surface is contoured on a grid twice as coarse
+_Background = Background  # (the name the tests of the background mesh read)
 
 
 @dataclass
@@ -258,16 +245,6 @@ def texture_ct(
 
 
 @dataclass
-class _Prepared:
-    lumen: np.ndarray  # the kept component, cropped, holes filled (uint8)
-    geometry: ImageGeometry  # its grid
-    voxels: dict  # given endpoints: name -> voxel on the cropped grid
-    endpoints: dict  # the report's endpoints section
-    components: dict  # the report's components section
-    warnings: list = field(default_factory=list)  # what looked wrong about the mask (report.json: warnings)
-
-
-@dataclass
 class _Traced:
     centreline: centreline_stage.Centreline
     grid_factor: int
@@ -280,7 +257,7 @@ class _Traced:
 
 @dataclass
 class _Textured:
-    prepared: _Prepared
+    prepared: prepare_stage.Prepared
     surface: vtk.vtkPolyData
     traced: _Traced
     counts: dict
@@ -296,128 +273,211 @@ class _Textured:
         return self.traced.centreline
 
 
-def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseRequest, timer: StageTimer) -> _Textured:
-    parameters, closed = request.parameters, request.closed
-    repair_handles = not parameters.keep_handles
-    with timer("prepare"):
-        prepared = _prepare(mask, geometry, request.rectum, request.caecum, parameters, label=request.label)
-        grid = prepared.geometry
-        uncut = prepared.lumen
-    # the surface of this lumen, meshed on the second core while the centreline and Laplace run on
-    # the first; it is the surface when no cut changes the lumen, else the cut lumen is meshed again
-    meshed = _mesh_beside(uncut, grid, parameters)
-    uncut_topology = texture = radius = measured = None  # (begun beside the other stages when needed)
+@dataclass
+class _Jobs:
+    """The background jobs of one lumen's run (:class:`~ColonTextureLib.concurrency.Background`), held
+    here for every stage to begin, wait on or replace; a failed or cancelled run cancels them all."""
 
-    def cut_made() -> None:  # the report's topology before the cuts, found beside the cut lumen's mesh
-        nonlocal uncut_topology
-        if uncut_topology is None:
-            uncut_topology = _Background(_marching_cubes_topology, uncut)
+    grid: ImageGeometry
+    parameters: Parameters
+    uncut: np.ndarray  # the prepared lumen, before any cut
+    meshed: Background | None = None  # the surface of meshed_lumen, made beside the voxel stages
+    meshed_lumen: np.ndarray | None = None
+    uncut_topology: Background | None = None  # the report's topology before the cuts
+    texture: Background | None = None  # the surface voxels' U, V and their search tree
+    radius: Background | None = None  # the mesh's mean radius
+    measured: Background | None = None  # the map's quality
 
-    try:
-        with timer("centreline"):
-            traced = _trace_centreline(prepared, closed, parameters, cut_shortcuts=repair_handles)
-            lumen = prepared.lumen  # the shortcut cuts' lumen
-            if lumen is not uncut:
-                meshed.cancel()
-                meshed = _mesh_beside(lumen, grid, parameters)
-                cut_made()
-        meshed_lumen = lumen
+    def mesh(self, lumen: np.ndarray) -> None:
+        """Begin meshing ``lumen`` in the background, in place of the mesh begun before (cancelled)."""
+        if self.meshed is not None:
+            self.meshed.cancel()
+        self.meshed, self.meshed_lumen = _mesh_beside(lumen, self.grid, self.parameters), lumen
 
-        def mesh_the_cut(cut_lumen: np.ndarray) -> None:  # the cut lumen's mesh, begun as soon as it is cut
-            nonlocal meshed, meshed_lumen
-            meshed.cancel()
-            meshed, meshed_lumen = _mesh_beside(cut_lumen, grid, parameters), cut_lumen
-            cut_made()
+    def mesh_the_cut(self, cut_lumen: np.ndarray) -> None:
+        """The cut lumen's mesh, begun as soon as it is cut, and beside it the topology before the cuts."""
+        self.mesh(cut_lumen)
+        if self.uncut_topology is None:  # (VTK work: in a thread only where VTK releases the GIL)
+            self.uncut_topology = Background(_marching_cubes_topology, self.uncut, threaded=VTK_RELEASES_GIL)
 
-        with timer("laplace"):
-            centre_flat, centre_lps = correspondence_stage.voxelise_centreline(traced.centreline, lumen, grid)
-            domain = correspondence_stage.build_domain(lumen, centre_flat)
-            laplace = correspondence_stage.solve_laplace(
-                domain,
-                grid,
-                tolerance=parameters.laplace_tolerance,
-                solver=parameters.laplace_solver,
-                surface_distance=traced.surface_distance,
-                report=timer.within("laplace"),
-            )
-            traced.surface_distance = None
-
-        with timer("correspondence"):
-            correspondence = correspondence_stage.eulerian_correspondence(
-                domain, grid, laplace, centre_lps, keep_nodes=repair_handles
-            )
-
-        with timer("handles"):
-            handles = _HandleRepair(list(traced.cuts), traced.detached_voxels)
-            if repair_handles:
-                lumen, correspondence = _cut_contacts(
-                    prepared, traced, domain, correspondence, centre_lps, handles, parameters, on_cut=mesh_the_cut
-                )
-                prepared.lumen = lumen
-            del domain
-        # the surface voxels' U, V (eq. 5-10) and their search tree need no mesh: made while a cut
-        # lumen's mesh is still being made (at once where the mesh is ready: the run waits on them,
-        # so at its own priority)
-        texture = _Background(_voxel_tcoords, correspondence, traced.centreline, threaded=True, low=False)
-
-        with timer("surface"):
-            if lumen is meshed_lumen:
-                mesh = meshed.result()
-            else:
-                meshed.cancel()
-                mesh = _mesh_analysed(lumen, grid, parameters)
-            surface, meshing, points, triangles = mesh.surface, mesh.meshing, mesh.points, mesh.triangles
-        meshed = None
-
-        with timer("texture"):
-            vertex = _vertex_tcoords(points, correspondence, texture.result(), parameters, closed)
-            u, v = vertex.u, vertex.v
-
-        with timer("repair"):
-            # the mesh's mean radius needs no map: measured on the core the repair (one thread) leaves idle
-            radius = _Background(_mean_radius, points, traced.centreline, threaded=True, low=False)
-            map_repair = None
-            if parameters.map_repair:
-                u, v, map_repair = repair_stage.repair_map(
-                    points, triangles, u, v, traced.centreline,
-                    jump_limit=parameters.repair_jump_limit, graph=mesh.graph,
-                )  # fmt: skip
-            # the map's quality measured beside its tangent frames (both only read the map)
-            edges = None if mesh.graph is None else mesh.graph.edges
-            map_now = (points, triangles, u, v, traced.centreline, edges)
-            measured = _Background(_quality, *map_now, threaded=True, low=False)
-            tcoords_stage.attach_tcoords(surface, u, v)
-            tcoords_stage.attach_tangents(surface)
-            v_repeats = _attach_field_data(surface, traced.centreline, radius.result())
-
-        with timer("quality"):
-            quality = measured.result()
-            quality["filled_by_nearest"] = vertex.filled_by_nearest
-            quality["unresolved_surface_voxels"] = correspondence.unresolved
-            after = mesh.topology
-            before, found = after, None if uncut_topology is None else uncut_topology.result()
-            if handles.cuts:  # the surface the mask had before the cuts (its marching-cubes mesh: same topology)
-                before = _marching_cubes_topology(uncut) if found is None else found
-            topology = {**after, "before_repair": before, "target_genus": 1.0 if closed else 0.0}
-            repairs = {
-                "handles": _handle_report(handles, traced.centreline, repair_handles),
-                "map": map_repair if map_repair is not None else {"applied": False},
-            }
-
-    except BaseException:  # a failed or cancelled run: stop the jobs beside it before the error (see _Background)
-        for job in (meshed, uncut_topology, texture, radius, measured):
+    def cancel(self) -> None:
+        """Stop every job begun (see :meth:`~ColonTextureLib.concurrency.Background.cancel`)."""
+        for job in (self.meshed, self.uncut_topology, self.texture, self.radius, self.measured):
             if job is not None:
                 job.cancel()
+
+
+@dataclass
+class _LumenRun:
+    """What the stages after prepare share: the request's settings, the lumen, the jobs beside them."""
+
+    parameters: Parameters
+    closed: bool
+    repair_handles: bool
+    prepared: prepare_stage.Prepared
+    jobs: _Jobs
+    timer: StageTimer
+
+
+@dataclass
+class _Corresponded:
+    """What the laplace, correspondence and handles stages give the later ones."""
+
+    lumen: np.ndarray  # the lumen as finally cut
+    correspondence: correspondence_stage.Correspondence
+    laplace: correspondence_stage.LaplaceSolution
+    handles: _HandleRepair
+    centreline_voxels: int
+
+
+def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseRequest, timer: StageTimer) -> _Textured:
+    """The stages on a lumen mask, prepare to quality, with the mesh and other jobs beside them."""
+    parameters = request.parameters
+    with timer("prepare"):
+        prepared = prepare_stage.prepare_lumen(
+            mask, geometry, request.rectum, request.caecum, parameters, label=request.label
+        )
+    # the surface of this lumen, meshed on the second core while the centreline and Laplace run on
+    # the first; it is the surface when no cut changes the lumen, else the cut lumen is meshed again
+    jobs = _Jobs(prepared.geometry, parameters, prepared.lumen)
+    jobs.mesh(prepared.lumen)
+    state = _LumenRun(parameters, request.closed, not parameters.keep_handles, prepared, jobs, timer)
+    try:
+        return _stages_after_prepare(state)
+    except BaseException:  # a failed or cancelled run: stop the jobs beside it before the error (see Background)
+        jobs.cancel()
         raise
 
+
+def _stages_after_prepare(state: _LumenRun) -> _Textured:
+    """Centreline to quality on the prepared lumen."""
+    traced = _centreline_stage(state)
+    corresponded = _correspondence_stages(state, traced)
+    correspondence = corresponded.correspondence
+    # the surface voxels' U, V (eq. 5-10) and their search tree need no mesh: made while a cut
+    # lumen's mesh is still being made (at once where the mesh is ready: the run waits on them,
+    # so at its own priority)
+    state.jobs.texture = Background(_voxel_tcoords, correspondence, traced.centreline, threaded=True, low=False)
+    mesh = _surface_stage(state, corresponded.lumen)
+    with state.timer("texture"):
+        textures = state.jobs.texture.result()
+        vertex = _vertex_tcoords(mesh.points, correspondence, textures, state.parameters, state.closed)
+    map_repair, v_repeats = _repair_stage(state, mesh, vertex, traced.centreline)
+    quality, topology, repairs = _quality_stage(state, mesh, vertex, corresponded, map_repair, traced.centreline)
+    surface = mesh.surface
     counts = {
-        "lumen_voxels": int(np.count_nonzero(lumen)),
+        "lumen_voxels": int(np.count_nonzero(corresponded.lumen)),
         "surface_voxels": int(correspondence.surface_flat.size),
-        "centreline_voxels": int(centre_flat.size),
+        "centreline_voxels": corresponded.centreline_voxels,
         "vertices": int(surface.GetNumberOfPoints()),
         "triangles": int(surface.GetNumberOfPolys()),
     }
-    return _Textured(prepared, surface, traced, counts, laplace, v_repeats, quality, topology, repairs, meshing)
+    prepared, laplace = state.prepared, corresponded.laplace
+    return _Textured(prepared, surface, traced, counts, laplace, v_repeats, quality, topology, repairs, mesh.meshing)
+
+
+def _centreline_stage(state: _LumenRun) -> _Traced:
+    """The centreline stage; where its shortcut cuts changed the lumen, the cut lumen is meshed instead."""
+    prepared, jobs = state.prepared, state.jobs
+    with state.timer("centreline"):
+        traced = _trace_centreline(prepared, state.closed, state.parameters, cut_shortcuts=state.repair_handles)
+        if prepared.lumen is not jobs.uncut:  # (the shortcut cuts' lumen)
+            jobs.mesh_the_cut(prepared.lumen)
+    return traced
+
+
+def _correspondence_stages(state: _LumenRun, traced: _Traced) -> _Corresponded:
+    """The laplace, correspondence and handles stages (2.4): the surface voxels' centreline points on
+    the lumen as the handle repair leaves it (its cut lumen is meshed as soon as it is cut)."""
+    parameters, prepared, timer = state.parameters, state.prepared, state.timer
+    grid, lumen = prepared.geometry, prepared.lumen
+    with timer("laplace"):
+        centre_flat, centre_lps = correspondence_stage.voxelise_centreline(traced.centreline, lumen, grid)
+        domain = correspondence_stage.build_domain(lumen, centre_flat)
+        laplace = correspondence_stage.solve_laplace(
+            domain,
+            grid,
+            tolerance=parameters.laplace_tolerance,
+            solver=parameters.laplace_solver,
+            surface_distance=traced.surface_distance,
+            report=timer.within("laplace"),
+        )
+        traced.surface_distance = None
+
+    with timer("correspondence"):
+        correspondence = correspondence_stage.eulerian_correspondence(
+            domain, grid, laplace, centre_lps, keep_nodes=state.repair_handles
+        )
+
+    with timer("handles"):
+        handles = _HandleRepair(list(traced.cuts), traced.detached_voxels)
+        if state.repair_handles:
+            lumen, correspondence = _cut_contacts(
+                prepared, traced, domain, correspondence, centre_lps, handles, parameters,
+                on_cut=state.jobs.mesh_the_cut,
+            )  # fmt: skip
+            prepared.lumen = lumen
+        del domain
+    return _Corresponded(lumen, correspondence, laplace, handles, int(centre_flat.size))
+
+
+def _surface_stage(state: _LumenRun, lumen: np.ndarray) -> _Meshed:
+    """The surface stage: the background mesh where it is of ``lumen`` (else ``lumen`` meshed here)."""
+    jobs = state.jobs
+    with state.timer("surface"):
+        if lumen is jobs.meshed_lumen:
+            mesh = jobs.meshed.result()
+        else:
+            jobs.meshed.cancel()
+            mesh = _mesh_analysed(lumen, jobs.grid, state.parameters)
+    jobs.meshed = None
+    return mesh
+
+
+def _repair_stage(state: _LumenRun, mesh: _Meshed, vertex, centreline: centreline_stage.Centreline):
+    """The repair stage: the map repaired, attached to the surface with its tangents and field data.
+
+    Returns the map repair's report (None without it) and the texture's V repeats; the map's quality
+    is measured beside it (``state.jobs.measured``)."""
+    parameters, jobs = state.parameters, state.jobs
+    points, triangles, u, v = mesh.points, mesh.triangles, vertex.u, vertex.v
+    with state.timer("repair"):
+        # the mesh's mean radius needs no map: measured on the core the repair (one thread) leaves idle
+        jobs.radius = Background(_mean_radius, points, centreline, threaded=True, low=False)
+        map_repair = None
+        if parameters.map_repair:
+            u, v, map_repair = repair_stage.repair_map(
+                points, triangles, u, v, centreline, jump_limit=parameters.repair_jump_limit, graph=mesh.graph
+            )
+        # the map's quality measured beside its tangent frames (both only read the map)
+        edges = None if mesh.graph is None else mesh.graph.edges
+        jobs.measured = Background(_quality, points, triangles, u, v, centreline, edges, threaded=True, low=False)
+        tcoords_stage.attach_tcoords(mesh.surface, u, v)
+        tcoords_stage.attach_tangents(mesh.surface)
+        v_repeats = _attach_field_data(mesh.surface, centreline, jobs.radius.result())
+    return map_repair, v_repeats
+
+
+def _quality_stage(
+    state: _LumenRun, mesh: _Meshed, vertex, corresponded: _Corresponded, map_repair, centreline
+) -> tuple[dict, dict, dict]:
+    """The quality stage: the report's quality, topology and repairs sections."""
+    jobs = state.jobs
+    with state.timer("quality"):
+        quality = jobs.measured.result()
+        quality["filled_by_nearest"] = vertex.filled_by_nearest
+        quality["unresolved_surface_voxels"] = corresponded.correspondence.unresolved
+        after = mesh.topology
+        before, found = after, None if jobs.uncut_topology is None else jobs.uncut_topology.result()
+        # the surface the mask had before the cuts (its marching-cubes mesh: same topology)
+        if corresponded.handles.cuts:
+            before = _marching_cubes_topology(jobs.uncut) if found is None else found
+        topology = {**after, "before_repair": before, "target_genus": 1.0 if state.closed else 0.0}
+        repairs = {
+            "handles": _handle_report(corresponded.handles, centreline, state.repair_handles),
+            "map": map_repair if map_repair is not None else {"applied": False},
+        }
+    return quality, topology, repairs
 
 
 def _mesh(
@@ -456,8 +516,8 @@ class _Meshed:
 def _mesh_analysed(
     lumen: np.ndarray, grid: ImageGeometry, parameters: Parameters, abort: threading.Event | None = None
 ) -> _Meshed:
-    """:func:`_mesh`, then the mesh's graph for the map repair and its topology (in the background,
-    they are ready long before the repair: 0.8 s of it on a 439 k-triangle colon)."""
+    """:func:`_mesh`, then the mesh's graph for the map repair and its topology (made in the background
+    with the mesh, they are ready long before the repair, which would otherwise wait on the graph)."""
     surface, meshing = _mesh(lumen, grid, parameters, abort)
     if abort is not None and abort.is_set():  # (a cut made this mesh useless: no graph for it)
         msg = "meshing was cancelled"
@@ -468,81 +528,11 @@ def _mesh_analysed(
     return _Meshed(surface, meshing, points, triangles, graph, topology)
 
 
-def _mesh_beside(lumen: np.ndarray, grid: ImageGeometry, parameters: Parameters) -> _Background:
-    """:func:`_mesh_analysed` in the background, stopped by :meth:`_Background.cancel`."""
+def _mesh_beside(lumen: np.ndarray, grid: ImageGeometry, parameters: Parameters) -> Background:
+    """:func:`_mesh_analysed` in the background (VTK work: in a thread only where VTK releases the GIL),
+    stopped by :meth:`~ColonTextureLib.concurrency.Background.cancel`."""
     abort = threading.Event()
-    return _Background(_mesh_analysed, lumen, grid, parameters, abort, abort=abort)
-
-
-# VTK's Python wrappers release the GIL while a filter runs from VTK 9.3 on (measured: Slicer 5.10's
-# 9.5 and 5.12's 9.6 do; 5.8's 9.2 holds it, so a VTK thread would stall the main thread at some
-# NumPy call until the filter ends, and a mesh that a cut made useless would cost its full time)
-VTK_RELEASES_GIL = (vtk.vtkVersion.GetVTKMajorVersion(), vtk.vtkVersion.GetVTKMinorVersion()) >= (9, 3)
-
-
-BACKGROUND_NICE = 10  # niceness of the background thread (Linux): it takes the cores the voxel stages leave
-
-
-def _yield_to_the_caller() -> None:
-    """Lower the calling thread's priority (Linux: a thread is a task of its own there), so a background
-    stage takes only the CPU the voxel stages' threads leave idle, and all of it when they wait for it."""
-    if sys.platform.startswith("linux"):
-        with contextlib.suppress(OSError):  # not permitted here: the thread keeps the caller's priority
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), BACKGROUND_NICE)
-
-
-class _Background:
-    """``function(*args)`` in a thread of its own; :meth:`result` waits for it and re-raises its error.
-
-    VTK's filters release the GIL, so a VTK stage runs on the second core beside NumPy and SciPy
-    work on the first. Not a daemon: a thread still inside VTK when the interpreter shuts down
-    corrupts the heap (a failed run's exit aborted), so a run that fails or is cancelled calls
-    :meth:`cancel`, which sets ``abort`` (the mesh stops as its running filter ends) and waits.
-    Where VTK holds the GIL (:data:`VTK_RELEASES_GIL`), nothing runs until :meth:`result`, which
-    then calls ``function`` itself, and :meth:`cancel` drops the call unmade. ``threaded=True``
-    runs it in a thread whatever VTK does (NumPy and SciPy work); ``low`` runs the thread at
-    :data:`BACKGROUND_NICE` (``False`` for work the caller will soon wait on).
-    """
-
-    def __init__(
-        self, function, *args, abort: threading.Event | None = None, threaded: bool | None = None, low: bool = True
-    ) -> None:
-        self._value = None
-        self._error: BaseException | None = None
-        self._call = None
-        self._abort = abort
-        if not (VTK_RELEASES_GIL if threaded is None else threaded):
-            self._call, self._thread = (function, args), None
-            return
-
-        def target() -> None:
-            if low:  # (at the lower priority: it takes the cores the caller's work leaves)
-                _yield_to_the_caller()
-            try:
-                self._value = function(*args)
-            except BaseException as error:  # handed to the caller by result()
-                self._error = error
-
-        self._thread = threading.Thread(target=target, name=f"colontexture-{function.__name__}")
-        self._thread.start()
-
-    def cancel(self) -> None:
-        """Stop the call (at its next check of ``abort``) and wait for it, discarding its result and any error."""
-        if self._abort is not None:
-            self._abort.set()
-        if self._thread is not None:
-            self._thread.join()
-        self._value = self._error = self._call = None
-
-    def result(self):
-        if self._call is not None:
-            function, args = self._call
-            self._call = None
-            return function(*args)
-        self._thread.join()
-        if self._error is not None:
-            raise self._error
-        return self._value
+    return Background(_mesh_analysed, lumen, grid, parameters, abort, abort=abort, threaded=VTK_RELEASES_GIL)
 
 
 @dataclass
@@ -654,187 +644,13 @@ def _build_report(
         timings_s=dict(timings),
         peak_rss_mb=dict(peak_rss_mb),
         segmentation=segmentation,
-        warnings=[*textured.prepared.warnings, *_centreline_warnings(textured, request.closed)],
+        warnings=[
+            *textured.prepared.warnings,
+            *_centreline_warnings(textured, request.closed),
+            *_quality_warnings(textured.quality, textured.surface.GetNumberOfPolys()),
+        ],
         request=request.fingerprint(case.source.sha256, case.mode),
     )
-
-
-# --- prepare -------------------------------------------------------------------------------------------
-
-
-def _snap_to_lumen(
-    point_lps, lumen: np.ndarray, geometry: ImageGeometry, snap_mm: float, name: str
-) -> tuple[np.ndarray, float]:
-    """Voxel of the lumen at (or nearest to, within ``snap_mm``) a point; and how far it moved."""
-    point = np.asarray(point_lps, dtype=float).reshape(3)
-    if not np.all(np.isfinite(point)):
-        msg = f"the {name} point must be three finite numbers (LPS mm), got {list(point_lps)}"
-        raise InputError(msg)
-    found = nearest_voxel_within(point, lumen, geometry, snap_mm)
-    if found is not None:
-        return found
-    voxels = boundary_voxels(lumen)
-    nearest = float(np.min(np.linalg.norm(geometry.zyx_to_lps(voxels) - point, axis=1))) if voxels.size else np.inf
-    where = f"{nearest:.1f} mm from the nearest lumen voxel" if np.isfinite(nearest) else "not near any lumen voxel"
-    msg = (
-        f"the {name} point ({point[0]:.1f}, {point[1]:.1f}, {point[2]:.1f}) LPS mm is {where}, more than the "
-        f"{snap_mm:g} mm allowed; place it inside the colon (coordinates are LPS millimetres)"
-    )
-    raise InputError(msg)
-
-
-def _component_gap(labels: np.ndarray, a: int, b: int, geometry: ImageGeometry) -> tuple[float, np.ndarray]:
-    """Closest approach (mm) between two labelled components, and the midpoint there (LPS)."""
-    first = geometry.zyx_to_lps(boundary_voxels(labels == a))
-    second = geometry.zyx_to_lps(boundary_voxels(labels == b))
-    distance, index = cKDTree(second).query(first, workers=-1)
-    best = int(np.argmin(distance))
-    return float(distance[best]), 0.5 * (first[best] + second[index[best]])
-
-
-def _check_mask_values(mask: np.ndarray, label: int | None = None) -> np.ndarray:
-    """The lumen of a valid mask: nonzero where it is (or equals ``label``); the caller's own array
-    where it is ``uint8`` or ``bool`` and no label is given, so only read it."""
-    if mask.ndim != 3 or min(mask.shape) < 2:
-        msg = f"the mask must be a 3D volume, got shape {mask.shape}"
-        raise InputError(msg)
-    if np.issubdtype(mask.dtype, np.floating) and not np.all(np.isfinite(mask)):
-        msg = "the mask has NaN or infinite voxels"
-        raise InputError(msg)
-    unsigned = mask.dtype == bool or np.issubdtype(mask.dtype, np.unsignedinteger)
-    low = 0 if unsigned else mask.min()  # (a pass over the box only where a value can be negative)
-    if low < -100:
-        msg = (
-            f"the mask has values down to {low:g}: it looks like a CT, not a segmentation; "
-            "run without --mask to segment the CT"
-        )
-        raise InputError(msg)
-    if label is None and mask.dtype in (np.uint8, np.bool_):
-        lumen = mask  # (every reader takes nonzero as the lumen: no boolean copy of the box)
-    else:
-        lumen = mask != 0 if label is None else mask == label
-    count = int(np.count_nonzero(lumen))
-    if count == 0 and label is not None:
-        shown = ", ".join(f"{v:g}" for v in _label_values(mask)[:10]) or "none"
-        msg = f"the mask has no voxel of label {label} (its nonzero values: {shown}); give one of them to --label"
-        raise InputError(msg)
-    if count == 0:
-        msg = "the mask is empty (no nonzero voxel): nothing to texture"
-        raise InputError(msg)
-    if count == lumen.size:
-        msg = "the mask is nonzero everywhere, so it has no lumen boundary (inverted mask?)"
-        raise InputError(msg)
-    return lumen
-
-
-def _label_values(mask: np.ndarray) -> list:
-    """The distinct nonzero values of a mask (a label map holds several)."""
-    if mask.dtype == bool:
-        return [1] if mask.any() else []
-    if np.issubdtype(mask.dtype, np.integer) and mask.min() >= 0:
-        high = int(mask.max())
-        if high <= 1:  # a binary mask, the common case: no pass over the values
-            return [1] if high == 1 else []
-        if high < 1 << 16:  # counted over the nonzero voxels only (linear, not a sort)
-            return [int(v) for v in np.flatnonzero(np.bincount(mask[mask != 0]))]
-    return [v.item() for v in np.unique(mask) if v != 0]
-
-
-def _mask_warnings(mask: np.ndarray, label: int | None, sizes: np.ndarray, keep: int) -> list[str]:
-    """Warnings about a mask that textures, but maybe not as meant."""
-    warnings = []
-    values = _label_values(mask) if label is None else []
-    if len(values) > 1:
-        shown = ", ".join(f"{v:g}" for v in values[:8]) + (", ..." if len(values) > 8 else "")
-        warnings.append(
-            f"the mask holds {len(values)} label values ({shown}); all nonzero voxels were taken as the lumen: "
-            "give --label N to texture one label"
-        )
-    total = int(sizes.sum())
-    if sizes[keep - 1] < 0.5 * total:
-        warnings.append(
-            f"the part of the lumen textured holds only {100 * sizes[keep - 1] / total:.0f} % of the mask's "
-            f"{total} lumen voxels ({len(sizes)} separate parts, the rest discarded); check the segmentation, "
-            "or put --rectum and --caecum in the part to texture"
-        )
-    return warnings
-
-
-def _endpoint_voxels(lumen, geometry, rectum, caecum, snap_mm) -> tuple[dict, dict]:
-    """The given endpoints' lumen voxels, and their report entries."""
-    voxels: dict[str, np.ndarray] = {}
-    endpoints: dict[str, dict] = {}
-    for name, point in (("rectum", rectum), ("caecum", caecum)):
-        if point is None:
-            continue
-        voxel, moved = _snap_to_lumen(point, lumen, geometry, snap_mm, name)
-        voxels[name] = voxel
-        endpoints[name] = {"requested_lps": [float(x) for x in point], "snapped_mm": round(moved, 3), "source": "given"}
-    return voxels, endpoints
-
-
-def _prepare(
-    mask: np.ndarray, geometry: ImageGeometry, rectum, caecum, parameters: Parameters, *, label: int | None = None
-) -> _Prepared:
-    """The lumen component holding the endpoints (or the largest), cropped with a margin, holes filled.
-
-    ``label`` selects one value of a label map as the lumen (None: every nonzero voxel).
-    """
-    mask = np.asarray(mask)
-    lumen = _check_mask_values(mask, label)
-    # a lumen of one part, the usual case, is only counted: no label grid (0.9 GB on a 219 M-voxel box)
-    parts, background_parts = component_counts(lumen, background=parameters.fill_holes)
-    labels, count = (None, 1) if parts == 1 else label_components(lumen)
-    # then its holes are the box's (the window below holds the lumen with a margin): none where the
-    # background is one part that reaches the border
-    no_holes = labels is None and background_parts == 1 and border_has_zero(lumen)
-    chosen, endpoints = _endpoint_voxels(lumen, geometry, rectum, caecum, parameters.endpoint_snap_mm)
-    component_of = {name: 1 if labels is None else int(labels[tuple(v)]) for name, v in chosen.items()}
-    if len(set(component_of.values())) > 1:
-        gap, where = _component_gap(labels, component_of["rectum"], component_of["caecum"], geometry)
-        msg = (
-            f"the rectum and caecum points lie in different parts of the lumen, {gap:.1f} mm apart at their "
-            f"closest (near LPS {where[0]:.1f}, {where[1]:.1f}, {where[2]:.1f}); join the segmentation there "
-            "or put both points in one part"
-        )
-        raise InputError(msg)
-    # the lumen's voxels only (a tenth of the box or less): their labels, the sizes, and the kept part's box
-    flat = flat_nonzero(lumen)
-    if labels is None:
-        sizes, keep, kept = np.array([flat.size]), 1, flat
-    else:
-        del lumen
-        flat_labels = labels.reshape(-1)[flat]
-        sizes = np.bincount(flat_labels, minlength=count + 1)[1:]
-        keep = next(iter(component_of.values())) if component_of else int(np.argmax(sizes)) + 1
-        kept = flat[flat_labels == keep]  # (in grid order: the first and last voxels bound z)
-        del flat_labels
-    warnings = _mask_warnings(mask, label, sizes, keep)
-    del flat
-    row, plane = mask.shape[2], mask.shape[1] * mask.shape[2]
-    y, x = (kept // row) % mask.shape[1], kept % row
-    lower = np.array([kept[0] // plane, y.min(), x.min()], dtype=np.int64) - CROP_MARGIN_VOXELS
-    upper = np.array([kept[-1] // plane, y.max(), x.max()], dtype=np.int64) + 1 + CROP_MARGIN_VOXELS
-    del kept, y, x
-    if labels is None:  # (the lumen's window, as bool)
-        cropped = crop(lumen, lower, upper, nonzero=True)
-        del lumen
-    else:  # (the part kept, its window compared straight in)
-        cropped = crop(labels, lower, upper, equal_to=keep)
-        del labels
-    filled = 0
-    if parameters.fill_holes and not no_holes:  # (the window holds every voxel of the part kept, and only those)
-        cropped = fill_holes(cropped, in_place=True)
-        filled = int(np.count_nonzero(cropped)) - int(sizes[keep - 1])
-    components = {
-        "count": int(count),
-        "kept_voxels": int(sizes[keep - 1]),
-        "discarded_voxels": int(sizes.sum() - sizes[keep - 1]),
-        "holes_filled_voxels": filled,
-    }
-    voxels = {name: v - lower for name, v in chosen.items()}
-    # (a new bool array: its uint8 view is the 0/1 lumen, no copy)
-    return _Prepared(cropped.view(np.uint8), geometry.crop(lower, upper), voxels, endpoints, components, warnings)
 
 
 # --- centreline (2.3) ----------------------------------------------------------------------------------
@@ -843,7 +659,9 @@ def _prepare(
 MAX_SHORTCUT_ROUNDS = 3  # times the centreline is traced again after cutting a contact it went through
 
 
-def _trace_centreline(prepared: _Prepared, closed: bool, parameters: Parameters, *, cut_shortcuts: bool) -> _Traced:
+def _trace_centreline(
+    prepared: prepare_stage.Prepared, closed: bool, parameters: Parameters, *, cut_shortcuts: bool
+) -> _Traced:
     """Fast marching, back propagation and the spline, with the ends extended to the end walls.
 
     With ``cut_shortcuts`` (handle repair), a contact the voxel path went through is cut from
@@ -986,7 +804,7 @@ def _open_endpoints(
     return {"rectum": rectum, "caecum": caecum}
 
 
-BEYOND_ENDS_WARNING = 0.25  # of the surface beyond the centreline's ends (a whole tube: its two end caps, ~5 %)
+BEYOND_ENDS_WARNING = 0.25  # of the surface beyond the centreline's ends (of a whole tube, only its two end caps)
 LOOP_END_FRACTION = 0.15  # a handle cut joining the first and the last this much of the centreline closes a loop
 
 
@@ -1019,6 +837,22 @@ def _centreline_warnings(textured: _Textured, closed: bool) -> list[str]:
     return warnings
 
 
+QUALITY_WARNING_FRACTION = 0.001  # folds or tears above this share of the triangles (edges) are a map to check
+
+
+def _quality_warnings(quality: dict, triangles: int) -> list[str]:
+    """A warning when the map folds or tears on more than a small share of the mesh (the repairs leave
+    far less on a colon they can handle: more means wrong endpoints or a segmentation to check)."""
+    edges = 1.5 * max(triangles, 1)  # a closed triangle mesh has 3/2 edges per triangle
+    folded, tears = quality.get("folded_triangles", 0), quality.get("tears", 0)
+    if folded <= QUALITY_WARNING_FRACTION * max(triangles, 1) and tears <= QUALITY_WARNING_FRACTION * edges:
+        return []
+    return [
+        f"the texture map folds on {folded} triangles ({100 * folded / max(triangles, 1):.2f} %) and tears on "
+        f"{tears} edges ({100 * tears / edges:.2f} %): check the rectum and caecum points and the segmentation"
+    ]
+
+
 def _quality(points, triangles, u, v, centreline, edges) -> dict:
     """:func:`~ColonTextureLib.evaluation.quality.parameterisation_quality` of the final map."""
     return quality_stage.parameterisation_quality(points, triangles, u, v, centreline, edges=edges)
@@ -1039,9 +873,9 @@ def _attach_field_data(surface: vtk.vtkPolyData, centreline: centreline_stage.Ce
     """
     v_repeats = float(max(1, round(centreline.length / (np.pi * max(mean_radius, 1e-6)))))
     for name, value in (
-        ("CentrelineLengthMM", centreline.length),
-        ("MeanRadiusMM", mean_radius),
-        ("VRepeats", v_repeats),
+        (fielddata.CENTRELINE_LENGTH_MM, centreline.length),
+        (fielddata.MEAN_RADIUS_MM, mean_radius),
+        (fielddata.V_REPEATS, v_repeats),
     ):
         add_point_array(surface, name, [value], dtype=float, field=True)
     return v_repeats

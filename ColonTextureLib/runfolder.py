@@ -17,13 +17,22 @@ import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .errors import InputError
 from .files import input_sha256
 from .report import REPORT_NAME, Report
 
+if TYPE_CHECKING:
+    import numpy as np
+    import SimpleITK as sitk
+    import vtk
+
+    from .unfold import WallChart
+
 __all__ = [
     "RUN_FILES",
+    "RunFolder",
     "atomic_output_dir",
     "check_output_file",
     "check_output_folder",
@@ -428,3 +437,131 @@ def record_outputs(folder: str | os.PathLike, files: dict, *, by: str) -> Report
         report = report.with_outputs(files, by=by, base=folder)
         report.write(folder)
     return report
+
+
+class RunFolder:
+    """A complete run folder, read: the files a command that takes ``DIR`` (a folder written by
+    ``run``) works from.
+
+    Each reader refuses a folder that holds no complete run (:func:`read_complete_run`), and a
+    missing or changed file, with an :class:`~ColonTextureLib.errors.InputError` that says what to
+    do. The report and the surface are read once and kept.
+
+    Parameters
+    ----------
+    path
+        The run folder.
+
+    Examples
+    --------
+    >>> run = RunFolder("case1")  # doctest: +SKIP
+    >>> surface, line = run.surface(), run.centreline("which the endoscopic view needs")  # doctest: +SKIP
+    >>> run.report.normal_map is None  # doctest: +SKIP
+    True
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self._report: Report | None = None
+        self._surface: vtk.vtkPolyData | None = None
+
+    def __repr__(self) -> str:
+        return f"RunFolder({str(self.path)!r})"
+
+    @property
+    def report(self) -> Report:
+        """The run's ``report.json``, once the set it names is found complete (:func:`read_complete_run`)."""
+        return self._complete_report()
+
+    def _complete_report(self) -> Report:
+        if self._report is None:
+            self._report = read_complete_run(self.path)
+        return self._report
+
+    def surface(self) -> vtk.vtkPolyData:
+        """The textured surface, ``colon.vtp`` (refused without texture coordinates)."""
+        if self._surface is None:
+            from .io import read_polydata  # (VTK loads only when a command reads a mesh)
+
+            self._complete_report()  # a folder whose set is incomplete is refused before anything is read
+            colon = self.path / "colon.vtp"
+            surface = read_polydata(colon)
+            if surface.GetPointData().GetTCoords() is None:
+                msg = f"'{colon}' has no texture coordinates"
+                raise InputError(msg)
+            self._surface = surface
+        return self._surface
+
+    def centreline(self, why: str) -> vtk.vtkPolyData:
+        """The centreline, ``centreline.vtp``; ``why`` ends the message when it is missing (what needs it).
+
+        Examples
+        --------
+        >>> RunFolder("case1").centreline("which the endoscopic view needs")  # doctest: +SKIP
+        Traceback (most recent call last):
+        InputError: 'case1' has no centreline.vtp, which the endoscopic view needs
+        """
+        from .io import read_polydata  # (VTK loads only when a command reads a mesh)
+
+        self._complete_report()  # a folder whose set is incomplete is refused before anything is read
+        line = self.path / "centreline.vtp"
+        if not line.is_file():
+            msg = f"'{self.path}' has no centreline.vtp, {why}"
+            raise InputError(msg)
+        return read_polydata(line)
+
+    def chart(self) -> WallChart:
+        """The wall chart of the surface (:func:`~ColonTextureLib.unfold.wall_chart`): (U, V) to the wall and back."""
+        from .unfold import wall_chart  # (it loads VTK and SciPy: only the commands that map points need it)
+
+        return wall_chart(self.surface())
+
+    def normal_map(self) -> np.ndarray:
+        """The normal map the report names, baked for this ``colon.vtp`` (``(height, width, 3)`` float32).
+
+        Refused when the run was never baked, or ``normal_map.png`` changed since its bake.
+        """
+        # (outputs/normal_map loads VTK and SciPy: only the commands that shade with the map need it)
+        from .outputs.normal_map import NORMAL_MAP_NAME, read_normal_map
+
+        record = self.report.outputs.get(NORMAL_MAP_NAME)
+        path = self.path / NORMAL_MAP_NAME
+        if self.report.normal_map is None or not isinstance(record, dict) or not path.is_file():
+            msg = f"'{self.path}' has no baked normal map; run 'colontexture bake {self.path}' first"
+            raise InputError(msg)
+        if input_sha256(path) != record.get("sha256"):
+            msg = f"'{path}' is not the file its report.json names (changed since); run 'colontexture bake' again"
+            raise InputError(msg)
+        return read_normal_map(path)
+
+    def ct(self, path: str | os.PathLike | None = None) -> tuple[sitk.Image, str | None]:
+        """The CT the run came from: ``path`` (a file or DICOM folder), or, when None, the one
+        ``report.json`` records.
+
+        Returns
+        -------
+        image : SimpleITK.Image
+        warning : str or None
+            Says so when the CT read is not the file the run came from (its sha256 differs).
+
+        Raises
+        ------
+        InputError
+            A run from a mask (none recorded) or a recorded CT that is no longer there, when
+            ``path`` is None; a CT that cannot be read.
+        """
+        from .io import read_image  # (SimpleITK loads only when a command reads an image)
+
+        report = self.report
+        if path is None:
+            if report.input.mode != "ct" or not report.input.path:
+                msg = f"'{self.path}' is not a CT run (its report.json records no CT); give the CT: --ct FILE"
+                raise InputError(msg)
+            path = report.input.path
+            if not Path(path).exists():
+                msg = f"the CT the run came from, '{path}', is no longer there; give it: --ct FILE"
+                raise InputError(msg)
+        image = read_image(path)
+        if report.input.sha256 and input_sha256(path) != report.input.sha256:
+            return image, f"'{path}' is not the file the run came from (its sha256 differs)"
+        return image, None

@@ -37,6 +37,7 @@ from vtk.util import numpy_support
 
 from .arrays import polydata_points, polydata_triangles, wrap
 from .errors import InputError
+from .fielddata import CENTRELINE_LENGTH_MM, MEAN_RADIUS_MM, field_value
 from .geometry import ImageGeometry
 
 __all__ = [
@@ -149,11 +150,6 @@ class WallChart:
         return normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
 
 
-def _field_value(surface: vtk.vtkPolyData, name: str) -> float | None:
-    array = surface.GetFieldData().GetArray(name)
-    return None if array is None or array.GetNumberOfTuples() == 0 else float(array.GetValue(0))
-
-
 def wall_chart(
     surface: vtk.vtkPolyData | WallChart,
     *,
@@ -204,8 +200,8 @@ def wall_chart(
     if len(triangles) == 0:
         msg = "the surface has no triangles"
         raise InputError(msg)
-    length = length_mm if length_mm is not None else _field_value(surface, "CentrelineLengthMM")
-    radius = mean_radius_mm if mean_radius_mm is not None else _field_value(surface, "MeanRadiusMM")
+    length = length_mm if length_mm is not None else field_value(surface, CENTRELINE_LENGTH_MM)
+    radius = mean_radius_mm if mean_radius_mm is not None else field_value(surface, MEAN_RADIUS_MM)
     if not (length and radius and length > 0 and radius > 0 and np.isfinite(length + radius)):
         msg = (
             "the surface lacks the field data CentrelineLengthMM and MeanRadiusMM of a colontexture run; "
@@ -424,9 +420,7 @@ def _fan_uv(chart, triangle_ids, barycentric, out, pieces) -> np.ndarray:
 # --- (U, V) -> the wall -------------------------------------------------------------------------------------
 
 
-def uv_to_lps(
-    surface: vtk.vtkPolyData | WallChart, uv, *, nearest: bool = False, chunk: int = 200_000
-) -> WallPoints:
+def uv_to_lps(surface: vtk.vtkPolyData | WallChart, uv, *, nearest: bool = False, chunk: int = 200_000) -> WallPoints:
     """The wall points whose texture coordinate is ``uv``, found through the chart.
 
     Parameters

@@ -1,6 +1,6 @@
 """How far two runs' texture coordinates are apart, vertex by vertex, in chart millimetres.
 
-Issue 14's accuracy bound for the speed work: on the shared real colon the vertices' U and V stay
+The accuracy bound for speed work: on the shared real colon the vertices' U and V stay
 within 0.1 mm (median, in chart millimetres: U x pi x mean radius, V x centreline length) of the
 result before the speed-up. Give two run folders (or two ``colon.vtp`` files) of the same case:
 
@@ -22,14 +22,14 @@ from vtk.util import numpy_support
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from ColonTextureLib import io
 from ColonTextureLib.arrays import polydata_points, wrap
+from ColonTextureLib.fielddata import CENTRELINE_LENGTH_MM, MEAN_RADIUS_MM, field_value
 
 
 def _read(path: str):
     path = Path(path)
     surface = io.read_polydata(path / "colon.vtp" if path.is_dir() else path)
-    data = surface.GetFieldData()
-    length = float(data.GetArray("CentrelineLengthMM").GetValue(0))
-    radius = float(data.GetArray("MeanRadiusMM").GetValue(0))
+    length = float(field_value(surface, CENTRELINE_LENGTH_MM))
+    radius = float(field_value(surface, MEAN_RADIUS_MM))
     tcoords = numpy_support.vtk_to_numpy(surface.GetPointData().GetTCoords())
     return polydata_points(surface), tcoords, length, radius
 

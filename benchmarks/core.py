@@ -1,7 +1,7 @@
-"""Per-stage time and peak memory of the mask pipeline (issue 14's targets), and how it scales.
+"""Per-stage time and peak memory of the mask pipeline against the speed targets, and how it scales.
 
 Cases: the torus at 0.5 mm; the real colon mask in ../shared/data/gca-edin-00090 (with the handle
-repair, the default, and with --keep-handles: issue 11's time bound is 1.3 x); the same colon
+repair, the default, and with --keep-handles: the repairs' time bound is 1.3 x); the same colon
 resampled to 0.4 mm isotropic (about 7 M lumen voxels, a real colon at the size of a fine scan);
 the synthetic insufflated-colon lumen of about 8 million voxels at 0.8 x 0.8 x 0.7 mm; and the
 same lumen on coarser grids (1, 2 and 4 M voxels) for the scaling. Each case runs in its own

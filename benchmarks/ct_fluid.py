@@ -1,4 +1,4 @@
-"""Tagged fluid on colons the CT front end was not tuned on (issue 16): the CT colonography phantom
+"""Tagged fluid on colons the CT front end was not tuned on: the CT colonography phantom
 built round the shared real colon (``synthetic.ct_phantom.colon_mask_ct_phantom``), over seeds and
 patient positions, against its truth.
 

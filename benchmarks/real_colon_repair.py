@@ -1,4 +1,4 @@
-"""Issue 11 on the shared real colon: the map before and after the handle and map repairs.
+"""The handle and map repairs on the shared real colon: the map before and after the handle and map repairs.
 
 Runs the mask pipeline three ways (both repairs off, as the previous release did; map repair
 only, i.e. ``--keep-handles``; the default with both), prints the table the README quotes and

@@ -59,6 +59,7 @@ from vtk.util import numpy_support
 
 from ..arrays import unique, wrap
 from ..errors import InputError
+from ..fielddata import CENTRELINE_LENGTH_MM, MEAN_RADIUS_MM, field_value
 from ..io import atomic_file
 from ..markers import MARKER_RADIUS_MM, Marker
 from ..stages.tcoords import mirrored_u, rotated_u
@@ -365,7 +366,7 @@ def _two_texture_material(repeats: float, *, slots: dict[str, int] | None = None
     )
 
 
-# --- markers painted into the atlas, listed in the glTF (issue 13: simulator use) ---------------------------
+# --- markers painted into the atlas and listed in the glTF, so that a simulator can place objects at them ---
 
 
 @dataclass(frozen=True)
@@ -421,9 +422,9 @@ def marker_atlas_size(
     tuple of int
         ``(width, height)``.
     """
-    from .normal_map import _field_value, atlas_size
+    from .normal_map import atlas_size
 
-    length, radius = _field_value(surface, "CentrelineLengthMM"), _field_value(surface, "MeanRadiusMM")
+    length, radius = field_value(surface, CENTRELINE_LENGTH_MM), field_value(surface, MEAN_RADIUS_MM)
     longest = max(2.0 * np.pi * (radius or 0.0), length or 0.0)
     fits = np.ceil(1e4 * longest / max_size) / 1e4  # (atlas_size refuses a mesh without that field data)
     return atlas_size(surface, max(float(texel_mm), fits), max_size)

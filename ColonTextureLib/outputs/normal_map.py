@@ -59,6 +59,7 @@ from vtk.util import numpy_support
 
 from ..arrays import polydata_points, polydata_triangles, unique, wrap
 from ..errors import InputError
+from ..fielddata import CENTRELINE_LENGTH_MM, MEAN_RADIUS_MM, field_value
 from ..geometry import ImageGeometry
 from . import DEFAULT_MAX_SIZE, DEFAULT_TEXEL_MM, RAY_MM
 
@@ -163,11 +164,6 @@ class NormalMap:
         return int(self.normals.shape[0])
 
 
-def _field_value(surface: vtk.vtkPolyData, name: str) -> float | None:
-    array = surface.GetFieldData().GetArray(name)
-    return float(array.GetTuple1(0)) if array is not None else None
-
-
 def atlas_size(surface: vtk.vtkPolyData, texel_mm: float, max_size: int = DEFAULT_MAX_SIZE) -> tuple[int, int]:
     """``(width, height)`` of the unique atlas of a ``colon.vtp`` mesh at ``texel_mm``.
 
@@ -190,7 +186,7 @@ def atlas_size(surface: vtk.vtkPolyData, texel_mm: float, max_size: int = DEFAUL
     if not (np.isfinite(texel_mm) and texel_mm > 0):
         msg = f"--texel-mm must be a positive number of millimetres, got {texel_mm}"
         raise InputError(msg)
-    length, radius = _field_value(surface, "CentrelineLengthMM"), _field_value(surface, "MeanRadiusMM")
+    length, radius = field_value(surface, CENTRELINE_LENGTH_MM), field_value(surface, MEAN_RADIUS_MM)
     if length is None or radius is None:
         msg = "the mesh has no CentrelineLengthMM / MeanRadiusMM field data (a colon.vtp written by 'colontexture run')"
         raise InputError(msg)
@@ -520,24 +516,8 @@ def bake_normal_map(
     lumen_field, gate_fields = _source_fields(lumen, geometry, smoothing, gated=detail_gate_deg is not None)
     coarse, base = COARSE_SMOOTHING_VOXELS * finest, BASE_SMOOTHING_VOXELS * finest
     texel, triangle, barycentric = rasterise_atlas(arrays["triangles"], arrays["uv"], width, height, closed=closed)
-    tangent_space = np.zeros((texel.size, 3), np.float32)
-    tangent_space[:, 2] = 1.0
-    hits = np.zeros(texel.size, bool)
-    for start in range(0, texel.size, _CHUNK):
-        part = slice(start, start + _CHUNK)
-        points, t, b, n = mesh_frames(arrays, triangle[part], barycentric[part])
-        distance, hit_zyx = _cast(lumen_field, points, n, ray_mm, step)
-        found = np.isfinite(distance)
-        gradient = lumen_field.gradient(hit_zyx)
-        length = np.linalg.norm(gradient, axis=1)
-        good = length > 1e-9
-        found[np.flatnonzero(found)[~good]] = False
-        normal = gradient[good] / length[good, None]
-        if gate_fields is not None:
-            normal = _gate_detail(normal, hit_zyx[:, good], gate_fields, n[found], detail_gate_deg)
-        frame = np.stack([t[found], b[found], n[found]], axis=1)  # (K, 3 axes, 3 components)
-        tangent_space[part][found] = np.einsum("kad,kd->ka", frame, normal)
-        hits[part] = found
+    rays = _Rays(lumen_field, gate_fields, detail_gate_deg, ray_mm, step)
+    tangent_space, hits = _bake_texels(arrays, triangle, barycentric, rays)
     normals, hit, covered = _fill_atlas(texel, tangent_space, hits, width, height)
     record = {
         "file": NORMAL_MAP_NAME,
@@ -564,6 +544,40 @@ def bake_normal_map(
         "closed": closed,
     }
     return NormalMap(normals, hit, covered, record)
+
+
+@dataclass
+class _Rays:
+    """What a texel's ray reads: the source field (and the gate's), how far and in what steps."""
+
+    lumen_field: object
+    gate_fields: object
+    detail_gate_deg: tuple[float, float] | None
+    ray_mm: float
+    step: float
+
+
+def _bake_texels(arrays: dict, triangle: np.ndarray, barycentric: np.ndarray, rays: _Rays):
+    """Each covered texel's normal in its tangent frame (``(K, 3)``, +z where no ray hit) and whether it hit."""
+    tangent_space = np.zeros((triangle.size, 3), np.float32)
+    tangent_space[:, 2] = 1.0
+    hits = np.zeros(triangle.size, bool)
+    for start in range(0, triangle.size, _CHUNK):
+        part = slice(start, start + _CHUNK)
+        points, t, b, n = mesh_frames(arrays, triangle[part], barycentric[part])
+        distance, hit_zyx = _cast(rays.lumen_field, points, n, rays.ray_mm, rays.step)
+        found = np.isfinite(distance)
+        gradient = rays.lumen_field.gradient(hit_zyx)
+        length = np.linalg.norm(gradient, axis=1)
+        good = length > 1e-9
+        found[np.flatnonzero(found)[~good]] = False
+        normal = gradient[good] / length[good, None]
+        if rays.gate_fields is not None:
+            normal = _gate_detail(normal, hit_zyx[:, good], rays.gate_fields, n[found], rays.detail_gate_deg)
+        frame = np.stack([t[found], b[found], n[found]], axis=1)  # (K, 3 axes, 3 components)
+        tangent_space[part][found] = np.einsum("kad,kd->ka", frame, normal)
+        hits[part] = found
+    return tangent_space, hits
 
 
 def _source_words(source: str, smoothing: float | None) -> str:

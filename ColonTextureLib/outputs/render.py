@@ -28,6 +28,7 @@ import numpy as np
 import vtk
 from vtk.util import numpy_support
 
+from ..fielddata import V_REPEATS, field_value
 from . import METHODS, TEXTURE_NAMES, VIEWS
 from .textures import read_png
 
@@ -99,8 +100,7 @@ def _texture(name: str | np.ndarray) -> vtk.vtkTexture:
 
 def v_repeats_of(surface: vtk.vtkPolyData) -> float:
     """Texture repeats along V stored with the mesh (``VRepeats`` field data), else 1."""
-    array = surface.GetFieldData().GetArray("VRepeats")
-    return float(array.GetTuple1(0)) if array is not None else 1.0
+    return float(field_value(surface, V_REPEATS, 1.0))
 
 
 def _textures_for(method: str, texture) -> list[tuple[str, object]]:

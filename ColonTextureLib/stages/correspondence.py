@@ -1,11 +1,9 @@
 """Paper section 2.4: surface-to-centreline correspondences from Laplace's equation.
 
-The lumen R is labelled on a voxel grid: the voxelised centreline C is held at 0 V, every voxel
-outside R at 10000 V (its face neighbours of R form the external boundary S), and Laplace's
-equation is solved over R \\ C with the 7-point stencil weighted for anisotropic spacing. The
-same problem is posed on grids twice, four times, ... as coarse; conjugate gradients,
-preconditioned by one geometric multigrid V-cycle over those grids, start on each grid from the
-coarser grid's solution (full multigrid) and stop at a stated relative residual.
+The lumen R is labelled on a voxel grid (:class:`Domain`): the voxelised centreline C is held at
+0 V, every voxel outside R at 10000 V (its face neighbours of R form the external boundary S), and
+Laplace's equation over R \\ C is solved by :mod:`ColonTextureLib.stages.laplace` (its names are
+importable from here too).
 
 The correspondence ``phi_0`` (eq. 2-4) is constant along the normalised gradient field
 ``T = grad u / |grad u|`` (eq. 1) and equals the centreline point on C (eq. 3). Eq. 4, the
@@ -18,19 +16,26 @@ from __future__ import annotations
 
 import threading
 import warnings
-from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
-import scipy
-import SimpleITK as sitk
-from scipy import ndimage, sparse
-from scipy.sparse.linalg import LinearOperator, cg, splu, spsolve, spsolve_triangular
+from scipy import sparse
+from scipy.sparse.linalg import spsolve_triangular
 
 from ..arrays import Threads, flat_nonzero, full, return_free_memory, unique, worker_threads
+from ..compat import SCIPY_COMPILED_TRIANGULAR, SUPERLU_GSTRS, solve_unit_lower_by_blocks
 from ..errors import InputError
 from ..geometry import ImageGeometry, block_sums
 from .centreline import Centreline
+from .laplace import (
+    CENTRELINE_POTENTIAL,
+    SURFACE_POTENTIAL,
+    LaplaceSolution,
+    laplace_system,
+    require_pyamg,  # noqa: F401  (evaluation.baselines imports it from here)
+    solve_laplace,
+)
 
 __all__ = [
     "CENTRELINE_POTENTIAL",
@@ -46,29 +51,7 @@ __all__ = [
     "voxelise_centreline",
 ]
 
-CENTRELINE_POTENTIAL = 0.0  # V
-SURFACE_POTENTIAL = 10000.0  # V
-REPORT_EVERY = 25  # Laplace iterations between progress reports (and cancel checks)
-CASCADE_MIN_UNKNOWNS = 200_000  # 'cg': below this, start from the distance-ratio guess instead of a coarser grid
-SOLVERS = ("multigrid", "cg", "amg")
-# the multigrid V-cycle (solver 'multigrid')
-DIRECT_SOLVE_UNKNOWNS = 20_000  # grids are coarsened until this many unknowns remain, then factorised
-JACOBI_WEIGHT = 0.8  # damped Jacobi smoothing (near 6/7, the weight that damps the 7-point stencil's roughest error)
-SMOOTHING_SWEEPS = 1  # Jacobi sweeps before and after each coarse-grid correction
-COARSE_CORRECTION = 0.5  # the coarse grid's own stencil is about half of the Galerkin P^T A P (3-D, trilinear P)
-COARSEST_JACOBI_SWEEPS = 20  # where a grid too large to factorise cannot be coarsened further
 _OUTSIDE = -1  # code of voxels outside R that are not on S
-SYSTEM_BLOCK_ROWS = 500_000  # rows built, and multiplied by a thread, at a time (small temporaries, in cache)
-
-
-def require_pyamg():
-    """pyamg, which only the optional ``amg`` solver needs (not installed in Slicer by default)."""
-    try:
-        import pyamg
-    except ImportError as error:
-        msg = "the 'amg' Laplace solver needs pyamg (pip install pyamg); the default 'cg' solver does not"
-        raise InputError(msg) from error
-    return pyamg
 
 
 def voxelise_centreline(
@@ -123,11 +106,13 @@ class Domain:
         Flat grid indices of C.
     code
         ``int32`` per voxel: node number (unknowns ``0 .. n_unknown-1``, then S), ``-1`` for
-        other voxels outside R, ``-2 - k`` for centreline voxel ``k``. It is 4 bytes a voxel of
-        the whole box (0.9 GB for a colon at 0.4 mm), so the stages that no longer read it
-        :meth:`release_code` while they hold large arrays of their own; it is numbered again
-        from the nodes, the same integers, when next read.
+        other voxels outside R (:attr:`OUTSIDE`), ``-2 - k`` for centreline voxel ``k``. It is 4
+        bytes a voxel of the whole box, so the stages that no longer read it :meth:`release_code`
+        while they hold large arrays of their own; it is numbered again from the nodes, the same
+        integers, when next read.
     """
+
+    OUTSIDE: ClassVar[int] = _OUTSIDE
 
     shape: tuple[int, int, int]
     node_flat: np.ndarray
@@ -154,8 +139,16 @@ class Domain:
         return code
 
     def release_code(self) -> None:
-        """Free the code grid until it is next read (a read numbers it again: 0.16 s for 219 M voxels)."""
+        """Free the code grid until it is next read (a read numbers it again, from the nodes)."""
         self.numbered = None
+
+    def face_strides(self) -> list[int]:
+        """Flat offsets of the 6 face neighbours on the grid, ordered -z, -y, -x, +x, +y, +z."""
+        return _face_strides(self.shape)
+
+    def coarser(self, geometry: ImageGeometry) -> tuple[Domain, ImageGeometry]:
+        """The same problem on a grid twice as coarse, and that grid (``geometry`` is this one's)."""
+        return _coarser(self, geometry)
 
     @property
     def shell_flat(self) -> np.ndarray:
@@ -177,7 +170,7 @@ def build_domain(lumen: np.ndarray, centre_flat: np.ndarray) -> Domain:
             msg = "the lumen touches the grid border; pad the grid by at least one voxel"
             raise ValueError(msg)
     lumen_flat = flat_nonzero(lumen)  # (of any type, no boolean copy of the grid)
-    # (the lumen's voxels only: the grid is 10-30 x larger)
+    # (the lumen's voxels only: the grid is many times larger)
     where = np.minimum(np.searchsorted(lumen_flat, centre_flat), max(lumen_flat.size - 1, 0))
     if centre_flat.size and (lumen_flat.size == 0 or np.any(lumen_flat[where] != centre_flat)):
         msg = "the centreline voxels must lie in the lumen"
@@ -216,221 +209,6 @@ def build_domain(lumen: np.ndarray, centre_flat: np.ndarray) -> Domain:
     return domain
 
 
-@dataclass
-class LaplaceSolution:
-    """Potential ``u`` on R \\ C (node order of the :class:`Domain`).
-
-    Attributes
-    ----------
-    potential
-        Solved potential (V) of the unknowns.
-    iterations
-        Conjugate-gradient iterations on the finest grid.
-    relative_residual
-        Final ``|b - A u| / |b|``.
-    levels
-        Unknowns on each grid of the cascade, finest first.
-    """
-
-    potential: np.ndarray
-    iterations: int
-    relative_residual: float
-    levels: tuple[int, ...] = ()
-
-
-def _stencil_weights(geometry: ImageGeometry) -> np.ndarray:
-    """Weights ``min(h)^2 / h_axis^2`` of the 7 stencil slots -z, -y, -x, (diagonal: 0), +x, +y, +z;
-    their sum is every row's diagonal."""
-    h = geometry.spacing_zyx
-    scale = min(h) ** 2  # keeps the coefficients near 1
-    return np.array([0.0 if axis is None else scale / h[axis] ** 2 for axis in (0, 1, 2, None, 2, 1, 0)])
-
-
-def laplace_system(
-    domain: Domain, geometry: ImageGeometry, *, dtype=np.float64, deficit: bool = False
-) -> tuple[sparse.csr_array, np.ndarray]:
-    """The 7-point anisotropic Laplacian on R \\ C (symmetric positive definite) and its right side.
-
-    Each row is ``sum_n w_n (u_p - u_n) = 0`` with ``w = min(h)^2 / h_axis^2``; neighbours on C
-    contribute 0 V and neighbours outside R 10000 V to the right-hand side. Every row has 7
-    entries: a neighbour that is not an unknown leaves an explicit zero in the diagonal's column,
-    so the matrix is built without compressing 7 N entries (the product is the same; the rows are
-    not canonical, which only pyamg needs: :func:`solve_laplace` sums the duplicates for it).
-    ``deficit`` gives the right-hand side of ``10000 V - u`` instead (10000 V on C, 0 V outside R):
-    the same matrix, and a float32 value near the wall that keeps its digits where u is nearly
-    10000 V (deep pouches, where float32 u rounds to 10000 V and the ordered pass finds no way down).
-    """
-    blocks, rhs = _laplace_blocks(domain, geometry, dtype, deficit, Threads())
-    return blocks.to_csr(), rhs
-
-
-def _laplace_blocks(domain, geometry, dtype, deficit: bool, threads: Threads) -> tuple[_RowBlocks, np.ndarray]:
-    """:func:`laplace_system`'s matrix as row blocks, built side by side on ``threads``."""
-    count = domain.n_unknown
-    unknown = domain.node_flat[:count]
-    # slots in column order -z, -y, -x, diagonal, +x, +y, +z (the diagonal's offset and weight are unused)
-    offsets = np.array([*_face_strides(domain.shape)[:3], 0, *_face_strides(domain.shape)[3:]], dtype=np.int64)
-    weights = _stencil_weights(geometry)
-    diagonal = float(weights.sum())
-    coupling = (-weights).astype(dtype)[None, :]  # (the matrix's type from the start: no float64 block)
-    index_type = np.int32 if 7 * count < np.iinfo(np.int32).max else np.int64
-    rhs = np.zeros(count, dtype=np.float64)
-    code = domain.code  # (read once here: the blocks run on threads)
-
-    def block(start: int, stop: int) -> sparse.csr_array:  # the (rows, 7) writes stay contiguous
-        rows = np.arange(start, stop, dtype=index_type)
-        neighbour = code[unknown[start:stop, None] + offsets[None, :]]
-        uncoupled = (neighbour < 0) | (neighbour >= count)
-        uncoupled[:, 3] = True
-        columns = np.where(uncoupled, rows[:, None], neighbour).astype(index_type, copy=False)
-        values = np.where(uncoupled, coupling.dtype.type(0), coupling)
-        values[:, 3] = diagonal
-        # the boundary neighbours that are not at 0 V: outside R for u, on C for 10000 V - u
-        held = (neighbour <= -2) if deficit else (neighbour == _OUTSIDE) | (neighbour >= count)
-        # the held neighbours' weights summed slot by slot, in the order NumPy's sum along the row
-        # took them (the same digits, without a (rows, 7) float64 temporary)
-        total = np.zeros(stop - start)
-        for slot in (0, 1, 2, 4, 5, 6):
-            total += held[:, slot] * weights[slot]
-        rhs[start:stop] = total * SURFACE_POTENTIAL
-        return _fixed_width_rows(values, columns, count)
-
-    return _RowBlocks.build(block, count, count, threads), rhs.astype(dtype)
-
-
-def _fixed_width_rows(values: np.ndarray, columns: np.ndarray, column_count: int) -> sparse.csr_array:
-    """A CSR matrix from ``(rows, k)`` arrays of values and columns (k entries in every row)."""
-    rows, width = values.shape
-    indptr = np.arange(0, width * rows + 1, width, dtype=columns.dtype)
-    return sparse.csr_array((values.reshape(-1), columns.reshape(-1), indptr), shape=(rows, column_count))
-
-
-def solve_laplace(
-    domain: Domain,
-    geometry: ImageGeometry,
-    *,
-    tolerance: float = 1e-6,
-    solver: str = "multigrid",
-    max_iterations: int = 5000,
-    surface_distance: np.ndarray | None = None,
-    dtype=np.float32,
-    report: Callable[[float], None] | None = None,
-) -> LaplaceSolution:
-    """Solve Laplace's equation on R \\ C with u = 0 V on C and u = 10000 V outside R.
-
-    Parameters
-    ----------
-    domain
-        Output of :func:`build_domain`.
-    geometry
-        Grid of ``domain`` (its spacing weights the stencil).
-    tolerance
-        Relative residual ``|b - A u| / |b|`` at which the iteration stops. The multigrid
-        solver reaches 1e-6 in about 15 fine iterations; there the surface voxels' centreline
-        points equal a float64 1e-9 solve's (99th percentile 0.00 mm on the tube and the real
-        colon), and no voxel of a deep pouch is left without a way down to the centreline: at
-        1e-4 the potential there is still a few hundredths of a volt off a deficit far smaller,
-        and 826-1005 surface voxels of the real colon at 0.4 mm were unresolved
-        (``benchmarks/laplace_tolerance.py``).
-    solver
-        ``"multigrid"`` (default): conjugate gradients preconditioned by a geometric multigrid
-        V-cycle, started on each grid from the next coarser grid's solution, for the deficit
-        ``10000 V - u`` in ``dtype`` (about 8 iterations on the finest grid at 1e-4 where plain
-        conjugate gradients need 120, and at the same residual its potential is ten times closer
-        to the exact one); ``"cg"``: unpreconditioned
-        conjugate gradients from the cascadic initial guess; ``"amg"``: conjugate gradients
-        preconditioned by pyamg smoothed aggregation (costly setup).
-    max_iterations
-        Iteration cap; stopping short of ``tolerance`` raises.
-    surface_distance
-        Optional distance map (mm) to the nearest voxel outside R on the same grid, reused for
-        the ``cg`` and ``amg`` solvers' initial guess on small problems.
-    dtype
-        Floating type of the iteration (float32 halves the memory traffic).
-    report
-        Called with a rough fraction done as the solve goes on; it may raise
-        (:class:`~ColonTextureLib.errors.CancelledError`) to stop the solve.
-
-    Returns
-    -------
-    LaplaceSolution
-
-    Examples
-    --------
-    >>> flat, _ = voxelise_centreline(centreline, lumen, geometry)  # doctest: +SKIP
-    >>> solution = solve_laplace(build_domain(lumen, flat), geometry)  # doctest: +SKIP
-    """
-    if solver not in SOLVERS:
-        msg = f"unknown Laplace solver {solver!r} (use one of {', '.join(SOLVERS)})"
-        raise ValueError(msg)
-    if solver == "multigrid":
-        threads, levels = Threads(worker_threads()), []
-        try:
-            levels = _multigrid_levels(domain, geometry, dtype=dtype, threads=threads)
-            if report is not None:
-                report(0.3)  # the grids and their stencils: about a third of the time
-            deficit, iterations = _full_multigrid(levels, tolerance, max_iterations, report, threads)
-            grid_unknowns = tuple(level.domain.n_unknown for level in levels)
-            finest = levels[0]
-            finest.prolongation, levels = None, []  # only the finest stencil is left to use
-            deficit = deficit.astype(np.float64)
-            # u's residual is the deficit's, negated; the tolerance is relative to u's right-hand side
-            relative = finest.residual_norm(deficit, threads) / finest.rhs_norm
-            finest = None
-        finally:
-            threads.close()
-            levels = finest = []
-            return_free_memory()  # the threads' freed row blocks
-        potential = SURFACE_POTENTIAL - deficit
-    else:
-        matrix, rhs = laplace_system(domain, geometry, dtype=dtype)
-        potential, iterations, coarser = _krylov(domain, geometry, matrix, rhs, tolerance=tolerance, solver=solver,
-                                                 max_iterations=max_iterations, surface_distance=surface_distance,
-                                                 dtype=dtype, report=report)  # fmt: skip
-        grid_unknowns = (domain.n_unknown, *coarser)
-        relative = _norm(rhs - matrix @ potential) / _norm(rhs)
-    if not np.all(np.isfinite(potential)) or relative > 10 * tolerance:
-        msg = f"Laplace solve did not converge (relative residual {relative:.2e} after {iterations} iterations)"
-        raise RuntimeError(msg)
-    return LaplaceSolution(np.asarray(potential, dtype=np.float64), iterations, relative, grid_unknowns)
-
-
-def _krylov(domain, geometry, matrix, rhs, *, tolerance, solver, max_iterations, surface_distance, dtype, report):
-    """The ``cg`` and ``amg`` solvers: potential, fine-grid iterations and the cascade's coarser grids."""
-    levels: tuple[int, ...] = ()
-    if domain.n_unknown > CASCADE_MIN_UNKNOWNS and min(domain.shape) >= 8:
-        initial, levels = _coarse_potential(domain, geometry, tolerance=tolerance, dtype=dtype, solver=solver)
-    else:
-        initial = _initial_potential(domain, geometry, surface_distance)
-    initial = initial.astype(dtype)
-    counter = [0]
-
-    def count(_) -> None:
-        counter[0] += 1
-        if report is not None and counter[0] % REPORT_EVERY == 0:
-            report(counter[0] / (counter[0] + 100.0))  # iterations to go are unknown: approach 1
-
-    if solver == "amg":
-        canonical = matrix.copy()
-        canonical.sum_duplicates()
-        canonical.eliminate_zeros()
-        hierarchy = require_pyamg().smoothed_aggregation_solver(
-            canonical,
-            symmetry="symmetric",
-            max_coarse=500,
-            smooth=("jacobi", {"weighting": "local"}),
-            improve_candidates=None,
-        )
-        residuals: list[float] = []
-        potential = hierarchy.solve(
-            rhs, x0=initial, tol=tolerance, maxiter=max_iterations, accel="cg", residuals=residuals,
-            callback=lambda _: count(None),
-        )  # fmt: skip
-        return potential, len(residuals) - 1, levels
-    potential, _ = cg(matrix, rhs, x0=initial, rtol=tolerance, maxiter=max_iterations, callback=count)
-    return potential, counter[0], levels
-
-
 def _coarser(domain: Domain, geometry: ImageGeometry) -> tuple[Domain, ImageGeometry]:
     """The same problem on a grid twice as coarse, with one empty layer round it.
 
@@ -453,297 +231,6 @@ def _coarser(domain: Domain, geometry: ImageGeometry) -> tuple[Domain, ImageGeom
         coarse_lumen.shape, tuple(2.0 * np.asarray(geometry.spacing)), tuple(origin), geometry.direction
     )
     return build_domain(coarse_lumen, coarse_centre), coarse_geometry
-
-
-def _coarse_potential(
-    domain: Domain, geometry: ImageGeometry, *, tolerance: float, dtype, solver: str = "cg"
-) -> tuple[np.ndarray, tuple[int, ...]]:
-    """Initial guess from the same problem on a grid twice as coarse (cascadic multigrid).
-
-    The coarse potential (:func:`_coarser`'s grid) is interpolated trilinearly at the fine
-    unknowns, so fine conjugate gradients only have to remove the short-wavelength error.
-    """
-    coarse, coarse_geometry = _coarser(domain, geometry)
-    solution = solve_laplace(coarse, coarse_geometry, tolerance=tolerance, dtype=dtype, solver=solver)
-    field = np.full(coarse.size, SURFACE_POTENTIAL, dtype=np.float32)
-    field[coarse.centre_flat] = CENTRELINE_POTENTIAL
-    field[coarse.node_flat[: coarse.n_unknown]] = solution.potential
-    field = field.reshape(coarse.shape)
-    del coarse
-    fine_zyx = np.stack(np.unravel_index(domain.node_flat[: domain.n_unknown], domain.shape), axis=0)
-    coarse_zyx = (fine_zyx.astype(np.float32) - 0.5) / 2.0 + 1.0
-    del fine_zyx
-    guess = ndimage.map_coordinates(field, coarse_zyx, order=1, mode="nearest")
-    return guess.astype(np.float64), solution.levels
-
-
-# --- geometric multigrid ----------------------------------------------------------------------------
-
-
-class _RowBlocks:
-    """A sparse matrix held as blocks of :data:`SYSTEM_BLOCK_ROWS` rows, each with arrays of its own
-    (SciPy copies a view of a much larger array), multiplied block by block on the threads."""
-
-    def __init__(self, parts: list[sparse.csr_array], column_count: int) -> None:
-        self.parts = parts
-        stops = np.cumsum([part.shape[0] for part in parts])
-        self.ranges = [(int(stop - part.shape[0]), int(stop)) for stop, part in zip(stops, parts)]
-        self.shape = (int(stops[-1]) if parts else 0, column_count)
-        self.dtype = parts[0].dtype
-
-    @classmethod
-    def build(cls, block: Callable[[int, int], sparse.csr_array], count: int, column_count: int, threads: Threads):
-        """The matrix whose rows ``start:stop`` are ``block(start, stop)``."""
-        starts = range(0, count, SYSTEM_BLOCK_ROWS)
-        ranges = [(start, min(start + SYSTEM_BLOCK_ROWS, count)) for start in starts]
-        return cls(threads.map(lambda k: block(*ranges[k]), len(ranges)), column_count)
-
-    def to_csr(self) -> sparse.csr_array:
-        return sparse.csr_array(sparse.vstack(self.parts, format="csr"))
-
-    def product(self, x: np.ndarray, threads: Threads, *, into: np.ndarray | None = None, scale: float = 1.0):
-        """``matrix @ x``, or ``into += scale matrix @ x`` (in place)."""
-        out = np.empty(self.shape[0], dtype=np.result_type(self.dtype, x.dtype)) if into is None else into
-
-        def rows(k: int) -> None:
-            start, stop = self.ranges[k]
-            if into is None:
-                out[start:stop] = self.parts[k] @ x
-            else:
-                out[start:stop] += scale * (self.parts[k] @ x)
-
-        threads.map(rows, len(self.parts))
-        return out
-
-
-@dataclass
-class _Level:
-    """One grid of the multigrid hierarchy (finest first)."""
-
-    domain: Domain
-    matrix: _RowBlocks
-    rhs: np.ndarray  # of the deficit 10000 V - u (see laplace_system), which the V-cycle solves for
-    diagonal: float  # every row's diagonal (the stencil's weights do not vary)
-    rhs_norm: float  # |b| of u's right-hand side, to which the tolerance is relative
-    prolongation: _RowBlocks | None = None  # from the next coarser grid: its unknowns, then 10000 V, then 0 V
-    factor: object = None  # coarsest grid: its sparse LU factorisation
-
-    def jacobi(self, correction: np.ndarray, residual: np.ndarray, threads: Threads) -> np.ndarray:
-        """One damped Jacobi sweep on ``matrix correction = residual`` (a new vector: every block reads the old)."""
-        step = JACOBI_WEIGHT / self.diagonal
-        out = np.empty_like(correction)
-
-        def rows(k: int) -> None:
-            start, stop = self.matrix.ranges[k]
-            out[start:stop] = correction[start:stop] + step * self._residual_rows(k, correction, residual)
-
-        threads.map(rows, len(self.matrix.parts))
-        return out
-
-    def restrict(self, correction: np.ndarray, residual: np.ndarray, threads: Threads) -> np.ndarray:
-        """``P^T (residual - matrix correction)`` on the coarser grid's unknowns (block partial sums, in order)."""
-
-        def rows(k: int) -> np.ndarray:
-            return self.prolongation.parts[k].T @ self._residual_rows(k, correction, residual)
-
-        partials = threads.map(rows, len(self.matrix.parts))
-        total = partials[0]
-        for partial in partials[1:]:
-            total += partial
-        return total[:-2]
-
-    def residual_norm(self, x: np.ndarray, threads: Threads) -> float:
-        """``|rhs - matrix x|`` in float64 (block by block: no float64 copy of the whole matrix)."""
-        x = np.asarray(x, dtype=np.float64)  # a float64 x makes SciPy multiply a block in float64
-
-        def rows(k: int) -> float:
-            return float(np.sum(np.square(self._residual_rows(k, x, self.rhs))))
-
-        return float(np.sqrt(sum(threads.map(rows, len(self.matrix.parts)))))
-
-    def _residual_rows(self, k: int, x: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-        """Block ``k`` of ``rhs - matrix x``."""
-        start, stop = self.matrix.ranges[k]
-        return rhs[start:stop] - self.matrix.parts[k] @ x
-
-
-def _multigrid_levels(
-    domain: Domain, geometry: ImageGeometry, *, dtype, threads: Threads | None = None
-) -> list[_Level]:
-    """The grids, coarsened by :func:`_coarser` until :data:`DIRECT_SOLVE_UNKNOWNS` remain."""
-    threads = threads or Threads()
-    levels = []
-    while True:
-        matrix, rhs = _laplace_blocks(domain, geometry, dtype, True, threads)
-        # the grid's codes have served: its coarser grid needs only its nodes, and the interpolation
-        # from that grid reads the coarser codes (the finest grid's are numbered again when next read)
-        domain.release_code()
-        # A (10000 V everywhere) = b_u + b_deficit gives u's right-hand side (A 1 in the matrix's own
-        # type: a float64 vector would make SciPy copy the matrix to float64)
-        ones = np.ones(matrix.shape[0], dtype=matrix.dtype)
-        held = matrix.product(ones, threads).astype(np.float64) * SURFACE_POTENTIAL
-        level = _Level(domain, matrix, rhs, float(_stencil_weights(geometry).sum()), _norm(held - rhs))
-        del held
-        levels.append(level)
-        if domain.n_unknown <= DIRECT_SOLVE_UNKNOWNS or min(domain.shape) < 8:
-            break
-        try:
-            coarse, coarse_geometry = _coarser(domain, geometry)
-        except InputError:  # nothing is left off the centreline on the coarser grid
-            break
-        level.prolongation = _prolongation(domain, coarse, dtype=dtype, threads=threads)
-        domain, geometry = coarse, coarse_geometry
-    coarsest = levels[-1]
-    if coarsest.domain.n_unknown <= 4 * DIRECT_SOLVE_UNKNOWNS:
-        canonical = sparse.csc_matrix(coarsest.matrix.to_csr().astype(np.float64))
-        canonical.sum_duplicates()
-        canonical.eliminate_zeros()
-        coarsest.factor = splu(canonical)
-    return levels
-
-
-def _prolongation(fine: Domain, coarse: Domain, *, dtype, threads: Threads | None = None) -> _RowBlocks:
-    """Trilinear interpolation from a :func:`_coarser` grid to the fine unknowns, as a sparse matrix.
-
-    Columns are the coarse unknowns, then one column for every coarse voxel held at 10000 V (S and
-    beyond) and one for the centreline voxels (0 V): multiplied with the coarse potential and
-    those two values it is the coarse solution interpolated (the full-multigrid start); with
-    zeros there, the interpolated coarse-grid correction (the error vanishes on the boundary).
-    """
-    count, coarse_count = fine.n_unknown, coarse.n_unknown
-    coarse_code = coarse.code  # (read once here: the blocks run on threads)
-    small = max(8 * count, fine.size) < np.iinfo(np.int32).max
-    index_type = np.int32 if small else np.int64
-    plane, row = fine.shape[1] * fine.shape[2], fine.shape[2]
-    coarse_plane, coarse_row = coarse.shape[1] * coarse.shape[2], coarse.shape[2]
-    cube = list(np.ndindex(2, 2, 2))
-    corners = np.array([dz * coarse_plane + dy * coarse_row + dx for dz, dy, dx in cube], dtype=index_type)
-    # fine index i sits at coarse index i / 2 + 0.75: the coarse cell below is (i + 1) // 2, 1/4 of a cell
-    # away when i is odd (weights 3/4 and 1/4 on the lower and upper cell), 3/4 when i is even (1/4, 3/4)
-    along = ((0.25, 0.75), (0.75, 0.25))
-    table = np.array(
-        [[along[pz][dz] * along[py][dy] * along[px][dx] for dz, dy, dx in cube] for pz, py, px in cube],
-        dtype=dtype,
-    )  # weight of corner k (columns) for a fine voxel of parity p = 4 (z odd) + 2 (y odd) + (x odd)
-
-    def block(start: int, stop: int) -> sparse.csr_array:
-        z, rest = np.divmod(fine.node_flat[start:stop].astype(index_type), plane)
-        y, x = np.divmod(rest, row)
-        low = ((z + 1) >> 1) * coarse_plane + ((y + 1) >> 1) * coarse_row + ((x + 1) >> 1)
-        columns = coarse_code[low[:, None] + corners[None, :]]
-        # the coarse codes as columns: unknowns as they are, S and beyond 10000 V, C 0 V (block by block,
-        # not a copy of the coarse grid's codes)
-        held = columns >= coarse_count
-        held |= columns == _OUTSIDE
-        columns[held] = coarse_count
-        columns[columns <= -2] = coarse_count + 1
-        return _fixed_width_rows(table[(z & 1) << 2 | (y & 1) << 1 | (x & 1)], columns, coarse_count + 2)
-
-    return _RowBlocks.build(block, count, coarse_count + 2, threads or Threads())
-
-
-def _v_cycle(levels: list[_Level], index: int, residual: np.ndarray, threads: Threads) -> np.ndarray:
-    """One symmetric V-cycle from grid ``index`` down: an approximate ``A^-1 residual``."""
-    level = levels[index]
-    step = JACOBI_WEIGHT / level.diagonal
-    correction = step * residual  # the first sweep from zero
-    if index == len(levels) - 1:
-        if level.factor is not None:
-            return level.factor.solve(residual.astype(np.float64)).astype(residual.dtype)
-        for _ in range(COARSEST_JACOBI_SWEEPS - 1):
-            correction = level.jacobi(correction, residual, threads)
-        return correction
-    for _ in range(SMOOTHING_SWEEPS - 1):
-        correction = level.jacobi(correction, residual, threads)
-    coarse = _v_cycle(levels, index + 1, level.restrict(correction, residual, threads), threads)
-    # the coarse-grid correction, zero on the boundary
-    extended = np.concatenate([coarse, np.zeros(2, coarse.dtype)])
-    level.prolongation.product(extended, threads, into=correction, scale=COARSE_CORRECTION)
-    for _ in range(SMOOTHING_SWEEPS):
-        correction = level.jacobi(correction, residual, threads)
-    return correction
-
-
-def _full_multigrid(
-    levels: list[_Level],
-    tolerance: float,
-    max_iterations: int,
-    report: Callable[[float], None] | None,
-    threads: Threads,
-) -> tuple[np.ndarray, int]:
-    """Solve on the coarsest grid, then on each finer one by V-cycle preconditioned conjugate
-    gradients from the interpolated coarser solution. Returns the finest potential and its iterations."""
-    boundary = SURFACE_POTENTIAL - np.array([SURFACE_POTENTIAL, CENTRELINE_POTENTIAL])  # the deficit on S, on C
-    coarsest = levels[-1]
-    dtype = coarsest.rhs.dtype
-    potential = _v_cycle(levels, len(levels) - 1, coarsest.rhs, threads)
-    iterations = 0
-    if coarsest.factor is None:  # no direct solve there: iterate
-        potential, iterations = _preconditioned_cg(
-            levels, len(levels) - 1, potential, tolerance, max_iterations, threads
-        )
-    for index in range(len(levels) - 2, -1, -1):
-        level = levels[index]
-        start = level.prolongation.product(np.concatenate([potential, boundary]).astype(dtype), threads)
-        finest = index == 0
-        potential, iterations = _preconditioned_cg(
-            levels, index, start, tolerance, max_iterations, threads, report=report if finest else None
-        )
-    return potential, iterations
-
-
-def _norm(x: np.ndarray) -> float:
-    """Euclidean norm by NumPy's pairwise sum: the same digits whatever BLAS's thread count (batch workers)."""
-    return float(np.sqrt(np.sum(np.square(x, dtype=np.float64))))
-
-
-def _preconditioned_cg(
-    levels, index, start, tolerance, max_iterations, threads: Threads, *, report=None
-) -> tuple[np.ndarray, int]:
-    """V-cycle preconditioned CG for the deficit on grid ``index``, stopped at ``tolerance`` relative to
-    u's right-hand side (the residuals of u and of the deficit are the same vector, negated)."""
-    level = levels[index]
-    tolerance = tolerance * level.rhs_norm / max(_norm(level.rhs), 1e-300)
-    counter = [0]
-
-    def count(_) -> None:
-        counter[0] += 1
-        if report is not None:
-            report(0.4 + 0.6 * counter[0] / (counter[0] + 10.0))  # about 8 iterations to go: approach 1
-
-    dtype = level.rhs.dtype
-    matrix = LinearOperator(
-        level.matrix.shape, matvec=lambda x: level.matrix.product(np.ravel(x), threads), dtype=dtype
-    )
-    preconditioner = LinearOperator(
-        level.matrix.shape, matvec=lambda r: _v_cycle(levels, index, np.ravel(r), threads), dtype=dtype
-    )
-    potential, _ = cg(matrix, level.rhs, x0=start, rtol=tolerance, maxiter=max_iterations, M=preconditioner,
-                      callback=count)  # fmt: skip
-    return potential, counter[0]
-
-
-def _initial_potential(
-    domain: Domain, geometry: ImageGeometry, surface_distance: np.ndarray | None = None
-) -> np.ndarray:
-    """Distance-ratio guess u0 = 10000 d_C / (d_C + d_S): already close to harmonic."""
-    unknown = domain.node_flat[: domain.n_unknown]
-
-    def distance_to(flat_mask: np.ndarray) -> np.ndarray:
-        image = geometry.to_sitk(flat_mask.reshape(domain.shape).astype(np.uint8))
-        signed = sitk.SignedMaurerDistanceMap(
-            image, insideIsPositive=False, squaredDistance=False, useImageSpacing=True
-        )
-        return np.maximum(sitk.GetArrayFromImage(signed).reshape(-1)[unknown], 0.0)
-
-    centre = np.zeros(domain.size, dtype=bool)
-    centre[domain.centre_flat] = True
-    to_centre = distance_to(centre)
-    if surface_distance is None:
-        to_surface = distance_to((domain.code == _OUTSIDE) | (domain.code >= domain.n_unknown))
-    else:
-        to_surface = surface_distance.reshape(-1)[unknown].astype(float)
-    return SURFACE_POTENTIAL * to_centre / np.maximum(to_centre + to_surface, 1e-9)
 
 
 @dataclass
@@ -793,6 +280,52 @@ def eulerian_correspondence(
     makes the system unit lower-triangular: one ordered pass solves it. ``keep_nodes`` keeps
     ``phi_0`` at every node (:attr:`Correspondence.node_phi`).
     """
+    threads = Threads(worker_threads())
+    try:
+        terms = _upwind_terms(domain, geometry, laplace, threads)
+        surface_flat = _surface_voxels(domain)
+        surface_code = domain.code[surface_flat]
+        domain.release_code()  # (the code grid is a box-sized array: not held through the solve)
+        total = np.maximum(terms.weights[0] + terms.weights[1] + terms.weights[2], 1e-300)
+        for weight in terms.weights:
+            weight /= total
+        del total
+        matrix, rhs = _ordered_pass_system(terms, centre_lps, threads)
+        solved = _solve_unit_lower(matrix, rhs, threads=threads)  # (count, 3)
+        del matrix, rhs
+        # what the solve freed on the threads (SuperLU's work arrays) stays in their arenas until given
+        # back, and the code grid below would come on top of it
+        return_free_memory()
+        if keep_nodes:  # (the handle repair reads the codes next: numbered again at once, while the pages
+            # just given back are at hand; pages freed a stage earlier are slower to touch again)
+            domain.code  # noqa: B018
+        surface = (surface_flat, surface_code)
+        correspondence = _phi_from_pass(domain, geometry, terms, solved, surface, centre_lps, threads, keep_nodes)
+        solved = None
+    finally:
+        threads.close()
+        return_free_memory()  # the temporaries the threads freed
+    return correspondence
+
+
+@dataclass
+class _UpwindTerms:
+    """Eq. 4's terms at every node, shared by the steps of the ordered pass; each step drops the
+    node-sized arrays it is done with, so that they are not held through the solve."""
+
+    order: np.ndarray | None  # the nodes by increasing potential: the rows of the ordered pass
+    upwind: list  # per axis: the code of the upwind neighbour (None once its entries are written)
+    weights: list  # per axis: its weight in eq. 4 (None likewise)
+    isolated: np.ndarray  # the nodes with no lower voxel in reach: their phi_0 is undefined
+    position: np.ndarray | None = None  # each node's row in the ordered pass
+
+
+def _upwind_terms(domain: Domain, geometry: ImageGeometry, laplace: LaplaceSolution, threads: Threads) -> _UpwindTerms:
+    """Each node's upwind neighbour and weight on each axis (not yet normalised), and the nodes' order.
+
+    Where the gradient is zero on every axis that has a lower neighbour, those neighbours weigh
+    equally; pits (no lower face neighbour) take theirs from a wider cube (:func:`_pit_upwind`).
+    """
     code = domain.code
     nodes = domain.node_flat
     count = nodes.size
@@ -819,111 +352,104 @@ def eulerian_correspondence(
         weight[~lower] = 0.0
         return upwind, weight, lower
 
-    threads = Threads(worker_threads())
-    try:
-        # the rows' order by increasing potential (every upwind column precedes its row; equal potentials
-        # never couple, a neighbour must be strictly lower, so ties fall in any order) beside the three
-        # axes, one after another (two axes' temporaries at once cost 0.4 GB on a 219 M-voxel grid)
-        order, per_axis = threads.call(lambda: np.argsort(node_u), lambda: [upwind_of(a) for a in range(3)])
-        upwind, weights, lower = (list(terms) for terms in zip(*per_axis))
-        del per_axis
-        # zero gradient on every axis that has a lower neighbour: weigh those neighbours equally
-        stuck = np.flatnonzero(weights[0] + weights[1] + weights[2] <= 0)
-        for weight, is_lower in zip(weights, lower):
-            weight[stuck] = is_lower[stuck]
-        pits = np.flatnonzero(~(lower[0] | lower[1] | lower[2]))
-        del lower, stuck
-        isolated = _pit_upwind(pits, nodes, node_u, code, domain.shape, geometry, by_code, upwind, weights)
-        surface_flat = _surface_voxels(domain)
-        surface_code = code[surface_flat]
-        code = None
-        domain.release_code()  # (0.9 GB of a 219 M-voxel box less through the solve)
-        total = np.maximum(weights[0] + weights[1] + weights[2], 1e-300)
-        for weight in weights:
-            weight /= total
-        del total
+    # the rows' order by increasing potential (every upwind column precedes its row; equal potentials
+    # never couple, a neighbour must be strictly lower, so ties fall in any order) beside the three
+    # axes, one after another (two axes' temporaries at once would raise the stage's peak memory)
+    order, per_axis = threads.call(lambda: np.argsort(node_u), lambda: [upwind_of(a) for a in range(3)])
+    upwind, weights, lower = (list(terms) for terms in zip(*per_axis))
+    del per_axis
+    # zero gradient on every axis that has a lower neighbour: weigh those neighbours equally
+    stuck = np.flatnonzero(weights[0] + weights[1] + weights[2] <= 0)
+    for weight, is_lower in zip(weights, lower):
+        weight[stuck] = is_lower[stuck]
+    pits = np.flatnonzero(~(lower[0] | lower[1] | lower[2]))
+    del lower, stuck
+    isolated = _pit_upwind(pits, nodes, node_u, code, domain.shape, geometry, by_code, upwind, weights)
+    return _UpwindTerms(order, upwind, weights, isolated)
 
-        position = np.empty(count, dtype=np.int32)
-        position[order] = np.arange(count, dtype=np.int32)
-        rows = np.arange(count, dtype=np.int32)
 
-        # 4 entries a row: the upwind neighbours that are unknowns, and the unit diagonal; a neighbour on C
-        # goes to the right-hand side and leaves an explicit zero on the diagonal (summed there by the solve)
-        index_type = np.int32 if 4 * count < np.iinfo(np.int32).max else np.int64  # avoid an int64 upcast
-        columns, values = np.empty((count, 4), dtype=index_type), np.empty((count, 4))
-        columns[:, 3], values[:, 3] = rows, 1.0
-        rhs = np.zeros((count, 3), order="F")  # (a column a solve: see _solve_unit_lower)
-        halves = (slice(0, count // 2), slice(count // 2, count))
+def _ordered_pass_system(
+    terms: _UpwindTerms, centre_lps: np.ndarray, threads: Threads
+) -> tuple[sparse.csr_array, np.ndarray]:
+    """Eq. 4 as a unit lower-triangular system, rows in the order of ``terms``, and its right-hand side
+    (what the upwind neighbours on C give). Sets ``terms.position``; drops the terms it has written."""
+    order = terms.order
+    count = order.size
+    position = np.empty(count, dtype=np.int32)
+    position[order] = np.arange(count, dtype=np.int32)
+    terms.position = position
+    rows = np.arange(count, dtype=np.int32)
 
-        def entries(axis: int, part: slice) -> tuple[np.ndarray, np.ndarray]:
-            """Rows ``part`` of the axis's column and value; the rows, and the terms, that C gives them."""
-            up, weight = np.take(upwind[axis], order[part]), np.take(weights[axis], order[part])
-            on_centre = np.flatnonzero((weight > 0) & (up <= -2))
-            held = weight[on_centre, None] * centre_lps[-2 - up[on_centre]]
-            free = (weight > 0) & (up >= 0)
-            up[~free] = 0
-            column = np.take(position, up)
-            column[~free] = rows[part][~free]
-            np.negative(weight, out=weight)
-            weight[~free] = 0.0
-            columns[part, axis], values[part, axis] = column, weight
-            return on_centre + part.start, held
+    # 4 entries a row: the upwind neighbours that are unknowns, and the unit diagonal; a neighbour on C
+    # goes to the right-hand side and leaves an explicit zero on the diagonal (summed there by the solve)
+    index_type = np.int32 if 4 * count < np.iinfo(np.int32).max else np.int64  # avoid an int64 upcast
+    columns, values = np.empty((count, 4), dtype=index_type), np.empty((count, 4))
+    columns[:, 3], values[:, 3] = rows, 1.0
+    rhs = np.zeros((count, 3), order="F")  # (a column a solve: see _solve_unit_lower)
+    halves = (slice(0, count // 2), slice(count // 2, count))
 
-        for axis in range(3):  # (an axis at a time, by halves of the rows on the threads)
-            for on_centre, held in threads.map(lambda k, axis=axis: entries(axis, halves[k]), 2):
-                rhs[on_centre] += held  # axis by axis, in order
-            upwind[axis] = weights[axis] = None
-        del on_centre, held
-        order = by_code = node_u = None  # (done with: 16 bytes a node less through the solve)
-        indptr = np.arange(0, 4 * count + 1, 4, dtype=index_type)
-        matrix = sparse.csr_array((values.reshape(-1), columns.reshape(-1), indptr), shape=(count, count))
-        columns = values = rows = None
-        solved = _solve_unit_lower(matrix, rhs, threads=threads)  # (count, 3)
-        del matrix, rhs
-        # what the solve freed on the threads (SuperLU's work arrays) stays in their arenas until given back:
-        # 0.9 GB on the real colon at 0.4 mm, which the code grid below would have come on top of
-        return_free_memory()
-        if keep_nodes:  # (the handle repair reads the codes next: numbered again at once, while the pages
-            # just given back are at hand; pages freed seconds ago are slower to touch again, 0.1 s here
-            # against 0.5-0.9 s a stage later)
-            domain.code  # noqa: B018
-        unresolved_node = np.zeros(count, dtype=bool)
-        unresolved_node[isolated] = True
+    def entries(axis: int, part: slice) -> tuple[np.ndarray, np.ndarray]:
+        """Rows ``part`` of the axis's column and value; the rows, and the terms, that C gives them."""
+        up, weight = np.take(terms.upwind[axis], order[part]), np.take(terms.weights[axis], order[part])
+        on_centre = np.flatnonzero((weight > 0) & (up <= -2))
+        held = weight[on_centre, None] * centre_lps[-2 - up[on_centre]]
+        free = (weight > 0) & (up >= 0)
+        up[~free] = 0
+        column = np.take(position, up)
+        column[~free] = rows[part][~free]
+        np.negative(weight, out=weight)
+        weight[~free] = 0.0
+        columns[part, axis], values[part, axis] = column, weight
+        return on_centre + part.start, held
 
-        def phi_at(codes: np.ndarray) -> np.ndarray:  # phi_0 (float64) of nodes: rows position[code] of the solution
-            at, rows = position[codes], np.empty((codes.size, 3))
-            for axis in range(3):  # (column by column: the solution is Fortran-ordered)
-                rows[:, axis] = np.take(solved[:, axis], at)
-            rows[unresolved_node[codes]] = np.nan
-            return rows
+    for axis in range(3):  # (an axis at a time, by halves of the rows on the threads)
+        for on_centre, held in threads.map(lambda k, axis=axis: entries(axis, halves[k]), 2):
+            rhs[on_centre] += held  # axis by axis, in order
+        terms.upwind[axis] = terms.weights[axis] = None
+    del on_centre, held
+    order = terms.order = None  # (done with: not held through the solve)
+    indptr = np.arange(0, 4 * count + 1, 4, dtype=index_type)
+    return sparse.csr_array((values.reshape(-1), columns.reshape(-1), indptr), shape=(count, count)), rhs
 
-        correspondence = _at_voxels(surface_flat, domain, phi_at, centre_lps, geometry, voxel_code=surface_code)
-        if keep_nodes:  # every node's phi_0, in float32 only (no float64 copy of the (count, 3) solution)
-            node_phi = np.empty((count, 3), dtype=np.float32)
 
-            def gather(k: int) -> None:  # each column read whole, by halves of the rows
-                part = slice(0, count // 2) if k == 0 else slice(count // 2, count)
-                for axis in range(3):
-                    node_phi[part, axis] = np.take(solved[:, axis], position[part])
+def _phi_from_pass(
+    domain: Domain,
+    geometry: ImageGeometry,
+    terms: _UpwindTerms,
+    solved: np.ndarray,
+    surface: tuple[np.ndarray, np.ndarray],
+    centre_lps: np.ndarray,
+    threads: Threads,
+    keep_nodes: bool,
+) -> Correspondence:
+    """The correspondence at the surface voxels (``surface``: their flat indices and codes) from the
+    solved pass, and with ``keep_nodes`` every node's ``phi_0`` too."""
+    position = terms.position
+    count = position.size
+    unresolved_node = np.zeros(count, dtype=bool)
+    unresolved_node[terms.isolated] = True
 
-            threads.map(gather, 2)
-            node_phi[isolated] = np.nan
-            correspondence.node_phi = node_phi
-        solved = phi_at = None
-    finally:
-        threads.close()
-        return_free_memory()  # the temporaries the threads freed
+    def phi_at(codes: np.ndarray) -> np.ndarray:  # phi_0 (float64) of nodes: rows position[code] of the solution
+        at, rows = position[codes], np.empty((codes.size, 3))
+        for axis in range(3):  # (column by column: the solution is Fortran-ordered)
+            rows[:, axis] = np.take(solved[:, axis], at)
+        rows[unresolved_node[codes]] = np.nan
+        return rows
+
+    surface_flat, surface_code = surface
+    correspondence = _at_voxels(surface_flat, domain, phi_at, centre_lps, geometry, voxel_code=surface_code)
+    if keep_nodes:  # every node's phi_0, in float32 only (no float64 copy of the (count, 3) solution)
+        node_phi = np.empty((count, 3), dtype=np.float32)
+
+        def gather(k: int) -> None:  # each column read whole, by halves of the rows
+            part = slice(0, count // 2) if k == 0 else slice(count // 2, count)
+            for axis in range(3):
+                node_phi[part, axis] = np.take(solved[:, axis], position[part])
+
+        threads.map(gather, 2)
+        node_phi[terms.isolated] = np.nan
+        correspondence.node_phi = node_phi
     return correspondence
-
-
-# SciPy's spsolve_triangular is compiled from 1.14; before (Slicer 5.8 and 5.10 bundle 1.13.1) it loops in
-# Python, 7x slower here than SuperLU on the triangular matrix in its own order (no pivoting happens:
-# the diagonal is 1 and no off-diagonal weight exceeds 1)
-_COMPILED_TRIANGULAR = tuple(int(p) for p in scipy.__version__.split(".")[:2]) >= (1, 14)
-try:  # the SuperLU triangular solve that spsolve_triangular calls from SciPy 1.14 on
-    from scipy.sparse.linalg._dsolve import _superlu
-except ImportError:  # pragma: no cover - SciPy moved it: the public call below still works
-    _superlu = None
 
 
 def _solve_unit_lower(
@@ -931,31 +457,23 @@ def _solve_unit_lower(
 ) -> np.ndarray:
     """``matrix^-1 rhs`` for a unit lower-triangular CSR ``matrix`` (the ordered pass of eq. 4).
 
-    With the compiled solver and ``threads``, the columns of ``rhs`` are solved one by one, side by
-    side (:func:`_columns_by_superlu`; a Fortran-ordered ``rhs`` is overwritten by the solution).
-    Without it, SuperLU solves ``block_rows`` rows at a time (its memory grows with the rows it
-    holds: the whole 7.5 M-row pass at once took 3 GB more), each block after moving the columns
-    already solved to the right-hand side.
+    With SciPy's compiled triangular solve and ``threads``, the columns of ``rhs`` are solved one
+    by one, side by side (:func:`_columns_by_superlu`; a Fortran-ordered ``rhs`` is overwritten by
+    the solution). Without the compiled solve (older SciPy,
+    :data:`~ColonTextureLib.compat.SCIPY_COMPILED_TRIANGULAR`), SuperLU solves ``block_rows`` rows
+    at a time (:func:`~ColonTextureLib.compat.solve_unit_lower_by_blocks`).
     """
-    if _COMPILED_TRIANGULAR:
-        if threads is not None and rhs.ndim == 2 and getattr(_superlu, "gstrs", None) is not None:
+    if SCIPY_COMPILED_TRIANGULAR:
+        if threads is not None and rhs.ndim == 2 and SUPERLU_GSTRS is not None:
             return _columns_by_superlu(matrix, rhs, threads)
         return spsolve_triangular(matrix, rhs, lower=True, unit_diagonal=True, overwrite_A=True, overwrite_b=True)
-    matrix = sparse.csr_matrix(matrix)
-    solution = np.empty(rhs.shape)
-    for start in range(0, matrix.shape[0], block_rows):
-        stop = min(start + block_rows, matrix.shape[0])
-        rows = matrix[start:stop]
-        right = rhs[start:stop] - rows[:, :start] @ solution[:start] if start else rhs[start:stop]
-        block = sparse.csc_matrix(rows[:, start:stop])
-        solution[start:stop] = np.asarray(spsolve(block, right, permc_spec="NATURAL")).reshape(stop - start, -1)
-    return solution
+    return solve_unit_lower_by_blocks(matrix, rhs, block_rows)
 
 
 def _columns_by_superlu(matrix: sparse.csr_array, rhs: np.ndarray, threads: Threads) -> np.ndarray:
     """:func:`spsolve_triangular`'s solve (SciPy >= 1.14), its matrix prepared once and each column of
     ``rhs`` solved on its own, on the threads: SuperLU releases the GIL, and a single right-hand side
-    takes a third of the time of three (8M-voxel lumen: 0.8 s against 1.4-1.8 s, the same digits).
+    is solved much faster than three at once (the same digits).
     The preparation is spsolve_triangular's for a unit lower CSR matrix: its transpose as an upper
     CSC matrix with duplicates summed and a zero diagonal, solved transposed with L the identity
     (every row holds its diagonal: after the sum it is each column's last entry, set to 0 there)."""
@@ -977,7 +495,7 @@ def _columns_by_superlu(matrix: sparse.csr_array, rhs: np.ndarray, threads: Thre
     solution = rhs if rhs.flags.f_contiguous and rhs.dtype == upper.dtype else np.asfortranarray(rhs, upper.dtype)
 
     def column(k: int) -> None:  # (each solved column replaces its right-hand side: no fresh (N, 3) array)
-        solved, info = _superlu.gstrs(
+        solved, info = SUPERLU_GSTRS(
             "T", count, identity.nnz, *lower_parts, count, upper.nnz, *upper_parts, solution[:, k]
         )
         if info:

@@ -71,7 +71,7 @@ def mesh_graph(points: np.ndarray, triangles: np.ndarray) -> MeshGraph:
     """The mesh's edges, adjacency, mean-value weights, edge lengths and incidence, for :func:`repair_map`.
 
     They depend on the mesh only, so the pipeline builds them as soon as the mesh is made, on the
-    core the voxel stages leave idle (0.7 s for a 439 k-triangle colon), and hands them to the repair.
+    core the voxel stages leave idle, and hands them to the repair.
 
     Examples
     --------
@@ -595,27 +595,49 @@ def repair_map(
     }
     slope_limit = 2.0 / 3.0 * jump_limit if slope_limit is None else slope_limit
     u, v = np.asarray(u, dtype=float), np.asarray(v, dtype=float)
-    if graph is None:
-        graph = mesh_graph(points, triangles)
-    elif graph.vertex_count != len(points) or graph.by_triangle.shape[1] != len(triangles):
-        msg = f"the mesh graph is of another mesh ({graph.vertex_count} vertices, {len(points)} given)"
-        raise ValueError(msg)
-    edges, adjacency, weights = graph.edges, graph.adjacency, graph.weights
+    graph = _graph_of(points, triangles, graph)
+    edges, adjacency = graph.edges, graph.adjacency
     cache = settings["cache"]
     cache.update(edge_length=graph.edge_length_mm, incident=(graph.by_triangle, graph.by_edge))
     first = defects(points, triangles, edges, u, v, centreline, jump_limit=jump_limit, cache=cache)
-    current, new_u, new_v = first, u, v
+    limits = {"slope_limit": slope_limit, "spread_limit_mm": spread_limit_mm, "passes": passes}
+    current, new_u, new_v, history = _repair_passes(
+        points, triangles, graph, centreline, (u, v, first), settings, limits
+    )
+    if current["broken_triangles"].any():
+        new_u, new_v, current = _settle_vertices(
+            points, triangles, edges, new_u, new_v, centreline, current, jump_limit=jump_limit, cache=cache
+        )
+    stats = _repair_stats((u, v), (new_u, new_v), first, current, centreline, adjacency, history)
+    stats.update(jump_limit=jump_limit, slope_limit=None if closed else slope_limit)
+    return new_u, new_v, stats
+
+
+def _repair_passes(points, triangles, graph: MeshGraph, centreline, start, settings: dict, limits: dict):
+    """The repair's passes, each kept only if it improves the map: ``(defects, u, v, rounds)``.
+
+    The first pass re-solves the defects harmonically from their rims (a defect is mostly an island
+    of wrong values: spreading it would move the right values round it); later passes spread the V
+    slope that stays too steep (the inside of bends tighter than the lumen).
+    """
+    edges, adjacency, weights = graph.edges, graph.adjacency, graph.weights
+    new_u, new_v, current = start
+    jump_limit, cache = settings["jump_limit"], settings["cache"]
     history = []
-    for pass_index in range(passes):
+    for pass_index in range(limits["passes"]):
         if not current["vertices"].any():
             break
         trial_v = new_v
-        # the first pass re-solves the defects harmonically from their rims (a defect is mostly an
-        # island of wrong values: spreading it would move the right values round it); later passes
-        # spread the V slope that stays too steep (the inside of bends tighter than the lumen)
-        if not closed and pass_index > 0:
+        if not centreline.closed and pass_index > 0:
             trial_v = _limit_steep_parts(
-                points, edges, adjacency, new_v, current["steep"], slope_limit, centreline.length, spread_limit_mm
+                points,
+                edges,
+                adjacency,
+                new_v,
+                current["steep"],
+                limits["slope_limit"],
+                centreline.length,
+                limits["spread_limit_mm"],
             )
         limited = defects(points, triangles, edges, new_u, trial_v, centreline, jump_limit=jump_limit, cache=cache)
         trial_u, trial_v, trial, rounds = _harmonic_rounds(
@@ -625,18 +647,30 @@ def repair_map(
         if _score(trial) >= _score(current):
             break
         current, new_u, new_v = trial, trial_u, trial_v
-    if current["broken_triangles"].any():
-        new_u, new_v, current = _settle_vertices(
-            points, triangles, edges, new_u, new_v, centreline, current, jump_limit=jump_limit, cache=cache
-        )
-    final = current  # the defects of the map kept
+    return current, new_u, new_v, history
+
+
+def _graph_of(points: np.ndarray, triangles: np.ndarray, graph: MeshGraph | None) -> MeshGraph:
+    """The mesh's graph: ``graph`` when it is this mesh's, else built here."""
+    if graph is None:
+        return mesh_graph(points, triangles)
+    if graph.vertex_count != len(points) or graph.by_triangle.shape[1] != len(triangles):
+        msg = f"the mesh graph is of another mesh ({graph.vertex_count} vertices, {len(points)} given)"
+        raise ValueError(msg)
+    return graph
+
+
+def _repair_stats(old, new, first: dict, final: dict, centreline, adjacency, history: list) -> dict:
+    """What the repair changed: the defects before and after, the changed vertices and how far they moved."""
+    (u, v), (new_u, new_v) = old, new
+    closed = bool(centreline.closed)
     dv = np.abs(wrap(new_v - v, 1.0) if closed else new_v - v) * centreline.length
     du = np.abs(wrap(new_u - u, 2.0)) * np.pi * final["radius"]
     changed = (dv > 1e-6) | (du > 1e-6)
-    stats = {
+    return {
         "applied": True,
-        "jump_limit": jump_limit,
-        "slope_limit": None if closed else slope_limit,
+        "jump_limit": None,
+        "slope_limit": None,
         "before": first["counts"],
         "after": final["counts"],
         "rounds": history,
@@ -647,4 +681,3 @@ def repair_map(
         "max_jump_per_mm_before": {"along": float(first["along"].max()), "around": float(first["around"].max())},
         "max_jump_per_mm_after": {"along": float(final["along"].max()), "around": float(final["around"].max())},
     }
-    return new_u, new_v, stats

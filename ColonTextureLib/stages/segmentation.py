@@ -20,7 +20,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import SimpleITK as sitk
@@ -64,6 +64,16 @@ def stable_time_step(spacing) -> float:
     of the two satisfies both.
     """
     return 0.9 * min(float(min(spacing)), 1.0) / 16.0
+
+
+def _checked_ct(ct) -> np.ndarray:
+    """``ct`` as an array, refused unless it is a 3D CT in HU."""
+    ct = np.asarray(ct)
+    if ct.ndim != 3:
+        msg = f"the CT must be a 3D volume, got shape {ct.shape}"
+        raise InputError(msg)
+    _check_ct(ct)
+    return ct
 
 
 def _check_ct(ct: np.ndarray) -> None:
@@ -227,11 +237,7 @@ def segment_colon(
         For a non-CT input, points outside the body or far from any lumen, or no colon found.
     """
     parameters = parameters or SegmentationParameters()
-    ct = np.asarray(ct)
-    if ct.ndim != 3:
-        msg = f"the CT must be a 3D volume, got shape {ct.shape}"
-        raise InputError(msg)
-    _check_ct(ct)
+    ct = _checked_ct(ct)
     step = StageTimer(progress, cancel, parent="segment")
 
     gravity = gravity_lps(position)
@@ -240,9 +246,10 @@ def segment_colon(
     with step("outside_and_lungs", 0.1):
         outside, body = _outside_and_body(ct, geometry, parameters.body_threshold_hu)
         gas, lung, lung_count = _bowel_gas(ct, geometry, body, parameters)
-    for name, point in [("rectum", rectum), ("caecum", caecum)] + [(f"seed {k + 1}", p) for k, p in enumerate(seeds)]:
-        if point is not None:
-            _check_point(point, geometry, body, name)
+    points = [(name, p) for name, p in (("rectum", rectum), ("caecum", caecum)) if p is not None]
+    points += [(f"seed {k + 1}", p) for k, p in enumerate(seeds)]
+    for name, point in points:
+        _check_point(point, geometry, body, name)
     if not gas.any():
         msg = f"no air inside the body below {parameters.air_threshold_hu:g} HU: is this a CT colonography scan?"
         raise InputError(msg)
@@ -260,36 +267,18 @@ def segment_colon(
         del image
 
     with step("thresholds_and_vertical_filter", 0.7):
-        inside = body[box] & ~lung[box]
-        air = (smooth <= parameters.air_threshold_hu) & inside
-        fluid_labels = _fluid_regions(
-            (smooth >= parameters.fluid_low_hu) & inside, smooth >= parameters.fluid_threshold_hu
-        )
-        fluid = fluid_labels > 0
-        gap = int(np.floor(parameters.interface_gap_mm / geometry.spacing_zyx[axis]))
-        layer = vertical_filter(air, fluid, axis, sign, gap) & inside
+        found = _thresholds(smooth, body[box] & ~lung[box], geometry, axis, sign, parameters)
 
     with step("select", 0.85):
-        points = [(name, p) for name, p in (("rectum", rectum), ("caecum", caecum)) if p is not None]
-        points += [(f"seed {k + 1}", p) for k, p in enumerate(seeds)]
+        gravity_ = _Gravity(axis, sign, found.gap)
         selection = _select_colon(
-            air, fluid_labels, layer, _Gravity(axis, sign, gap), crop_geometry, body[box], points, parameters, smooth
+            found.air, found.fluid_labels, found.layer, gravity_, crop_geometry, body[box], points, parameters, smooth
         )
         keep = fill_holes(selection.mask)
 
     mask = np.zeros(ct.shape, dtype=np.uint8)
     mask[box] = keep
-    counts = {
-        "air_voxels": int(air.sum()),
-        "fluid_voxels": int(fluid.sum()),
-        "interface_voxels": int(layer.sum()),
-        "selected_air_components": selection.air_components,
-        "fluid_regions_kept": selection.fluid_kept,
-        "fluid_regions_rejected": selection.fluid_rejected,
-        "lung_components": lung_count,
-        "outside_air_voxels": int(outside.sum()),
-        "colon_voxels": int(mask.sum()),
-    }
+    counts = _counts(found, selection, lung_count, outside, mask)
     report = {
         "parameters": parameters.to_dict(),
         "position": canonical(position),
@@ -304,6 +293,37 @@ def segment_colon(
         "timings_s": step.timings,
     }
     return SegmentationResult(mask, report)
+
+
+def _counts(found, selection, lung_count: int, outside: np.ndarray, mask: np.ndarray) -> dict:
+    return {
+        "air_voxels": int(found.air.sum()),
+        "fluid_voxels": int((found.fluid_labels > 0).sum()),
+        "interface_voxels": int(found.layer.sum()),
+        "selected_air_components": selection.air_components,
+        "fluid_regions_kept": selection.fluid_kept,
+        "fluid_regions_rejected": selection.fluid_rejected,
+        "lung_components": lung_count,
+        "outside_air_voxels": int(outside.sum()),
+        "colon_voxels": int(mask.sum()),
+    }
+
+
+@dataclass
+class _Thresholded:
+    air: np.ndarray
+    fluid_labels: np.ndarray
+    layer: np.ndarray  # the air-fluid layer the vertical filter merges
+    gap: int  # the vertical filter's reach in voxels
+
+
+def _thresholds(smooth, inside, geometry: ImageGeometry, axis: int, sign: int, parameters) -> _Thresholded:
+    """Air, tagged fluid regions, and the air-fluid layer between them (the vertical filter)."""
+    air = (smooth <= parameters.air_threshold_hu) & inside
+    fluid_labels = _fluid_regions((smooth >= parameters.fluid_low_hu) & inside, smooth >= parameters.fluid_threshold_hu)
+    gap = int(np.floor(parameters.interface_gap_mm / geometry.spacing_zyx[axis]))
+    layer = vertical_filter(air, fluid_labels > 0, axis, sign, gap) & inside
+    return _Thresholded(air, fluid_labels, layer, gap)
 
 
 DIFFUSION_MARGIN_MM = 30.0  # the diffusion runs on the box round the bowel gas plus this
@@ -420,54 +440,105 @@ def _select_colon(
     """
     gaseous = air | layer
     air_labels, air_count = label_components(gaseous)
-    fluid = fluid_labels > 0
-    fluid_count = int(fluid_labels.max())
-    candidates = gaseous | fluid
-    chosen_air, chosen_fluid, voxels = set(), set(), []
+    chain = _Chain(air_labels, air_count, gaseous, fluid_labels, int(fluid_labels.max()))
+    voxels = _seed_components(chain, air, points, geometry, body, parameters)
+    decided = _chain_fluid(chain, gravity, parameters)
+    del air_labels
+    colon_air = chain.colon_air()
+    chain.air_labels = None
+    pooled = _pool_edges(chain, colon_air, smooth, geometry, parameters)
+    keep = colon_air | pooled
+    keep |= _partial_volume_skin(keep, colon_air, pooled, smooth, body, gravity.axis, parameters)
+    for label in chain.kept:
+        decided.setdefault(label, {"rule": "holds a point"})
+    pools = _pool_records(chain, decided, smooth, geometry)
+    keep, bridges = _join_parts(keep, voxels, geometry, parameters)
+    rejected = sum(1 for label in decided if label not in chain.kept)
+    return _Selection(keep, len(chain.chosen_air), bridges, len(chain.kept), rejected, pools)
+
+
+@dataclass
+class _Chain:
+    """What the selection grows: the air components and fluid regions chosen so far."""
+
+    air_labels: np.ndarray | None
+    air_count: int
+    gaseous: np.ndarray
+    fluid_labels: np.ndarray
+    fluid_count: int
+    chosen_air: set = field(default_factory=set)
+    kept: set = field(default_factory=set)  # fluid regions joined
+    _colon_air: np.ndarray | None = None
+
+    def colon_air(self) -> np.ndarray:
+        if self._colon_air is None:
+            self._colon_air = in_labels(self.air_labels, self.chosen_air, self.air_count)
+        return self._colon_air
+
+    def choose_air(self, labels) -> None:
+        self.chosen_air.update(labels)
+        self._colon_air = None
+
+
+def _seed_components(chain: _Chain, air, points, geometry, body, parameters) -> list:
+    """The air components (and fluid regions) holding the points, or the largest air component: the
+    points' voxels."""
+    candidates = chain.gaseous | (chain.fluid_labels > 0)
+    voxels = []
     for name, point in points:
         voxel = _snap(point, candidates, geometry, parameters.point_snap_mm, name, body)
         voxels.append(voxel)
-        if air_labels[voxel]:
-            chosen_air.add(int(air_labels[voxel]))
+        if chain.air_labels[voxel]:
+            chain.chosen_air.add(int(chain.air_labels[voxel]))
         else:  # a point in fluid: that fluid region, and the air resting on it
-            region = fluid_labels == fluid_labels[voxel]
-            chosen_fluid.add(int(fluid_labels[voxel]))
-            touching = unique(air_labels[dilate(region) & gaseous])
-            chosen_air.update(int(t) for t in touching if t)
+            region = chain.fluid_labels == chain.fluid_labels[voxel]
+            chain.kept.add(int(chain.fluid_labels[voxel]))
+            touching = unique(chain.air_labels[dilate(region) & chain.gaseous])
+            chain.chosen_air.update(int(t) for t in touching if t)
     if not points:
-        sizes = np.bincount(air_labels[air].reshape(-1))  # by air volume: dense tissue must not win
+        sizes = np.bincount(chain.air_labels[air].reshape(-1))  # by air volume: dense tissue must not win
         sizes[0] = 0
         if sizes.size < 2 or sizes.max() == 0:
             msg = "no air-holding lumen was found inside the body"
             raise InputError(msg)
-        chosen_air = {int(np.argmax(sizes))}
-    kept, decided = set(chosen_fluid), {}
+        chain.chosen_air = {int(np.argmax(sizes))}
+    return voxels
+
+
+def _fluid_rule(top: float, contact: float, surface: float, met: bool, parameters) -> str | None:
+    """Why a fluid region touching the colon's air joins it (None: it does not)."""
+    if met and top >= parameters.fluid_level_fraction:
+        return "air on top"
+    if met and contact >= parameters.fluid_level_fraction:
+        return "air above the contact"
+    if surface >= parameters.fluid_level_fraction:
+        return "surrounded by air"
+    return None
+
+
+def _chain_fluid(chain: _Chain, gravity: _Gravity, parameters) -> dict:
+    """Fluid regions join the colon's air by the rules, then the air resting on them, link by link:
+    ``{fluid label: what was decided}``."""
+    decided = {}
     reach = max(gravity.gap, 1)
-    colon_air = in_labels(air_labels, chosen_air, air_count)
+    fluid = chain.fluid_labels > 0
     for _ in range(MAX_CHAIN_ROUNDS):
+        colon_air = chain.colon_air()
         near_air = dilate(colon_air, cube=True)
         # a tagged lump standing in the air is parted from it by its partial-volume skin: it may be
         # one voxel further, and then only the surface rule can take it (a vessel behind the wall
         # has little of its surface there)
         around_air = dilate(near_air, cube=True)
-        touching = unique(fluid_labels[around_air & fluid])
-        touching = [int(t) for t in touching if t and t not in decided and t not in kept]
+        touching = unique(chain.fluid_labels[around_air & fluid])
+        touching = [int(t) for t in touching if t and t not in decided and t not in chain.kept]
         if not touching:
             break
         shares = _air_shares(
-            fluid_labels, fluid_count, colon_air, near_air, around_air, gravity.axis, gravity.sign, reach
+            chain.fluid_labels, chain.fluid_count, colon_air, near_air, around_air, gravity.axis, gravity.sign, reach
         )
         for label in touching:
             top, contact, surface, met = (float(share[label]) for share in shares)
-            rule = (
-                "air on top"
-                if met and top >= parameters.fluid_level_fraction
-                else "air above the contact"
-                if met and contact >= parameters.fluid_level_fraction
-                else "surrounded by air"
-                if surface >= parameters.fluid_level_fraction
-                else None
-            )
+            rule = _fluid_rule(top, contact, surface, met, parameters)
             decided[label] = {
                 "air_on_top": round(top, 3),
                 "air_above_contact": round(contact, 3),
@@ -475,21 +546,20 @@ def _select_colon(
                 "rule": rule or "meets the air from the side",
             }
             if rule:
-                kept.add(label)
+                chain.kept.add(label)
         # the air resting on the pools just joined (beyond a drowned stretch, between two pools)
-        pooled = in_labels(fluid_labels, kept, fluid_count)
+        pooled = in_labels(chain.fluid_labels, chain.kept, chain.fluid_count)
         above = _shift_against_gravity(pooled, gravity.axis, gravity.sign, reach)
-        resting = unique(air_labels[above & gaseous & ~colon_air])
+        resting = unique(chain.air_labels[above & chain.gaseous & ~colon_air])
         resting = [int(t) for t in resting if t]
         if resting:
-            chosen_air.update(resting)
-            colon_air = in_labels(air_labels, chosen_air, air_count)
-    del air_labels
-    keep = colon_air.copy()
-    pools = []
-    volume_ml = geometry.voxel_volume_mm3 / 1000.0
-    sizes = np.bincount(fluid_labels[fluid_labels > 0], minlength=fluid_count + 1)  # (the fluid's voxels only)
-    joined = in_labels(fluid_labels, kept, fluid_count)
+            chain.choose_air(resting)
+    return decided
+
+
+def _pool_edges(chain: _Chain, colon_air, smooth, geometry, parameters) -> np.ndarray:
+    """The joined fluid's voxels inside its edge against the wall (or beside the colon's air)."""
+    joined = in_labels(chain.fluid_labels, chain.kept, chain.fluid_count)
     # the edge against the wall lies halfway between the wall and the fluid nearby (tagging varies
     # within and between pools); against the air the vertical filter's level decides, not this
     interior = erode(joined, 2)
@@ -514,23 +584,32 @@ def _select_colon(
     by_air = dilate(colon_air, 2)
     pooled = np.zeros_like(joined)
     pooled[where] = (value >= edge) | by_air[where]
-    keep |= pooled
-    keep |= _partial_volume_skin(keep, colon_air, pooled, smooth, body, gravity.axis, parameters)
-    for label in kept:
-        decided.setdefault(label, {"rule": "holds a point"})
+    return pooled
+
+
+def _pool_records(chain: _Chain, decided: dict, smooth, geometry) -> list:
+    """The report's record of each fluid region decided on (the larger ones), largest first."""
+    volume_ml = geometry.voxel_volume_mm3 / 1000.0
+    labels, count = chain.fluid_labels, chain.fluid_count
+    sizes = np.bincount(labels[labels > 0], minlength=count + 1)  # (the fluid's voxels only)
     listed = [label for label in decided if sizes[label] * volume_ml >= POOL_REPORT_MIN_ML]
-    centres = _centres(fluid_labels, fluid_count, listed)[listed] if listed else []
+    centres = _centres(labels, count, listed)[listed] if listed else []
+    pools = []
     for label, centre in zip(listed, centres):
-        region = fluid_labels == label
+        region = labels == label
         pools.append({
             "volume_ml": round(float(sizes[label] * volume_ml), 2),
-            "joined": label in kept,
+            "joined": label in chain.kept,
             **decided[label],
             "median_hu": round(float(np.median(smooth[region])), 1),
             "centre_lps": [round(float(x), 1) for x in geometry.zyx_to_lps(np.asarray([centre]))[0]],
         })  # fmt: skip
     pools.sort(key=lambda pool: -pool["volume_ml"])
-    del fluid_labels
+    return pools
+
+
+def _join_parts(keep: np.ndarray, voxels: list, geometry, parameters):
+    """The parts holding the points, bridged across collapsed segments: ``(mask, bridges)``."""
     labels, count = label_components(keep)
     parts = sorted({int(labels[v]) for v in voxels if labels[v]})
     bridges = _bridge(labels, parts, geometry, parameters) if len(parts) > 1 else []
@@ -540,8 +619,7 @@ def _select_colon(
         if bridges:  # (without a bridge the components are those just labelled)
             labels, count = label_components(keep)
         keep = in_labels(labels, {int(labels[v]) for v in voxels if labels[v]}, count)
-    rejected = sum(1 for label in decided if label not in kept)
-    return _Selection(keep, len(chosen_air), bridges, len(kept), rejected, pools)
+    return keep, bridges
 
 
 SKIN_REACH_VOXELS = 2  # the partial-volume skin of the lumen: how far it reaches out, in voxels

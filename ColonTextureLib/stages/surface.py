@@ -20,6 +20,7 @@ import vtk
 from vtk.util import numpy_support
 
 from ..arrays import polydata_points, polydata_triangles
+from ..compat import VTK_DECIMATION_REGULARIZES
 from ..errors import CancelledError
 from ..evaluation.quality import surface_topology
 from ..geometry import ImageGeometry, block_counts
@@ -159,42 +160,17 @@ def mesh_lumen(
     >>> surface.GetNumberOfPolys() > 0
     True
     """
-    if not 0.0 <= decimation_target_reduction < 1.0:
-        msg = f"decimation_target_reduction must be in [0, 1), got {decimation_target_reduction}"
-        raise ValueError(msg)
-    if not 0.0 < smoothing_passband < 2.0:
-        msg = f"smoothing_passband must be in (0, 2), got {smoothing_passband}"
-        raise ValueError(msg)
-    if grid_factor not in (1, 2):
-        msg = f"grid_factor must be 1 or 2, got {grid_factor}"
-        raise ValueError(msg)
-    if abort is None:
-        abort = threading.Event()
+    _check_mesh_arguments(decimation_target_reduction, smoothing_passband, grid_factor)
+    abort = threading.Event() if abort is None else abort
 
     def check() -> None:
         if abort.is_set():
             msg = "meshing was cancelled"
             raise CancelledError(msg)
 
-    surface = marching_cubes(mask)
-    check()
-    if surface.GetNumberOfPoints() == 0:
-        msg = "the lumen mask produced an empty surface"
-        raise ValueError(msg)
-    kept = (1.0 - decimation_target_reduction) * surface.GetNumberOfPolys()  # triangles the decimation keeps
-    reduction, passband, used_factor = decimation_target_reduction, smoothing_passband, 1
-    if grid_factor > 1:
-        coarse = coarse_marching_cubes(mask)
-        check()
-        if _coarse_contour_serves(coarse, surface, kept):
-            surface, used_factor = coarse, grid_factor
-            reduction = 1.0 - kept / surface.GetNumberOfPolys()
-            if reduction < MINIMUM_DECIMATION:  # the contour is at the count already
-                reduction = 0.0
-            # edges grid_factor times as long: the same low-pass in mm takes a band grid_factor^2 as wide
-            passband = min(smoothing_passband * grid_factor**2, MAXIMUM_COARSE_PASSBAND)
-        del coarse
-        check()
+    surface, reduction, passband, used_factor = _contour(
+        mask, decimation_target_reduction, smoothing_passband, grid_factor, check
+    )
     if details is not None:
         details.update(grid_factor=used_factor, contour_triangles=int(surface.GetNumberOfPolys()),
                        decimation=round(float(reduction), 4))  # fmt: skip
@@ -213,6 +189,43 @@ def mesh_lumen(
     surface = _largest_with_inward_normals(surface)
     check()
     return surface
+
+
+def _check_mesh_arguments(reduction: float, passband: float, grid_factor: int) -> None:
+    if not 0.0 <= reduction < 1.0:
+        msg = f"decimation_target_reduction must be in [0, 1), got {reduction}"
+        raise ValueError(msg)
+    if not 0.0 < passband < 2.0:
+        msg = f"smoothing_passband must be in (0, 2), got {passband}"
+        raise ValueError(msg)
+    if grid_factor not in (1, 2):
+        msg = f"grid_factor must be 1 or 2, got {grid_factor}"
+        raise ValueError(msg)
+
+
+def _contour(mask: np.ndarray, reduction: float, passband: float, grid_factor: int, check):
+    """The lumen's contour on the full grid, or on the coarser one where it serves:
+    ``(surface, decimation still to do, smoothing pass band, grid factor used)``."""
+    surface = marching_cubes(mask)
+    check()
+    if surface.GetNumberOfPoints() == 0:
+        msg = "the lumen mask produced an empty surface"
+        raise ValueError(msg)
+    kept = (1.0 - reduction) * surface.GetNumberOfPolys()  # triangles the decimation keeps
+    used_factor = 1
+    if grid_factor > 1:
+        coarse = coarse_marching_cubes(mask)
+        check()
+        if _coarse_contour_serves(coarse, surface, kept):
+            surface, used_factor = coarse, grid_factor
+            reduction = 1.0 - kept / surface.GetNumberOfPolys()
+            if reduction < MINIMUM_DECIMATION:  # the contour is at the count already
+                reduction = 0.0
+            # edges grid_factor times as long: the same low-pass in mm takes a band grid_factor^2 as wide
+            passband = min(passband * grid_factor**2, MAXIMUM_COARSE_PASSBAND)
+        del coarse
+        check()
+    return surface, reduction, passband, used_factor
 
 
 MINIMUM_DECIMATION = 0.05  # a coarse contour within 5 % of the count to keep is not decimated (the pass costs seconds)
@@ -259,7 +272,7 @@ def _decimate(surface: vtk.vtkPolyData, reduction: float, regularization: float)
     decimate.SetInputConnection(triangles.GetOutputPort())
     decimate.SetTargetReduction(float(reduction))
     decimate.VolumePreservationOn()
-    if regularization > 0 and hasattr(decimate, "RegularizeOn"):  # VTK >= 9.3 (not Slicer 5.8's 9.2)
+    if regularization > 0 and VTK_DECIMATION_REGULARIZES:
         decimate.RegularizeOn()
         decimate.SetRegularization(float(regularization))
     decimate.Update()

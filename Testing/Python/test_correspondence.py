@@ -6,6 +6,7 @@ import pytest
 from ColonTextureLib.geometry import ImageGeometry
 from ColonTextureLib.stages import centreline as cl
 from ColonTextureLib.stages import correspondence as co
+from ColonTextureLib.stages import laplace as la
 
 
 def straight_tube(spacing, radius=8.0, length=60.0):
@@ -84,7 +85,7 @@ def tube_domain(spacing, radius=8.0):
 @pytest.mark.parametrize("spacing", [(0.5, 0.5, 0.5), (0.4, 0.6, 0.5)])
 def test_multigrid_agrees_with_conjugate_gradients(spacing):
     domain, g = tube_domain(spacing)
-    assert domain.n_unknown > 4 * co.DIRECT_SOLVE_UNKNOWNS  # so the V-cycle has coarser grids
+    assert domain.n_unknown > 4 * la.DIRECT_SOLVE_UNKNOWNS  # so the V-cycle has coarser grids
     a = co.solve_laplace(domain, g, tolerance=1e-9, solver="cg", dtype=np.float64)
     b = co.solve_laplace(domain, g, tolerance=1e-9, solver="multigrid", dtype=np.float64)
     assert len(b.levels) >= 2 and b.relative_residual <= 1e-9
@@ -101,7 +102,7 @@ def test_prolongation_interpolates_the_coarse_potential_trilinearly():
 
     domain, g = tube_domain((0.4, 0.6, 0.5))
     coarse, _ = co._coarser(domain, g)
-    prolongation = co._prolongation(domain, coarse, dtype=np.float64).to_csr()
+    prolongation = la._prolongation(domain, coarse, dtype=np.float64).to_csr()
     assert np.allclose(prolongation.sum(axis=1), 1.0)  # the 8 weights of every fine unknown sum to 1
     rng = np.random.default_rng(0)
     coarse_u = rng.uniform(0, co.SURFACE_POTENTIAL, coarse.n_unknown)
@@ -118,27 +119,27 @@ def test_prolongation_interpolates_the_coarse_potential_trilinearly():
 def test_v_cycle_is_symmetric_and_positive_definite(monkeypatch):
     # conjugate gradients need a symmetric positive definite preconditioner; its rows are shared out
     # among threads in blocks, and the thread count must not change a digit
-    monkeypatch.setattr(co, "SYSTEM_BLOCK_ROWS", 1000)
+    monkeypatch.setattr(la, "SYSTEM_BLOCK_ROWS", 1000)
     domain, g = tube_domain((0.3, 0.45, 0.4))
-    levels = co._multigrid_levels(domain, g, dtype=np.float64)
+    levels = la._multigrid_levels(domain, g, dtype=np.float64)
     assert len(levels) >= 3 and len(levels[0].matrix.parts) >= 4
     rng = np.random.default_rng(1)
     x, y = rng.standard_normal((2, domain.n_unknown))
     one, two = co.Threads(1), co.Threads(2)
-    mx, my = co._v_cycle(levels, 0, x, one), co._v_cycle(levels, 0, y, one)
+    mx, my = la._v_cycle(levels, 0, x, one), la._v_cycle(levels, 0, y, one)
     assert abs(x @ my - mx @ y) <= 1e-9 * np.linalg.norm(x) * np.linalg.norm(my)
     assert x @ mx > 0 and y @ my > 0
-    assert np.array_equal(co._v_cycle(levels, 0, x, two), mx)
+    assert np.array_equal(la._v_cycle(levels, 0, x, two), mx)
     assert np.array_equal(levels[0].matrix.product(x, two), levels[0].matrix.to_csr() @ x)
     two.close()
 
 
 def test_the_thread_count_changes_no_digit_of_the_potential(monkeypatch):
-    monkeypatch.setattr(co, "SYSTEM_BLOCK_ROWS", 1000)
+    monkeypatch.setattr(la, "SYSTEM_BLOCK_ROWS", 1000)
     domain, g = tube_domain((0.5, 0.6, 0.55))
     solved = []
     for threads in (1, 2):
-        monkeypatch.setattr(co, "worker_threads", lambda threads=threads: threads)
+        monkeypatch.setattr(la, "worker_threads", lambda threads=threads: threads)
         solved.append(co.solve_laplace(domain, g))
     assert np.array_equal(solved[0].potential, solved[1].potential)
     assert solved[0].iterations == solved[1].iterations

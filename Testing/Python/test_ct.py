@@ -1,4 +1,4 @@
-"""The CT front end (issue 3): segmentation accuracy on the synthetic scan, real files, bad input."""
+"""The CT front end: segmentation accuracy on the synthetic scan, real files, bad input."""
 
 from __future__ import annotations
 

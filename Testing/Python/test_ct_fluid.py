@@ -1,4 +1,4 @@
-"""Tagged fluid on a colon the CT front end was not tuned on (issue 16): a CT colonography phantom
+"""Tagged fluid on a colon the CT front end was not tuned on: a CT colonography phantom
 built round the shared real colon's segmentation, with drowned stretches, pools at both ends and
 under folds, thin layers, weak and heterogeneous tagging, tilted levels, stool lumps, low-dose
 noise and blur, and contrast-filled vessel, kidneys, bladder and bone that must stay out."""

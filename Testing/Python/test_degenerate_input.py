@@ -1,4 +1,4 @@
-"""Degenerate input that textures but maybe not as meant (issue 17): a ``warning:`` line each on
+"""Degenerate input that textures but maybe not as meant: a ``warning:`` line each on
 stderr, the same lines in ``report.json``'s ``warnings``, exit 0."""
 
 from __future__ import annotations

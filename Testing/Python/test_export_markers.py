@@ -1,4 +1,4 @@
-"""Issue 13, simulator use: markers painted into the unique (U, V) atlas and listed in the glTF.
+"""Simulator use: markers painted into the unique (U, V) atlas and listed in the glTF.
 
 Truth: the analytic tube (its centreline, heading and radius at every arc length), the inverse map
 (tested against that truth in test_unfold.py), the mesh the glTF holds, and the Khronos validator.

@@ -1,4 +1,4 @@
-"""End-to-end accuracy on analytic phantoms (issue 2 acceptance)."""
+"""End-to-end accuracy on analytic phantoms: the acceptance bounds of the product."""
 
 import numpy as np
 import pytest
@@ -48,7 +48,7 @@ def test_torus_with_permuted_spacing():
 
 
 def test_torus_conformality_matches_analytic(torus_result, torus_phantom):
-    """Issue 6: on the torus K = max(rho / R, R / rho) (rho: distance from the torus axis)."""
+    """On the torus K = max(rho / R, R / rho) (rho: distance from the torus axis)."""
     from ColonTextureLib.arrays import polydata_triangles
     from ColonTextureLib.evaluation import quality
 

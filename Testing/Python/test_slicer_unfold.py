@@ -1,4 +1,4 @@
-"""Virtual dissection in the scene (issue 13): the unfolded wall as a volume node, markers kept in
+"""Virtual dissection in the scene: the unfolded wall as a volume node, markers kept in
 step between the flat image and the 3D wall, the camera sent to a point; on Slicer's real MRML."""
 
 from __future__ import annotations

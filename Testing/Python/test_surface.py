@@ -1,4 +1,4 @@
-"""The surface stage's coarse contour (issue 14): against the analytic torus, and where it must not be used."""
+"""The surface stage's coarse contour: against the analytic torus, and where it must not be used."""
 
 from __future__ import annotations
 

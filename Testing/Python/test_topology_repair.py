@@ -1,4 +1,4 @@
-"""Handle repair and map repair (issue 11) against known answers: a U-shaped tube whose limbs touch
+"""Handle repair and map repair against known answers: a U-shaped tube whose limbs touch
 (a handle in the mask), the torus (a loop keeps its handle), an injected tear, and the shared real
 colon (two handles)."""
 

@@ -1,0 +1,139 @@
+"""``colontexture export``: simulator files (glTF binary, OBJ) from a run's colon.vtp, with its normal map
+and markers."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..outputs import USER_TEXTURES
+from .common import RUN_FOLDER_HELP, path, record_later_outputs
+
+COMMANDS = ("export",)
+
+
+def add_parser(subparsers) -> None:
+    """The ``export`` command's options: the files, the texture, the normal map and the markers."""
+    from ..markers import MARKER_RADIUS_MM
+
+    export = subparsers.add_parser("export", help="write simulator files (glTF binary, OBJ) from a run's colon.vtp")
+    export.add_argument("dir", type=path, help=RUN_FOLDER_HELP)
+    export.add_argument("--glb", type=path, metavar="FILE", help="glTF 2.0 binary with both texture-coordinate sets")
+    export.add_argument("--obj", type=path, metavar="FILE", help="OBJ + MTL with one UV set (repeating texture)")
+    export.add_argument("--texture", default="mucosa", choices=USER_TEXTURES)
+    export.add_argument("--repeats", type=float, default=None, help="texture repeats along V (default: from the mesh)")
+    export.add_argument(
+        "--normal-map",
+        action="store_true",
+        help="glTF: add the run's DIR/normal_map.png as normalTexture on its own UV set (TEXCOORD_2; see README)",
+    )
+    export.add_argument(
+        "--markers", type=path, metavar="FILE",
+        help="glTF: markers JSON (LPS or U, V) painted as discs into a marker atlas on TEXCOORD_2 (embedded, and "
+        "written beside the glTF as <name>_markers.png) and listed in the glTF's extras and as nodes (see README)",
+    )  # fmt: skip
+    export.add_argument(
+        "--marker-radius-mm", type=float, default=MARKER_RADIUS_MM,
+        help=f"with --markers: the discs' radius on the wall [mm] (default {MARKER_RADIUS_MM:g})",
+    )  # fmt: skip
+    export.add_argument(
+        "--markers-emissive", action="store_true",
+        help="with --markers: also make the marker atlas the material's emissiveTexture, so any viewer shows them",
+    )  # fmt: skip
+
+
+def run(args: argparse.Namespace) -> int:
+    """Write the files asked for, and name them in the run's report."""
+    from ..outputs.export import write_obj
+    from ..runfolder import RunFolder, check_output_file
+
+    _check_arguments(args)
+    atlas_png = args.glb.with_name(f"{args.glb.stem}_markers.png") if args.markers is not None else None
+    for flag, target in (("--glb", args.glb), ("--obj", args.obj), ("--markers (its atlas)", atlas_png)):
+        if target is not None:
+            check_output_file(target, flag)
+    markers = _read_export_markers(args.markers) if args.markers is not None else None
+    folder = RunFolder(args.dir)
+    surface = folder.surface()
+    normals = folder.normal_map() if args.normal_map else None
+    atlas = _export_marker_atlas(args, folder, markers, normals) if markers is not None else None
+    written = {}
+    if args.glb is not None:
+        args.glb.parent.mkdir(parents=True, exist_ok=True)
+        written.update(_write_glb_set(args, surface, normals, atlas, atlas_png))
+    if args.obj is not None:
+        args.obj.parent.mkdir(parents=True, exist_ok=True)
+        for file in write_obj(surface, args.obj, texture=args.texture, v_repeats=args.repeats):
+            written[str(file)] = file
+    record_later_outputs(args.dir, written, by="export")
+    return 0
+
+
+def _check_arguments(args: argparse.Namespace) -> None:
+    """Refuse options that contradict each other, or are out of range, before anything is read."""
+    from ..markers import MARKER_RADIUS_MM
+
+    if args.glb is None and args.obj is None:
+        msg = "say what to write: --glb FILE and/or --obj FILE"
+        raise InputError(msg)
+    if args.repeats is not None and not (np.isfinite(args.repeats) and args.repeats > 0):
+        msg = f"--repeats must be a positive finite number, got {args.repeats}"
+        raise InputError(msg)
+    if args.normal_map and args.glb is None:
+        msg = "--normal-map goes into the glTF (--glb FILE); OBJ has one UV set and gets no normal map"
+        raise InputError(msg)
+    if args.markers is None and (args.markers_emissive or args.marker_radius_mm != MARKER_RADIUS_MM):
+        msg = "--markers-emissive and --marker-radius-mm are for the markers; give --markers FILE"
+        raise InputError(msg)
+    if args.markers is not None and args.glb is None:
+        msg = "--markers go into the glTF (--glb FILE); OBJ has one UV set, which repeats, and gets no marker atlas"
+        raise InputError(msg)
+    if not (np.isfinite(args.marker_radius_mm) and 0.0 < args.marker_radius_mm <= 100.0):
+        msg = f"--marker-radius-mm must be in (0, 100] mm, got {args.marker_radius_mm}"
+        raise InputError(msg)
+
+
+def _read_export_markers(file: Path):
+    from ..markers import read_markers
+
+    markers = read_markers(file)
+    if not markers:
+        msg = f"the markers file '{file}' holds no markers"
+        raise InputError(msg)
+    return markers
+
+
+def _export_marker_atlas(args: argparse.Namespace, folder, markers, normals):
+    """The markers painted into an atlas the size of the run's baked normal map, or of a default bake."""
+    from ..outputs.export import marker_atlas_size, paint_markers
+
+    surface = folder.surface()
+    if normals is not None:
+        height, width = normals.shape[:2]
+    else:
+        baked = folder.report.normal_map
+        if isinstance(baked, dict) and baked.get("width") and baked.get("height"):
+            width, height = int(baked["width"]), int(baked["height"])
+        else:
+            width, height = marker_atlas_size(surface)
+    return paint_markers(surface, markers, width=width, height=height, radius_mm=args.marker_radius_mm)
+
+
+def _write_glb_set(args: argparse.Namespace, surface, normals, atlas, atlas_png: Path | None) -> dict:
+    """The glTF and, with markers, its marker atlas PNG: both or neither."""
+    from ..io import atomic_file
+    from ..outputs.export import write_glb, write_marker_atlas
+
+    with contextlib.ExitStack() as stack:
+        glb = stack.enter_context(atomic_file(args.glb))
+        write_glb(
+            surface, glb, texture=args.texture, v_repeats=args.repeats, normal_map=normals, markers=atlas,
+            markers_emissive=args.markers_emissive,
+        )  # fmt: skip
+        if atlas is not None:
+            write_marker_atlas(atlas, stack.enter_context(atomic_file(atlas_png)))
+    return {str(args.glb): args.glb, **({str(atlas_png): atlas_png} if atlas is not None else {})}

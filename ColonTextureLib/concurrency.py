@@ -1,0 +1,84 @@
+"""Background jobs: a stage's call run in a thread of its own beside the stages that follow.
+
+:class:`Background` runs one call in a thread and hands back its result or its error;
+:func:`lower_thread_priority` lowers a thread's priority so that such a job takes only the CPU the
+voxel stages' threads leave idle. The voxel stages' own thread pool is
+:class:`ColonTextureLib.arrays.Threads`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import threading
+
+from . import compat
+
+__all__ = ["BACKGROUND_NICE", "Background", "lower_thread_priority"]
+
+BACKGROUND_NICE = 10  # niceness of the background thread (Linux): it takes the cores the voxel stages leave
+
+
+def lower_thread_priority() -> None:
+    """Lower the calling thread's priority (Linux: a thread is a task of its own there), so a background
+    stage takes only the CPU the voxel stages' threads leave idle, and all of it when they wait for it."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError):  # not permitted here: the thread keeps the caller's priority
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), BACKGROUND_NICE)
+
+
+class Background:
+    """``function(*args)`` in a thread of its own; :meth:`result` waits for it and re-raises its error.
+
+    VTK's filters release the GIL, so a VTK stage runs on the second core beside NumPy and SciPy
+    work on the first. Not a daemon: a thread still inside VTK when the interpreter shuts down
+    corrupts the heap (a failed run's exit aborted), so a run that fails or is cancelled calls
+    :meth:`cancel`, which sets ``abort`` (the mesh stops as its running filter ends) and waits.
+    Where VTK holds the GIL (:data:`ColonTextureLib.compat.VTK_RELEASES_GIL`, what ``threaded=None``
+    reads), nothing runs until :meth:`result`, which then calls ``function`` itself, and
+    :meth:`cancel` drops the call unmade. ``threaded=True`` runs it in a thread whatever VTK does
+    (NumPy and SciPy work); ``low`` runs the thread at :data:`BACKGROUND_NICE` (``False`` for work
+    the caller will soon wait on).
+    """
+
+    def __init__(
+        self, function, *args, abort: threading.Event | None = None, threaded: bool | None = None, low: bool = True
+    ) -> None:
+        self._value = None
+        self._error: BaseException | None = None
+        self._call = None
+        self._abort = abort
+        if not (compat.VTK_RELEASES_GIL if threaded is None else threaded):
+            self._call, self._thread = (function, args), None
+            return
+
+        def target() -> None:
+            if low:  # (at the lower priority: it takes the cores the caller's work leaves)
+                lower_thread_priority()
+            try:
+                self._value = function(*args)
+            except BaseException as error:  # handed to the caller by result()
+                self._error = error
+
+        self._thread = threading.Thread(target=target, name=f"colontexture-{function.__name__}")
+        self._thread.start()
+
+    def cancel(self) -> None:
+        """Stop the call (at its next check of ``abort``) and wait for it, discarding its result and any error."""
+        if self._abort is not None:
+            self._abort.set()
+        if self._thread is not None:
+            self._thread.join()
+        self._value = self._error = self._call = None
+
+    def result(self):
+        """The call's value (made here where it was deferred), or its error raised again."""
+        if self._call is not None:
+            function, args = self._call
+            self._call = None
+            return function(*args)
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._value
