@@ -6,10 +6,10 @@ project(ColonTexture)
 # Extension meta-information
 set(EXTENSION_HOMEPAGE "https://github.com/colontexture/ColonTexture")
 set(EXTENSION_CATEGORY "Surface Models")
-set(EXTENSION_CONTRIBUTORS "ColonTexture developers")
+set(EXTENSION_CONTRIBUTORS "The ColonTexture developers (ColonTexture)")
 set(EXTENSION_DESCRIPTION "Seam-free texture coordinates for colon surface models from CT colonography or a colon segmentation, for colonoscopy simulators: centreline, Laplace surface-centreline correspondences, U/V texture coordinates and two-texture rotated-U shading, with glTF and OBJ export. Supported Slicer releases: 5.8, 5.10 and 5.12.")
 set(EXTENSION_ICONURL "https://raw.githubusercontent.com/colontexture/ColonTexture/main/ColonTexture/Resources/Icons/ColonTexture.png")
-set(EXTENSION_SCREENSHOTURLS "https://raw.githubusercontent.com/colontexture/ColonTexture/main/docs/demo_two_texture.png https://raw.githubusercontent.com/colontexture/ColonTexture/main/docs/demo_endoscopic.png")
+set(EXTENSION_SCREENSHOTURLS "https://raw.githubusercontent.com/colontexture/ColonTexture/main/docs/slicer_3d_outside.png https://raw.githubusercontent.com/colontexture/ColonTexture/main/docs/slicer_3d_endoscopic.png")
 set(EXTENSION_DEPENDS "NA") # Specified as a list or "NA" if no dependencies
 set(EXTENSION_STATUS "Beta")
 set(EXTENSION_LICENSE_FILE ${CMAKE_CURRENT_SOURCE_DIR}/LICENSE)

@@ -55,7 +55,7 @@ class ColonTexture(ScriptedLoadableModule):
         self.parent.title = _("Colon Texture")
         self.parent.categories = [translate("qSlicerAbstractCoreModule", "Surface Models")]
         self.parent.dependencies = []
-        self.parent.contributors = ["ColonTexture developers"]
+        self.parent.contributors = ["The ColonTexture developers (ColonTexture)"]
         self.parent.helpText = _(
             "Turns a CT colonography scan, or a colon segmentation, into a smooth colon surface model whose "
             "texture coordinates run continuously along (V) and around (U) the colon with no seam, for "
@@ -63,6 +63,9 @@ class ColonTexture(ScriptedLoadableModule):
             "are seeds for colons split by collapsed segments. "
             "Method: 'Texture coordinate generation of colonic surface meshes for surgical simulation' "
             "(centreline, Laplace correspondences, two textures with rotated U)."
+        )
+        self.parent.helpText += _('<p>Documentation: <a href="{url}">the user guide for 3D Slicer</a>.</p>').format(
+            url="https://github.com/colontexture/ColonTexture/blob/main/docs/user/slicer.md"
         )
         self.parent.acknowledgementText = _(
             "Implements the method of the paper 'Texture coordinate generation of colonic surface meshes for "
@@ -201,6 +204,7 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.initializeParameterNode()
 
     def cleanup(self) -> None:
+        self._closeDissection()
         self.removeObservers()
 
     def enter(self) -> None:
@@ -210,7 +214,16 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.setParameterNode(None)
 
     def onSceneStartClose(self, caller, event) -> None:
+        self._closeDissection()
         self.setParameterNode(None)
+
+    def _closeDissection(self) -> None:
+        """The dissection view stops keeping markers in step, and the panel forgets it (its nodes go with the scene)."""
+        if getattr(self, "_dissection", None) is not None:
+            self._dissection.close()
+            self._dissection = None
+            self.ui.dissectionPlaceWidget.setCurrentNode(None)
+            self.ui.jumpButton.enabled = False
 
     def onSceneEndClose(self, caller, event) -> None:
         if self.parent.isEntered:
@@ -276,6 +289,9 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         dialog = slicer.util.createProgressDialog(labelText=_("Texturing the colon..."), maximum=100 * len(stages))
 
         def progress(stage, fraction):
+            if stage == "prepare" and "segment" in stages:  # a segmentation or label map: no CT stage runs
+                stages.remove("segment")
+                dialog.maximum = 100 * len(stages)
             step = stages.index(stage) if stage in stages else 0
             dialog.labelText = _("Stage: {stage}").format(stage=stage)
             dialog.value = int(100 * (step + min(max(fraction, 0.0), 1.0)))
@@ -317,20 +333,28 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
                 node.outputCentreline = outputs["curve"]
                 if outputs["segmentation"] is not None:
                     node.outputSegmentation = outputs["segmentation"]
-                quality = outputs["report"]["quality"]
-                self.ui.statusLabel.text = _(
-                    "Done: {triangles} triangles, centreline {length:.0f} mm, {folded} folded, {tears} tears."
-                ).format(
-                    triangles=outputs["report"]["counts"]["triangles"],
-                    length=outputs["report"]["centreline_length_mm"],
-                    folded=quality["folded_triangles"],
-                    tears=quality["tears"],
-                )
+                self.ui.statusLabel.text = self._doneText(outputs["report"])
         finally:
             dialog.close()
             self._running = False
             self._checkCanApply()
             watchThreeDViews()
+
+    @staticmethod
+    def _doneText(report) -> str:
+        """The run's summary; "Done" only when its report has no warning, else every warning listed."""
+        quality = report["quality"]
+        summary = _("{triangles} triangles, centreline {length:.0f} mm, {folded} folded, {tears} tears.").format(
+            triangles=report["counts"]["triangles"],
+            length=report["centreline_length_mm"],
+            folded=quality["folded_triangles"],
+            tears=quality["tears"],
+        )
+        warnings = list(report.get("warnings") or [])
+        if not warnings:
+            return _("Done: {summary}").format(summary=summary)
+        lines = [_("Finished with {count} warning(s): {summary}").format(count=len(warnings), summary=summary)]
+        return "\n".join(lines + [f"- {warning}" for warning in warnings])
 
     def onEndpointsButton(self) -> None:
         """Place the two geodesically farthest lumen points as rectum and caecum, for the user to check."""
@@ -380,22 +404,30 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             self._dissection.jump(cameras[0], self._dissection.flat_uv([ras])[0])
 
     def onExportButton(self) -> None:
-        with slicer.util.tryWithErrorDisplay(_("Failed to export."), waitCursor=True):
-            formats = [
-                name
-                for name, box in (
-                    ("vtp", self.ui.exportVtpCheckBox),
-                    ("glb", self.ui.exportGlbCheckBox),
-                    ("obj", self.ui.exportObjCheckBox),
-                )
-                if box.checked
-            ]
-            written = self.logic.export(
-                self._parameterNode.outputModel,
-                self.ui.exportDirectory.currentPath,
-                formats,
-                texture=self._parameterNode.texture,
+        """Write the chosen formats; one whose Python package cannot be had fails alone, the rest are written."""
+        from ColonTextureLib.errors import InputError
+
+        formats = [
+            name
+            for name, box in (
+                ("vtp", self.ui.exportVtpCheckBox),
+                ("glb", self.ui.exportGlbCheckBox),
+                ("obj", self.ui.exportObjCheckBox),
             )
+            if box.checked
+        ]
+        with slicer.util.tryWithErrorDisplay(_("Failed to export."), waitCursor=True):
+            try:
+                written = self.logic.export(
+                    self._parameterNode.outputModel,
+                    self.ui.exportDirectory.currentPath,
+                    formats,
+                    texture=self._parameterNode.texture,
+                )
+            except InputError as error:  # a format left out: said here and in a dialog, no traceback
+                self.ui.statusLabel.text = _("Export: {message}").format(message=error)
+                slicer.util.errorDisplay(_("Export: {message}").format(message=error))
+                return
             self.ui.statusLabel.text = _("Wrote {files}").format(files=", ".join(os.path.basename(p) for p in written))
 
 
@@ -418,36 +450,67 @@ class ColonTextureLogic(ScriptedLoadableModuleLogic):
         return ColonTextureParameterNode(super().getParameterNode())
 
     def ensureDependencies(self, actions=()) -> list:
-        """Install, on first use, what ``actions`` need ("glb": pygltflib, "qc": matplotlib) and is missing.
+        """Install, once the user agrees, what ``actions`` need ("glb": pygltflib, "qc": matplotlib) and is missing.
 
-        Texturing itself needs nothing beyond Slicer's bundled packages. The install is constrained
-        to the versions of every package already in Slicer's Python, so nothing bundled (numpy,
-        scipy, VTK, SimpleITK, ...) is ever upgraded or downgraded. Uses ``slicer.util.pip_install``
-        with ``constraints=`` where ``slicer.packaging`` exists (5.12), else ``-c`` (5.8, 5.10).
-        Returns the requirements installed.
+        Texturing itself needs nothing beyond Slicer's bundled packages. Nothing is installed
+        without a confirmation (Slicer 5.12: ``slicer.packaging.pip_ensure``'s own dialog; 5.8 and
+        5.10: an OK/Cancel dialog first); nothing is installed in testing mode. The install is
+        constrained to the versions of every package already in Slicer's Python, so nothing bundled
+        (numpy, scipy, VTK, SimpleITK, ...) is ever upgraded or downgraded. Returns the requirements
+        installed; raises ``ColonTextureLib.InputError`` (one line) when they are declined or cannot
+        be installed.
         """
         import importlib
         import tempfile
 
         from ColonTextureLib import slicer_deps
+        from ColonTextureLib.errors import InputError
 
-        needed = slicer_deps.missing(slicer_deps.requirements_for(self.resourcePath("requirements.txt"), actions))
+        needed = slicer_deps.missing(slicer_deps.requirements_for(self.requirementsPath(), actions))
         if not needed:
             return []
+        names = ", ".join(r.spec for r in needed)
         with tempfile.TemporaryDirectory(prefix="ColonTexture-") as folder:
             constraints = slicer_deps.write_constraints(
                 os.path.join(folder, "constraints.txt"), exclude=[r.name for r in needed]
             )
             try:
-                packaging = importlib.import_module("slicer.packaging")
-            except ImportError:  # Slicer 5.8 and 5.10: pip_install(list of pip arguments)
-                packaging = None
-            if packaging is not None and hasattr(packaging, "pip_install"):
-                slicer.util.pip_install([r.spec for r in needed], constraints=str(constraints))
-            else:
-                slicer.util.pip_install(slicer_deps.pip_arguments(needed, constraints))
+                self._install(needed, constraints)
+            except Exception as error:  # declined, offline, no wheel for this Python: that action fails alone
+                reason = str(error).strip().splitlines()[-1] if str(error).strip() else type(error).__name__
+                msg = f"{names} (needed for {', '.join(actions)}) is not installed: {reason}"
+                raise InputError(msg) from error
         importlib.invalidate_caches()
         return needed
+
+    def requirementsPath(self) -> str:
+        return self.resourcePath("requirements.txt")
+
+    def _install(self, needed, constraints) -> None:
+        """pip-install ``needed`` under ``constraints`` once the user agrees (nothing in testing mode)."""
+        import importlib
+
+        from ColonTextureLib import slicer_deps
+
+        try:
+            packaging = importlib.import_module("slicer.packaging")
+        except ImportError:  # Slicer 5.8 and 5.10
+            packaging = None
+        specs = [r.spec for r in needed]
+        if packaging is not None and hasattr(packaging, "pip_ensure"):
+            packaging.pip_ensure(specs, constraints=str(constraints), requester="ColonTexture")
+            if slicer_deps.missing(needed):
+                raise RuntimeError("skipped in testing mode" if slicer.app.testingEnabled() else "not installed")
+            return
+        if slicer.app.testingEnabled():
+            raise RuntimeError("skipped in testing mode")
+        question = _(
+            "ColonTexture needs {count} Python package(s) that Slicer does not have:\n{packages}\n\n"
+            "Install them into Slicer's Python (the packages Slicer has stay as they are)?"
+        ).format(count=len(specs), packages="\n".join(f"- {spec}" for spec in specs))
+        if not slicer.util.confirmOkCancelDisplay(question, _("ColonTexture - Install Python packages")):
+            raise RuntimeError("the installation was declined")
+        slicer.util.pip_install(slicer_deps.pip_arguments(needed, constraints))
 
     def resourcePath(self, filename: str) -> str:
         return os.path.join(os.path.dirname(__file__), "Resources", filename)
@@ -536,11 +599,30 @@ class ColonTextureLogic(ScriptedLoadableModuleLogic):
         return mrml.Dissection(slicer.mrmlScene, modelNode, ct_node=ctNode, pixel_mm=pixelMm)
 
     def export(self, modelNode, folder: str, formats, texture: str = "mucosa") -> list:
-        """Write what the command line writes: ``colon.vtp``, ``centreline.vtp`` (LPS), glb, obj, ``report.json``."""
-        self.ensureDependencies(["glb"] if "glb" in formats else [])
-        from ColonTextureLib import mrml
+        """Write what the command line writes: ``colon.vtp``, ``centreline.vtp`` (LPS), glb, obj, ``report.json``.
 
-        return [str(path) for path in mrml.export_run(modelNode, folder, formats, texture=texture)]
+        A format whose Python package is missing is installed first, with the user's agreement; one
+        that cannot be installed fails alone: the other formats are written, then
+        ``ColonTextureLib.InputError`` says which was not. Returns the paths written.
+        """
+        from ColonTextureLib import mrml
+        from ColonTextureLib.errors import InputError
+
+        failed = {}
+        for action in [name for name in formats if name == "glb"]:  # (vtp and obj need nothing beyond Slicer)
+            try:
+                self.ensureDependencies([action])
+            except InputError as error:
+                failed[action] = str(error)
+        written = [
+            str(path)
+            for path in mrml.export_run(modelNode, folder, [f for f in formats if f not in failed], texture=texture)
+        ]
+        if failed:
+            names = ", ".join(os.path.basename(path) for path in written)
+            msg = f"wrote {names}; not written: " + "; ".join(f"colon.{name} ({why})" for name, why in failed.items())
+            raise InputError(msg)
+        return written
 
 
 #

@@ -113,6 +113,7 @@ class Dissection:
         )
         if node is None:
             node = self.scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", name)
+        node.SetHideFromEditors(True)  # the unfolded wall, shown in the Red view: not an input to offer
         node.SetAndObserveImageData(data)
         node.SetIJKToRASMatrix(vtk_matrix(self._ijk_to_ras()))
         for key, value in self.image.key_values().items():

@@ -81,6 +81,7 @@ def add_texture_volume(scene, rgb: np.ndarray, name: str, volume_node=None):
     vtkMRMLVectorVolumeNode
     """
     volume = volume_node if volume_node is not None else scene.AddNewNodeByClass("vtkMRMLVectorVolumeNode", name)
+    volume.SetHideFromEditors(True)  # the model's texture, not an input: out of every node selector
     volume.SetAndObserveImageData(_rgb_image(rgb))
     return volume
 
@@ -118,6 +119,7 @@ def add_colon_segmentation(scene, mask: np.ndarray, geometry: ImageGeometry, *, 
     import slicer  # Slicer's own package (an absolute import), not this subpackage
 
     labelmap = scene.AddNewNodeByClass("vtkMRMLLabelMapVolumeNode", "ColonTexture labelmap (temporary)")
+    labelmap.SetHideFromEditors(True)
     try:
         _fill_labelmap(labelmap, mask, geometry)
         if segmentation_node is None:

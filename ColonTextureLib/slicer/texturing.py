@@ -193,8 +193,12 @@ def _add_texture(scene, model, texture: str, name: str):
     return texture_volume
 
 
+ENDPOINT_PADDING_VOXELS = 2
+
+
 def add_automatic_endpoints(scene, input_node, points_node=None, *, segment_id=None, position=None):
-    """Place the two geodesically farthest lumen points as control points 1 (rectum) and 2 (caecum).
+    """Place the colon's two ends (:func:`~ColonTextureLib.stages.centreline.automatic_endpoints`) as control
+    points 1 (rectum) and 2 (caecum).
 
     The more inferior one is the rectum, as ``colontexture run`` decides without endpoints. The
     user checks and moves them; further control points (seeds) are kept.
@@ -216,7 +220,7 @@ def add_automatic_endpoints(scene, input_node, points_node=None, *, segment_id=N
     -------
     vtkMRMLMarkupsFiducialNode
     """
-    from ..stages.centreline import distance_map, farthest_points
+    from ..stages.centreline import automatic_endpoints
 
     array, geometry, mode = input_to_image(input_node, segment_id)
     if mode != "mask":
@@ -226,7 +230,9 @@ def add_automatic_endpoints(scene, input_node, points_node=None, *, segment_id=N
     if not lumen.any():
         msg = f"'{input_node.GetName()}' is empty"
         raise InputError(msg)
-    first, second = farthest_points(lumen, distance_map(lumen, geometry), geometry)
+    pad = np.full(3, ENDPOINT_PADDING_VOXELS)  # a segment's labelmap is cropped to its box: give it a background
+    lumen, geometry = np.pad(lumen, ENDPOINT_PADDING_VOXELS), geometry.crop(-pad, np.asarray(lumen.shape) + pad)
+    first, second = automatic_endpoints(lumen, geometry)
     ends = geometry.zyx_to_lps(np.stack([first, second]).astype(float))
     rectum, caecum = (ends[0], ends[1]) if ends[0][2] <= ends[1][2] else (ends[1], ends[0])
     if points_node is None:

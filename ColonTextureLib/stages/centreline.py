@@ -27,6 +27,7 @@ __all__ = [
     "SUPERIOR_LPS",
     "Centreline",
     "arrival_times",
+    "automatic_endpoints",
     "back_propagate",
     "build_centreline",
     "closed_loop_path",
@@ -149,6 +150,35 @@ def farthest_points(lumen: np.ndarray, distance: np.ndarray, geometry: ImageGeom
     first = farthest_reached(arrival_times(speed, geometry, [centre]))
     second = farthest_reached(arrival_times(speed, geometry, [first]))
     return np.asarray(first), np.asarray(second)
+
+
+APPENDAGE_RADIUS_FRACTION = 0.5  # an end narrower than this share of the path's median radius is an appendage
+
+
+def automatic_endpoints(
+    lumen: np.ndarray, geometry: ImageGeometry, *, speed_power: float = 2.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """The colon's two ends, as voxels ``[z, y, x]``, for a user to check: where its wide lumen ends.
+
+    The two lumen voxels farthest apart in the centreline's own fast-marching time (speed: the
+    distance map to ``speed_power``) are the ends of its longest channel: unlike unit speed, this
+    does not take a short cut through a narrow contact between two stretches. Each end is then
+    moved back along the minimal path between them to the first voxel whose lumen radius is half
+    the path's median radius, so that a narrow appendage (the appendix, the anal canal) does not
+    hold the marker; the centreline is continued to the end walls from there anyway.
+    """
+    lumen = np.asarray(lumen) != 0
+    distance = distance_map(lumen, geometry)
+    centre = np.unravel_index(int(np.argmax(distance)), distance.shape)
+    speed = speed_term(lumen, distance, speed_power)
+    first = farthest_reached(arrival_times(speed, geometry, [centre]))
+    second = farthest_reached(arrival_times(speed, geometry, [first]))
+    path = open_path(lumen, distance, geometry, first, second, speed_power=speed_power)
+    radius = distance[tuple(path.T)]
+    wide = np.flatnonzero(radius >= APPENDAGE_RADIUS_FRACTION * float(np.median(radius)))
+    if not len(wide):
+        return np.asarray(first), np.asarray(second)
+    return path[wide[0]], path[wide[-1]]
 
 
 def farthest_reached(times: np.ndarray) -> tuple[int, ...]:

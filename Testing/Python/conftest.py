@@ -17,6 +17,35 @@ REAL_COLON = SHARED / "data" / "gca-edin-00090"
 REAL_CT = SHARED / "data" / "totalseg-example"
 
 
+# End to end: whole runs, real data, subprocesses, Slicer releases' venvs. `pytest -m "not slow"` leaves
+# the unit and phantom tests, the developer's loop; the full suite (scripts/test, CI) runs them all.
+SLOW_MODULES = {
+    "test_batch",
+    "test_cli",
+    "test_ct",
+    "test_ct_fluid",
+    "test_degenerate_input",
+    "test_export",
+    "test_export_markers",
+    "test_hostile_input",
+    "test_interrupted_runs",
+    "test_normal_map",
+    "test_qc_baselines",
+    "test_readme",
+    "test_request_report",
+    "test_slicer_module",
+    "test_slicer_releases",
+    "test_topology_repair",
+    "test_unfold",
+}
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    for item in items:
+        if item.module.__name__ in SLOW_MODULES or item.get_closest_marker("real_data"):
+            item.add_marker(pytest.mark.slow)
+
+
 def circular_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Absolute difference of angles (radians) after removing their best constant offset."""
     difference = np.angle(np.exp(1j * (a - b)))

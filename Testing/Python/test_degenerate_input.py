@@ -93,7 +93,9 @@ def test_a_loop_run_open_warns(tmp_path, capsys):
     torus = phantoms.torus_phantom(spacing=SPACING)
     path = _write(torus, torus.mask, tmp_path / "torus.nrrd")
     _, warnings = _run(capsys, [path, "--mask"], tmp_path / "open")
-    assert len(warnings) == 1 and "closed loop" in warnings[0] and "--closed" in warnings[0], warnings
+    assert "closed loop" in warnings[0] and "--closed" in warnings[0], warnings
+    # the map of a loop run open also folds where the cut was made: said too, never in place of the first
+    assert all("closed loop" in w or "folds on" in w for w in warnings), warnings
     assert _run(capsys, [path, "--mask", "--closed"], tmp_path / "closed") == ([], [])
 
 
@@ -102,7 +104,8 @@ def test_endpoints_close_together_warn(tube, tmp_path, capsys):
     rectum = np.asarray(tube.truth["rectum_lps"])
     near = [*map(str, rectum), "--caecum", *map(str, rectum + np.array([0.0, 0.0, 4.0]))]
     _, warnings = _run(capsys, [path, "--mask", "--rectum", *near], tmp_path / "out")
-    assert len(warnings) == 1 and "follows only part of the lumen" in warnings[0], warnings
+    assert "follows only part of the lumen" in warnings[0], warnings
+    assert all("follows only part" in w or "folds on" in w for w in warnings), warnings
 
 
 def test_the_real_colon_gives_no_warning(real_colon_result):

@@ -352,6 +352,8 @@ SLICER_NAMES = {
         "createProgressDialog",
         "addVolumeFromArray",
         "pip_install",
+        "confirmOkCancelDisplay",
+        "errorDisplay",
     },
     "slicer.i18n": {"tr", "translate"},
     "slicer.parameterNodeWrapper": {"parameterNodeWrapper", "WithinRange", "Choice"},

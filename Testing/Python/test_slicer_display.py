@@ -15,6 +15,7 @@ import pytest
 slicer = pytest.importorskip("slicer", reason="slicer-core (Slicer's MRML libraries as a wheel) is not installed")
 vtk = pytest.importorskip("vtk")
 
+from slicer_harness import view as slicer_view  # noqa: E402
 from test_slicer import Scene, add_points, add_volume  # noqa: E402
 from vtk.util import numpy_support  # noqa: E402
 
@@ -22,51 +23,12 @@ from ColonTextureLib import mrml  # noqa: E402
 from ColonTextureLib.evaluation import seam  # noqa: E402
 from ColonTextureLib.synthetic import phantoms  # noqa: E402
 
-SIZE = (900, 700)
+SIZE = slicer_view.SIZE
 
 
-class View:
-    """A Slicer 3D view: a view node, and the camera, view and model displayable managers on a renderer."""
-
-    def __init__(self, world: Scene) -> None:
-        factory = slicer.vtkMRMLThreeDViewDisplayableManagerFactory.GetInstance()
-        factory.SetMRMLApplicationLogic(world.app)
-        for name in (
-            "vtkMRMLCameraDisplayableManager",
-            "vtkMRMLViewDisplayableManager",
-            "vtkMRMLModelDisplayableManager",
-        ):
-            if not factory.IsDisplayableManagerRegistered(name):
-                factory.RegisterDisplayableManager(name)
-        self.node = world.scene.AddNewNodeByClass("vtkMRMLViewNode")
-        self.node.SetBoxVisible(False)
-        self.node.SetAxisLabelsVisible(False)
-        self.node.SetBackgroundColor(0.0, 0.0, 0.0)
-        self.node.SetBackgroundColor2(0.0, 0.0, 0.0)
-        self.renderer = vtk.vtkRenderer()
-        self.window = vtk.vtkRenderWindow()
-        self.window.SetOffScreenRendering(True)
-        self.window.SetSize(*SIZE)
-        self.window.AddRenderer(self.renderer)
-        self.interactor = vtk.vtkRenderWindowInteractor()
-        self.interactor.SetRenderWindow(self.window)
-        self.group = factory.InstantiateDisplayableManagers(self.renderer)
-        self.group.SetMRMLDisplayableNode(self.node)
-        self.models = self.group.GetDisplayableManagerByClassName("vtkMRMLModelDisplayableManager")
-
-    def render(self, camera=None) -> np.ndarray:
-        self.window.Render()  # the displayable managers make their actors
-        if camera is not None:
-            camera(self.renderer)
-        self.window.Render()
-        grab = vtk.vtkWindowToImageFilter()
-        grab.SetInput(self.window)
-        grab.ReadFrontBufferOff()
-        grab.Update()
-        image = grab.GetOutput()
-        width, height, _ = image.GetDimensions()
-        array = numpy_support.vtk_to_numpy(image.GetPointData().GetScalars()).reshape(height, width, -1)
-        return array[::-1, :, :3].copy()
+def View(world: Scene) -> slicer_view.View:
+    """A Slicer 3D view on the world's scene."""
+    return slicer_view.View(world.scene, world.app)
 
 
 def unlit(model) -> None:

@@ -200,6 +200,36 @@ def test_apply_textures_the_phantom_and_export_writes_the_run(app, tube, tmp_pat
     assert report["counts"]["vertices"] == polydata.GetNumberOfPoints()
 
 
+def test_progress_of_a_mask_input_reaches_the_end(app, tube):
+    widget = app.open_module("ColonTexture")
+    tube_inputs(app, tube)
+    dialogs = []
+    app.app.process_events_hooks.append(
+        lambda: dialogs.extend(d for d in qt.QProgressDialog.opened if d not in dialogs)
+    )
+    apply(widget)
+    (dialog,) = dialogs
+    assert dialog.values[-1] == dialog.maximum, (dialog.values[-5:], dialog.maximum)
+    assert not any("segment" in label for label in dialog.labels)
+
+
+def test_a_run_with_warnings_does_not_say_done_and_lists_them(app, tube):
+    widget = app.open_module("ColonTexture")
+    volume = add_labelmap(app, tube.mask, tube.geometry, "tube")
+    midline = np.asarray(tube.truth["centreline_lps"])
+    close_together = add_points([midline[int(0.45 * len(midline))], midline[int(0.55 * len(midline))]])
+    widget.ui.inputSelector.setCurrentNode(volume)
+    widget.ui.pointsSelector.setCurrentNode(close_together)
+    apply(widget)
+    report = widget._parameterNode.outputModel.GetAttribute("ColonTexture.Report")
+    warnings = json.loads(report)["warnings"]
+    text = widget.ui.statusLabel.text
+    assert warnings and not text.startswith("Done"), text
+    assert text.startswith(f"Finished with {len(warnings)} warning(s)")
+    for warning in warnings:
+        assert warning in text
+
+
 def test_cancel_stops_the_run_and_leaves_the_scene_as_it_was(app, tube):
     widget = app.open_module("ColonTexture")
     tube_inputs(app, tube)
@@ -261,6 +291,33 @@ def test_leaving_and_entering_the_module_keeps_the_parameters_and_one_binding(ap
     widget._parameterNode.parameterNode.AddObserver(vtk.vtkCommand.ModifiedEvent, lambda *a: writes.append(1))
     widget.ui.smoothingSpinBox.value = 33
     assert widget._parameterNode.smoothingIterations == 33 and len(writes) == 1
+
+
+def test_internal_volumes_stay_out_of_the_input_selector(app, tube):
+    widget = app.open_module("ColonTexture")
+    volume, points = tube_inputs(app, tube)
+    widget.ui.pointsSelector.setCurrentNode(points)
+    apply(widget)
+    widget.ui.unfoldButton.click()
+    assert widget._dissection is not None and widget.ui.jumpButton.enabled
+    assert widget.ui.inputSelector.nodes() == [volume], [n.GetName() for n in widget.ui.inputSelector.nodes()]
+    assert slicer.mrmlScene.GetNumberOfNodesByClass("vtkMRMLVectorVolumeNode") >= 1  # the textures exist, hidden
+
+
+def test_closing_the_scene_ends_the_dissection_view(app, tube):
+    widget = app.open_module("ColonTexture")
+    _, points = tube_inputs(app, tube)
+    widget.ui.pointsSelector.setCurrentNode(points)
+    apply(widget)
+    widget.ui.unfoldButton.click()
+    dissection = widget._dissection
+    assert dissection._observers
+    app.close_scene()
+    assert widget._dissection is None and dissection._observers == []
+    assert not widget.ui.jumpButton.enabled and widget.ui.dissectionPlaceWidget.currentNode() is None
+    tube_inputs(app, tube)  # and the panel works on in the new scene
+    apply(widget)
+    assert widget.ui.statusLabel.text.startswith(("Done", "Finished"))
 
 
 def _set_non_defaults(widget, volume, points) -> dict:
@@ -382,3 +439,54 @@ def test_apply_on_the_real_colon_given_as_a_segmentation(app, tmp_path):
     triangles = report["counts"]["triangles"]
     assert report["quality"]["folded_triangles"] <= 0.001 * triangles
     assert report["quality"]["tears"] <= 0.001 * 1.5 * triangles
+
+
+def _real_colon_segmentation(app):
+    """The shared real colon as Segment Editor leaves a segment: its labelmap cropped to the segment's box."""
+    labelmap = app.logics["Volumes"].AddArchetypeVolume(str(REAL_COLON / "mask.nrrd"), "colon labels", 1)
+    segmentation = slicer.mrmlScene.AddNewNodeByClass("vtkMRMLSegmentationNode", "Segmentation")
+    assert slicer.vtkSlicerSegmentationsModuleLogic.ImportLabelmapToSegmentationNode(labelmap, segmentation)
+    slicer.mrmlScene.RemoveNode(labelmap)
+    return segmentation
+
+
+@pytest.mark.real_data
+def test_automatic_endpoints_on_a_cropped_real_colon_segmentation(app):
+    if not (REAL_COLON / "mask.nrrd").is_file():
+        pytest.skip(f"real colon data not found at {REAL_COLON} (needs ../shared beside the repository)")
+    path = json.loads((REAL_COLON / "path.json").read_text())
+    reference = np.asarray(path["points"], float)
+    landmarks = path["landmarks"]
+    widget = app.open_module("ColonTexture")
+    segmentation = _real_colon_segmentation(app)
+    widget.ui.inputSelector.setCurrentNode(segmentation)
+    widget.ui.endpointsButton.click()
+    points = widget._parameterNode.pointsNode
+    assert points is not None and points.GetNumberOfControlPoints() == 2
+    placed = [LPS_TO_RAS @ np.asarray(points.GetNthControlPointPositionWorld(i)) for i in range(2)]
+    rectum, caecum = reference[0], reference[(landmarks["ICVc"] + landmarks["AO"]) // 2]
+    assert np.linalg.norm(placed[0] - rectum) < 20.0, placed[0]
+    assert np.linalg.norm(placed[1] - caecum) < 20.0, placed[1]
+
+
+def test_a_format_whose_package_is_declined_fails_alone(app, tube, tmp_path):
+    widget = app.open_module("ColonTexture")
+    _, points = tube_inputs(app, tube)
+    widget.ui.pointsSelector.setCurrentNode(points)
+    apply(widget)
+    # the glb export needs a package this Python lacks, and the user declines to install it
+    requirements = tmp_path / "requirements.txt"
+    requirements.write_text("colontexture-absent-package>=1  # for: glb\n")
+    widget.logic.requirementsPath = lambda: str(requirements)
+    app.app.testing = False  # so that the confirmation is asked (testing mode never installs)
+    qt.QMessageBox.answer = qt.QMessageBox.Cancel
+    out = tmp_path / "export"
+    widget.ui.exportDirectory.currentPath = str(out)
+    widget.ui.exportObjCheckBox.checked = True
+    widget.ui.exportButton.click()
+    for name in ("colon.vtp", "centreline.vtp", "colon.obj", "report.json"):
+        assert (out / name).is_file(), name
+    assert not (out / "colon.glb").exists()
+    status = widget.ui.statusLabel.text
+    assert "not written: colon.glb" in status and "colontexture-absent-package" in status and "colon.vtp" in status
+    assert any("Install" in text or "install" in text for text in qt.QMessageBox.shown), qt.QMessageBox.shown

@@ -24,7 +24,7 @@ from pathlib import Path
 import slicer
 
 from . import ctk, qt, widgets
-from .application import Application, ScriptedModule, ScriptedModuleWidget
+from .application import Application, LayoutManager, ScriptedModule, ScriptedModuleWidget
 
 RELEASES = ("5.8.1", "5.10.0", "5.12.0")
 _LAYERS = (
@@ -102,10 +102,13 @@ class SlicerApplication:
         slicer.qSlicerScriptedLoadableModuleWidget = ScriptedModuleWidget
         self.scene = self._make_scene()
         slicer.mrmlScene = self.scene
+        self.app.set_layout(LayoutManager(self.scene, self.application_logic))
         qt.slot_errors().clear()
         qt.QProgressDialog.opened.clear()
         qt.QMessageBox.shown.clear()
         qt.QSettings._store.clear()
+        qt.QApplication._cursors.clear()
+        qt.QMessageBox.answer = qt.QMessageBox.Ok
         return self
 
     def __exit__(self, *exc) -> None:

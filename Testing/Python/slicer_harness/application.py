@@ -14,7 +14,7 @@ import sys
 
 import slicer
 
-from .qt import QIcon, QObject, QSettings, QTimer, QVBoxLayout, QWidget, Signal
+from .qt import QApplication, QIcon, QObject, QSettings, QTimer, QVBoxLayout, QWidget, Signal
 
 
 class ModuleManager(QObject):
@@ -104,6 +104,91 @@ class ScriptedModule(QObject):
         return self.hidden
 
 
+class SliceWidget(QObject):
+    """A slice view of the layout: its real slice, composite node and slice logic (no pixels)."""
+
+    def __init__(self, name: str, scene, application_logic) -> None:
+        super().__init__()
+        self.name = name
+        self._slice = _singleton(scene, "vtkMRMLSliceNode", name)
+        self._composite = _singleton(scene, "vtkMRMLSliceCompositeNode", name)
+        self._logic = slicer.vtkMRMLSliceLogic()
+        self._logic.SetMRMLApplicationLogic(application_logic)
+        self._logic.SetMRMLScene(scene)
+        self._logic.SetSliceNode(self._slice)
+
+    def mrmlSliceNode(self):
+        return self._slice
+
+    def mrmlSliceCompositeNode(self):
+        return self._composite
+
+    def sliceLogic(self):
+        return self._logic
+
+
+class ThreeDView(QObject):
+    """A 3D view without a render window: no displayable managers, renders scheduled and counted."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.renders = 0
+
+    def displayableManagerByClassName(self, name: str):
+        return None
+
+    def scheduleRender(self) -> None:
+        self.renders += 1
+
+
+class ThreeDWidget(QObject):
+    def __init__(self, scene) -> None:
+        super().__init__()
+        self._view = _singleton(scene, "vtkMRMLViewNode", "1")
+        self._camera = _singleton(scene, "vtkMRMLCameraNode", "1")
+        self._3d = ThreeDView()
+
+    def mrmlViewNode(self):
+        return self._view
+
+    def threeDView(self) -> ThreeDView:
+        return self._3d
+
+
+def _singleton(scene, kind: str, layout: str):
+    """A view's node as Slicer keeps it: a singleton by layout name, so a closed scene keeps it."""
+    node = scene.GetSingletonNode(layout, kind)
+    if node is None:
+        node = scene.AddNewNodeByClass(kind)
+        node.SetSingletonTag(layout)
+        node.SetLayoutName(layout)
+    return node
+
+
+class LayoutManager(QObject):
+    """The layout's views: the Red, Yellow and Green slice views and one 3D view."""
+
+    layoutChanged = Signal()
+
+    def __init__(self, scene, application_logic) -> None:
+        super().__init__()
+        self._slices = {name: SliceWidget(name, scene, application_logic) for name in ("Red", "Yellow", "Green")}
+        self._three_d = [ThreeDWidget(scene)]
+
+    @property
+    def threeDViewCount(self) -> int:
+        return len(self._three_d)
+
+    def threeDWidget(self, index: int) -> ThreeDWidget:
+        return self._three_d[index]
+
+    def sliceWidget(self, name: str):
+        return self._slices.get(name)
+
+    def sliceViewNames(self) -> list[str]:
+        return list(self._slices)
+
+
 class Application(QObject):
     """The parts of ``qSlicerApplication`` a scripted module reaches through ``slicer.app``."""
 
@@ -119,8 +204,8 @@ class Application(QObject):
         self.majorVersion, self.minorVersion = (int(part) for part in release.split(".")[:2])
         self.applicationVersion = release
         self._modules = ModuleManager()
+        self._layout = None
         self._settings = QSettings()
-        self.cursor_overrides = 0
         self.process_events_hooks: list = []
         self.process_events_calls = 0
         self.testing = True
@@ -130,7 +215,10 @@ class Application(QObject):
         return self._modules
 
     def layoutManager(self):
-        return None  # no views: the module copes, as it does in Slicer started with --no-main-window
+        return self._layout
+
+    def set_layout(self, layout) -> None:
+        self._layout = layout
 
     def mainWindow(self):
         return None
@@ -152,10 +240,18 @@ class Application(QObject):
         return self.testing
 
     def setOverrideCursor(self, cursor) -> None:
-        self.cursor_overrides += 1
+        QApplication.setOverrideCursor(cursor)
 
     def restoreOverrideCursor(self) -> None:
-        self.cursor_overrides -= 1
+        QApplication.restoreOverrideCursor()
+
+    def overrideCursor(self):
+        return QApplication.overrideCursor()
+
+    @property
+    def cursor_overrides(self) -> int:
+        """How many override cursors are set (0 once every wait cursor is restored)."""
+        return len(QApplication._cursors)
 
     def settings(self) -> QSettings:
         return self._settings

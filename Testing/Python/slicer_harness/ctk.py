@@ -7,6 +7,7 @@ from .qt import (
     QComboBox,
     QDoubleSpinBox,
     QGroupBox,
+    QMessageBox,
     QPushButton,
     QWidget,
     Signal,
@@ -80,3 +81,10 @@ class ctkWidgetsUtils:
 
 class ctkColorPickerButton(QPushButton):
     colorChanged = Signal()
+
+
+class ctkMessageBox(QMessageBox):
+    """Slicer's message boxes (``slicer.util.messageBox``): Qt's, with a "don't show again" setting."""
+
+    dontShowAgainSettingsKey = qproperty("dontShowAgainSettingsKey", "")
+    dontShowAgainVisible = qproperty("dontShowAgainVisible", False)

@@ -851,13 +851,31 @@ class QUiLoader:
         return load_ui(qfile.path, parent)
 
 
-class QApplication(QObject):
-    pass
-
-
 class QCursor:
     def __init__(self, shape=0) -> None:
-        self.shape = shape
+        self._shape = shape
+
+    def shape(self):
+        return self._shape
+
+
+class QApplication(QObject):
+    """The application's override-cursor stack (``slicer.app`` is the application)."""
+
+    _cursors: list = []
+
+    @staticmethod
+    def setOverrideCursor(cursor) -> None:
+        QApplication._cursors.append(cursor if isinstance(cursor, QCursor) else QCursor(cursor))
+
+    @staticmethod
+    def restoreOverrideCursor() -> None:
+        if QApplication._cursors:
+            QApplication._cursors.pop()
+
+    @staticmethod
+    def overrideCursor():
+        return QApplication._cursors[-1] if QApplication._cursors else None
 
 
 class QColor:
