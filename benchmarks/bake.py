@@ -27,7 +27,7 @@ import tempfile
 sys.path.insert(0, os.path.dirname(__file__))
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "Testing", "Python"))
 import numpy as np
-from common import SHARED, run_child, table
+from common import SHARED, publish, run_child, table
 
 CHILD_RUN = """
 import json, numpy as np
@@ -68,7 +68,7 @@ def real_colon_speed() -> None:
     print("\n`colontexture bake` on the shared real colon, 0.25 mm texels (a fresh process)\n")
     columns = [("width", "width"), ("height", "height"), ("texels", "texels"), ("covered_texels", "covered"),
                ("hit_percent", "hit %"), ("seconds", "bake s"), ("peak_gb", "peak GB")]  # fmt: skip
-    print(table([row], columns))
+    publish("bake", table([row], columns))
 
 
 def source_surfaces() -> None:

@@ -54,6 +54,32 @@ def table(rows: list[dict], columns: list[tuple[str, str]]) -> str:
     return "\n".join(lines)
 
 
+DOCS = REPO / "docs" / "performance.md"
+DOCS_SWITCH = "COLONTEXTURE_BENCHMARK_DOCS"  # set (to 1) to write the tables into the performance page
+
+
+def publish(name: str, text: str, page: Path = DOCS) -> None:
+    """Print a benchmark's table; with ``COLONTEXTURE_BENCHMARK_DOCS=1``, also write it into the
+    performance page between ``<!-- NAME table -->`` and ``<!-- /NAME table -->`` (the page quotes what
+    the scripts print, never numbers typed by hand)."""
+    print(text)
+    if os.environ.get(DOCS_SWITCH):
+        write_block(page, name, text)
+        print(f"(written into {page.relative_to(REPO) if page.is_relative_to(REPO) else page})")
+
+
+def write_block(page: Path, name: str, text: str) -> None:
+    """Replace the block ``NAME`` of ``page`` (between its start and end markers) with ``text``."""
+    start, end = f"<!-- {name} table -->", f"<!-- /{name} table -->"
+    content = page.read_text()
+    if content.count(start) != 1 or content.count(end) != 1 or content.index(start) > content.index(end):
+        msg = f"{page} has no single block {start} ... {end}"
+        raise ValueError(msg)
+    before, rest = content.split(start, 1)
+    _, after = rest.split(end, 1)
+    page.write_text(f"{before}{start}\n\n{text.strip()}\n\n{end}{after}")
+
+
 def phantom_and_real_results(*, torus: bool = False):
     """``(name, pipeline result)`` for the curved tube (0.7 x 0.7 x 1.0 mm), optionally the torus, and the
     real colon mask when ../shared is present (run in this process)."""

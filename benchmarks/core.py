@@ -25,7 +25,7 @@ import sys
 sys.path.insert(0, os.path.dirname(__file__))
 from pathlib import Path
 
-from common import REPO, SHARED, run_child, table
+from common import REPO, SHARED, publish, run_child, table
 
 CASES = {
     "torus 0.5 mm": """
@@ -134,12 +134,8 @@ def main(selected: list[str], *, python: str | None = None, plot: str | None = N
         ("folded", "folded"),
         ("tears", "tears"),
     ]
-    print()
-    print(table(rows, columns))
-    print()
-    print("Share of each stage in the total:")
-    print()
-    print(table(rows, [("case", "case"), *((f"{s}_share", s) for s in stages)]))
+    shares = table(rows, [("case", "case"), *((f"{s}_share", s) for s in stages)])
+    publish("core", f"{table(rows, columns)}\n\nShare of each stage in the total (the same runs):\n\n{shares}")
     series = sorted((r for r in rows if r["case"].endswith("M-voxel lumen")), key=lambda r: r["voxels"])
     if len(series) >= 2:
         ratio = series[-1]["s_per_million"] / series[0]["s_per_million"]

@@ -15,7 +15,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import run_child, table
+from common import publish, run_child, table
 
 from ColonTextureLib.pipeline import STAGES
 
@@ -71,7 +71,7 @@ def main() -> None:
         (f"{s}_s", s) for s in STAGES
     ]
     stages += [("lumen_voxels", "lumen voxels"), ("triangles", "triangles"), ("folded", "folded"), ("tears", "tears")]
-    print(table([result], stages))
+    publish("ct", table([result], stages))
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import SHARED, run_child, table
+from common import SHARED, publish, run_child, table
 
 CASES = [("supine", 0), ("prone", 1), ("supine", 2), ("prone", 3)]
 
@@ -65,7 +65,8 @@ def main(argv: list[str]) -> None:
         for key in ("dice", "precision", "recall", "fluid_recall", "worst_pool_lost", "stool_kept"):
             row[key] = f"{row[key]:.4f}" if key != "worst_pool_lost" else f"{100 * row[key]:.1f} %"
         row["peak_rss_mb"] = f"{row['peak_rss_mb']:.0f}"
-    print(
+    publish(
+        "ct fluid",
         table(
             rows,
             [

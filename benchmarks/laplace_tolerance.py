@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import phantom_and_real_results, table
+from common import phantom_and_real_results, publish, table
 
 from ColonTextureLib.stages import correspondence as co
 
@@ -79,7 +79,7 @@ def main() -> None:
         ("jumps", f"voxels > {JUMP_MM:g} mm"),
         ("jumps_pct", "%"),
     ]
-    print(table(rows, columns))
+    publish("laplace", table(rows, columns))
 
 
 if __name__ == "__main__":

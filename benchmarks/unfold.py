@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import REPO, run_child, table
+from common import REPO, publish, run_child, table
 
 CACHE = Path(tempfile.gettempdir()) / "colontexture-benchmark-unfold"
 CT = CACHE / "ct.nrrd"
@@ -124,7 +124,7 @@ def main() -> None:
     rows += library_rows()
     columns = [("what", "what"), ("n", "pixels / queries"), ("seconds", "seconds"),
                ("per_million", "s per 10^6 queries"), ("peak GB", "peak GB")]  # fmt: skip
-    print(table(rows, columns))
+    publish("unfold", table(rows, columns))
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Hostile input (issue 17): each case gets one clear error line, exit 2, and nothing written."""
+"""Hostile input: each case gets one clear error line, exit 2, and nothing written."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Runs killed on the way (issue 17): SIGTERM and SIGKILL during the computation and during the write.
+"""Runs killed on the way: SIGTERM and SIGKILL during the computation and during the write.
 
 After any kill the output folder holds either the old complete set or the new complete set, never
 a mix, as its readers see it; what the kill left behind is cleaned up by the next run. The kill

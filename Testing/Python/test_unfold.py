@@ -1,4 +1,4 @@
-"""Issue 13: the inverse map (U, V) <-> the wall, the unfolded image (virtual dissection), markers, and their commands.
+"""The inverse map (U, V) <-> the wall, the unfolded image (virtual dissection), markers, and their commands.
 
 Truth: the analytic torus and tube (surface, angles, arc length), texture coordinates read straight
 from the mesh, a synthetic CT of the tube with bright markers in the wall at known (U, V), and the
