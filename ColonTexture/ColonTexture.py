@@ -10,6 +10,7 @@ import os
 import sys
 from typing import Annotated, Optional, Union
 
+import qt
 import slicer
 import vtk
 from slicer import (
@@ -122,6 +123,8 @@ def registerSampleData(*args) -> None:
     )
 
 
+RUN_POLL_MS = 50  # how often the panel reads a background run's progress (the GUI's turn is this short)
+
 #
 # ColonTextureParameterNode
 #
@@ -200,11 +203,17 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.inputSelector.connect("currentNodeChanged(vtkMRMLNode*)", self._showSegmentSelector)
         self.ui.segmentSelector.connect("currentSegmentChanged(QString)", self._onSegmentChanged)
         self._running = False
+        self._run = None
+        self._runTimer = None
+        self._runDialog = None
         self.ui.pointsSelector.connect("currentNodeChanged(vtkMRMLNode*)", self.ui.pointsPlaceWidget.setCurrentNode)
         self.initializeParameterNode()
 
     def cleanup(self) -> None:
         self._closeDissection()
+        if getattr(self, "_run", None) is not None:  # the module (or Slicer) closes: its child goes too
+            self._run.cancel()
+            self._endRun()
         self.removeObservers()
 
     def enter(self) -> None:
@@ -215,6 +224,8 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
 
     def onSceneStartClose(self, caller, event) -> None:
         self._closeDissection()
+        if getattr(self, "_run", None) is not None:  # its results would go into a scene that is gone
+            self._run.cancel()
         self.setParameterNode(None)
 
     def _closeDissection(self) -> None:
@@ -280,65 +291,105 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.jumpButton.enabled = self._dissection is not None
 
     def onApplyButton(self) -> None:
-        """Run the pipeline with a progress dialog (Cancel honoured at the next check); errors are shown."""
+        """Start the run in a child process of Slicer's Python; a timer here follows it, so the panel and
+        the views stay responsive, and Cancel ends it at once. Only this (main) thread touches the scene."""
         node = self._parameterNode
-        from ColonTextureLib.errors import CancelledError
         from ColonTextureLib.pipeline import CT_STAGES
 
-        stages = list(CT_STAGES) + (["normal map"] if node.bakeNormalMap else [])
-        dialog = slicer.util.createProgressDialog(labelText=_("Texturing the colon..."), maximum=100 * len(stages))
-
-        def progress(stage, fraction):
-            if stage == "prepare" and "segment" in stages:  # a segmentation or label map: no CT stage runs
-                stages.remove("segment")
-                dialog.maximum = 100 * len(stages)
-            step = stages.index(stage) if stage in stages else 0
-            dialog.labelText = _("Stage: {stage}").format(stage=stage)
-            dialog.value = int(100 * (step + min(max(fraction, 0.0), 1.0)))
-            slicer.app.processEvents()
-
-        def cancel():
-            slicer.app.processEvents()
-            return dialog.wasCanceled
-
+        with slicer.util.tryWithErrorDisplay(_("Failed to start texturing the colon."), waitCursor=True):
+            run = self.logic.startProcess(
+                node.inputNode,
+                node.pointsNode,
+                segmentId=node.segmentId,
+                position=node.position,
+                decimation=node.decimation,
+                interpolationCutoffMm=node.interpolationCutoffMm,
+                smoothingIterations=node.smoothingIterations,
+                laplaceTolerance=node.laplaceTolerance,
+                airThresholdHu=node.airThresholdHu,
+                fluidThresholdHu=node.fluidThresholdHu,
+                extendEnds=node.extendEnds,
+                bakeNormalMap=node.bakeNormalMap,
+            )
+        self._run = run
+        self._runStages = list(CT_STAGES) + (["normal map"] if node.bakeNormalMap else [])
+        self._runFailure = None
+        self._runDialog = slicer.util.createProgressDialog(
+            labelText=_("Texturing the colon..."), maximum=100 * len(self._runStages)
+        )
         self._running = True
         self._checkCanApply()
+        self._runTimer = qt.QTimer()
+        self._runTimer.setInterval(RUN_POLL_MS)
+        self._runTimer.timeout.connect(self._onRunTimer)
+        self._runTimer.start()
+
+    def _onRunTimer(self) -> None:
+        """What the child said since the last turn: progress, an error, the end."""
+        run, dialog = self._run, self._runDialog
+        if run is None:
+            return
+        if dialog.wasCanceled and not run.cancelled:
+            run.cancel()
+        for event in run.poll():
+            if "stage" in event:
+                self._showProgress(event["stage"], event["fraction"])
+            elif "error" in event:
+                self._runFailure = event["error"]
+            elif "finished" in event:
+                self._finishRun()
+                return
+
+    def _showProgress(self, stage: str, fraction: float) -> None:
+        stages, dialog = self._runStages, self._runDialog
+        if stage == "prepare" and "segment" in stages:  # a segmentation or label map: no CT stage runs
+            stages.remove("segment")
+            dialog.maximum = 100 * len(stages)
+        step = stages.index(stage) if stage in stages else 0
+        dialog.labelText = _("Stage: {stage}").format(stage=stage)
+        dialog.value = int(100 * (step + min(max(fraction, 0.0), 1.0)))
+
+    def _finishRun(self) -> None:
+        """The child has ended: its results into the scene (on this thread), or why there are none."""
+        run, node = self._run, self._parameterNode
+        self._runTimer.stop()
         try:
-            with slicer.util.tryWithErrorDisplay(_("Failed to texture the colon."), waitCursor=True):
-                try:
-                    outputs = self.logic.process(
-                        node.inputNode,
-                        node.pointsNode,
+            if run.cancelled:
+                self.ui.statusLabel.text = _("Cancelled; nothing was added to the scene.")
+            elif self._runFailure is not None or run.returncode != 0:
+                message = self._runFailure or _("the computation ended with status {code}").format(code=run.returncode)
+                self.ui.statusLabel.text = _("Failed to texture the colon: {message}").format(message=message)
+                slicer.util.errorDisplay(_("Failed to texture the colon.") + "\n\n" + message)
+            else:
+                with slicer.util.tryWithErrorDisplay(_("Failed to add the results to the scene."), waitCursor=True):
+                    outputs = self.logic.addResults(
+                        run,
                         outputModel=node.outputModel,
                         outputCentreline=node.outputCentreline,
                         outputSegmentation=node.outputSegmentation,
-                        segmentId=node.segmentId,
-                        position=node.position,
-                        decimation=node.decimation,
-                        interpolationCutoffMm=node.interpolationCutoffMm,
-                        smoothingIterations=node.smoothingIterations,
-                        laplaceTolerance=node.laplaceTolerance,
-                        airThresholdHu=node.airThresholdHu,
-                        fluidThresholdHu=node.fluidThresholdHu,
-                        extendEnds=node.extendEnds,
                         texture=node.texture,
-                        bakeNormalMap=node.bakeNormalMap,
-                        progress=progress,
-                        cancel=cancel,
                     )
-                except CancelledError:
-                    self.ui.statusLabel.text = _("Cancelled; nothing was added to the scene.")
-                    return
-                node.outputModel = outputs["model"]
-                node.outputCentreline = outputs["curve"]
-                if outputs["segmentation"] is not None:
-                    node.outputSegmentation = outputs["segmentation"]
-                self.ui.statusLabel.text = self._doneText(outputs["report"])
+                    node.outputModel = outputs["model"]
+                    node.outputCentreline = outputs["curve"]
+                    if outputs["segmentation"] is not None:
+                        node.outputSegmentation = outputs["segmentation"]
+                    self.ui.statusLabel.text = self._doneText(outputs["report"])
         finally:
-            dialog.close()
-            self._running = False
-            self._checkCanApply()
-            watchThreeDViews()
+            self._endRun()
+
+    def _endRun(self) -> None:
+        """Forget the run: its child ended (or ended now), its folder removed, the panel ready again."""
+        if getattr(self, "_run", None) is not None:
+            self._run.close()
+            self._run = None
+        if getattr(self, "_runTimer", None) is not None:
+            self._runTimer.stop()
+        if getattr(self, "_runDialog", None) is not None:
+            self._runDialog.close()
+            self._runDialog = None
+        self._running = False
+        self._checkCanApply()
+        watchThreeDViews()
 
     @staticmethod
     def _doneText(report) -> str:
@@ -578,6 +629,65 @@ class ColonTextureLogic(ScriptedLoadableModuleLogic):
             progress=progress,
             cancel=cancel,
         )
+
+    def startProcess(
+        self,
+        inputNode,
+        pointsNode=None,
+        segmentId="",
+        position="supine",
+        bakeNormalMap=False,
+        texelMm=None,
+        **parameters,
+    ):
+        """Start texturing ``inputNode`` in a child process of Slicer's Python (the GUI's way to run).
+
+        ``parameters``: the same as :meth:`process` takes (``decimation``, ``interpolationCutoffMm``,
+        ...; None or left out: the library's default). Returns a
+        ``ColonTextureLib.slicer.background.BackgroundRun`` (``poll()``, ``cancel()``, ``close()``);
+        :meth:`addResults` puts a finished one into the scene. Nothing is added to the scene here.
+        """
+        from ColonTextureLib.slicer.background import BackgroundRun
+
+        pipeline, segmentation = self._parameters(**parameters)
+        job = {
+            "segment_id": segmentId or None,
+            "position": position,
+            "parameters": pipeline.to_dict(),
+            "segmentation_parameters": segmentation.to_dict(),
+            "bake": bool(bakeNormalMap),
+            "texel_mm": texelMm,
+        }
+        logging.info("ColonTexture: processing %s in the background", inputNode.GetName() if inputNode else None)
+        return BackgroundRun(inputNode, pointsNode, job).start()
+
+    def addResults(self, run, outputModel=None, outputCentreline=None, outputSegmentation=None, texture="mucosa"):
+        """The finished ``run``'s results into the scene: the same nodes and return value as :meth:`process`."""
+        from ColonTextureLib.slicer.background import run_result
+        from ColonTextureLib.slicer.texturing import Outputs, add_results
+
+        outputs = Outputs(model=outputModel, curve=outputCentreline, segmentation=outputSegmentation)
+        return add_results(slicer.mrmlScene, run.input_node, run_result(run.out), outputs, texture)
+
+    def _parameters(self, **given):
+        """``(Parameters, SegmentationParameters)`` from the panel's names (None: the library's default)."""
+        from ColonTextureLib.parameters import Parameters, SegmentationParameters
+
+        names = {
+            "decimation": "decimation",
+            "interpolationCutoffMm": "interpolation_cutoff_mm",
+            "smoothingIterations": "smoothing_iterations",
+            "laplaceTolerance": "laplace_tolerance",
+            "extendEnds": "extend_ends",
+            "airThresholdHu": "air_threshold_hu",
+            "fluidThresholdHu": "fluid_threshold_hu",
+        }
+        unknown = sorted(set(given) - set(names))
+        if unknown:
+            raise TypeError(f"unknown parameter(s): {', '.join(unknown)}")
+        values = {names[key]: value for key, value in given.items() if value is not None}
+        segmentation = {key: values.pop(key) for key in ("air_threshold_hu", "fluid_threshold_hu") if key in values}
+        return Parameters(**values), SegmentationParameters(**segmentation)
 
     def automaticEndpoints(self, inputNode, pointsNode=None, segmentId="", position="supine"):
         """Put the two geodesically farthest lumen points into ``pointsNode`` (made if None) as rectum, caecum."""

@@ -23,11 +23,11 @@ from .record import keep_run_record
 from .scene import add_centreline_curve, add_colon_segmentation, add_model, add_texture_volume
 from .shading import TEXTURE_REFERENCE, attach_texture, keep_normal_map, set_shading
 
-__all__ = ["add_automatic_endpoints", "texture_colon"]
+__all__ = ["Outputs", "add_automatic_endpoints", "add_results", "texture_colon"]
 
 
 @dataclass(frozen=True)
-class _Outputs:
+class Outputs:
     """The existing output nodes a run refills (None: a new node is made)."""
 
     model: Any = None
@@ -109,8 +109,8 @@ def texture_colon(
         cancel=cancel,
     )
     result = run(request, bake=_bake_options(bake_normal_map, texel_mm))
-    outputs = _Outputs(model=model_node, curve=curve_node, segmentation=segmentation_node)
-    return _add_results(scene, input_node, result, outputs, texture)
+    outputs = Outputs(model=model_node, curve=curve_node, segmentation=segmentation_node)
+    return add_results(scene, input_node, result, outputs, texture)
 
 
 def _case_request(
@@ -152,8 +152,14 @@ def _bake_options(bake_normal_map: bool, texel_mm: float | None):
     return BakeOptions() if texel_mm is None else BakeOptions(texel_mm=texel_mm)
 
 
-def _add_results(scene, input_node, result, outputs: _Outputs, texture: str) -> dict:
-    """Fill (or make) the output nodes from a pipeline result; :func:`texture_colon`'s return value."""
+def add_results(scene, input_node, result, outputs=None, texture: str = "checker") -> dict:
+    """Fill (or make) the output nodes from a pipeline result (or a run folder read back by
+    :func:`~ColonTextureLib.slicer.background.run_result`); :func:`texture_colon`'s return value.
+
+    ``outputs``: the existing ``model``, ``curve`` and ``segmentation`` nodes to refill (an
+    :class:`Outputs`; None makes new ones).
+    """
+    outputs = outputs or Outputs()
     name = input_node.GetName()
     model = add_model(scene, result.surface, f"{name} colon", outputs.model)
     curve = add_centreline_curve(scene, result.centreline_polydata, f"{name} centreline", curve_node=outputs.curve)

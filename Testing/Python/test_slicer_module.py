@@ -71,9 +71,11 @@ def tube_inputs(app, tube):
     return volume, points
 
 
-def apply(widget) -> None:
+def apply(app, widget) -> float:
+    """Press Apply and run the event loop until the run has ended; the longest turn of the loop (s)."""
     assert widget.ui.applyButton.enabled, widget.ui.applyButton.toolTip
     widget.ui.applyButton.click()
+    return app.app.run_until(lambda: not widget._running)
 
 
 def test_the_module_registers_as_slicer_lists_it(app):
@@ -179,7 +181,7 @@ def test_apply_textures_the_phantom_and_export_writes_the_run(app, tube, tmp_pat
     _, points = tube_inputs(app, tube)
     widget.ui.pointsSelector.setCurrentNode(points)
     widget._parameterNode.texture = "checker"
-    apply(widget)
+    apply(app, widget)
     node = widget._parameterNode
     model = node.outputModel
     assert model is not None and widget.ui.outputModelSelector.currentNode() is model
@@ -207,7 +209,7 @@ def test_progress_of_a_mask_input_reaches_the_end(app, tube):
     app.app.process_events_hooks.append(
         lambda: dialogs.extend(d for d in qt.QProgressDialog.opened if d not in dialogs)
     )
-    apply(widget)
+    apply(app, widget)
     (dialog,) = dialogs
     assert dialog.values[-1] == dialog.maximum, (dialog.values[-5:], dialog.maximum)
     assert not any("segment" in label for label in dialog.labels)
@@ -220,7 +222,7 @@ def test_a_run_with_warnings_does_not_say_done_and_lists_them(app, tube):
     close_together = add_points([midline[int(0.45 * len(midline))], midline[int(0.55 * len(midline))]])
     widget.ui.inputSelector.setCurrentNode(volume)
     widget.ui.pointsSelector.setCurrentNode(close_together)
-    apply(widget)
+    apply(app, widget)
     report = widget._parameterNode.outputModel.GetAttribute("ColonTexture.Report")
     warnings = json.loads(report)["warnings"]
     text = widget.ui.statusLabel.text
@@ -243,7 +245,7 @@ def test_cancel_stops_the_run_and_leaves_the_scene_as_it_was(app, tube):
                 pressed.append(dialog.labelText)
 
     app.app.process_events_hooks.append(press_cancel_during_the_centreline)
-    apply(widget)
+    apply(app, widget)
     assert pressed, "no progress reached the centreline stage"
     assert widget.ui.statusLabel.text.startswith("Cancelled")
     assert slicer.mrmlScene.GetNumberOfNodes() == before
@@ -256,7 +258,7 @@ def test_progress_arrives_during_the_run(app, tube):
     tube_inputs(app, tube)
     seen = []
     app.app.process_events_hooks.append(lambda: seen.extend((d.labelText, d.value) for d in qt.QProgressDialog.opened))
-    apply(widget)
+    apply(app, widget)
     stages = [label for label, _ in seen]
     assert any("centreline" in label for label in stages) and any("texture" in label for label in stages)
     values = [value for _, value in seen]
@@ -297,7 +299,7 @@ def test_internal_volumes_stay_out_of_the_input_selector(app, tube):
     widget = app.open_module("ColonTexture")
     volume, points = tube_inputs(app, tube)
     widget.ui.pointsSelector.setCurrentNode(points)
-    apply(widget)
+    apply(app, widget)
     widget.ui.unfoldButton.click()
     assert widget._dissection is not None and widget.ui.jumpButton.enabled
     assert widget.ui.inputSelector.nodes() == [volume], [n.GetName() for n in widget.ui.inputSelector.nodes()]
@@ -308,7 +310,7 @@ def test_closing_the_scene_ends_the_dissection_view(app, tube):
     widget = app.open_module("ColonTexture")
     _, points = tube_inputs(app, tube)
     widget.ui.pointsSelector.setCurrentNode(points)
-    apply(widget)
+    apply(app, widget)
     widget.ui.unfoldButton.click()
     dissection = widget._dissection
     assert dissection._observers
@@ -316,7 +318,7 @@ def test_closing_the_scene_ends_the_dissection_view(app, tube):
     assert widget._dissection is None and dissection._observers == []
     assert not widget.ui.jumpButton.enabled and widget.ui.dissectionPlaceWidget.currentNode() is None
     tube_inputs(app, tube)  # and the panel works on in the new scene
-    apply(widget)
+    apply(app, widget)
     assert widget.ui.statusLabel.text.startswith(("Done", "Finished"))
 
 
@@ -422,7 +424,7 @@ def test_apply_on_the_real_colon_given_as_a_segmentation(app, tmp_path):
     widget.ui.inputSelector.setCurrentNode(segmentation)
     widget.ui.pointsSelector.setCurrentNode(points)
     assert widget._parameterNode.inputNode is segmentation
-    apply(widget)
+    apply(app, widget)
     assert widget.ui.statusLabel.text.startswith("Done"), widget.ui.statusLabel.text
     model = widget._parameterNode.outputModel
     polydata = model.GetPolyData()
@@ -473,7 +475,7 @@ def test_a_format_whose_package_is_declined_fails_alone(app, tube, tmp_path):
     widget = app.open_module("ColonTexture")
     _, points = tube_inputs(app, tube)
     widget.ui.pointsSelector.setCurrentNode(points)
-    apply(widget)
+    apply(app, widget)
     # the glb export needs a package this Python lacks, and the user declines to install it
     requirements = tmp_path / "requirements.txt"
     requirements.write_text("colontexture-absent-package>=1  # for: glb\n")
@@ -490,3 +492,22 @@ def test_a_format_whose_package_is_declined_fails_alone(app, tube, tmp_path):
     status = widget.ui.statusLabel.text
     assert "not written: colon.glb" in status and "colontexture-absent-package" in status and "colon.vtp" in status
     assert any("Install" in text or "install" in text for text in qt.QMessageBox.shown), qt.QMessageBox.shown
+
+
+def test_the_run_is_a_child_process_that_ends_with_the_module(app, tube):
+    import time
+
+    widget = app.open_module("ColonTexture")
+    tube_inputs(app, tube)
+    models = slicer.mrmlScene.GetNumberOfNodesByClass("vtkMRMLModelNode")
+    widget.ui.applyButton.click()
+    run = widget._run
+    app.app.run_until(lambda: run.process is not None, timeout_s=60)
+    assert Path(run.process.args[0]).name == "PythonSlicer" and "ColonTextureLib.slicer.worker" in run.process.args
+    app.app.moduleManager().moduleAboutToBeUnloaded.emit("ColonTexture")  # the module (or Slicer) closes
+    deadline = time.perf_counter() + 5.0
+    while run.process.poll() is None and time.perf_counter() < deadline:
+        time.sleep(0.05)
+    assert run.process.poll() is not None, "the child outlived the module"
+    assert widget._run is None and not widget._running
+    assert slicer.mrmlScene.GetNumberOfNodesByClass("vtkMRMLModelNode") == models

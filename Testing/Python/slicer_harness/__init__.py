@@ -108,6 +108,7 @@ class SlicerApplication:
         qt.QMessageBox.shown.clear()
         qt.QSettings._store.clear()
         qt.QApplication._cursors.clear()
+        self._python_slicer()
         qt.QMessageBox.answer = qt.QMessageBox.Ok
         return self
 
@@ -126,6 +127,21 @@ class SlicerApplication:
         for name in widgets.WIDGETS:
             slicer.__dict__.pop(name, None)
         slicer.__dict__.update(self._saved)
+        os.environ["PATH"] = self._path_variable
+        import shutil
+
+        shutil.rmtree(self._bin, ignore_errors=True)
+
+    def _python_slicer(self) -> None:
+        """``PythonSlicer`` on the PATH, as Slicer's launcher sets it: here this Python itself."""
+        import tempfile
+
+        self._bin = Path(tempfile.mkdtemp(prefix="slicer-harness-bin-"))
+        launcher = self._bin / "PythonSlicer"
+        launcher.write_text(f'#!/bin/sh\nexec "{sys.executable}" "$@"\n')
+        launcher.chmod(0o755)
+        self._path_variable = os.environ.get("PATH", "")
+        os.environ["PATH"] = os.pathsep.join([str(self._bin), self._path_variable])
 
     def _make_scene(self):
         scene, self.application_logic, self.logics = make_scene()

@@ -194,6 +194,7 @@ class Application(QObject):
 
     startupCompleted = Signal()
     layoutChanged = Signal()
+    aboutToQuit = Signal()
 
     applicationName = "3D Slicer"
     documentationBaseUrl = "https://slicer.readthedocs.io/en/latest"
@@ -235,6 +236,23 @@ class Application(QObject):
         QTimer.run_queued()
         for hook in list(self.process_events_hooks):
             hook()
+
+    def run_until(self, done, timeout_s: float = 600.0, turn_s: float = 0.01) -> float:
+        """Run the event loop until ``done()``: what Slicer's does while the user waits. Returns the
+        longest time one turn kept the main thread (the GUI's worst stall); raises on ``timeout_s``."""
+        import time
+
+        start = time.perf_counter()
+        longest = 0.0
+        while not done():
+            if time.perf_counter() - start > timeout_s:
+                msg = f"the event loop ran {timeout_s} s without finishing"
+                raise TimeoutError(msg)
+            turn = time.perf_counter()
+            self.processEvents()
+            longest = max(longest, time.perf_counter() - turn)
+            time.sleep(turn_s)
+        return longest
 
     def testingEnabled(self) -> bool:
         return self.testing

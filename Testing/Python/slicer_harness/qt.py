@@ -792,7 +792,15 @@ class QTimer(QObject):
     def singleShot(msec, callback) -> None:
         QTimer._queued.append(callback)
 
+    def setInterval(self, msec) -> None:
+        self.interval = int(msec)
+
+    def setSingleShot(self, single: bool) -> None:
+        self.singleShot_ = bool(single)
+
     def start(self, msec=None) -> None:
+        if self._active:
+            return
         self._active = True
         QTimer._queued.append(self._fire)
 
