@@ -219,7 +219,7 @@ class _ImageBuffer:
     (``sitk.GetArrayViewFromImage`` does not: a view of a freed image reads freed memory)."""
 
     def __init__(self, image) -> None:
-        import SimpleITK as sitk
+        import SimpleITK as sitk  # (heavy: SimpleITK; arrays' importers need not load it)
 
         self._image = image
         self.__array_interface__ = sitk.GetArrayViewFromImage(image).__array_interface__
@@ -239,7 +239,7 @@ def label_components(mask: np.ndarray) -> tuple[np.ndarray, int]:
     >>> labels.tolist(), count
     ([[[1, 0, 2, 2]]], 2)
     """
-    import SimpleITK as sitk
+    import SimpleITK as sitk  # (heavy: SimpleITK; arrays' importers need not load it)
 
     mask = np.asarray(mask)
     if mask.dtype == bool:
@@ -268,7 +268,7 @@ def component_counts(mask: np.ndarray, *, foreground: bool = True, background: b
     >>> component_counts(np.array([[[1, 0, 1, 1, 0]]]))
     (2, 2)
     """
-    import SimpleITK as sitk
+    import SimpleITK as sitk  # (heavy: SimpleITK; arrays' importers need not load it)
 
     mask = np.asarray(mask)
     if mask.size == 0:  # (no voxel, no part: ITK takes no empty image)
@@ -438,7 +438,7 @@ def return_free_memory() -> None:
 def worker_threads() -> int:
     """Threads the NumPy and SciPy work shares out: SimpleITK's global default, which batch workers cap,
     and at most the cores (their sparse products, gathers, sorts and ufuncs release the GIL)."""
-    import SimpleITK as sitk
+    import SimpleITK as sitk  # (heavy: SimpleITK; arrays' importers need not load it)
 
     return max(1, min(os.cpu_count() or 1, sitk.ProcessObject.GetGlobalDefaultNumberOfThreads()))
 

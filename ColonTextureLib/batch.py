@@ -32,7 +32,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .errors import InputError, out_of_memory_message
+from .files import input_sha256
 from .memory import huge_page_environment
+from .parameters import Parameters, SegmentationParameters
+from .report import Report
+from .runfolder import read_complete_run
 
 __all__ = ["Case", "case_request", "local_workers", "read_cases", "run_batch", "run_case", "summarise"]
 
@@ -179,8 +183,7 @@ def _boolean(value, name: str) -> bool:
 
 def case_request(case: Case):
     """The :class:`~ColonTextureLib.request.CaseRequest` of a manifest row (what ``colontexture run`` would get)."""
-    from .parameters import Parameters, SegmentationParameters
-    from .request import CaseRequest
+    from .request import CaseRequest  # (heavy: the request loads VTK and SciPy)
 
     pipeline_names = {f.name for f in dataclasses.fields(Parameters)}
     segmentation_names = {f.name for f in dataclasses.fields(SegmentationParameters)}
@@ -208,9 +211,6 @@ def case_request(case: Case):
 
 def _up_to_date(request, folder: Path) -> bool:
     """Whether ``folder`` holds a complete run of this very request (same input checksum, every option)."""
-    from .io import input_sha256
-    from .runfolder import read_complete_run
-
     try:
         report = read_complete_run(folder)
     except InputError:  # missing, or incomplete (an interrupted run): absent
@@ -225,11 +225,10 @@ def run_case(case: Case, root: str, force: bool = False, threads: int | None = N
     ``threads`` caps ITK's threads so that local workers side by side do not oversubscribe the cores
     (results do not depend on it).
     """
-    from .report import Report
-    from .runner import run_to_folder
+    from .runner import run_to_folder  # (heavy: the pipeline's VTK, SciPy and ITK, only in a worker)
 
     if threads:
-        import SimpleITK as sitk
+        import SimpleITK as sitk  # (heavy: SimpleITK, only in a worker)
 
         sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(threads)
     start = time.perf_counter()
@@ -313,8 +312,8 @@ def local_workers(
     Each case's peak is estimated from its image header (:func:`ColonTextureLib.request.estimate_memory_bytes`);
     unreadable inputs count as small (they fail fast). ``requested`` is an upper bound.
     """
-    from .io import available_memory_bytes
-    from .request import BYTES_PER_VOXEL, estimate_memory_bytes
+    from .io import available_memory_bytes  # (heavy: VTK and SimpleITK)
+    from .request import BYTES_PER_VOXEL, estimate_memory_bytes  # (heavy: the request loads VTK and SciPy)
 
     largest = MIN_CASE_BYTES
     for case in cases:
@@ -340,7 +339,7 @@ def run_batch(
 ) -> list[dict]:
     """Run every case of a manifest (or folder) and write the summary; returns the case records."""
     try:
-        import dask
+        import dask  # (heavy, and optional: Dask only for a batch)
         import distributed  # noqa: F401  (its config defaults loaded before some are set below: a
         # first import inside dask.config.set drops them all when the set ends, so a second batch in
         # the same Python failed to make its cluster)
@@ -371,7 +370,7 @@ def _huge_page_workers():
     (:mod:`ColonTextureLib.memory`; glibc reads it when a worker starts). Dask's nanny takes the
     pre-spawn value from this process's environment where it has the variable, so both are set
     while the cluster is made; the environment is then put back as it was."""
-    import dask
+    import dask  # (heavy, and optional: Dask only for a batch)
 
     environ = huge_page_environment()
     if environ is None:
@@ -393,7 +392,7 @@ def _huge_page_workers():
 def _cluster(cases: list[Case], workers: int | None, scheduler: str | None):
     """A Dask client: on ``scheduler``, or on a local cluster sized for the largest case; with the
     ITK thread cap per case and the cluster's description for the summary."""
-    from dask.distributed import Client, LocalCluster
+    from dask.distributed import Client, LocalCluster  # (heavy, and optional: Dask only for a batch)
 
     cluster, threads, memory = None, None, None
     if scheduler:
@@ -436,7 +435,7 @@ def _cluster(cases: list[Case], workers: int | None, scheduler: str | None):
 
 def _run_cases(client, cases: list[Case], root: Path, force: bool, threads, progress: bool) -> list[dict]:
     """Submit every case and collect its record as it finishes (a case whose worker died twice is failed)."""
-    from dask.distributed import as_completed
+    from dask.distributed import as_completed  # (heavy, and optional: Dask only for a batch)
 
     token = uuid.uuid4().hex[:8]  # two batches on one scheduler must not share task keys
     futures = {
@@ -445,7 +444,7 @@ def _run_cases(client, cases: list[Case], root: Path, force: bool, threads, prog
     }
     bar = None
     if progress:
-        from tqdm import tqdm
+        from tqdm import tqdm  # (tqdm only when the bar is shown)
 
         bar = tqdm(total=len(futures), desc="cases", unit="case", file=sys.stderr)
     records = []

@@ -142,7 +142,7 @@ class ImageGeometry:
 
     def to_sitk(self, array: np.ndarray) -> sitk.Image:
         """Wrap a ``[z, y, x]`` array of this geometry's shape as a SimpleITK image."""
-        import SimpleITK as sitk
+        import SimpleITK as sitk  # (heavy: SimpleITK; geometry loads at start-up without it)
 
         if tuple(array.shape) != self.shape:
             msg = f"array shape {array.shape} does not match geometry shape {self.shape}"

@@ -8,8 +8,10 @@ LPS geometry. The run folder's own contract (staging, lock, recovery) is
 from __future__ import annotations
 
 import errno
+import gzip
 import json
 import os
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -172,9 +174,6 @@ NIFTI_HEADER_BYTES = 348
 
 def _check_nifti_payload(path: Path) -> None:
     """Refuse a truncated NIfTI-1 file: SimpleITK fills the missing voxels with zeros and says nothing."""
-    import gzip
-    import struct
-
     opener = gzip.open if path.name.lower().endswith(".gz") else open
     try:
         with opener(path, "rb") as handle:

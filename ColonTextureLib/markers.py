@@ -165,7 +165,7 @@ def markers_to_json(markers: Sequence[Marker]) -> dict:
 
 def write_markers(markers: Sequence[Marker], path: str | os.PathLike) -> Path:
     """Write markers as JSON, atomically (an existing file is replaced whole or not at all)."""
-    from .io import atomic_file
+    from .files import atomic_file  # (imported here: the command line loads markers at start-up)
 
     path = Path(path)
     with atomic_file(path) as temporary:
@@ -192,7 +192,11 @@ def place_markers(surface, markers: Sequence[Marker]) -> list[Marker]:
     InputError
         A (U, V) that no wall point has (V outside the colon's range).
     """
-    from .unfold import lps_to_uv, uv_to_lps, wall_chart
+    from .unfold import (  # (heavy: VTK and SciPy; the command line loads markers at start-up)
+        lps_to_uv,
+        uv_to_lps,
+        wall_chart,
+    )
 
     chart = wall_chart(surface)
     placed = []

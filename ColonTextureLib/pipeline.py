@@ -34,9 +34,7 @@ from .arrays import Threads, add_point_array, polydata_points, polydata_triangle
 from .compat import VTK_RELEASES_GIL
 from .concurrency import Background
 from .errors import CancelledError, InputError
-from .evaluation import quality as quality_stage
 from .geometry import ImageGeometry, downsample_mask
-from .outputs.normal_map import BakeOptions, NormalMap
 from .parameters import Parameters
 from .progress import Progress, StageTimer
 from .report import Report
@@ -44,10 +42,12 @@ from .request import CaseRequest, LoadedCase, load
 from .stages import centreline as centreline_stage
 from .stages import correspondence as correspondence_stage
 from .stages import prepare as prepare_stage
+from .stages import quality as quality_stage
 from .stages import repair as repair_stage
 from .stages import surface as surface_stage
 from .stages import tcoords as tcoords_stage
 from .stages import topology as topology_stage
+from .stages.normal_map import BakeOptions, NormalMap
 from .stages.segmentation import SegmentationParameters, SegmentationResult, segment_colon
 
 __all__ = ["CT_STAGES", "STAGES", "CaseRequest", "Parameters", "Result", "run", "texture_ct", "texture_mask"]
@@ -804,6 +804,7 @@ def _open_endpoints(
     return {"rectum": rectum, "caecum": caecum}
 
 
+GEODESIC_WARNING_FRACTION = 0.5  # a centreline shorter than this share of the lumen's longest geodesic is partial
 BEYOND_ENDS_WARNING = 0.25  # of the surface beyond the centreline's ends (of a whole tube, only its two end caps)
 LOOP_END_FRACTION = 0.15  # a handle cut joining the first and the last this much of the centreline closes a loop
 
@@ -834,6 +835,14 @@ def _centreline_warnings(textured: _Textured, closed: bool) -> list[str]:
             f"its ends (rectum and caecum {np.linalg.norm(ends[0] - ends[1]):.0f} mm apart): it follows only part "
             "of the lumen; place --rectum and --caecum at the colon's two ends"
         )
+    else:
+        diameter = centreline_stage.geodesic_diameter_mm(textured.prepared.lumen, textured.prepared.geometry)
+        if centreline.length < GEODESIC_WARNING_FRACTION * diameter:
+            warnings.append(
+                f"the centreline is {centreline.length:.0f} mm long, less than half the lumen's longest path "
+                f"({diameter:.0f} mm): it follows only part of the lumen; place the rectum and caecum points "
+                "(--rectum, --caecum) at the colon's two ends"
+            )
     return warnings
 
 

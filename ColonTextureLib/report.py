@@ -58,6 +58,8 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from . import __version__
 from .errors import InputError
 from .files import input_sha256
@@ -220,8 +222,6 @@ def file_record(path: str | os.PathLike) -> dict:
 
 def json_default(value):
     """JSON form of NumPy scalars and arrays, paths and reports (``json.dumps(..., default=json_default)``)."""
-    import numpy as np
-
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, np.ndarray):

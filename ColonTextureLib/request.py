@@ -207,7 +207,7 @@ class LoadedCase:
 
 def estimate_memory_bytes(path: str | os.PathLike, mode: str = "ct") -> float | None:
     """Peak memory a case will need, from the image header (None if the header gives no size)."""
-    from .io import image_information
+    from .io import image_information  # (heavy: SimpleITK, only when a file is read)
 
     size = image_information(path)["size"]
     return None if size is None else float(np.prod(size)) * BYTES_PER_VOXEL[mode]
@@ -215,7 +215,13 @@ def estimate_memory_bytes(path: str | os.PathLike, mode: str = "ct") -> float | 
 
 def _read(request: CaseRequest):
     """The request's image as a SimpleITK image (memory checked first), its path's sha256 and DICOM code."""
-    from .io import check_memory, crop_to_roi, image_information, input_sha256, read_image
+    from .io import (  # (heavy: SimpleITK, only when a file is read)
+        check_memory,
+        crop_to_roi,
+        image_information,
+        input_sha256,
+        read_image,
+    )
 
     worst = BYTES_PER_VOXEL["mask" if request.mode == "mask" else "ct"]
     path, sha256, code = request.path, None, ""
@@ -256,7 +262,7 @@ def load(request: CaseRequest) -> LoadedCase:
     InputError
         For an unreadable or too large input, or options that do not fit the input.
     """
-    from .io import image_to_array
+    from .io import image_to_array  # (heavy: SimpleITK, only when a file is read)
 
     if request.geometry is not None:
         if request.roi is not None:
@@ -267,7 +273,7 @@ def load(request: CaseRequest) -> LoadedCase:
             msg = f"image shape {array.shape} does not match geometry shape {geometry.shape}"
             raise InputError(msg)
     else:
-        import SimpleITK as sitk
+        import SimpleITK as sitk  # (heavy: SimpleITK, only for an image or file input)
 
         if request.path is None and not isinstance(request.input, sitk.Image):
             msg = "give the geometry of a numpy input (or pass a SimpleITK image or a file)"

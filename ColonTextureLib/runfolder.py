@@ -13,6 +13,7 @@ import contextlib
 import json
 import os
 import shutil
+import signal
 import tempfile
 import time
 from collections.abc import Iterator
@@ -122,7 +123,7 @@ def check_output_file(path: str | os.PathLike, flag: str) -> Path:
 @contextlib.contextmanager
 def _flock(path: Path, *, blocking: bool = True) -> Iterator[bool]:
     """Hold an exclusive ``flock`` on ``path`` (a file or a folder); yields False if not blocking and taken."""
-    import fcntl
+    import fcntl  # (POSIX only: the module imports where fcntl is missing)
 
     handle = os.open(path, os.O_RDONLY | (os.O_CREAT if not path.is_dir() else 0), 0o644)
     try:
@@ -236,8 +237,6 @@ def _process_alive(pid: int) -> bool:
 @contextlib.contextmanager
 def _signals_deferred() -> Iterator[None]:
     """Hold SIGINT and SIGTERM back while a set is installed (they arrive when it is in place)."""
-    import signal
-
     held = {signal.SIGINT, signal.SIGTERM}
     previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
     try:
@@ -521,8 +520,7 @@ class RunFolder:
 
         Refused when the run was never baked, or ``normal_map.png`` changed since its bake.
         """
-        # (outputs/normal_map loads VTK and SciPy: only the commands that shade with the map need it)
-        from .outputs.normal_map import NORMAL_MAP_NAME, read_normal_map
+        from .outputs.normal_map import NORMAL_MAP_NAME, read_normal_map  # (heavy: VTK and SciPy, to shade with it)
 
         record = self.report.outputs.get(NORMAL_MAP_NAME)
         path = self.path / NORMAL_MAP_NAME

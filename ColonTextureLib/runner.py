@@ -12,11 +12,16 @@ import os
 from pathlib import Path
 
 import numpy as np
+import SimpleITK as sitk
 
+from .arrays import fill_holes
 from .errors import CancelledError, InputError
+from .evaluation.qc import QC_CT_FILES, QC_FILES, write_qc_report
 from .files import input_sha256
+from .io import read_polydata, write_polydata
+from .outputs.normal_map import NORMAL_MAP_NAME, BakeOptions, atlas_size, bake_for_surface, write_normal_map
 from .report import Report
-from .request import CaseRequest
+from .request import CaseRequest, load
 from .runfolder import (
     CT_FILES,
     RUN_FILES,
@@ -36,24 +41,16 @@ def write_run(result, folder: Path, *, report_html: bool = False, extra: dict[st
 
     ``extra`` names files the caller already wrote into ``folder`` (the demo's scan and images).
     """
-    from .io import write_polydata
-
     files = dict(extra or {})
     files["colon.vtp"] = write_polydata(result.surface, folder / "colon.vtp")
     files["centreline.vtp"] = write_polydata(result.centreline_polydata, folder / "centreline.vtp")
     if result.segmentation is not None:
-        import SimpleITK as sitk
-
         path = folder / "segmentation.nrrd"
         sitk.WriteImage(result.segmentation_geometry.to_sitk(result.segmentation.astype(np.uint8)), str(path), True)
         files[path.name] = path
     if result.normal_map is not None:
-        from .outputs.normal_map import NORMAL_MAP_NAME, write_normal_map
-
         files[NORMAL_MAP_NAME] = write_normal_map(result.normal_map, folder / NORMAL_MAP_NAME)
     if report_html:
-        from .evaluation.qc import write_qc_report
-
         for path in write_qc_report(
             folder, report=result.report, lumen=result.lumen, lumen_geometry=result.lumen_geometry
         ):
@@ -84,7 +81,7 @@ def run_to_folder(request: CaseRequest, out_dir: str | os.PathLike, *, report_ht
     InputError
         For input the user can fix; nothing is written then.
     """
-    from .pipeline import run
+    from .pipeline import run  # (looked up at each call: tests stand in for pipeline.run)
 
     if not isinstance(request, CaseRequest):
         msg = (
@@ -92,7 +89,6 @@ def run_to_folder(request: CaseRequest, out_dir: str | os.PathLike, *, report_ht
             f"got {type(request).__name__}"
         )
         raise TypeError(msg)
-    from .evaluation.qc import QC_CT_FILES, QC_FILES
 
     from_ct = request.mode != "mask"
     extra = (CT_FILES if from_ct else ()) + (QC_FILES if report_html else ())
@@ -112,9 +108,6 @@ def _run_lumen(folder: Path, report: Report):
     """The lumen a run folder's mesh was made from, read again: a CT run's ``segmentation.nrrd``, else
     the mask file its report names (checked against the recorded sha256), label, ROI and hole filling
     as the run had them: ``(lumen, geometry, source)``."""
-    from .arrays import fill_holes
-    from .request import load
-
     request = report.request or {}
     if report.input.mode == "ct":
         path = folder / "segmentation.nrrd"
@@ -155,9 +148,6 @@ def bake_run_folder(folder: str | os.PathLike, options=None) -> Path:
         When the folder holds no complete run, the run's input is gone or changed, or the atlas
         would exceed ``options.max_size``; nothing is written then.
     """
-    from .io import read_polydata
-    from .outputs.normal_map import NORMAL_MAP_NAME, BakeOptions, atlas_size, bake_for_surface, write_normal_map
-
     options = options or BakeOptions()
     folder = Path(folder)
     report = read_complete_run(folder)

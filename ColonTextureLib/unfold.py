@@ -32,6 +32,7 @@ from typing import NamedTuple
 
 import numpy as np
 import vtk
+from scipy import ndimage
 from scipy.spatial import cKDTree
 from vtk.util import numpy_support
 
@@ -39,6 +40,7 @@ from .arrays import polydata_points, polydata_triangles, wrap
 from .errors import InputError
 from .fielddata import CENTRELINE_LENGTH_MM, MEAN_RADIUS_MM, field_value
 from .geometry import ImageGeometry
+from .parameters import DEPTH_MM, PIXEL_MM
 
 __all__ = [
     "CT_WINDOW_HU",
@@ -59,8 +61,6 @@ __all__ = [
     "wall_chart",
 ]
 
-PIXEL_MM = 0.5  # default size of one pixel of the unfolded image, mm of wall at the mean circumference
-DEPTH_MM = 3.0  # default depth into the wall over which the CT is projected
 SAMPLE_STEP_MM = 0.25  # spacing of the CT samples along the normal
 CT_WINDOW_HU = (-200.0, 1500.0)  # CT colonography window (level, width): air black, wall grey, tag and bone white
 BIN_EDGES = 0.5  # chart bins are this many median chart edges wide (few candidates per query)
@@ -777,7 +777,7 @@ def read_centreline(polydata: vtk.vtkPolyData):
     InputError
         A polyline without those arrays.
     """
-    from .stages.centreline import Centreline
+    from .stages.centreline import Centreline  # (heavy: the centreline stage loads SimpleITK)
 
     data = polydata.GetPointData()
     arrays = {name: data.GetArray(name) for name in ("ArcLength", "Heading", "Up")}
@@ -1060,12 +1060,10 @@ def _relief(chart: WallChart, centreline, points: np.ndarray, normals: np.ndarra
 
 def _ct_on_wall(ct, points: np.ndarray, normals: np.ndarray, depth_mm: float, projection: str) -> np.ndarray:
     """The CT sampled (trilinear) from the wall into it along the normal, max or mean over the depth."""
-    from scipy import ndimage
-
     if isinstance(ct, tuple):
         array, geometry = ct
     else:
-        from .io import image_to_array
+        from .io import image_to_array  # (heavy: SimpleITK, only for a CT image)
 
         array, geometry = image_to_array(ct)
     if array.ndim != 3:

@@ -140,7 +140,9 @@ def torus_luminance() -> None:
         phantom.mask, phantom.geometry, closed=True, parameters=pipeline.Parameters(decimation=0.95)
     )
     baked = nm.bake_normal_map(result.surface, result.lumen, result.lumen_geometry)
-    arrays = nm._mesh_arrays(result.surface)
+    from ColonTextureLib.stages import normal_map as baking
+
+    arrays = baking._mesh_arrays(result.surface)
     texel, triangle, barycentric = nm.rasterise_atlas(
         arrays["triangles"], arrays["uv"], baked.width, baked.height, closed=True
     )

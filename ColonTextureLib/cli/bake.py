@@ -36,8 +36,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _bake(args: argparse.Namespace) -> int:
-    from ..report import Report
-    from ..runner import bake_run_folder
+    from ..report import Report  # (imported here: --help stays fast)
+    from ..runner import bake_run_folder  # (heavy: the normal map bake's VTK and SciPy)
 
     options = bake_options(args)
     start = time.perf_counter()
@@ -51,8 +51,8 @@ def _bake(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
-    from ..evaluation.qc import write_qc_report
-    from ..runfolder import RunFolder, record_outputs
+    from ..evaluation.qc import write_qc_report  # (heavy: VTK rendering)
+    from ..runfolder import RunFolder, record_outputs  # (imported here: --help stays fast)
 
     folder = RunFolder(args.dir)
     folder.surface()

@@ -44,7 +44,7 @@ def add_parser(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the cases; exit status 1 when some failed (each named on stderr unless ``--quiet``)."""
-    from ..batch import read_cases, run_batch
+    from ..batch import read_cases, run_batch  # (imported here: --help stays fast)
 
     if args.workers is not None and args.workers < 1:
         msg = "--workers must be at least 1"

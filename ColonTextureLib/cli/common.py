@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from ..errors import InputError
+from ..outputs import DEFAULT_MAX_SIZE, DEFAULT_TEXEL_MM, RAY_MM
 
 RUN_FOLDER_HELP = "a folder written by 'colontexture run'"
 
@@ -35,8 +36,6 @@ def point(name: str) -> dict:
 
 def add_bake_options(parser: argparse.ArgumentParser) -> None:
     """The normal map's bake options (``run --bake-normal-map`` and ``bake``)."""
-    from ..outputs import DEFAULT_MAX_SIZE, DEFAULT_TEXEL_MM, RAY_MM
-
     parser.add_argument(
         "--texel-mm",
         type=float,
@@ -56,7 +55,7 @@ def add_bake_options(parser: argparse.ArgumentParser) -> None:
 
 def bake_options(args: argparse.Namespace):
     """The :class:`~ColonTextureLib.outputs.normal_map.BakeOptions` the command line gave."""
-    from ..outputs.normal_map import BakeOptions
+    from ..outputs.normal_map import BakeOptions  # (heavy: VTK and SciPy, only when baking)
 
     return BakeOptions(texel_mm=args.texel_mm, max_size=args.max_size, ray_mm=args.ray_mm)
 
@@ -79,7 +78,7 @@ def summary_line(what: str, report, seconds: float) -> None:
 def record_later_outputs(folder: Path, files: dict, *, by: str) -> None:
     """Name files a later command wrote in the run's report (a run folder from before reports named outputs
     is left as it is)."""
-    from ..runfolder import record_outputs
+    from ..runfolder import record_outputs  # (imported here: --help stays fast)
 
     try:
         record_outputs(folder, files, by=by)

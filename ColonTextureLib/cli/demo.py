@@ -34,14 +34,19 @@ def add_parser(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Build the scan, run the pipeline on it and write the run folder with its CT and three renderings."""
-    import SimpleITK as sitk
+    import SimpleITK as sitk  # (heavy: SimpleITK; --help stays fast)
 
-    from ..outputs.render import render_png
-    from ..pipeline import run as run_pipeline
-    from ..request import CaseRequest
-    from ..runfolder import RUN_FILES, atomic_output_dir, prepare_output_folder, previous_outputs
-    from ..runner import write_run
-    from ..synthetic.ct_phantom import abdomen_phantom
+    from ..outputs.render import render_png  # (heavy: VTK rendering)
+    from ..pipeline import run as run_pipeline  # (heavy: the pipeline's VTK, SciPy and ITK)
+    from ..request import CaseRequest  # (heavy: the request loads VTK and SciPy)
+    from ..runfolder import (  # (imported here: --help stays fast)
+        RUN_FILES,
+        atomic_output_dir,
+        prepare_output_folder,
+        previous_outputs,
+    )
+    from ..runner import write_run  # (heavy: VTK and SciPy)
+    from ..synthetic.ct_phantom import abdomen_phantom  # (heavy: SciPy)
 
     start = time.perf_counter()
     prepare_output_folder(args.out, [*RUN_FILES, "segmentation.nrrd", *DEMO_FILES])

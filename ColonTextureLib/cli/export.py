@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..markers import MARKER_RADIUS_MM, read_markers
 from ..outputs import USER_TEXTURES
 from .common import RUN_FOLDER_HELP, path, record_later_outputs
 
@@ -18,8 +19,6 @@ COMMANDS = ("export",)
 
 def add_parser(subparsers) -> None:
     """The ``export`` command's options: the files, the texture, the normal map and the markers."""
-    from ..markers import MARKER_RADIUS_MM
-
     export = subparsers.add_parser("export", help="write simulator files (glTF binary, OBJ) from a run's colon.vtp")
     export.add_argument("dir", type=path, help=RUN_FOLDER_HELP)
     export.add_argument("--glb", type=path, metavar="FILE", help="glTF 2.0 binary with both texture-coordinate sets")
@@ -48,8 +47,8 @@ def add_parser(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Write the files asked for, and name them in the run's report."""
-    from ..outputs.export import write_obj
-    from ..runfolder import RunFolder, check_output_file
+    from ..outputs.export import write_obj  # (heavy: VTK)
+    from ..runfolder import RunFolder, check_output_file  # (imported here: --help stays fast)
 
     _check_arguments(args)
     atlas_png = args.glb.with_name(f"{args.glb.stem}_markers.png") if args.markers is not None else None
@@ -75,8 +74,6 @@ def run(args: argparse.Namespace) -> int:
 
 def _check_arguments(args: argparse.Namespace) -> None:
     """Refuse options that contradict each other, or are out of range, before anything is read."""
-    from ..markers import MARKER_RADIUS_MM
-
     if args.glb is None and args.obj is None:
         msg = "say what to write: --glb FILE and/or --obj FILE"
         raise InputError(msg)
@@ -98,8 +95,6 @@ def _check_arguments(args: argparse.Namespace) -> None:
 
 
 def _read_export_markers(file: Path):
-    from ..markers import read_markers
-
     markers = read_markers(file)
     if not markers:
         msg = f"the markers file '{file}' holds no markers"
@@ -109,7 +104,7 @@ def _read_export_markers(file: Path):
 
 def _export_marker_atlas(args: argparse.Namespace, folder, markers, normals):
     """The markers painted into an atlas the size of the run's baked normal map, or of a default bake."""
-    from ..outputs.export import marker_atlas_size, paint_markers
+    from ..outputs.export import marker_atlas_size, paint_markers  # (heavy: VTK and SciPy)
 
     surface = folder.surface()
     if normals is not None:
@@ -125,8 +120,8 @@ def _export_marker_atlas(args: argparse.Namespace, folder, markers, normals):
 
 def _write_glb_set(args: argparse.Namespace, surface, normals, atlas, atlas_png: Path | None) -> dict:
     """The glTF and, with markers, its marker atlas PNG: both or neither."""
-    from ..io import atomic_file
-    from ..outputs.export import write_glb, write_marker_atlas
+    from ..files import atomic_file  # (imported here: --help stays fast)
+    from ..outputs.export import write_glb, write_marker_atlas  # (heavy: VTK and SciPy)
 
     with contextlib.ExitStack() as stack:
         glb = stack.enter_context(atomic_file(args.glb))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -34,10 +35,9 @@ def add_parser(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Print each query's wall point: one JSON line, or CSV rows for ``--csv``."""
-    import csv
-    import json
+    import csv  # (imported here: --help stays fast)
 
-    from ..runfolder import RunFolder
+    from ..runfolder import RunFolder  # (imported here: --help stays fast)
 
     if args.csv is not None:
         names, queries, kind = _read_query_csv(args.csv)
@@ -82,7 +82,7 @@ def _check_uv(chart, uv: np.ndarray, where: str = "--uv") -> None:
 
 def _locate_uv(chart, uv: np.ndarray):
     """Wall points of (U, V) queries (the chart's nearest where none covers) and notes on folds and caps."""
-    from ..unfold import uv_to_lps
+    from ..unfold import uv_to_lps  # (heavy: VTK and SciPy)
 
     wall = uv_to_lps(chart, uv, nearest=True)
     notes = []
@@ -100,7 +100,7 @@ def _locate_uv(chart, uv: np.ndarray):
 
 def _located(chart, queries: np.ndarray, kind: str):
     """Rows of (uv, lps, distance, arc length) for (U, V) or LPS queries, and notes."""
-    from ..unfold import closest_wall_points
+    from ..unfold import closest_wall_points  # (heavy: VTK and SciPy)
 
     if kind == "uv":
         _check_uv(chart, queries)
@@ -122,7 +122,7 @@ def _located(chart, queries: np.ndarray, kind: str):
 
 def _read_query_csv(file: Path) -> tuple[list[str] | None, np.ndarray, str]:
     """The queries of ``--csv``: their names (None without a name column), values and kind (uv or lps)."""
-    import csv
+    import csv  # (imported here: --help stays fast)
 
     try:
         text = file.read_text(encoding="utf-8-sig")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
 import numpy as np
@@ -56,7 +57,7 @@ def add_parser(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Write the phantom mask and its truth JSON (an abdomen: its CT, truth lumen and endpoints)."""
-    from ..synthetic import phantoms
+    from ..synthetic import phantoms  # (heavy: SciPy)
 
     name = args.out.name.lower()
     if not name.endswith((".nrrd", ".nii.gz", ".nii", ".mha", ".mhd", ".nhdr")):
@@ -82,11 +83,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _write_abdomen(args: argparse.Namespace) -> int:
-    import json
+    import SimpleITK as sitk  # (heavy: SimpleITK)
 
-    import SimpleITK as sitk
-
-    from ..synthetic.ct_phantom import abdomen_phantom
+    from ..synthetic.ct_phantom import abdomen_phantom  # (heavy: SciPy)
 
     if min(args.size) < 32 or int(np.prod(args.size)) > 400_000_000:
         msg = "--size must be at least 32 voxels per axis and at most 400 million voxels in all"

@@ -14,7 +14,7 @@ class StageProgress:
     """
 
     def __init__(self, enabled: bool) -> None:
-        import shutil
+        import shutil  # (imported here: --help stays fast)
 
         self.enabled = enabled and sys.stderr.isatty()
         self.stages: list[str] = []
@@ -30,7 +30,7 @@ class StageProgress:
         if not self.enabled:
             return
         if not self.stages:
-            from ..pipeline import CT_STAGES, STAGES
+            from ..pipeline import CT_STAGES, STAGES  # (heavy: the pipeline; loaded by then, as the run started)
 
             self.stages = list(CT_STAGES if stage == CT_STAGES[0] else STAGES)
         if self.plain:
@@ -39,7 +39,7 @@ class StageProgress:
             elif fraction >= 1.0:
                 sys.stderr.write(f"{self._label(stage)} done in {time.perf_counter() - self.started:.1f} s\n")
             return
-        from tqdm import tqdm
+        from tqdm import tqdm  # (tqdm only when a bar is drawn)
 
         if fraction <= 0.0:
             self.bar = tqdm(

@@ -39,8 +39,8 @@ def add_parser(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Render the run's surface to ``--png``."""
-    from ..outputs.render import render_png
-    from ..runfolder import RunFolder, check_output_file
+    from ..outputs.render import render_png  # (heavy: VTK rendering)
+    from ..runfolder import RunFolder, check_output_file  # (imported here: --help stays fast)
 
     if not 0.0 <= args.v <= 1.0:
         msg = f"--v must be between 0 and 1, got {args.v}"

@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import time
 
+from ..parameters import Parameters, SegmentationParameters
 from ..position import POSITIONS
 from .common import add_bake_options, bake_options, path, point, print_warnings, summary_line
 from .progress import progress
@@ -69,8 +70,6 @@ def add_parser(subparsers) -> None:
 
 
 def _add_parameters(parser: argparse.ArgumentParser) -> None:
-    from ..pipeline import Parameters
-
     group = parser.add_argument_group("pipeline parameters (all recorded in report.json)")
     for spec in dataclasses.fields(Parameters):
         flag = "--" + spec.name.replace("_", "-")
@@ -92,8 +91,6 @@ def _add_parameters(parser: argparse.ArgumentParser) -> None:
 
 
 def _add_segmentation_parameters(parser: argparse.ArgumentParser) -> None:
-    from ..stages.segmentation import SegmentationParameters
-
     group = parser.add_argument_group("CT segmentation parameters (CT input only; recorded in report.json)")
     for spec in dataclasses.fields(SegmentationParameters):
         unit = f" [{spec.metadata['unit']}]" if spec.metadata.get("unit") else ""
@@ -107,15 +104,11 @@ def _add_segmentation_parameters(parser: argparse.ArgumentParser) -> None:
 
 
 def _parameters_from(args: argparse.Namespace):
-    from ..pipeline import Parameters
-
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Parameters) if getattr(args, f.name) is not None}
     return Parameters(**given)
 
 
 def _segmentation_parameters_from(args: argparse.Namespace):
-    from ..stages.segmentation import SegmentationParameters
-
     given = {
         f.name: getattr(args, "seg_" + f.name)
         for f in dataclasses.fields(SegmentationParameters)
@@ -126,8 +119,8 @@ def _segmentation_parameters_from(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     """Texture the input into ``--out``; its warnings and, unless ``--quiet``, a summary line on stderr."""
-    from ..request import CaseRequest
-    from ..runner import run_to_folder
+    from ..request import CaseRequest  # (heavy: the request loads VTK and SciPy; --help stays fast)
+    from ..runner import run_to_folder  # (heavy: the pipeline's VTK, SciPy and ITK; --help stays fast)
 
     start = time.perf_counter()
     bake = bake_options(args) if args.bake_normal_map else None

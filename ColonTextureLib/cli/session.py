@@ -12,6 +12,7 @@ import contextlib
 import os
 import signal
 import sys
+import warnings
 from collections.abc import Callable, Iterator
 
 from ..errors import CancelledError, InputError, out_of_memory_message
@@ -62,8 +63,7 @@ def library_output_captured(*, verbose: bool) -> Iterator[None]:
     The native stderr (file descriptor 2) goes to a temporary file; Python's ``sys.stderr``, when it
     is that descriptor, is moved to a copy of the real one, so the command's own lines still show.
     """
-    import tempfile
-    import warnings
+    import tempfile  # (imported here: --help stays fast)
 
     notes: list[str] = []
     sys.stderr.flush()
@@ -109,6 +109,6 @@ def signalled() -> bool:
 
 
 def _main_thread() -> bool:
-    import threading
+    import threading  # (imported here: --help stays fast)
 
     return threading.current_thread() is threading.main_thread()

@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..markers import place_markers, read_markers
+from ..parameters import DEPTH_MM, PIXEL_MM
 from .common import RUN_FOLDER_HELP, path, record_later_outputs
 
 COMMANDS = ("unfold",)
@@ -20,7 +22,6 @@ RELIEF_NEEDS_CENTRELINE = "which the relief is lit from; give --ct, or run the c
 
 def add_parser(subparsers) -> None:
     """The ``unfold`` command's options: the images, the CT and how it is sampled, the markers."""
-    from ..unfold import DEPTH_MM, PIXEL_MM
 
     unfold = subparsers.add_parser(
         "unfold",
@@ -58,10 +59,9 @@ def add_parser(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Write the unfolded image (and its values) and name them in the run's report."""
-    from ..markers import place_markers, read_markers
-    from ..outputs import dissection
-    from ..runfolder import RunFolder
-    from ..unfold import CT_WINDOW_HU, unfold
+    from ..outputs import dissection  # (heavy: VTK and SciPy)
+    from ..runfolder import RunFolder  # (imported here: --help stays fast)
+    from ..unfold import CT_WINDOW_HU, unfold  # (heavy: VTK and SciPy)
 
     targets = _check_arguments(args)
     markers = read_markers(args.markers) if args.markers is not None else []
@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _check_arguments(args: argparse.Namespace) -> list[tuple[str, Path]]:
     """The files to write, each with its option, once they and the options are found sound."""
-    from ..runfolder import check_output_file
+    from ..runfolder import check_output_file  # (imported here: --help stays fast)
 
     targets = [("--png", args.png), *([("--nrrd", args.nrrd)] if args.nrrd is not None else [])]
     for flag, target in targets:
@@ -115,9 +115,9 @@ def _read_ct(folder, given: str):
 
 def _write_both(args: argparse.Namespace, rgb, image) -> None:
     """The PNG and, when asked, the NRRD: both files or neither."""
-    from ..io import atomic_file
-    from ..outputs import dissection
-    from ..outputs.textures import write_png
+    from ..files import atomic_file  # (imported here: --help stays fast)
+    from ..outputs import dissection  # (heavy: VTK and SciPy)
+    from ..outputs.textures import write_png  # (imported here: --help stays fast)
 
     with contextlib.ExitStack() as stack:
         png = stack.enter_context(atomic_file(args.png))

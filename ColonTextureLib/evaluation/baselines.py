@@ -22,8 +22,8 @@ from scipy.sparse.csgraph import connected_components
 
 from ..arrays import unique, unique_rows
 from ..stages.correspondence import require_pyamg
+from ..stages.quality import mesh_edges
 from ..stages.tcoords import u_from_frame
-from .quality import mesh_edges
 
 __all__ = ["HarmonicResult", "NotApplicableError", "closest_point_tcoords", "harmonic_tcoords"]
 

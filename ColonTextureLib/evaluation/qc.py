@@ -15,12 +15,14 @@ from pathlib import Path
 
 import numpy as np
 import vtk
+from scipy import ndimage
 from vtk.util import numpy_support
 
 from ..arrays import polydata_points, polydata_triangles
+from ..io import image_to_array, read_image, read_polydata
 from ..outputs.render import render_png, resources_dir
 from ..report import Report
-from . import quality
+from ..stages import quality
 
 __all__ = ["CHECKS", "QC_CT_FILES", "QC_FILES", "write_qc_report"]
 
@@ -53,11 +55,11 @@ def _arrays(surface: vtk.vtkPolyData):
 
 
 def _figure_chart(points, triangles, u, v, length, mean_radius, closed, path: Path) -> None:
-    import matplotlib
+    import matplotlib  # (heavy: matplotlib, only for the QC figures)
 
     matplotlib.use("Agg")
-    from matplotlib import colors, pyplot
-    from matplotlib.collections import PolyCollection
+    from matplotlib import colors, pyplot  # (heavy: matplotlib, only for the QC figures)
+    from matplotlib.collections import PolyCollection  # (heavy: matplotlib, only for the QC figures)
 
     chart = quality.chart_coordinates(triangles, u, v, radius_mm=mean_radius, length_mm=length, closed=closed)
     k = quality.triangle_distortion(points, triangles, chart)["conformality"]
@@ -86,7 +88,7 @@ def _figure_chart(points, triangles, u, v, length, mean_radius, closed, path: Pa
 
 
 def _figure_histograms(points, triangles, u, v, length, mean_radius, closed, path: Path) -> None:
-    from matplotlib import pyplot
+    from matplotlib import pyplot  # (heavy: matplotlib, only for the QC figures)
 
     chart = quality.chart_coordinates(triangles, u, v, radius_mm=mean_radius, length_mm=length, closed=closed)
     per = quality.triangle_distortion(points, triangles, chart)
@@ -107,14 +109,12 @@ def _figure_histograms(points, triangles, u, v, length, mean_radius, closed, pat
 
 def _figure_centreline(points: np.ndarray, line: np.ndarray, lumen_lps: np.ndarray | None, path: Path) -> None:
     """Coronal view from the front (patient right on the left, superior up): lumen projection and centreline."""
-    from matplotlib import pyplot
+    from matplotlib import pyplot  # (heavy: matplotlib, only for the QC figures)
 
     source = lumen_lps if lumen_lps is not None else points
     x, z = source[:, 0], source[:, 2]
     bins = (np.arange(x.min() - 5, x.max() + 5, 1.5), np.arange(z.min() - 5, z.max() + 5, 1.5))
     projection, _, _ = np.histogram2d(x, z, bins=bins)
-    from scipy import ndimage
-
     projection = ndimage.gaussian_filter(projection, 0.8)  # no moire between voxel and pixel grids
     figure, axis = pyplot.subplots(figsize=(6, 7), dpi=110)
     axis.imshow(
@@ -158,8 +158,7 @@ def _figure_fluid(ct, segmentation, geometry, pools: list, fluid_hu: tuple[float
     """One axial CT panel per pool: the colon found outlined, the tagged fluid kept tinted and, for a
     refused region, its tagged voxels outlined in red, so a reader checks each decision by eye.
     ``fluid_hu`` is the segmentation's (``fluid_low_hu``, ``fluid_threshold_hu``)."""
-    from matplotlib import pyplot
-    from scipy import ndimage
+    from matplotlib import pyplot  # (heavy: matplotlib, only for the QC figures)
 
     shown = pools[:FLUID_PANELS]
     columns = min(3, len(shown))
@@ -223,7 +222,6 @@ def _fluid_section(folder: Path, report: Report, ct, ct_geometry) -> tuple[str, 
         "<table><tr><th>volume (mL)</th><th>decision</th><th>rule</th><th>median HU</th><th>centre (LPS mm)</th></tr>"
         f"{rows}</table>"
     )
-    from ..io import image_to_array, read_image
 
     figure = folder / QC_CT_FILES[0]
     segmentation_path = folder / "segmentation.nrrd"
@@ -255,8 +253,6 @@ def _lumen_points(folder: Path, report: Report, lumen, lumen_geometry) -> np.nda
             candidates.append(Path(report.input.path))
         for candidate in candidates:
             if candidate.is_file():
-                from ..io import image_to_array, read_image
-
                 lumen, lumen_geometry = image_to_array(read_image(candidate))
                 break
     if lumen is None:
@@ -336,8 +332,6 @@ def write_qc_report(
     list of Path
         The HTML file, then its figures.
     """
-    from ..io import read_polydata
-
     folder = Path(folder)
     surface = read_polydata(folder / "colon.vtp")
     centreline = read_polydata(folder / "centreline.vtp")

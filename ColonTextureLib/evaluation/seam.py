@@ -33,7 +33,8 @@ from scipy import ndimage
 from vtk.util import numpy_support
 
 from ..arrays import wrap
-from ..outputs.render import make_actor, render_actors
+from ..outputs.render import METHODS, make_actor, render_actors
+from ..outputs.textures import noise
 
 __all__ = ["BandMeter", "SeamMeasure", "render_u_pass", "seam_experiment", "seam_view", "shift_u"]
 
@@ -198,9 +199,6 @@ def seam_experiment(
     dict
         ``{method: (images, SeamMeasure)}``, the images (first noise texture, one per position).
     """
-    from ..outputs.render import METHODS
-    from ..outputs.textures import noise
-
     tiles = [noise(seed=value) for value in noise_seeds]
     moved = shift_u(surface, 0.5)
     views = []

@@ -16,7 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..files import atomic_file
 from ..unfold import CT_WINDOW_HU, UnfoldedImage
+from .textures import write_png as write_rgb
 
 __all__ = ["STRETCH_RANGE", "compose_png", "write_nrrd", "write_png"]
 
@@ -29,8 +31,8 @@ SCALE_BARS_MM = (5, 10, 20, 50, 100, 200)
 
 
 def _font(size: int):
-    from matplotlib import font_manager
-    from PIL import ImageFont
+    from matplotlib import font_manager  # (heavy: matplotlib, only when drawing the labels)
+    from PIL import ImageFont  # (PIL only when drawing the labels)
 
     return ImageFont.truetype(font_manager.findfont("DejaVu Sans"), size)
 
@@ -47,7 +49,7 @@ def grey_levels(image: UnfoldedImage, window: tuple[float, float] = CT_WINDOW_HU
 
 def _stretch_colour(stretch: np.ndarray) -> np.ndarray:
     """``(N, 3)`` uint8: blue below 1, white at 1, red above, on a log scale to :data:`STRETCH_RANGE`."""
-    from matplotlib import colormaps
+    from matplotlib import colormaps  # (heavy: matplotlib, only for the stretch strip)
 
     t = 0.5 + 0.5 * np.log(np.clip(np.nan_to_num(stretch, nan=1.0), 1e-6, None)) / np.log(STRETCH_RANGE)
     return (255 * colormaps["coolwarm"](np.clip(t, 0.0, 1.0))[:, :3]).astype(np.uint8)
@@ -69,7 +71,7 @@ def compose_png(
     title
         A line above the image.
     """
-    from PIL import Image, ImageDraw
+    from PIL import Image, ImageDraw  # (PIL only when drawing the image)
 
     rows, columns = image.shape
     strip_left = MARGIN_LEFT + columns + STRIP_GAP
@@ -146,8 +148,6 @@ def compose_png(
 
 def write_png(image: UnfoldedImage, path: str | os.PathLike, **options) -> Path:
     """:func:`compose_png` written to ``path`` (atomically)."""
-    from .textures import write_png as write_rgb
-
     return write_rgb(compose_png(image, **options), path)
 
 
@@ -155,9 +155,7 @@ def write_nrrd(image: UnfoldedImage, path: str | os.PathLike) -> Path:
     """The image's values as a 2D NRRD (atomically): spacing ``pixel_mm`` in both directions, the origin at the
     first pixel's centre, so the physical coordinates are mm around (x) and along (y); the header's key-value
     fields (:meth:`~ColonTextureLib.unfold.UnfoldedImage.key_values`) give the map from pixel to (U, V)."""
-    import SimpleITK as sitk
-
-    from ..io import atomic_file
+    import SimpleITK as sitk  # (heavy: SimpleITK, only for the NRRD)
 
     nrrd = sitk.GetImageFromArray(np.ascontiguousarray(image.values, dtype=np.float32))
     nrrd.SetSpacing((image.pixel_mm, image.pixel_mm))

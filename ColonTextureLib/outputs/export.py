@@ -49,22 +49,28 @@ from __future__ import annotations
 
 import json
 import shutil
+import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import vtk
+from scipy import ndimage
+from scipy.spatial.transform import Rotation
 from vtk.util import numpy_support
 
 from ..arrays import unique, wrap
 from ..errors import InputError
 from ..fielddata import CENTRELINE_LENGTH_MM, MEAN_RADIUS_MM, field_value
 from ..io import atomic_file
-from ..markers import MARKER_RADIUS_MM, Marker
-from ..stages.tcoords import mirrored_u, rotated_u
+from ..markers import MARKER_RADIUS_MM, Marker, place_markers
+from ..stages.tcoords import mirrored_u, rotated_u, tangent_frames
+from ..unfold import uv_to_lps, wall_chart
 from . import DEFAULT_MAX_SIZE, DEFAULT_TEXEL_MM
+from .normal_map import atlas_size, encode
 from .render import resources_dir, v_repeats_of
+from .textures import write_png
 
 __all__ = [
     "LPS_TO_GLTF",
@@ -98,8 +104,6 @@ def _arrays(surface: vtk.vtkPolyData) -> dict[str, np.ndarray]:
         "uv": numpy_support.vtk_to_numpy(data.GetTCoords()).astype(float),
     }
     if data.GetArray("Tangents") is None or data.GetArray("Bitangents") is None:
-        from ..stages.tcoords import tangent_frames
-
         arrays["tangents"], arrays["bitangents"] = tangent_frames(
             arrays["points"], arrays["triangles"], arrays["normals"], arrays["uv"][:, 0], arrays["uv"][:, 1]
         )
@@ -145,7 +149,7 @@ def write_glb(
     Path
         ``path``.
     """
-    import pygltflib as gl
+    import pygltflib as gl  # (pygltflib only for glTF export)
 
     if markers_emissive and markers is None:
         msg = "markers_emissive needs markers"
@@ -270,18 +274,12 @@ def _gltf_atlas_vertex_data(
 
 def _png_bytes(image: np.ndarray) -> bytes:
     """An image (row 0 at the top) as PNG file bytes."""
-    import tempfile
-
-    from .textures import write_png
-
     with tempfile.TemporaryDirectory() as folder:
         return write_png(image, Path(folder) / "image.png").read_bytes()
 
 
 def _gltf_normal_image(normal_map: np.ndarray) -> bytes:
     """The atlas as an 8-bit PNG in glTF's convention: green along +Y (decreasing t), so flipped."""
-    from .normal_map import encode
-
     components = np.asarray(normal_map, dtype=np.float32) * np.array([1.0, -1.0, 1.0], np.float32)
     return _png_bytes(encode(components, bits=8))
 
@@ -296,7 +294,7 @@ class _GlbBuffer:
         self.offset = 0
 
     def add(self, data: bytes, target=None) -> int:
-        import pygltflib as gl
+        import pygltflib as gl  # (pygltflib only for glTF export)
 
         padding = (-len(data)) % 4
         self.chunks.append(data + b"\0" * padding)
@@ -305,7 +303,7 @@ class _GlbBuffer:
         return len(self.views) - 1
 
     def attribute(self, values: np.ndarray, kind: str, *, bounds: bool = False) -> int:
-        import pygltflib as gl
+        import pygltflib as gl  # (pygltflib only for glTF export)
 
         view = self.add(values.tobytes(), gl.ARRAY_BUFFER)
         accessor = gl.Accessor(bufferView=view, componentType=gl.FLOAT, count=len(values), type=kind)
@@ -316,7 +314,7 @@ class _GlbBuffer:
         return len(self.accessors) - 1
 
     def indices(self, indices: np.ndarray) -> int:
-        import pygltflib as gl
+        import pygltflib as gl  # (pygltflib only for glTF export)
 
         view = self.add(indices.tobytes(), gl.ELEMENT_ARRAY_BUFFER)
         self.accessors.append(
@@ -332,7 +330,7 @@ def _two_texture_material(repeats: float, *, slots: dict[str, int] | None = None
     """The material: strip 1 on TEXCOORD_0 as base colour; strip 2 and the shading rule in ``extras``;
     the atlas textures (``slots``: their texture index) on TEXCOORD_2: the normal map as ``normalTexture``,
     the marker atlas named in ``extras`` (and the ``emissiveTexture`` when ``emissive``)."""
-    import pygltflib as gl
+    import pygltflib as gl  # (pygltflib only for glTF export)
 
     slots = slots or {}
     normal_map = "normal_map" in slots
@@ -422,8 +420,6 @@ def marker_atlas_size(
     tuple of int
         ``(width, height)``.
     """
-    from .normal_map import atlas_size
-
     length, radius = field_value(surface, CENTRELINE_LENGTH_MM), field_value(surface, MEAN_RADIUS_MM)
     longest = max(2.0 * np.pi * (radius or 0.0), length or 0.0)
     fits = np.ceil(1e4 * longest / max_size) / 1e4  # (atlas_size refuses a mesh without that field data)
@@ -471,9 +467,6 @@ def paint_markers(
     InputError
         A bad radius or atlas size, or a marker no wall point has (V outside the colon).
     """
-    from ..markers import place_markers
-    from ..unfold import wall_chart
-
     if not (np.isfinite(radius_mm) and 0.0 < radius_mm <= 100.0):
         msg = f"the marker radius must be in (0, 100] mm, got {radius_mm}"
         raise InputError(msg)
@@ -503,10 +496,6 @@ def _box_offsets(half: int, period: int) -> np.ndarray:
 
 def _marker_disc(chart, uv, shape: tuple[int, int], radius_mm: float):
     """One marker's disc: its texels' rows, columns and coverage, its wall point and frame (X, Y, Z)."""
-    from scipy import ndimage
-
-    from ..unfold import uv_to_lps
-
     height, width = shape
     u, v = float(np.mod(uv[0], 2.0)), float(uv[1])
     centre = uv_to_lps(chart, [[u, v]], nearest=True)
@@ -593,8 +582,7 @@ def marker_records(atlas: MarkerAtlas, *, first_node: int | None = None) -> list
 
 def _marker_node(atlas: MarkerAtlas, k: int, record: dict):
     """An empty glTF node at a marker's wall point: local +Y along the normal, +Z along the colon."""
-    import pygltflib as gl
-    from scipy.spatial.transform import Rotation
+    import pygltflib as gl  # (pygltflib only for glTF export)
 
     rotation = LPS_TO_GLTF / 1e-3
     axes = rotation @ atlas.frames[k].T  # columns: the node's X, Y, Z in glTF's frame
@@ -622,8 +610,6 @@ def _marker_atlas_notes(atlas: MarkerAtlas, slots: dict[str, int]) -> dict:
 
 def write_marker_atlas(atlas: MarkerAtlas, path: str | Path) -> Path:
     """Write the marker atlas as an RGBA PNG (row 0 = V 0 at the top), atomically."""
-    from .textures import write_png
-
     return write_png(atlas.image, path)
 
 

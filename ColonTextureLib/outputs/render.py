@@ -27,10 +27,11 @@ from pathlib import Path
 import numpy as np
 import vtk
 from vtk.util import numpy_support
+from vtkmodules import vtkRenderingOpenGL2
 
 from ..fielddata import V_REPEATS, field_value
 from . import METHODS, TEXTURE_NAMES, VIEWS
-from .textures import read_png
+from .textures import read_png, strip_pair, write_png
 
 __all__ = [
     "METHODS",
@@ -106,8 +107,6 @@ def v_repeats_of(surface: vtk.vtkPolyData) -> float:
 def _textures_for(method: str, texture) -> list[tuple[str, object]]:
     """(sampler name, committed texture name or image) for a method."""
     if not isinstance(texture, str):  # a periodic tile given as an image
-        from .textures import strip_pair
-
         if method == "two-texture":
             first, second = strip_pair(texture)
             return [("texture1", first), ("texture2", second)]
@@ -271,7 +270,7 @@ NORMAL_MAP_SAMPLER = "normalMap"
 
 def normal_map_texture(normal_map: np.ndarray) -> vtk.vtkTexture:
     """The atlas as a VTK texture, 8 bit, row 0 (V = 0) at t = 0, repeating (U wraps)."""
-    from .normal_map import encode
+    from .normal_map import encode  # (heavy: SciPy, only to shade with a normal map)
 
     return _texture(encode(np.asarray(normal_map), bits=8)[::-1])  # (_texture puts row 0 at t = 1)
 
@@ -382,8 +381,6 @@ def _render_window(size) -> vtk.vtkRenderWindow:
     window = None
     if not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
         # headless: go straight to EGL (else OSMesa) rather than fail an X connection first
-        from vtkmodules import vtkRenderingOpenGL2
-
         for name in ("vtkEGLRenderWindow", "vtkOSOpenGLRenderWindow"):
             if hasattr(vtkRenderingOpenGL2, name):
                 window = getattr(vtkRenderingOpenGL2, name)()
@@ -490,6 +487,4 @@ def render(
 
 def render_png(surface: vtk.vtkPolyData, path: str | Path, **options) -> Path:
     """:func:`render` to a PNG file."""
-    from .textures import write_png
-
     return write_png(render(surface, **options), path)

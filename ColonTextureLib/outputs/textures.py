@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..files import atomic_file
 from . import TEXTURE_NAMES
 
 __all__ = [
@@ -148,8 +149,8 @@ def generate() -> dict[str, np.ndarray]:
 
 def write_png(image: np.ndarray, path: str | Path) -> Path:
     """Write an ``(H, W, 3|4)`` image (row 0 at the top) as PNG with VTK: 16 bit for ``uint16``, else 8 bit."""
-    import vtk
-    from vtk.util import numpy_support
+    import vtk  # (heavy: VTK, only to write a PNG)
+    from vtk.util import numpy_support  # (heavy: VTK, only to write a PNG)
 
     path = Path(path)
     image = np.asarray(image)
@@ -159,7 +160,6 @@ def write_png(image: np.ndarray, path: str | Path) -> Path:
     data.SetDimensions(image.shape[1], image.shape[0], 1)
     scalars = numpy_support.numpy_to_vtk(image.reshape(-1, image.shape[2]), deep=True)
     data.GetPointData().SetScalars(scalars)
-    from ..io import atomic_file
 
     with atomic_file(path) as temporary:  # VTK reports a failed write only on its error stream
         writer = vtk.vtkPNGWriter()
@@ -171,8 +171,8 @@ def write_png(image: np.ndarray, path: str | Path) -> Path:
 
 def read_png(path: str | Path) -> np.ndarray:
     """Read a PNG as ``(H, W, C)`` uint8, row 0 at the top."""
-    import vtk
-    from vtk.util import numpy_support
+    import vtk  # (heavy: VTK, only to read a PNG)
+    from vtk.util import numpy_support  # (heavy: VTK, only to read a PNG)
 
     reader = vtk.vtkPNGReader()
     reader.SetFileName(str(path))

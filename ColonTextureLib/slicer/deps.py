@@ -144,8 +144,8 @@ def installed_versions() -> dict[str, str]:
 def _satisfied(spec: str, version: str) -> bool:
     """Whether ``version`` meets the specifiers of ``spec`` (True when ``packaging`` is unavailable)."""
     try:
-        from packaging.requirements import Requirement as _Parsed
-        from packaging.version import InvalidVersion
+        from packaging.requirements import Requirement as _Parsed  # (optional: a plain Python may lack it)
+        from packaging.version import InvalidVersion  # (optional: a plain Python may lack it)
     except ImportError:  # every Slicer release bundles packaging; without it, being installed is enough
         return True
     try:

@@ -12,6 +12,7 @@ import numpy as np
 import vtk
 from vtk.util import numpy_support
 
+from ..markers import Marker, place_markers
 from .coordinates import LPS_TO_RAS, model_to_lps, volume_to_image, vtk_matrix
 from .record import centreline_of
 
@@ -61,7 +62,7 @@ class Dissection:
     """
 
     def __init__(self, scene, model_node, *, ct_node=None, pixel_mm: float = 0.5) -> None:
-        from .. import unfold
+        from .. import unfold  # (heavy: SciPy's k-d trees; Slicer's start-up stays light)
 
         self.scene = scene
         self.model = model_node
@@ -143,13 +144,13 @@ class Dissection:
 
     def wall_ras(self, uv) -> np.ndarray:
         """``(N, 3)`` RAS wall points of ``(N, 2)`` (U, V)."""
-        from ..unfold import uv_to_lps
+        from ..unfold import uv_to_lps  # (heavy: SciPy's k-d trees; Slicer's start-up stays light)
 
         return uv_to_lps(self.chart, np.asarray(uv, dtype=float).reshape(-1, 2), nearest=True).points @ LPS_TO_RAS.T
 
     def wall_uv(self, ras) -> np.ndarray:
         """``(N, 2)`` (U, V) of the wall points closest to ``(N, 3)`` RAS points."""
-        from ..unfold import lps_to_uv
+        from ..unfold import lps_to_uv  # (heavy: SciPy's k-d trees; Slicer's start-up stays light)
 
         return lps_to_uv(self.chart, np.asarray(ras, dtype=float).reshape(-1, 3) @ LPS_TO_RAS.T).uv
 
@@ -185,8 +186,6 @@ class Dissection:
 
     def add_markers(self, markers) -> None:
         """Put markers (:class:`~ColonTextureLib.markers.Marker`, in LPS or (U, V)) in both lists."""
-        from ..markers import place_markers
-
         placed = place_markers(self.chart, markers)
         self._busy = True
         try:
@@ -200,8 +199,6 @@ class Dissection:
     def markers(self) -> list:
         """The markers as placed now (names are the control points' labels), for
         :func:`~ColonTextureLib.markers.write_markers`."""
-        from ..markers import Marker, place_markers
-
         points = [
             Marker(self.wall.GetNthControlPointLabel(i), lps=tuple(LPS_TO_RAS @ _position(self.wall, i)))
             for i in range(self.wall.GetNumberOfControlPoints())
@@ -211,7 +208,7 @@ class Dissection:
     def jump(self, camera_node, uv) -> None:
         """Point a 3D view's camera at the wall point of ``uv``: from the centreline, one mean radius
         before it, looking at it (what choosing a point in the flat view does)."""
-        from ..unfold import camera_towards
+        from ..unfold import camera_towards  # (heavy: SciPy's k-d trees; Slicer's start-up stays light)
 
         position, focal, up = camera_towards(self.chart, self.centreline, uv)
         camera_node.SetPosition(*(LPS_TO_RAS @ position))

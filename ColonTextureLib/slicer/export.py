@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from ..errors import InputError
 from .coordinates import model_to_lps
 from .record import centreline_polydata_of, run_report_of
@@ -31,9 +33,7 @@ def export_run(model_node, folder, formats=("vtp", "glb", "obj"), *, texture: st
     list of Path
         The files written; ``report.json`` (the run's report, naming every file) is last.
     """
-    from pathlib import Path
-
-    from ..io import write_polydata
+    from ..io import write_polydata  # (imported here: Slicer's start-up stays light)
 
     if not folder:
         msg = "choose an export folder"
@@ -49,15 +49,18 @@ def export_run(model_node, folder, formats=("vtp", "glb", "obj"), *, texture: st
             files["centreline.vtp"] = Path(write_polydata(line, folder / "centreline.vtp"))
     relief = normal_map_of(model_node)
     if relief is not None:
-        from ..outputs.normal_map import NORMAL_MAP_NAME, write_normal_map
+        from ..outputs.normal_map import (  # (heavy: SciPy's sparse matrices; Slicer's start-up stays light)
+            NORMAL_MAP_NAME,
+            write_normal_map,
+        )
 
         files[NORMAL_MAP_NAME] = Path(write_normal_map(relief, folder / NORMAL_MAP_NAME))
     if "glb" in formats:
-        from ..outputs.export import write_glb
+        from ..outputs.export import write_glb  # (heavy: SciPy; Slicer's start-up stays light)
 
         files["colon.glb"] = Path(write_glb(polydata, folder / "colon.glb", texture=texture, normal_map=relief))
     if "obj" in formats:
-        from ..outputs.export import write_obj
+        from ..outputs.export import write_obj  # (heavy: SciPy; Slicer's start-up stays light)
 
         for path in write_obj(polydata, folder / "colon.obj", texture=texture):
             files[Path(path).name] = Path(path)

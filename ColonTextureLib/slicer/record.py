@@ -7,7 +7,10 @@ and the run's ``report.json`` as a model attribute (:data:`REPORT_ATTRIBUTE`).
 
 from __future__ import annotations
 
+import json
+
 from ..errors import InputError
+from ..report import Report, json_default
 from .coordinates import polydata_to_lps
 from .scene import add_model
 
@@ -38,10 +41,6 @@ def keep_run_record(scene, model, result, name: str) -> None:
     name
         The input's name, for the centreline model's name.
     """
-    import json
-
-    from ..report import json_default
-
     line = model.GetNodeReference(CENTRELINE_REFERENCE)
     line = add_model(scene, result.centreline_polydata, f"{name} centreline data", line)
     line.GetDisplayNode().SetVisibility(False)
@@ -66,7 +65,7 @@ def centreline_of(model_node):
     InputError
         The model has no centreline (it was not made by a ColonTexture run).
     """
-    from ..unfold import read_centreline
+    from ..unfold import read_centreline  # (heavy: SciPy's k-d trees; Slicer's start-up stays light)
 
     polydata = centreline_polydata_of(model_node)
     if polydata is None:
@@ -77,10 +76,6 @@ def centreline_of(model_node):
 
 def run_report_of(model_node):
     """The run's :class:`~ColonTextureLib.report.Report` kept with the model, or None."""
-    import json
-
-    from ..report import Report
-
     record = model_node.GetAttribute(REPORT_ATTRIBUTE)
     if not record:
         return None

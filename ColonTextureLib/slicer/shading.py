@@ -12,11 +12,14 @@ normal map (paper 2.2) is a 16-bit vector volume referenced from the model
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import vtk
 from vtk.util import numpy_support
 
 from ..errors import InputError
+from ..outputs import METHODS, TEXTURE_NAMES
 from .scene import add_texture_volume
 
 __all__ = [
@@ -70,7 +73,7 @@ def keep_normal_map(scene, model, normal_map, name: str) -> None:
     name
         The input's name, for a new volume's name.
     """
-    from ..outputs.normal_map import encode
+    from ..outputs.normal_map import encode  # (heavy: SciPy's sparse matrices; Slicer's start-up stays light)
 
     volume = model.GetNodeReference(NORMAL_MAP_REFERENCE)
     if normal_map is None:
@@ -85,7 +88,7 @@ def keep_normal_map(scene, model, normal_map, name: str) -> None:
 
 def normal_map_of(model_node) -> np.ndarray | None:
     """The model's baked normal map as ``(height, width, 3)`` (T, B, N) components, or None."""
-    from ..outputs.normal_map import decode
+    from ..outputs.normal_map import decode  # (heavy: SciPy's sparse matrices; Slicer's start-up stays light)
 
     volume = model_node.GetNodeReference(NORMAL_MAP_REFERENCE) if model_node is not None else None
     image = volume.GetImageData() if volume is not None else None
@@ -111,8 +114,6 @@ def set_shading(model_node, texture: str = "mucosa", method: str = "two-texture"
     method
         A shading method (:data:`~ColonTextureLib.outputs.METHODS`).
     """
-    from ..outputs import METHODS, TEXTURE_NAMES
-
     if method not in METHODS or texture not in TEXTURE_NAMES:
         msg = f"shading needs a method in {METHODS} and a texture in {TEXTURE_NAMES}, got {method!r}, {texture!r}"
         raise InputError(msg)
@@ -121,6 +122,8 @@ def set_shading(model_node, texture: str = "mucosa", method: str = "two-texture"
         msg = f"'{model_node.GetName()}' has no display node"
         raise InputError(msg)
     display.SetAttribute(SHADING_ATTRIBUTE, f"{method} {texture}")  # a modified display node: views render
+    for keeper in list(_KEEPERS.values()):
+        keeper.wake()
 
 
 def shading_of(display_node) -> tuple[str, str] | None:
@@ -140,11 +143,12 @@ _SPARE_REFERENCES = 16  # per shading texture, against property copies between t
 class ShadingKeeper:
     """Keeps the requested shading on the model actors of one 3D view.
 
-    It observes the view's renderer and, before every render, gives each model display node that
-    asks for shading (:func:`set_shading`) and has an actor in this view that shading, unless that
-    actor already has it. A new actor (scene load, new view) is therefore shaded on its first
-    frame, with or without the module open; a texture reference saved with the scene is
-    reconnected on the way (:func:`reattach_textures`).
+    While the scene holds a model that asks for shading (:func:`set_shading`), it observes the
+    view's renderer and, before every render, gives each such model's actor in this view that
+    shading, unless that actor already has it. A new actor (scene load, new view) is therefore
+    shaded on its first frame, with or without the module open; a texture reference saved with the
+    scene is reconnected on the way (:func:`reattach_textures`). In a scene without such a model it
+    does no work at render time: it only watches the scene for one being added or loaded.
 
     Parameters
     ----------
@@ -159,14 +163,48 @@ class ShadingKeeper:
         self.retired: list = []  # textures replaced by a later shading, kept until close()
         self._marker = vtk.vtkTexture()
         self._signatures: dict[str, tuple] = {}
-        self._observer = self.renderer.AddObserver(vtk.vtkCommand.StartEvent, self._before_render)
+        self._observer = None  # the renderer's StartEvent, observed only while a shaded model exists
+        self.renders_seen = 0  # renders this keeper ran before (for tests: none in a scene without one)
+        self._scene = displayable_manager.GetMRMLScene()
+        self._scene_observers = []
+        if self._scene is not None:
+            for event in (self._scene.NodeAddedEvent, self._scene.EndImportEvent):
+                self._scene_observers.append(self._scene.AddObserver(event, self._scene_changed))
+        self.wake()
+
+    def _shaded_models_in_scene(self) -> bool:
+        scene = self.manager.GetMRMLScene()
+        if scene is None:
+            return False
+        displays = scene.GetNodesByClass("vtkMRMLModelDisplayNode")
+        for index in range(displays.GetNumberOfItems()):
+            display = displays.GetItemAsObject(index)
+            if shading_of(display) and display.GetDisplayableNode() is not None:  # (not one left by a removed model)
+                return True
+        return False
+
+    def wake(self) -> None:
+        """Watch the renderer again when the scene has a shaded model (set_shading, a load, a new node)."""
+        if self._observer is None and self._shaded_models_in_scene():
+            self._observer = self.renderer.AddObserver(vtk.vtkCommand.StartEvent, self._before_render)
+
+    def _sleep(self) -> None:
+        if self._observer is not None:
+            self.renderer.RemoveObserver(self._observer)
+            self._observer = None
+
+    def _scene_changed(self, caller=None, event=None) -> None:
+        if self._observer is None:
+            self.wake()
 
     def _before_render(self, caller=None, event=None) -> None:
+        self.renders_seen += 1
         try:
+            if not self._shaded_models_in_scene():  # the last shaded model went: no more work per render
+                self._sleep()
+                return
             self.update()
         except Exception:
-            import logging
-
             logging.exception("ColonTexture: could not apply the two-texture shading")
 
     def update(self) -> int:
@@ -176,7 +214,7 @@ class ShadingKeeper:
         displayable manager's actors are current. Textures an earlier shading bound are kept
         alive (:attr:`retired`): freeing a texture in the middle of a render crashes VTK.
         """
-        from ..outputs.render import apply_shading, v_repeats_of
+        from ..outputs.render import apply_shading, v_repeats_of  # (imported here: Slicer's start-up stays light)
 
         scene = self.manager.GetMRMLScene()
         if scene is None:
@@ -240,10 +278,11 @@ class ShadingKeeper:
         back.SetTexture(_MARKER, self._marker)
 
     def close(self) -> None:
-        """Stop watching the view."""
-        if self._observer is not None:
-            self.renderer.RemoveObserver(self._observer)
-            self._observer = None
+        """Stop watching the view and the scene."""
+        self._sleep()
+        for tag in self._scene_observers:
+            self._scene.RemoveObserver(tag)
+        self._scene_observers = []
 
 
 _KEEPERS: dict[str, ShadingKeeper] = {}

@@ -96,7 +96,7 @@ def texture_colon(
         ``model``, ``curve``, ``texture`` nodes, ``segmentation`` (CT input, else None), the pipeline
         ``result`` and its ``report``.
     """
-    from ..pipeline import run
+    from ..pipeline import run  # (heavy: the whole pipeline; Slicer's start-up stays light)
 
     request = _case_request(
         input_node,
@@ -145,7 +145,7 @@ def _case_request(
 
 def _bake_options(bake_normal_map: bool, texel_mm: float | None):
     """The normal-map bake the run is asked for (None: no bake)."""
-    from ..outputs.normal_map import BakeOptions
+    from ..outputs.normal_map import BakeOptions  # (heavy: SciPy's sparse matrices; Slicer's start-up stays light)
 
     if not bake_normal_map:
         return None
@@ -188,8 +188,8 @@ def add_results(scene, input_node, result, outputs=None, texture: str = "checker
 
 def _add_texture(scene, model, texture: str, name: str):
     """The texture's image as a vector volume shown on the model (the model's own one refilled on a re-run)."""
-    from ..outputs.render import resources_dir
-    from ..outputs.textures import read_png
+    from ..outputs.render import resources_dir  # (imported here: Slicer's start-up stays light)
+    from ..outputs.textures import read_png  # (imported here: Slicer's start-up stays light)
 
     image = read_png(resources_dir() / "Textures" / (f"{texture}.png" if texture != "strips" else "strips_strip1.png"))
     texture_volume = add_texture_volume(
@@ -226,7 +226,7 @@ def add_automatic_endpoints(scene, input_node, points_node=None, *, segment_id=N
     -------
     vtkMRMLMarkupsFiducialNode
     """
-    from ..stages.centreline import automatic_endpoints
+    from ..stages.centreline import automatic_endpoints  # (heavy: SciPy; Slicer's start-up stays light)
 
     array, geometry, mode = input_to_image(input_node, segment_id)
     if mode != "mask":

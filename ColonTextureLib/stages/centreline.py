@@ -20,7 +20,7 @@ from vtk.util import numpy_support
 
 from ..arrays import Threads, worker_threads
 from ..errors import InputError
-from ..geometry import ImageGeometry
+from ..geometry import ImageGeometry, downsample_mask
 
 __all__ = [
     "ANTERIOR_LPS",
@@ -179,6 +179,30 @@ def automatic_endpoints(
     if not len(wide):
         return np.asarray(first), np.asarray(second)
     return path[wide[0]], path[wide[-1]]
+
+
+GEODESIC_MAX_VOXELS = 200_000  # lumen voxels of the grid the geodesic diameter is measured on (at most)
+
+
+def geodesic_diameter_mm(lumen: np.ndarray, geometry: ImageGeometry) -> float:
+    """The lumen's longest geodesic (mm): two unit-speed sweeps, on a coarser grid for a large lumen.
+
+    The centreline of a whole colon is about this long; one much shorter follows only part of it.
+    """
+    lumen = np.asarray(lumen) != 0
+    factor = 1
+    while np.count_nonzero(lumen) / factor**3 > GEODESIC_MAX_VOXELS:
+        factor *= 2
+    if factor > 1:
+        lumen, geometry = downsample_mask(lumen, geometry, factor=factor, pad=1)
+        lumen = lumen != 0
+    if not lumen.any():
+        return 0.0
+    centre = np.unravel_index(int(np.argmax(distance_map(lumen, geometry))), lumen.shape)
+    speed = lumen.astype(np.float32)
+    first = farthest_reached(arrival_times(speed, geometry, [centre]))
+    times = arrival_times(speed, geometry, [first])
+    return float(times[farthest_reached(times)])
 
 
 def farthest_reached(times: np.ndarray) -> tuple[int, ...]:

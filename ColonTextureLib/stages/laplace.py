@@ -53,7 +53,7 @@ SYSTEM_BLOCK_ROWS = 500_000  # rows built, and multiplied by a thread, at a time
 def require_pyamg():
     """pyamg, which only the optional ``amg`` solver needs (not installed in Slicer by default)."""
     try:
-        import pyamg
+        import pyamg  # (optional: only the amg solver needs pyamg)
     except ImportError as error:
         msg = "the 'amg' Laplace solver needs pyamg (pip install pyamg); the default 'cg' solver does not"
         raise InputError(msg) from error

@@ -32,7 +32,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.sparse.linalg import splu
 
 from ..arrays import Threads, unique, worker_threads, wrap
-from ..evaluation import quality
+from . import quality
 
 __all__ = ["MeshGraph", "defects", "edge_jumps", "limit_slope", "mean_value_weights", "mesh_graph", "repair_map"]
 

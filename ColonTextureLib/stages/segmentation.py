@@ -766,7 +766,7 @@ def _bridge(
     labels: np.ndarray, parts: list[int], geometry: ImageGeometry, parameters: SegmentationParameters
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Join separate colon parts (a collapsed segment) by their shortest gaps, nearest part first."""
-    from scipy.spatial import cKDTree
+    from scipy.spatial import cKDTree  # (heavy: SciPy's k-d trees; Slicer loads this module at start-up)
 
     joined_voxels, joined_points = _boundary_points(labels, parts[0], geometry)
     remaining = parts[1:]

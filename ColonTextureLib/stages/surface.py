@@ -22,8 +22,8 @@ from vtk.util import numpy_support
 from ..arrays import polydata_points, polydata_triangles
 from ..compat import VTK_DECIMATION_REGULARIZES
 from ..errors import CancelledError
-from ..evaluation.quality import surface_topology
 from ..geometry import ImageGeometry, block_counts
+from .quality import surface_topology
 
 __all__ = ["coarse_marching_cubes", "marching_cubes", "mesh_lumen", "numpy_to_vtk_image"]
 

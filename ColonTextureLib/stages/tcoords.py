@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
+from vtk.util import numpy_support
 
 from ..arrays import Threads, worker_threads, wrap
 from .centreline import Centreline
@@ -269,8 +270,6 @@ def attach_tcoords(polydata, u: np.ndarray, v: np.ndarray) -> None:
     u, v
         Per-point U in [0, 2) and V in [0, 1].
     """
-    from vtk.util import numpy_support
-
     data = polydata.GetPointData()
     tcoords = numpy_support.numpy_to_vtk(np.ascontiguousarray(np.stack([u, v], axis=1), dtype=np.float32), deep=True)
     tcoords.SetName("TextureCoordinates")
@@ -339,8 +338,6 @@ def tangent_frames(
 
 def attach_tangents(polydata) -> None:
     """Add ``Tangents`` (along increasing U, also the active tangents) and ``Bitangents`` (along V)."""
-    from vtk.util import numpy_support
-
     data = polydata.GetPointData()
     points = numpy_support.vtk_to_numpy(polydata.GetPoints().GetData()).astype(float)
     polys = numpy_support.vtk_to_numpy(polydata.GetPolys().GetConnectivityArray()).reshape(-1, 3)

@@ -371,7 +371,7 @@ def colon_frame_centreline(
     s = np.arange(0.0, arc[-1], step_mm)
     samples = np.stack([np.interp(s, arc, dense[:, k]) for k in range(4)], axis=1)
     if smoothing_mm > 0:
-        from scipy.ndimage import gaussian_filter1d
+        from scipy.ndimage import gaussian_filter1d  # (heavy: SciPy's ndimage, only to smooth the centreline)
 
         sigma = smoothing_mm / step_mm
         pad = min(int(4 * sigma), len(samples) - 2)
@@ -398,7 +398,7 @@ def colon_frame_phantom(
 
 def write_phantom(phantom: Phantom, path: str | Path) -> tuple[Path, Path]:
     """Write the mask (any SimpleITK format, by extension) and ``<stem>.json`` with the truth."""
-    import SimpleITK as sitk
+    import SimpleITK as sitk  # (heavy: SimpleITK, only to write the mask)
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

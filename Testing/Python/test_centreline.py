@@ -5,6 +5,7 @@ import pytest
 
 from ColonTextureLib.geometry import ImageGeometry
 from ColonTextureLib.stages import centreline as cl
+from ColonTextureLib.synthetic import phantoms
 
 
 def helix(turns=2.0, radius=30.0, pitch=20.0, count=4000):
@@ -178,3 +179,24 @@ def test_speed_term_is_the_powered_distance_in_the_lumen_and_zero_outside():
             speed = speed_term(lumen, distance, power)
             expected = np.where(inside, distance.astype(np.float64) ** power, 0.0)
             assert speed.dtype == np.float32 and np.allclose(speed, expected, rtol=1e-6, atol=0)
+
+
+def test_the_geodesic_diameter_is_the_tubes_length_under_anisotropic_spacing():
+    from ColonTextureLib.stages.centreline import geodesic_diameter_mm
+
+    tube = phantoms.tube_phantom(spacing=(0.7, 0.9, 1.2))
+    assert geodesic_diameter_mm(tube.mask, tube.geometry) == pytest.approx(tube.truth["length_mm"], rel=0.05)
+
+
+def test_a_centreline_along_part_of_a_branched_lumen_warns():
+    """A T: the endpoints span the 60 mm bar, a 160 mm stem leaves its middle. Nothing lies beyond the
+    centreline's ends, yet it follows a short part of the lumen's longest path."""
+    from ColonTextureLib import pipeline
+
+    bar = np.stack([np.linspace(-30, 30, 600), np.zeros(600), np.zeros(600)], axis=1)
+    stem = np.stack([np.zeros(1600), np.linspace(0, 160, 1600), np.zeros(1600)], axis=1)
+    curve = np.concatenate([bar, stem])
+    geometry = phantoms.grid_around(curve, 12.0, (1.0, 1.0, 1.0))
+    mask = phantoms.curve_tube_mask(curve, np.full(len(curve), 6.0), geometry)
+    result = pipeline.texture_mask(mask, geometry, rectum=(-28.0, 0.0, 0.0), caecum=(28.0, 0.0, 0.0))
+    assert any("less than half the lumen's longest path" in w for w in result.report.warnings), result.report.warnings

@@ -20,6 +20,7 @@ from test_export import accessor, khronos_validate, read_glb
 from ColonTextureLib import pipeline
 from ColonTextureLib.outputs import normal_map as nm
 from ColonTextureLib.outputs import render
+from ColonTextureLib.stages import normal_map as baking  # (its private helpers, tested directly)
 from ColonTextureLib.synthetic import relief
 
 EXECUTABLE = Path(sys.executable).parent / "colontexture"
@@ -48,7 +49,7 @@ def texture_tube(phantom, decimation: float):
 
 def inside_triangles(surface, count: int, seed: int = 1):
     """Random points inside the triangles (area-uniform enough for medians): triangle ids and barycentrics."""
-    arrays = nm._mesh_arrays(surface)
+    arrays = baking._mesh_arrays(surface)
     rng = np.random.default_rng(seed)
     triangle = rng.integers(0, len(arrays["triangles"]), count)
     return arrays, triangle, rng.dirichlet([1.0, 1.0, 1.0], count)
@@ -156,10 +157,10 @@ def test_atlas_layout_and_the_png_round_trip(engine_tube, tmp_path):
     assert np.abs(nm.read_normal_map(path) - baked.normals).max() <= 1.0 / 65535 + 1e-6
     # row 0 is the rectum (V = 0): a texel's U, V centre maps back onto that texel
     texel, triangle, barycentric = nm.rasterise_atlas(
-        nm._mesh_arrays(result.surface)["triangles"], nm._mesh_arrays(result.surface)["uv"], baked.width, baked.height
+        *(baking._mesh_arrays(result.surface)[key] for key in ("triangles", "uv")), baked.width, baked.height
     )
     sampled = nm.sample_normal_map(result.surface, baked.normals, triangle[:2000], barycentric[:2000])
-    _, t, b, n = nm.mesh_frames(nm._mesh_arrays(result.surface), triangle[:2000], barycentric[:2000])
+    _, t, b, n = nm.mesh_frames(baking._mesh_arrays(result.surface), triangle[:2000], barycentric[:2000])
     stored = baked.normals.reshape(-1, 3)[texel[:2000]]
     world = stored[:, :1] * t + stored[:, 1:2] * b + stored[:, 2:] * n
     assert np.median(angles_deg(sampled, world)) < 0.5
@@ -333,8 +334,8 @@ def test_glb_normal_texture_decodes_to_the_map_in_gltfs_frame(baked_run, tmp_pat
     st = accessor(document, blob, primitive["attributes"]["TEXCOORD_2"])
     corners = accessor(document, blob, primitive["indices"]).reshape(-1, 3)
     surface = read_polydata(baked_run / "colon.vtp")
-    arrays = nm._mesh_arrays(surface)
-    unwrapped, _ = nm._unwrapped_corners(arrays["triangles"], arrays["uv"], False)
+    arrays = baking._mesh_arrays(surface)
+    unwrapped, _ = baking._unwrapped_corners(arrays["triangles"], arrays["uv"], False)
     assert len(st) > len(arrays["points"])  # vertices were split
     assert np.allclose(np.ptp(st[corners, 0], axis=1), 0.5 * np.ptp(unwrapped, axis=1), atol=1e-5)
     # against the map sampled in colon.vtp's frame at the same vertices

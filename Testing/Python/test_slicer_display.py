@@ -152,3 +152,25 @@ def test_without_a_keeper_slicer_shows_the_plain_seamed_texture(shaded):
     bare.render()
     actor = bare.models.GetActorByID(model.GetDisplayNode().GetID())
     assert actor is not None and actor.GetProperty().GetTexture("texture1") is None
+
+
+def test_the_keeper_does_no_work_at_render_time_without_a_shaded_model():
+    world = Scene()
+    view = View(world)
+    keeper = mrml.keep_shading(view.models)
+    for _ in range(3):
+        view.render()
+    assert keeper.renders_seen == 0, "the keeper ran Python before renders of a scene without a ColonTexture model"
+    tube = phantoms.tube_phantom(spacing=(1.5, 1.5, 1.5))
+    volume = add_volume(world.scene, tube.mask, tube.geometry, "tube")
+    points = add_points(world.scene, [tube.truth["rectum_lps"], tube.truth["caecum_lps"]])
+    outputs = mrml.texture_colon(world.scene, volume, points, texture="checker")  # asks for the shading
+    view.render()
+    assert keeper.renders_seen > 0 and keeper.applied > 0
+    world.scene.RemoveNode(outputs["model"])
+    view.render()
+    seen = keeper.renders_seen
+    for _ in range(3):
+        view.render()
+    assert keeper.renders_seen == seen, "the keeper kept working after the last shaded model went"
+    keeper.close()
