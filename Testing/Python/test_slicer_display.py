@@ -174,3 +174,29 @@ def test_the_keeper_does_no_work_at_render_time_without_a_shaded_model():
         view.render()
     assert keeper.renders_seen == seen, "the keeper kept working after the last shaded model went"
     keeper.close()
+
+
+VTK_DEEPCOPY_PROBE = """
+import vtk
+texture = vtk.vtkTexture(); prop = vtk.vtkProperty(); prop.SetTexture("t", texture)
+before = texture.GetReferenceCount()
+copy = vtk.vtkProperty(); copy.DeepCopy(prop)
+copied = texture.GetReferenceCount()
+del copy
+print(before, copied, texture.GetReferenceCount(), flush=True)
+"""
+
+
+def test_why_the_keeper_holds_spare_references_vtks_deepcopy_takes_none():
+    """``vtkProperty::DeepCopy`` copies named textures without taking a reference, and releasing the
+    copy releases one it never took: the original's count drops (the process then crashes on exit).
+    Slicer's model displayable manager deep-copies the shaded property into its backface property,
+    so the keeper gives each copied texture the reference the copy should have taken, and holds spare
+    ones for copies between two renders. When this test fails, VTK is fixed and they can go."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", VTK_DEEPCOPY_PROBE], capture_output=True, text=True)
+    before, copied, released = map(int, done.stdout.split())
+    assert copied == before, "the copy now takes a reference: VTK's DeepCopy is fixed"
+    assert released == before - 1
