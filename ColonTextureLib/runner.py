@@ -25,12 +25,12 @@ from .request import CaseRequest, load
 from .runfolder import (
     CT_FILES,
     RUN_FILES,
+    RunFolder,
     atomic_output_dir,
     check_targets,
     folder_lock,
     prepare_output_folder,
     previous_outputs,
-    read_complete_run,
 )
 
 __all__ = ["bake_run_folder", "run_to_folder", "write_run"]
@@ -150,7 +150,7 @@ def bake_run_folder(folder: str | os.PathLike, options=None) -> Path:
     """
     options = options or BakeOptions()
     folder = Path(folder)
-    report = read_complete_run(folder)
+    report = RunFolder(folder).report
     check_targets(folder, [NORMAL_MAP_NAME])  # a normal_map.png this tool did not write stays
     surface = read_polydata(folder / "colon.vtp")
     atlas_size(surface, options.texel_mm, int(options.max_size))  # refuse before reading anything big

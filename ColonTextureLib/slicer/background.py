@@ -155,23 +155,23 @@ class BackgroundRun:
 
 def run_result(folder) -> types.SimpleNamespace:
     """A finished run folder read back as the parts of a pipeline result that the scene keeps."""
-    from ..io import image_to_array, read_image, read_polydata  # (SimpleITK and VTK readers: when a run ends)
-    from ..outputs.normal_map import NORMAL_MAP_NAME, NormalMap, read_normal_map  # (SciPy: when a run ends)
-    from ..report import Report  # (when a run ends)
+    from ..io import image_to_array, read_image  # (SimpleITK: when a run ends)
+    from ..outputs.normal_map import NormalMap  # (SciPy: when a run ends)
+    from ..runfolder import RunFolder  # (when a run ends)
 
-    folder = Path(folder)
-    report = Report.read(folder)
+    run = RunFolder(folder)
+    report = run.report  # (a complete run: every file its report names, as it names it)
     normal_map = None
-    if (folder / NORMAL_MAP_NAME).is_file():
-        normals = read_normal_map(folder / NORMAL_MAP_NAME)
+    if report.normal_map is not None:
+        normals = run.normal_map()
         covered = hit = normals[..., 2] == normals[..., 2]
-        normal_map = NormalMap(normals, hit, covered, report.normal_map or {})
+        normal_map = NormalMap(normals, hit, covered, report.normal_map)
     segmentation = geometry = None
-    if (folder / "segmentation.nrrd").is_file():
-        segmentation, geometry = image_to_array(read_image(folder / "segmentation.nrrd"))
+    if (run.path / "segmentation.nrrd").is_file():
+        segmentation, geometry = image_to_array(read_image(run.path / "segmentation.nrrd"))
     return types.SimpleNamespace(
-        surface=read_polydata(folder / "colon.vtp"),
-        centreline_polydata=read_polydata(folder / "centreline.vtp"),
+        surface=run.surface(),
+        centreline_polydata=run.centreline("which the centreline curve is made from"),
         normal_map=normal_map,
         report=report,
         segmentation=segmentation,

@@ -511,3 +511,18 @@ def test_the_run_is_a_child_process_that_ends_with_the_module(app, tube):
     assert run.process.poll() is not None, "the child outlived the module"
     assert widget._run is None and not widget._running
     assert slicer.mrmlScene.GetNumberOfNodesByClass("vtkMRMLModelNode") == models
+
+
+def test_apply_with_the_normal_map_keeps_it_with_the_model(app, tube):
+    from ColonTextureLib import mrml
+
+    widget = app.open_module("ColonTexture")
+    _, points = tube_inputs(app, tube)
+    widget.ui.pointsSelector.setCurrentNode(points)
+    widget.ui.bakeNormalMapCheckBox.checked = True
+    apply(app, widget)
+    model = widget._parameterNode.outputModel
+    normals = mrml.normal_map_of(model)
+    assert normals is not None and normals.ndim == 3 and normals.shape[2] == 3
+    report = json.loads(model.GetAttribute("ColonTexture.Report"))
+    assert report["normal_map"]["hit_fraction"] > 0.9
