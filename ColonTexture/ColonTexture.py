@@ -408,7 +408,7 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         return "\n".join(lines + [f"- {warning}" for warning in warnings])
 
     def onEndpointsButton(self) -> None:
-        """Place the two geodesically farthest lumen points as rectum and caecum, for the user to check."""
+        """Place the colon's two ends as rectum and caecum, for the user to check and move."""
         with slicer.util.tryWithErrorDisplay(_("Failed to find the endpoints."), waitCursor=True):
             node = self._parameterNode
             node.pointsNode = self.logic.automaticEndpoints(
@@ -598,19 +598,15 @@ class ColonTextureLogic(ScriptedLoadableModuleLogic):
         """
         self.ensureDependencies()  # texturing needs nothing beyond Slicer's packages: installs nothing
         from ColonTextureLib import mrml
-        from ColonTextureLib.parameters import Parameters, SegmentationParameters
 
-        given = {
-            "decimation": decimation,
-            "interpolation_cutoff_mm": interpolationCutoffMm,
-            "smoothing_iterations": smoothingIterations,
-            "laplace_tolerance": laplaceTolerance,
-            "extend_ends": extendEnds,
-        }
-        parameters = Parameters(**{name: value for name, value in given.items() if value is not None})
-        given = {"air_threshold_hu": airThresholdHu, "fluid_threshold_hu": fluidThresholdHu}
-        segmentationParameters = SegmentationParameters(
-            **{name: value for name, value in given.items() if value is not None}
+        parameters, segmentationParameters = self._parameters(
+            decimation=decimation,
+            interpolationCutoffMm=interpolationCutoffMm,
+            smoothingIterations=smoothingIterations,
+            laplaceTolerance=laplaceTolerance,
+            extendEnds=extendEnds,
+            airThresholdHu=airThresholdHu,
+            fluidThresholdHu=fluidThresholdHu,
         )
         logging.info("ColonTexture: processing %s", inputNode.GetName() if inputNode else None)
         return mrml.texture_colon(
@@ -690,7 +686,7 @@ class ColonTextureLogic(ScriptedLoadableModuleLogic):
         return Parameters(**values), SegmentationParameters(**segmentation)
 
     def automaticEndpoints(self, inputNode, pointsNode=None, segmentId="", position="supine"):
-        """Put the two geodesically farthest lumen points into ``pointsNode`` (made if None) as rectum, caecum."""
+        """Put the colon's two ends into ``pointsNode`` (made if None) as rectum and caecum."""
         from ColonTextureLib import mrml
 
         return mrml.add_automatic_endpoints(

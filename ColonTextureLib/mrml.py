@@ -7,7 +7,8 @@ add result nodes in RAS. :func:`texture_colon` is what the module's Logic runs.
 Display: Slicer's model display node shows one texture; the two-texture shading is asked for
 by an attribute of the display node (:func:`set_shading`, saved with the scene) and put on
 Slicer's own actor, in each 3D view, by a :class:`ShadingKeeper` that looks before every render
-(so a new actor after a scene load or in a new view is shaded on its first frame). Slicer does
+while the scene holds a shaded model (so a new actor after a scene load or in a new view is
+shaded on its first frame). Slicer does
 not save a display node's texture connection either; the texture volume is referenced from the
 model (:data:`TEXTURE_REFERENCE`) and reconnected by the keeper or :func:`reattach_textures`. A
 baked normal map (paper 2.2) is a 16-bit vector volume referenced from the model

@@ -6,26 +6,7 @@ public name of :mod:`ColonTextureLib.slicer.deps` (plain Python 3.9+, no Slicer,
 
 from __future__ import annotations
 
-from .slicer.deps import (
-    Requirement,
-    constraints_text,
-    installed_versions,
-    missing,
-    normalize,
-    parse_requirements,
-    pip_arguments,
-    requirements_for,
-    write_constraints,
-)
+from .slicer import deps as _deps
+from .slicer.deps import *  # noqa: F403 - every public name of slicer.deps, under the module's old name
 
-__all__ = [
-    "Requirement",
-    "constraints_text",
-    "installed_versions",
-    "missing",
-    "normalize",
-    "parse_requirements",
-    "pip_arguments",
-    "requirements_for",
-    "write_constraints",
-]
+__all__ = list(_deps.__all__)

@@ -21,6 +21,8 @@ import threading
 import types
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import InputError
 from .coordinates import input_to_image, markups_points_lps
 
@@ -58,7 +60,6 @@ class BackgroundRun:
         self.events: queue.Queue = queue.Queue()
         self.process: subprocess.Popen | None = None
         self.returncode: int | None = None
-        self.error: str | None = None
         self.cancelled = False
         self.job = {
             **job,
@@ -124,10 +125,6 @@ class BackgroundRun:
             except queue.Empty:
                 return said
 
-    @property
-    def running(self) -> bool:
-        return self._thread.is_alive()
-
     def cancel(self) -> None:
         """End the child now, without waiting on the main thread: SIGTERM, then SIGKILL after a short grace."""
         self.cancelled = True
@@ -164,8 +161,8 @@ def run_result(folder) -> types.SimpleNamespace:
     normal_map = None
     if report.normal_map is not None:
         normals = run.normal_map()
-        covered = hit = normals[..., 2] == normals[..., 2]
-        normal_map = NormalMap(normals, hit, covered, report.normal_map)
+        every = np.ones(normals.shape[:2], bool)  # (which texels a ray hit is in the record, not in the PNG)
+        normal_map = NormalMap(normals, every, every, report.normal_map)
     segmentation = geometry = None
     if (run.path / "segmentation.nrrd").is_file():
         segmentation, geometry = image_to_array(read_image(run.path / "segmentation.nrrd"))

@@ -416,10 +416,7 @@ def test_apply_on_the_real_colon_given_as_a_segmentation(app, tmp_path):
     reference = np.asarray(path["points"], float)
     landmarks = path["landmarks"]
     widget = app.open_module("ColonTexture")
-    labelmap = app.logics["Volumes"].AddArchetypeVolume(str(REAL_COLON / "mask.nrrd"), "colon labels", 1)
-    segmentation = slicer.mrmlScene.AddNewNodeByClass("vtkMRMLSegmentationNode", "Segmentation")
-    assert slicer.vtkSlicerSegmentationsModuleLogic.ImportLabelmapToSegmentationNode(labelmap, segmentation)
-    slicer.mrmlScene.RemoveNode(labelmap)
+    segmentation = _real_colon_segmentation(app)
     points = add_points([reference[0], reference[(landmarks["ICVc"] + landmarks["AO"]) // 2]])
     widget.ui.inputSelector.setCurrentNode(segmentation)
     widget.ui.pointsSelector.setCurrentNode(points)
