@@ -15,9 +15,11 @@ import threading
 
 from . import compat
 
-__all__ = ["BACKGROUND_NICE", "Background", "lower_thread_priority"]
+__all__ = ["BACKGROUND_NICE", "Background", "lower_thread_priority", "stop_all"]
 
 BACKGROUND_NICE = 10  # niceness of the background thread (Linux): it takes the cores the voxel stages leave
+
+_RUNNING: set[Background] = set()  # jobs whose thread has not ended (stop_all; no lock: a signal handler reads it)
 
 
 def lower_thread_priority() -> None:
@@ -49,6 +51,7 @@ class Background:
         self._error: BaseException | None = None
         self._call = None
         self._abort = abort
+        self._ended = threading.Event()  # set as the call returns or raises: what every wait waits on
         if not (compat.VTK_RELEASES_GIL if threaded is None else threaded):
             self._call, self._thread = (function, args), None
             return
@@ -60,16 +63,31 @@ class Background:
                 self._value = function(*args)
             except BaseException as error:  # handed to the caller by result()
                 self._error = error
+            finally:
+                _RUNNING.discard(self)
+                self._ended.set()
 
         self._thread = threading.Thread(target=target, name=f"colontexture-{function.__name__}")
+        _RUNNING.add(self)
         self._thread.start()
 
-    def cancel(self) -> None:
-        """Stop the call (at its next check of ``abort``) and wait for it, discarding its result and any error."""
+    def _wait(self) -> None:
+        # Not Thread.join alone: on Python 3.9-3.12 a join that a signal handler's exception interrupts
+        # marks the thread ended while it still runs, so every later join returns at once, and the
+        # interpreter then shuts down under a running VTK filter (heap corruption, a signal death).
+        self._ended.wait()
+        self._thread.join()
+
+    def stop(self) -> None:
+        """Set ``abort`` and wait for the thread to end (its result or error then reads as usual)."""
         if self._abort is not None:
             self._abort.set()
         if self._thread is not None:
-            self._thread.join()
+            self._wait()
+
+    def cancel(self) -> None:
+        """Stop the call (at its next check of ``abort``) and wait for it, discarding its result and any error."""
+        self.stop()
         self._value = self._error = self._call = None
 
     def result(self):
@@ -78,7 +96,17 @@ class Background:
             function, args = self._call
             self._call = None
             return function(*args)
-        self._thread.join()
+        self._wait()
         if self._error is not None:
             raise self._error
         return self._value
+
+
+def stop_all() -> None:
+    """Stop every job whose thread still runs and wait for each (see :meth:`Background.stop`).
+
+    Called by the command line's signal handler before the interruption unwinds the main thread, so
+    that no VTK filter still runs when the interpreter shuts down.
+    """
+    for job in list(_RUNNING):
+        job.stop()

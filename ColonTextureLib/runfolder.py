@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import signal
 import tempfile
@@ -207,8 +208,8 @@ def recover_output_dir(out_dir: str | os.PathLike) -> None:
 
 
 def _remove_leftovers(out_dir: Path) -> None:
-    """The lock file a killed first run leaves in its new folder, old write probes, temporary reports
-    of dead processes."""
+    """The lock file a killed first run leaves in its new folder, old write probes, the temporary files
+    of dead processes (``.NAME.partial-PID``: reports, baked maps)."""
     lock = out_dir / LOCK_NAME
     if lock.is_file():
         with _flock(lock, blocking=False) as free:
@@ -218,10 +219,11 @@ def _remove_leftovers(out_dir: Path) -> None:
         with contextlib.suppress(OSError):
             if time.time() - probe.stat().st_mtime > UNLOCKED_STAGING_AGE_S:
                 probe.rmdir()
-    for partial in out_dir.glob(f".{REPORT_NAME}.partial-*"):
-        pid = partial.name.rsplit("-", 1)[-1]
-        if pid.isdigit() and not _process_alive(int(pid)):
-            partial.unlink(missing_ok=True)
+    for partial in out_dir.glob(".*.partial-*"):  # report.json's and every atomic_file's (a baked map's)
+        pid = re.match(r"\d+", partial.name.rsplit(".partial-", 1)[-1])
+        if pid and partial.is_file() and not partial.is_symlink() and not _process_alive(int(pid[0])):
+            with contextlib.suppress(OSError):
+                partial.unlink()
 
 
 def _process_alive(pid: int) -> bool:

@@ -95,11 +95,15 @@ def library_output_captured(*, verbose: bool) -> Iterator[None]:
 def _interrupt(signum, frame) -> None:
     """SIGINT and SIGTERM: stop and clean up (staging folders go), as Ctrl-C does.
 
-    The interruption is raised where the program is; where that is inside a library's callback
-    (VTK and ITK swallow exceptions there), the run's cancel check (:func:`signalled`) stops it
-    at the next check.
+    Background jobs are stopped first (:func:`ColonTextureLib.concurrency.stop_all`), before the
+    interruption unwinds anything. The interruption is raised where the program is; where that is
+    inside a library's callback (VTK and ITK swallow exceptions there), the run's cancel check
+    (:func:`signalled`) stops it at the next check.
     """
     _SIGNALLED.append(signum)
+    running = sys.modules.get("ColonTextureLib.concurrency")  # (not loaded yet: no job to stop)
+    if running is not None:
+        running.stop_all()
     raise KeyboardInterrupt
 
 

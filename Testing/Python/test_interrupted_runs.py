@@ -17,6 +17,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -115,3 +116,95 @@ def test_a_kill_during_the_write_is_cleaned_up_by_the_next_run(old_run, tmp_path
     subprocess.run([*command, "--quiet"], check=True)
     assert not list(out.glob(".*")) and (out / "report.html").is_file()
     assert _files(out) == {*read_complete_run(out).outputs, "report.json"}
+
+
+def test_an_interrupted_wait_on_a_background_job_still_waits_for_it_when_cancelled():
+    """A signal handler's exception in the middle of ``result()`` (Ctrl-C, SIGTERM): ``cancel`` then
+    still waits for the job. Python 3.9-3.12's ``Thread.join`` takes an interrupted join's thread for
+    ended, and a process that then exits under a running VTK filter corrupts its heap."""
+    from ColonTextureLib.concurrency import Background
+
+    abort, ended = threading.Event(), threading.Event()
+
+    def work() -> None:
+        while not abort.is_set():
+            time.sleep(0.01)
+        time.sleep(0.3)  # (a filter that ends some time after the abort: the running one finishes)
+        ended.set()
+
+    previous = signal.signal(signal.SIGALRM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt))
+    try:
+        job = Background(work, abort=abort, threaded=True)
+        signal.setitimer(signal.ITIMER_REAL, 0.2)
+        with pytest.raises(KeyboardInterrupt):
+            job.result()
+        job.cancel()
+        assert ended.is_set(), "cancel returned while the job was still running"
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+REAL_COLON = Path(__file__).resolve().parents[3] / "shared" / "data" / "gca-edin-00090" / "mask.nrrd"
+
+
+@pytest.mark.skipif(not REAL_COLON.is_file(), reason="needs ../shared/data/gca-edin-00090 (the shared real colon)")
+def test_sigterm_at_several_points_of_a_real_colon_run_exits_143_every_time(old_run, tmp_path):
+    """SIGTERM while the background mesh of a real colon's run (its full-grid surface, the longest
+    mesh) runs beside the voxel stages and while the run waits on it: exit 143 with one line every
+    time, never a signal death, and the old outputs intact."""
+    out = tmp_path / "out"
+    shutil.copytree(old_run[1], out)
+    before = Report.read(out)
+    command = [str(EXECUTABLE), "run", str(REAL_COLON), "--mask", "--out", str(out), "--surface-grid", "1"]
+    for stage, delay in (("centreline", 0.0), ("handles", 0.0), ("handles", 0.5)):
+        status, stderr = _terminate_after(command, stage, delay)
+        assert status == 128 + signal.SIGTERM, f"after {stage} + {delay} s: status {status}: {stderr[-300:]}"
+        assert stderr.strip().splitlines()[-1] == "error: terminated", stderr[-300:]
+    assert read_complete_run(out) == before and not _staging(out)
+
+
+def _terminate_after(command: list[str], stage: str, delay: float) -> tuple[int, str]:
+    """Run ``command`` on a terminal, send SIGTERM ``delay`` s after ``stage``'s progress line."""
+    leader, follower = pty.openpty()
+    environment = {k: v for k, v in os.environ.items() if k not in ("COLUMNS", "LINES")}
+    process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=follower,
+                               env=environment)  # fmt: skip
+    os.close(follower)
+    seen, sent = b"", False
+    try:
+        while True:
+            if not sent and f"] {stage} ".encode() in seen:
+                time.sleep(delay)
+                process.send_signal(signal.SIGTERM)
+                sent = True
+            if select.select([leader], [], [], 0.002)[0]:
+                try:
+                    chunk = os.read(leader, 4096)
+                except OSError:  # (the run has ended)
+                    break
+                if not chunk:
+                    break
+                seen += chunk
+            elif process.poll() is not None:
+                break
+        return process.wait(timeout=TIMEOUT_S), seen.decode(errors="replace").replace("\r", "\n")
+    finally:
+        os.close(leader)
+        if process.poll() is None:
+            process.kill()
+
+
+def test_the_temporary_files_of_a_killed_command_go_with_the_next_command_on_the_folder(old_run, tmp_path):
+    """A bake killed while writing its map leaves ``.normal_map.partial-PID.png``; the next command
+    that reads the folder removes it (its process is gone), and leaves a live process's alone."""
+    out = tmp_path / "out"
+    shutil.copytree(old_run[1], out)
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait()
+    dead = out / f".normal_map.partial-{ended.pid}.png"
+    live = out / f".normal_map.partial-{os.getpid()}.png"
+    for leftover in (dead, live):
+        leftover.write_bytes(b"\x89PNG half")
+    read_complete_run(out)
+    assert not dead.exists() and live.exists()
