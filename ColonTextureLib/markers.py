@@ -28,12 +28,13 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["MARKERS_SCHEMA", "MARKER_RADIUS_MM", "Marker", "markers_from_json", "markers_to_json", "place_markers",
-           "read_markers", "write_markers"]  # fmt: skip
+__all__ = ["FARTHEST_POINT_MM", "MARKERS_SCHEMA", "MARKER_RADIUS_MM", "Marker", "check_near_wall", "markers_from_json",
+           "markers_to_json", "place_markers", "read_markers", "write_markers"]  # fmt: skip
 
 # radius of the disc ``export --markers`` paints round each marker on the wall: a 6 mm polyp, the smallest
 # size CT colonography reports (here, without VTK, so the CLI's --help reads it cheaply)
 MARKER_RADIUS_MM = 3.0
+FARTHEST_POINT_MM = 1000.0  # a point given in LPS this far outside the colon's bounding box is refused (a typo)
 
 _NUMBER = {"type": "number"}
 MARKERS_SCHEMA = {
@@ -94,10 +95,38 @@ def _numbers(value, count: int, where: str, key: str) -> tuple[float, ...]:
     if not isinstance(value, list) or len(value) != count:
         msg = f"{where}: '{key}' must be a list of {count} numbers, got {json.dumps(value)[:60]}"
         raise InputError(msg)
-    if not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in value):
+    if not all(isinstance(c, (int, float)) and not isinstance(c, bool) and _finite(c) for c in value):
         msg = f"{where}: '{key}' must hold finite numbers, got {json.dumps(value)[:60]}"
         raise InputError(msg)
     return tuple(float(c) for c in value)
+
+
+def _finite(number) -> bool:
+    try:
+        return math.isfinite(float(number))
+    except OverflowError:  # (an integer too large for a float)
+        return False
+
+
+def check_near_wall(wall_points: np.ndarray, points: np.ndarray, names: Sequence[str]) -> None:
+    """Refuse a point more than :data:`FARTHEST_POINT_MM` outside the bounding box of ``wall_points``.
+
+    Raises
+    ------
+    InputError
+        Naming the first such point (``names[k]``) and how far outside it lies.
+    """
+    low, high = wall_points.min(axis=0), wall_points.max(axis=0)
+    gap = np.maximum(np.maximum(low - points, points - high), 0.0)
+    largest = gap.max(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):  # (scaled: a point 1e200 mm away has a finite distance)
+        outside = largest * np.sqrt(np.nan_to_num(np.sum((gap / largest[:, None]) ** 2, axis=1), nan=0.0))
+    far = np.flatnonzero(~(outside <= FARTHEST_POINT_MM))
+    if far.size:
+        k = far[0]
+        msg = (f"{names[k]} lies {outside[k]:.4g} mm outside the colon's bounding box (more than "
+               f"{FARTHEST_POINT_MM:g} mm: check its units and its coordinate system, LPS)")  # fmt: skip
+        raise InputError(msg)
 
 
 def markers_from_json(value, *, source: str = "markers") -> list[Marker]:
@@ -203,7 +232,9 @@ def place_markers(surface, markers: Sequence[Marker]) -> list[Marker]:
     by_lps = [m for m in markers if m.lps is not None]
     by_uv = [m for m in markers if m.lps is None]
     if by_lps:
-        uv, distance = lps_to_uv(chart, np.array([m.lps for m in by_lps]))
+        given = np.array([m.lps for m in by_lps], dtype=float)
+        check_near_wall(chart.points, given, [f"marker '{m.name}'" for m in by_lps])
+        uv, distance = lps_to_uv(chart, given)
         for m, value, d in zip(by_lps, uv, distance):
             placed.append(Marker(m.name, m.lps, tuple(value), float(value[1] * chart.length_mm), float(d)))
     if by_uv:

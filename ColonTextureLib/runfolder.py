@@ -490,6 +490,7 @@ class RunFolder:
             if surface.GetPointData().GetTCoords() is None:
                 msg = f"'{colon}' has no texture coordinates"
                 raise InputError(msg)
+            _check_surface(surface, colon)
             self._surface = surface
         return self._surface
 
@@ -565,3 +566,37 @@ class RunFolder:
         if report.input.sha256 and input_sha256(path) != report.input.sha256:
             return image, f"'{path}' is not the file the run came from (its sha256 differs)"
         return image, None
+
+
+def _check_surface(surface: vtk.vtkPolyData, colon: Path) -> None:
+    """Refuse a ``colon.vtp`` that breaks its contract: points and point arrays finite, one tuple per
+    point, TCoords of 2 components, triangles only (a damaged or hand-edited file)."""
+    import numpy as np  # (NumPy and VTK load only when a command reads a mesh)
+    import vtk  # (as NumPy)
+    from vtk.util.numpy_support import vtk_to_numpy  # (as NumPy)
+
+    count = surface.GetNumberOfPoints()
+    problem = None
+    if count == 0 or surface.GetNumberOfPolys() == 0 or surface.GetPoints() is None:
+        problem = "no triangles"
+    elif not np.isfinite(vtk_to_numpy(surface.GetPoints().GetData())).all():
+        problem = "points that are not finite numbers"
+    elif surface.GetPointData().GetTCoords().GetNumberOfComponents() != 2:
+        problem = "texture coordinates without 2 components"
+    else:
+        data = surface.GetPointData()
+        for k in range(data.GetNumberOfArrays()):
+            array = data.GetArray(k)
+            if array is None:
+                continue
+            if array.GetNumberOfTuples() != count:
+                problem = f"a point array '{array.GetName()}' of {array.GetNumberOfTuples()} values for {count} points"
+            elif array.GetDataType() in (vtk.VTK_FLOAT, vtk.VTK_DOUBLE) and not np.isfinite(vtk_to_numpy(array)).all():
+                problem = f"a point array '{array.GetName()}' with values that are not finite numbers"
+            if problem:
+                break
+    if problem is None and surface.GetPolys().GetMaxCellSize() != 3:
+        problem = "cells that are not triangles"
+    if problem:
+        msg = f"'{colon}' is damaged: it has {problem}; run 'colontexture run' again"
+        raise InputError(msg)

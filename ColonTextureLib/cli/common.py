@@ -4,6 +4,7 @@ and the lines a command prints about a run."""
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 
@@ -13,8 +14,16 @@ from ..outputs import DEFAULT_MAX_SIZE, DEFAULT_TEXEL_MM, RAY_MM
 RUN_FOLDER_HELP = "a folder written by 'colontexture run'"
 
 
+NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE)
+
+
 class Parser(argparse.ArgumentParser):
-    """argparse that reports a bad command line as one ``error:`` line and exit status 2."""
+    """argparse that reports a bad command line as one ``error:`` line and exit status 2, and reads
+    ``-1e3`` as a number (argparse alone takes it for an option: ``--lps -1e3 0 0`` would lack arguments)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = NEGATIVE_NUMBER  # (argparse's own matcher knows no exponents)
 
     def error(self, message: str):
         sys.stderr.write(f"error: {message} (see '{self.prog} --help')\n")

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
+from ..markers import check_near_wall
 from .common import RUN_FOLDER_HELP, path
 
 COMMANDS = ("locate",)
@@ -40,15 +43,13 @@ def run(args: argparse.Namespace) -> int:
     from ..runfolder import RunFolder  # (imported here: --help stays fast)
 
     if args.csv is not None:
-        names, queries, kind = _read_query_csv(args.csv)
+        queries = _read_query_csv(args.csv)
     else:
-        names, queries, kind = (
-            None,
-            np.asarray([args.uv if args.uv is not None else args.lps], dtype=float),
-            ("uv" if args.uv is not None else "lps"),
-        )
+        given = args.uv if args.uv is not None else args.lps
+        queries = _Queries(None, np.asarray([given], dtype=float), "uv" if args.uv is not None else "lps",
+                           ["--uv" if args.uv is not None else "--lps"])  # fmt: skip
     chart = RunFolder(args.dir).chart()
-    uv, points, distance, arc, notes = _located(chart, queries, kind)
+    uv, points, distance, arc, notes = _located(chart, queries)
     for note in notes[:20]:
         sys.stderr.write(f"warning: {note}\n")
     if args.csv is None:
@@ -60,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
         }
         sys.stdout.write(json.dumps(record) + "\n")
         return 0
+    names = queries.names
     writer = csv.writer(sys.stdout, lineterminator="\n")
     writer.writerow([*(["name"] if names is not None else []), "u", "v", "x", "y", "z", "distance_mm", "arc_length_mm"])
     for k in range(len(uv)):
@@ -70,14 +72,26 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_uv(chart, uv: np.ndarray, where: str = "--uv") -> None:
-    if not np.all(np.isfinite(uv)):
-        msg = f"{where}: U and V must be finite numbers"
-        raise InputError(msg)
-    if not chart.closed and np.any((uv[:, 1] < 0.0) | (uv[:, 1] > 1.0)):
-        low, high = chart.v_range
-        msg = f"{where}: V must be between 0 and 1 (0 at the rectum; this colon's wall spans {low:.4f} to {high:.4f})"
-        raise InputError(msg)
+@dataclass
+class _Queries:
+    """What to locate: names (None without a name column), values, kind (uv or lps), and where each came from."""
+
+    names: list[str] | None
+    values: np.ndarray
+    kind: str
+    where: list[str]  # "--uv", "--lps" or "the CSV 'F' line N": the start of each row's error message
+
+
+def _check_uv(chart, queries: _Queries) -> None:
+    for k, (u, v) in enumerate(queries.values):
+        if not (np.isfinite(u) and np.isfinite(v)):
+            msg = f"{queries.where[k]}: U and V must be finite numbers"
+            raise InputError(msg)
+        if not chart.closed and not 0.0 <= v <= 1.0:
+            low, high = chart.v_range
+            msg = (f"{queries.where[k]}: V must be between 0 and 1 (0 at the rectum; this colon's wall spans "
+                   f"{low:.4f} to {high:.4f})")  # fmt: skip
+            raise InputError(msg)
 
 
 def _locate_uv(chart, uv: np.ndarray):
@@ -98,30 +112,32 @@ def _locate_uv(chart, uv: np.ndarray):
     return wall.points, notes
 
 
-def _located(chart, queries: np.ndarray, kind: str):
+def _located(chart, queries: _Queries):
     """Rows of (uv, lps, distance, arc length) for (U, V) or LPS queries, and notes."""
     from ..unfold import closest_wall_points  # (heavy: VTK and SciPy)
 
-    if kind == "uv":
+    if queries.kind == "uv":
         _check_uv(chart, queries)
-        uv = queries.copy()
+        uv = queries.values.copy()
         uv[:, 0] = np.mod(uv[:, 0], 2.0)
         if chart.closed:
             uv[:, 1] = np.mod(uv[:, 1], 1.0)
         points, notes = _locate_uv(chart, uv)
         distance = np.zeros(len(uv))
     else:
-        if not np.all(np.isfinite(queries)):
-            msg = "the LPS coordinates must be finite numbers"
-            raise InputError(msg)
-        closest = closest_wall_points(chart, queries)
+        for k, point in enumerate(queries.values):
+            if not np.all(np.isfinite(point)):
+                msg = f"{queries.where[k]}: the LPS coordinates must be finite numbers"
+                raise InputError(msg)
+        check_near_wall(chart.points, queries.values, queries.where)
+        closest = closest_wall_points(chart, queries.values)
         uv, points, distance = chart.uv_at(closest.triangle_ids, closest.barycentric), closest.points, closest[3]
         notes = []
     return uv, points, distance, uv[:, 1] * chart.length_mm, notes
 
 
-def _read_query_csv(file: Path) -> tuple[list[str] | None, np.ndarray, str]:
-    """The queries of ``--csv``: their names (None without a name column), values and kind (uv or lps)."""
+def _read_query_csv(file: Path) -> _Queries:
+    """The queries of ``--csv``: quoted cells kept whole (a name may hold commas or line breaks)."""
     import csv  # (imported here: --help stays fast)
 
     try:
@@ -129,26 +145,45 @@ def _read_query_csv(file: Path) -> tuple[list[str] | None, np.ndarray, str]:
     except (OSError, UnicodeDecodeError) as error:
         msg = f"cannot read the CSV '{file}': {getattr(error, 'strerror', None) or error}"
         raise InputError(msg) from error
-    reader = csv.reader(text.splitlines())
-    header = [name.strip().lower() for name in next(reader, [])]
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        rows = list(_numbered_rows(reader))
+    except csv.Error as error:
+        msg = f"the CSV '{file}' line {reader.line_num}: {error}"
+        raise InputError(msg) from None
+    header = [name.strip().lower() for name in rows[0][1]] if rows else []
     kind = "uv" if {"u", "v"} <= set(header) else "lps" if {"x", "y", "z"} <= set(header) else None
     if kind is None:
         msg = f"the CSV '{file}' needs a header row with columns u,v or x,y,z (found {','.join(header) or 'none'})"
         raise InputError(msg)
     columns = [header.index(c) for c in (("u", "v") if kind == "uv" else ("x", "y", "z"))]
-    names = [] if "name" in header else None
-    values = []
-    for line, row in enumerate(reader, start=2):
+    name_column = header.index("name") if "name" in header else None
+    names, values, where = ([] if name_column is not None else None), [], []
+    for line, row in rows[1:]:
         if not any(cell.strip() for cell in row):
             continue
-        try:
-            values.append([float(row[c]) for c in columns])
-        except (ValueError, IndexError):
-            msg = f"the CSV '{file}' line {line}: expected numbers in columns {','.join(header[c] for c in columns)}"
-            raise InputError(msg) from None
+        values.append([_number(row, c, header[c], f"the CSV '{file}' line {line}") for c in columns])
+        where.append(f"the CSV '{file}' line {line}")
         if names is not None:
-            names.append(row[header.index("name")] if header.index("name") < len(row) else "")
+            names.append(row[name_column] if name_column < len(row) else "")
     if not values:
         msg = f"the CSV '{file}' holds no queries"
         raise InputError(msg)
-    return names, np.asarray(values, dtype=float), kind
+    return _Queries(names, np.asarray(values, dtype=float), kind, where)
+
+
+def _numbered_rows(reader):
+    """``(line, row)`` for each record, ``line`` the one it starts on (a quoted cell may span lines)."""
+    start = 1
+    for row in reader:
+        yield start, row
+        start = reader.line_num + 1
+
+
+def _number(row: list[str], column: int, name: str, where: str) -> float:
+    cell = row[column].strip() if column < len(row) else ""
+    try:
+        return float(cell)
+    except ValueError:
+        msg = f"{where}, column '{name}': expected a number, got {cell[:40]!r}"
+        raise InputError(msg) from None

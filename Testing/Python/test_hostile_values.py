@@ -1,0 +1,115 @@
+"""Values from outside, second round: points, markers, CSV queries and damaged run folders are refused
+where they are read, each with one ``error:`` line naming what is wrong and exit 2."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import shutil
+
+import numpy as np
+import pytest
+import vtk
+from vtk.util import numpy_support
+
+from ColonTextureLib.cli import main
+from ColonTextureLib.files import input_sha256
+from ColonTextureLib.synthetic import phantoms
+
+
+@pytest.fixture(scope="module")
+def tube_run(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("values")
+    mask, _ = phantoms.write_phantom(phantoms.tube_phantom(spacing=(1.5, 1.5, 1.5)), folder / "tube.nrrd")
+    assert main(["run", str(mask), "--mask", "--out", str(folder / "out"), "--quiet"]) == 0
+    return folder / "out"
+
+
+def _error(capsys, argv: list[str]) -> str:
+    assert main(argv) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:"), lines
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    ("point", "fragment"),
+    [
+        (["1e200", "0", "0"], "1e+200 mm outside the colon's bounding box"),
+        (["0", "-3000", "0"], "mm outside the colon's bounding box"),
+        (["0", "nan", "0"], "finite numbers"),
+        (["1" * 400, "0", "0"], "finite numbers"),  # (read as a float: infinite)
+    ],
+)
+def test_locate_refuses_points_far_from_the_colon(tube_run, capsys, point, fragment):
+    assert fragment in _error(capsys, ["locate", str(tube_run), "--lps", *point])
+
+
+def test_negative_numbers_with_exponents_are_numbers(tube_run, capsys):
+    assert main(["locate", str(tube_run), "--lps", "-1e1", "0", "1.5E1"]) == 0
+    record = json.loads(capsys.readouterr().out)
+    assert record["distance_mm"] >= 0
+
+
+@pytest.mark.parametrize(
+    ("marker", "fragment"),
+    [
+        ({"name": "far", "lps": [1e200, 0, 0]}, "marker 'far' lies 1e+200 mm outside"),
+        ({"name": "huge", "lps": [int("9" * 400), 0, 0]}, "marker 'huge': 'lps' must hold finite numbers"),
+    ],
+)
+def test_markers_far_away_or_too_large_are_refused(tube_run, tmp_path, capsys, marker, fragment):
+    markers = tmp_path / "m.json"
+    markers.write_text(json.dumps({"markers": [marker]}))
+    for argv in (["export", str(tube_run), "--glb", str(tmp_path / "c.glb"), "--markers", str(markers)],
+                 ["unfold", str(tube_run), "--png", str(tmp_path / "u.png"), "--markers", str(markers)]):  # fmt: skip
+        assert fragment in _error(capsys, argv)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json"]
+
+
+def test_csv_queries_keep_quoted_cells_whole(tube_run, tmp_path, capsys):
+    queries = tmp_path / "q.csv"
+    queries.write_text('name,u,v\n"two\nlines, and a comma",0.5,0.5\nplain,1.5,0.25\n')
+    assert main(["locate", str(tube_run), "--csv", str(queries)]) == 0
+    rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out, newline="")))
+    assert [row["name"] for row in rows] == ["two\nlines, and a comma", "plain"]
+
+
+@pytest.mark.parametrize(
+    ("text", "fragment"),
+    [
+        ('name,u,v\n"a\nb",0.5,0.5\nc,abc,0.5\n', "line 4, column 'u': expected a number, got 'abc'"),
+        ("u,v\n0.5,0.5\n0.5,2\n", "line 3: V must be between 0 and 1"),
+        ("x,y,z\n0,0,0\n0,1e200,0\n", "line 3 lies 1e+200 mm outside"),
+        ("x,y,z\n0,0\n", "line 2, column 'z': expected a number, got ''"),
+    ],
+)
+def test_csv_errors_name_their_line_and_column(tube_run, tmp_path, capsys, text, fragment):
+    queries = tmp_path / "q.csv"
+    queries.write_text(text)
+    line = _error(capsys, ["locate", str(tube_run), "--csv", str(queries)])
+    assert fragment in line and "--uv" not in line
+
+
+def test_a_colon_vtp_with_non_finite_points_is_a_damaged_run_folder(tube_run, tmp_path, capsys):
+    damaged = tmp_path / "damaged"
+    shutil.copytree(tube_run, damaged)
+    reader = vtk.vtkXMLPolyDataReader()
+    reader.SetFileName(str(damaged / "colon.vtp"))
+    reader.Update()
+    surface = reader.GetOutput()
+    numpy_support.vtk_to_numpy(surface.GetPoints().GetData())[3] = np.nan
+    writer = vtk.vtkXMLPolyDataWriter()
+    writer.SetFileName(str(damaged / "colon.vtp"))
+    writer.SetInputData(surface)
+    writer.Write()
+    report = json.loads((damaged / "report.json").read_text())  # (checksum made to agree: only the points are wrong)
+    report["outputs"]["colon.vtp"].update(sha256=input_sha256(damaged / "colon.vtp"),
+                                          bytes=(damaged / "colon.vtp").stat().st_size)  # fmt: skip
+    (damaged / "report.json").write_text(json.dumps(report))
+    for argv in (["locate", str(damaged), "--uv", "0.5", "0.5"],
+                 ["export", str(damaged), "--glb", str(tmp_path / "c.glb")],
+                 ["unfold", str(damaged), "--png", str(tmp_path / "u.png")]):  # fmt: skip
+        assert "colon.vtp' is damaged: it has points that are not finite numbers" in _error(capsys, argv)
+    assert not (tmp_path / "c.glb").exists() and not (tmp_path / "u.png").exists()
