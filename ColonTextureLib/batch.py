@@ -38,11 +38,13 @@ from .parameters import Parameters, SegmentationParameters
 from .report import Report
 from .runfolder import read_complete_run
 
-__all__ = ["Case", "case_request", "local_workers", "read_cases", "run_batch", "run_case", "summarise"]
+__all__ = ["Case", "case_request", "check_summary_targets", "local_workers", "read_cases", "run_batch", "run_case",
+           "summarise"]  # fmt: skip
 
 MANIFEST_COLUMNS = ("id", "input", "mode", "rectum", "caecum", "seeds", "parameters")
 ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # a case id is a folder name under ROOT
 RESERVED_IDS = ("summary.csv", "summary.json")
+MAX_ID_LENGTH = 100  # characters: a case id names its folder, and the staging folders beside it add to it
 SCHEDULER_TIMEOUT_S = 30.0  # how long to try to reach a --scheduler before giving up
 ATTEMPTS = ".attempts"  # bookkeeping folder inside ROOT while a batch runs
 IMAGE_SUFFIXES = (".nrrd", ".nhdr", ".nii", ".nii.gz", ".mha", ".mhd", ".dcm")
@@ -92,15 +94,19 @@ def _point(text: str, where: str) -> list[float] | None:
     return point
 
 
-def read_cases(source: str | os.PathLike) -> list[Case]:
-    """Cases from a manifest CSV, or one per image file / DICOM series folder in a folder."""
+def read_cases(source: str | os.PathLike, *, root: str | os.PathLike | None = None) -> list[Case]:
+    """Cases from a manifest CSV, or one per image file / DICOM series folder in a folder (less the
+    folder that holds ``root``, the batch's output, when it lies inside)."""
     source = Path(source)
     if not source.exists():
         msg = f"'{source}' does not exist"
         raise InputError(msg)
     if source.is_dir():
         cases = []
+        output = Path(root).resolve() if root is not None else None
         for item in sorted(source.iterdir()):
+            if output is not None and (item.resolve() == output or item.resolve() in output.parents):
+                continue  # (the library of cases written by this batch)
             name = item.name.lower()
             if item.is_dir() or name.endswith(IMAGE_SUFFIXES):
                 stem = item.name.split(".")[0] if item.is_file() else item.name
@@ -133,11 +139,17 @@ def read_cases(source: str | os.PathLike) -> list[Case]:
     for number, row in enumerate(rows, start=2):
         where = f"{source.name} line {number}"
         case_id = (row.get("id") or "").strip()
+        if None in row:
+            msg = f"{where}: {len(row[None])} cell(s) more than the header's {len(rows[0]) - 1} columns"
+            raise InputError(msg)
         if not ID_PATTERN.fullmatch(case_id) or case_id in seen or case_id in RESERVED_IDS:
             msg = (
                 f"{where}: the id must be unique, start with a letter or digit and hold only letters, digits, "
-                f"'.', '_' or '-', got {case_id!r}"
+                f"'.', '_' or '-', got {case_id[:60]!r}"
             )
+            raise InputError(msg)
+        if len(case_id) > MAX_ID_LENGTH:
+            msg = f"{where}: the id is {len(case_id)} characters long; at most {MAX_ID_LENGTH} (it names a folder)"
             raise InputError(msg)
         seen.add(case_id)
         path = Path((row.get("input") or "").strip())
@@ -170,21 +182,19 @@ def read_cases(source: str | os.PathLike) -> list[Case]:
 
 
 def _boolean(value, name: str) -> bool:
-    """A manifest boolean: true/false (JSON), or the words true/false, yes/no, 1/0."""
+    """A manifest boolean, read strictly: JSON ``true`` or ``false`` (or those words as a string)."""
     if isinstance(value, bool):
         return value
-    words = {"true": True, "yes": True, "1": True, "false": False, "no": False, "0": False}
-    text = str(value).strip().lower()
+    words = {"true": True, "false": False}
+    text = value.strip().lower() if isinstance(value, str) else None
     if text not in words:
-        msg = f"{name} must be true or false, got {value!r}"
+        msg = f"{name} must be true or false, got {json.dumps(value)}"
         raise InputError(msg)
     return words[text]
 
 
 def case_request(case: Case):
     """The :class:`~ColonTextureLib.request.CaseRequest` of a manifest row (what ``colontexture run`` would get)."""
-    from .request import CaseRequest  # (heavy: the request loads VTK and SciPy)
-
     pipeline_names = {f.name for f in dataclasses.fields(Parameters)}
     segmentation_names = {f.name for f in dataclasses.fields(SegmentationParameters)}
     extra = {"position", "closed", "roi", "label"}
@@ -192,6 +202,29 @@ def case_request(case: Case):
     if unknown:
         msg = f"unknown parameter(s) {', '.join(sorted(unknown))}"
         raise InputError(msg)
+    try:
+        return _request(case, pipeline_names, segmentation_names)
+    except (InputError, TypeError, ValueError) as error:
+        _name_the_parameter(case.parameters, pipeline_names, segmentation_names)
+        raise InputError(str(error)) from None
+
+
+def _name_the_parameter(parameters: dict, pipeline_names: set, segmentation_names: set) -> None:
+    """Raise naming the first parameter that is wrong on its own (the rest at their defaults)."""
+    for name, value in parameters.items():
+        kind = Parameters if name in pipeline_names else SegmentationParameters if name in segmentation_names else None
+        if kind is None:
+            continue
+        try:
+            kind(**{name: value})
+        except (InputError, TypeError, ValueError) as error:
+            msg = f"parameter {name} = {json.dumps(value)}: {error}"
+            raise InputError(msg) from None
+
+
+def _request(case: Case, pipeline_names: set, segmentation_names: set):
+    from .request import CaseRequest  # (heavy: the request loads VTK and SciPy)
+
     return CaseRequest(
         case.input,
         mode=case.mode,
@@ -280,6 +313,36 @@ def _quality(report) -> dict:
     }
 
 
+def check_summary_targets(source: str | os.PathLike, root: str | os.PathLike) -> None:
+    """Refuse before any case runs where ``summary.csv`` or ``summary.json`` in ``root`` would replace
+    the manifest, a folder, or a file this tool did not write (a summary has its own header and keys)."""
+    source = Path(source)
+    for name in RESERVED_IDS:
+        target = Path(root) / name
+        if not (target.exists() or target.is_symlink()):
+            continue
+        if target.is_dir() or not target.is_file():
+            msg = f"'{target}' is not a file; the batch writes its summary there: move it or use another --out"
+            raise InputError(msg)
+        if source.is_file() and os.path.samefile(target, source):
+            msg = f"the manifest '{source}' is the batch's '{name}': --out must not be the manifest's folder"
+            raise InputError(msg)
+        if not _is_summary(target):
+            msg = f"'{target}' exists and was not written by 'colontexture batch'; move it or use another --out"
+            raise InputError(msg)
+
+
+def _is_summary(path: Path) -> bool:
+    try:
+        if path.suffix == ".csv":
+            with open(path, newline="", encoding="utf-8") as handle:
+                return next(csv.reader(handle), None) == list(SUMMARY_COLUMNS)
+        summary = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, csv.Error):
+        return False
+    return isinstance(summary, dict) and {"counts", "cases"} <= set(summary)
+
+
 def summarise(records: list[dict], root: Path, cluster: dict | None = None) -> tuple[Path, Path]:
     """Write ``summary.csv`` and ``summary.json`` (atomically) and return their paths."""
     records = sorted(records, key=lambda r: r["id"])
@@ -347,7 +410,8 @@ def run_batch(
         msg = "batch processing needs Dask: pip install 'colontexture[batch]'"
         raise InputError(msg) from error
 
-    cases = read_cases(source)
+    cases = read_cases(source, root=root)
+    check_summary_targets(source, root)
     root = Path(root).absolute()
     root.mkdir(parents=True, exist_ok=True)
     shutil.rmtree(root / ATTEMPTS, ignore_errors=True)  # attempts count within one run
@@ -396,13 +460,15 @@ def _cluster(cases: list[Case], workers: int | None, scheduler: str | None):
 
     cluster, threads, memory = None, None, None
     if scheduler:
+        began = time.monotonic()
         try:
             client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
         except (OSError, TimeoutError, ValueError) as error:  # (refused, unreachable, or not an address)
+            waited = time.monotonic() - began >= SCHEDULER_TIMEOUT_S
+            why = f"no answer within {SCHEDULER_TIMEOUT_S:g} s" if waited else _first_line(error)
             msg = (
-                f"cannot reach the Dask scheduler at {scheduler} (no answer within {SCHEDULER_TIMEOUT_S:g} s: "
-                f"{type(error).__name__}); check the address (tcp://HOST:PORT) and that the scheduler runs, "
-                "or leave --scheduler out to use a local cluster"
+                f"cannot reach the Dask scheduler at {scheduler} ({why}); check the address (tcp://HOST:PORT) "
+                "and that the scheduler runs, or leave --scheduler out to use a local cluster"
             )
             raise InputError(msg) from None
     else:
@@ -431,6 +497,11 @@ def _cluster(cases: list[Case], workers: int | None, scheduler: str | None):
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {text[0][:120]}" if text else type(error).__name__
 
 
 def _run_cases(client, cases: list[Case], root: Path, force: bool, threads, progress: bool) -> list[dict]:

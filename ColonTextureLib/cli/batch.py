@@ -44,7 +44,7 @@ def add_parser(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the cases; exit status 1 when some failed (each named on stderr unless ``--quiet``)."""
-    from ..batch import read_cases, run_batch  # (imported here: --help stays fast)
+    from ..batch import check_summary_targets, read_cases, run_batch  # (imported here: --help stays fast)
 
     if args.workers is not None and args.workers < 1:
         msg = "--workers must be at least 1"
@@ -55,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
     if args.out.exists() and not args.out.is_dir():
         msg = f"--out '{args.out}' exists and is not a folder"
         raise InputError(msg)
-    read_cases(args.manifest)  # a bad manifest is a bad argument: exit 2 before any cluster starts
+    read_cases(args.manifest, root=args.out)  # a bad manifest is a bad argument: exit 2 before any cluster starts
+    check_summary_targets(args.manifest, args.out)
     records = run_batch(
         args.manifest,
         args.out,

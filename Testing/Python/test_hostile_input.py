@@ -88,7 +88,8 @@ def test_manifests_are_read_strictly(tmp_path):
         read_cases(extra)
     base = {"id": "a", "input": str(mask), "mode": "mask"}
     assert case_request(Case(**base, parameters={"closed": "false"})).closed is False
-    assert case_request(Case(**base, parameters={"closed": "Yes"})).closed is True
+    with pytest.raises(InputError, match="closed must be true or false"):  # (read strictly: not yes/no)
+        case_request(Case(**base, parameters={"closed": "Yes"}))
     with pytest.raises(InputError, match="closed must be true or false"):
         case_request(Case(**base, parameters={"closed": "maybe"}))
 

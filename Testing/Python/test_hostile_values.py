@@ -13,6 +13,7 @@ import pytest
 import vtk
 from vtk.util import numpy_support
 
+from ColonTextureLib.batch import read_cases
 from ColonTextureLib.cli import main
 from ColonTextureLib.files import input_sha256
 from ColonTextureLib.synthetic import phantoms
@@ -113,3 +114,61 @@ def test_a_colon_vtp_with_non_finite_points_is_a_damaged_run_folder(tube_run, tm
                  ["unfold", str(damaged), "--png", str(tmp_path / "u.png")]):  # fmt: skip
         assert "colon.vtp' is damaged: it has points that are not finite numbers" in _error(capsys, argv)
     assert not (tmp_path / "c.glb").exists() and not (tmp_path / "u.png").exists()
+
+
+@pytest.fixture
+def manifest_folder(tmp_path):
+    mask, _ = phantoms.write_phantom(phantoms.tube_phantom(spacing=(3.0, 3.0, 3.0)), tmp_path / "tube.nrrd")
+    return tmp_path, mask
+
+
+@pytest.mark.parametrize(
+    ("row", "fragment"),
+    [
+        ("a" * 300 + ",tube.nrrd,mask,", "line 2: the id is 300 characters long; at most 100"),
+        ('a,tube.nrrd,mask,"{""closed"": ""yes""}"', 'line 2: closed must be true or false, got "yes"'),
+        ('a,tube.nrrd,mask,"{""decimation"": ""abc""}"', 'line 2: parameter decimation = "abc"'),
+        ("a,tube.nrrd,mask,,surplus", "line 2: 1 cell(s) more than the header's 4 columns"),
+    ],
+)
+def test_manifest_rows_are_read_strictly(manifest_folder, capsys, row, fragment):
+    folder, _ = manifest_folder
+    manifest = folder / "cases.csv"
+    manifest.write_text(f"id,input,mode,parameters\n{row}\n")
+    assert fragment in _error(capsys, ["batch", str(manifest), "--out", str(folder / "root")])
+    assert not (folder / "root").exists()
+
+
+def test_the_summary_never_replaces_the_manifest_a_folder_or_a_users_file(manifest_folder, capsys):
+    folder, _ = manifest_folder
+    root = folder / "root"
+    root.mkdir()
+    manifest = root / "summary.csv"
+    manifest.write_text("id,input,mode\na,../tube.nrrd,mask\n")
+    assert "is the batch's 'summary.csv'" in _error(capsys, ["batch", str(manifest), "--out", str(root)])
+    assert manifest.read_text() == "id,input,mode\na,../tube.nrrd,mask\n"
+    elsewhere = folder / "cases.csv"
+    manifest.rename(elsewhere)
+    (root / "summary.csv").mkdir()
+    assert "summary.csv' is not a file" in _error(capsys, ["batch", str(elsewhere), "--out", str(root)])
+    (root / "summary.csv").rmdir()
+    (root / "summary.json").write_text('{"mine": 1}\n')
+    assert "was not written by 'colontexture batch'" in _error(capsys, ["batch", str(elsewhere), "--out", str(root)])
+    assert (root / "summary.json").read_text() == '{"mine": 1}\n'
+    assert sorted(p.name for p in root.iterdir()) == ["summary.json"]  # no case ran
+
+
+def test_a_folder_of_inputs_skips_the_batchs_own_output_inside_it(manifest_folder):
+    folder, _ = manifest_folder
+    library = folder / "library"
+    (library / "tube").mkdir(parents=True)
+    assert [case.id for case in read_cases(folder, root=library)] == ["tube"]
+    assert [case.id for case in read_cases(folder)] == ["library", "tube"]
+
+
+def test_a_malformed_scheduler_address_is_not_called_a_timeout(manifest_folder, capsys):
+    folder, _ = manifest_folder
+    manifest = folder / "cases.csv"
+    manifest.write_text("id,input,mode\na,tube.nrrd,mask\n")
+    line = _error(capsys, ["batch", str(manifest), "--out", str(folder / "root"), "--scheduler", "tcp://no such:x"])
+    assert "cannot reach the Dask scheduler at tcp://no such:x (" in line and "within 30 s" not in line
