@@ -15,8 +15,11 @@ from vtk.util import numpy_support
 
 from ColonTextureLib.batch import read_cases
 from ColonTextureLib.cli import main
+from ColonTextureLib.errors import InputError
 from ColonTextureLib.files import input_sha256
+from ColonTextureLib.runfolder import record_outputs
 from ColonTextureLib.synthetic import phantoms
+from ColonTextureLib.targets import Output, check_outputs, written_by_this_tool
 
 
 @pytest.fixture(scope="module")
@@ -172,3 +175,18 @@ def test_a_malformed_scheduler_address_is_not_called_a_timeout(manifest_folder, 
     manifest.write_text("id,input,mode\na,tube.nrrd,mask\n")
     line = _error(capsys, ["batch", str(manifest), "--out", str(folder / "root"), "--scheduler", "tcp://no such:x"])
     assert "cannot reach the Dask scheduler at tcp://no such:x (" in line and "within 30 s" not in line
+
+
+def test_a_side_file_replaces_only_what_the_tool_wrote(tube_run, tmp_path):
+    folder = tmp_path / "run"
+    shutil.copytree(tube_run, folder)
+    texture = tmp_path / "x_mucosa.png"
+    texture.write_bytes(b"the user's own picture")
+    side = Output(texture, "the texture beside --obj", named=False)
+    with pytest.raises(InputError, match="exists and was not written by colontexture"):
+        check_outputs([side], {}, owned=written_by_this_tool(folder))
+    record_outputs(folder, {"x_mucosa.png": texture}, by="export")
+    check_outputs([side], {}, owned=written_by_this_tool(folder))  # named in the run's report, same sha256
+    texture.write_bytes(b"changed since")
+    with pytest.raises(InputError, match="exists and was not written by colontexture"):
+        check_outputs([side], {}, owned=written_by_this_tool(folder))
