@@ -155,13 +155,10 @@ def write_glb(
         msg = "markers_emissive needs markers"
         raise ValueError(msg)
     repeats = v_repeats_of(surface) if v_repeats is None else float(v_repeats)
-    arrays = _arrays(surface)
-    if normal_map is None and markers is None:
-        vertex, indices = _gltf_vertex_data(arrays, repeats)
-    else:
-        vertex, indices = _gltf_atlas_vertex_data(arrays, repeats, atlas_tangent=normal_map is not None)
-    images = [(resources_dir() / "Textures" / f"{texture}_strip{k}.png").read_bytes() for k in (1, 2)]
-    names = [f"{texture}_strip1", f"{texture}_strip2"]
+    vertex, indices = _gltf_vertex_data(_arrays(surface), repeats)
+    textures = resources_dir() / "Textures"
+    names = [texture, f"{texture}_strip1", f"{texture}_strip2"]
+    images = [(textures / f"{name}.png").read_bytes() for name in names]
     slots = {}  # texture index of the atlas textures
     if normal_map is not None:
         slots["normal_map"] = len(images)
@@ -172,7 +169,7 @@ def write_glb(
         images.append(_png_bytes(markers.image))
         names.append("markers")
     binary = _GlbBuffer()
-    texcoords = {f"TEXCOORD_{k}": binary.attribute(vertex[f"texcoord{k}"], gl.VEC2) for k in range(3 if slots else 2)}
+    texcoords = {f"TEXCOORD_{k}": binary.attribute(vertex[f"texcoord{k}"], gl.VEC2) for k in range(4)}
     attributes = gl.Attributes(
         POSITION=binary.attribute(vertex["position"], gl.VEC3, bounds=True),
         NORMAL=binary.attribute(vertex["normal"], gl.VEC3),
@@ -202,7 +199,7 @@ def write_glb(
             gl.Sampler(magFilter=gl.LINEAR, minFilter=gl.LINEAR_MIPMAP_LINEAR, wrapS=gl.REPEAT, wrapT=gl.REPEAT),
             gl.Sampler(magFilter=gl.LINEAR, minFilter=gl.LINEAR_MIPMAP_LINEAR, wrapS=gl.REPEAT, wrapT=gl.CLAMP_TO_EDGE),
         ][: 2 if slots else 1],
-        textures=[gl.Texture(source=k, sampler=0 if k < 2 else 1) for k in range(len(images))],
+        textures=[gl.Texture(source=k, sampler=0 if k < 3 else 1) for k in range(len(images))],
         materials=[_two_texture_material(repeats, slots=slots, emissive=markers_emissive)],
     )
     gltf.set_binary_blob(binary.blob())
@@ -212,37 +209,25 @@ def write_glb(
     return path
 
 
-def _texcoord0_tangents(u: np.ndarray, normals: np.ndarray, tangents: np.ndarray, bitangents: np.ndarray):
-    """``TANGENT`` along increasing ``TEXCOORD_0.s`` = U1, which runs backwards where U >= 1 (LPS), and w."""
-    tangent = tangents * np.where(u < 1.0, 1.0, -1.0)[:, None]
-    handedness = np.sign(np.sum(np.cross(normals, tangent) * bitangents, axis=1))
-    handedness[handedness == 0] = 1.0
-    return tangent, handedness
+def split_along_cut(triangles: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Split a mesh's vertices along its U = 0/2 cut, so that U runs on continuously in every triangle.
 
+    Parameters
+    ----------
+    triangles
+        ``(M, 3)`` vertex indices.
+    u
+        Per-vertex U in [0, 2).
 
-def _gltf_vertex_data(arrays: dict, repeats: float) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Per-vertex glTF attributes (metres, glTF axes) and the triangle indices."""
-    u, v = arrays["uv"][:, 0], arrays["uv"][:, 1]
-    rotation = LPS_TO_GLTF / 1e-3
-    tangent_lps, handedness = _texcoord0_tangents(u, arrays["normals"], arrays["tangents"], arrays["bitangents"])
-    vertex = {
-        "position": (arrays["points"] @ LPS_TO_GLTF.T).astype(np.float32),
-        "normal": (arrays["normals"] @ rotation.T).astype(np.float32),
-        "tangent": np.concatenate([tangent_lps @ rotation.T, handedness[:, None]], axis=1).astype(np.float32),
-        "texcoord0": np.stack([mirrored_u(u), v * repeats], axis=1).astype(np.float32),
-        "texcoord1": np.stack([rotated_u(u), v * repeats], axis=1).astype(np.float32),
-    }
-    return vertex, arrays["triangles"].astype(np.uint32).reshape(-1)
-
-
-def _gltf_atlas_vertex_data(
-    arrays: dict, repeats: float, *, atlas_tangent: bool = True
-) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """The attributes with the atlas UV set: vertices split along the U = 0/2 cut, ``TEXCOORD_2``
-    = (U / 2, V) with the seam triangles' low-U corners one more along s, ``TANGENT`` along it
-    (``atlas_tangent``: a normal map's) or along ``TEXCOORD_0.s`` as without an atlas."""
-    triangles = arrays["triangles"]
-    u = arrays["uv"][:, 0]
+    Returns
+    -------
+    source
+        Each output vertex's mesh vertex (the mesh's own first, then the copies).
+    corners
+        ``(M, 3)`` output vertex indices.
+    unwrapped_u
+        Each output vertex's U: the copies (corners of triangles across the cut) have U + 2.
+    """
     corner_u = u[triangles]
     unwrapped = corner_u[:, :1] + wrap(corner_u - corner_u[:, :1], 2.0)  # as the bake unwrapped them
     unwrapped += np.where(unwrapped.min(axis=1, keepdims=True) < 0.0, 2.0, 0.0)
@@ -250,24 +235,52 @@ def _gltf_atlas_vertex_data(
     copies, inverse = unique(triangles[shifted], return_inverse=True)
     corners = triangles.copy()
     corners[shifted] = len(u) + inverse.reshape(-1)
-    source = np.concatenate([np.arange(len(u)), copies])  # each output vertex's mesh vertex
-    s = 0.5 * u[source] + np.concatenate([np.zeros(len(u)), np.ones(len(copies))])
-    v = arrays["uv"][:, 1][source]
+    source = np.concatenate([np.arange(len(u)), copies])
+    unwrapped_u = u[source] + np.concatenate([np.zeros(len(u)), np.full(len(copies), 2.0)])
+    return source, corners, unwrapped_u
+
+
+def cut_frame(normals: np.ndarray, tangents: np.ndarray, bitangents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The one tangent convention of every export: ``T`` along increasing U (orthogonal to ``N``), and
+    ``w`` = +1 or -1 such that ``w (N x T)`` points to decreasing V (glTF's: decreasing ``t``).
+
+    Parameters
+    ----------
+    normals, tangents, bitangents
+        ``(N, 3)`` per-vertex frames of a ``colon.vtp`` (``Bitangents`` along increasing V).
+
+    Returns
+    -------
+    tangents, handedness
+        ``(N, 3)`` unit tangents and ``(N,)`` w.
+    """
+    tangent = tangents - np.sum(tangents * normals, axis=1, keepdims=True) * normals
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+    handedness = -np.sign(np.sum(np.cross(normals, tangent) * bitangents, axis=1))
+    handedness[handedness == 0] = 1.0
+    return tangent, handedness
+
+
+def _gltf_vertex_data(arrays: dict, repeats: float) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Per-vertex glTF attributes (metres, glTF axes; vertices split along the cut) and the triangle indices.
+
+    ``TEXCOORD_0 = (U, V repeats)`` with U continuous across the cut (the core material's tiled
+    texture), ``TEXCOORD_1`` and ``TEXCOORD_3`` the strips' (U1 and U2, eq. 11-12, times the same
+    repeats along t), ``TEXCOORD_2 = (U / 2, V)`` the unique atlas's.
+    """
+    source, corners, unwrapped = split_along_cut(arrays["triangles"], arrays["uv"][:, 0])
+    u, v = arrays["uv"][:, 0][source], arrays["uv"][:, 1][source]
     rotation = LPS_TO_GLTF / 1e-3
-    normals, tangents, bitangents = arrays["normals"][source], arrays["tangents"][source], arrays["bitangents"][source]
-    if atlas_tangent:
-        # glTF: bitangent = cross(normal, tangent) * w points to decreasing t (+Y, up in the image) = decreasing V
-        handedness = -np.sign(np.sum(np.cross(normals, tangents) * bitangents, axis=1))
-        handedness[handedness == 0] = 1.0
-    else:
-        tangents, handedness = _texcoord0_tangents(u[source], normals, tangents, bitangents)
+    normals = arrays["normals"][source]
+    tangents, handedness = cut_frame(normals, arrays["tangents"][source], arrays["bitangents"][source])
     vertex = {
         "position": (arrays["points"][source] @ LPS_TO_GLTF.T).astype(np.float32),
         "normal": (normals @ rotation.T).astype(np.float32),
         "tangent": np.concatenate([tangents @ rotation.T, handedness[:, None]], axis=1).astype(np.float32),
-        "texcoord0": np.stack([mirrored_u(u[source]), v * repeats], axis=1).astype(np.float32),
-        "texcoord1": np.stack([rotated_u(u[source]), v * repeats], axis=1).astype(np.float32),
-        "texcoord2": np.stack([s, v], axis=1).astype(np.float32),
+        "texcoord0": np.stack([unwrapped, v * repeats], axis=1).astype(np.float32),
+        "texcoord1": np.stack([mirrored_u(u), v * repeats], axis=1).astype(np.float32),
+        "texcoord2": np.stack([0.5 * unwrapped, v], axis=1).astype(np.float32),
+        "texcoord3": np.stack([rotated_u(u), v * repeats], axis=1).astype(np.float32),
     }
     return vertex, corners.astype(np.uint32).reshape(-1)
 
@@ -327,32 +340,39 @@ class _GlbBuffer:
 
 
 def _two_texture_material(repeats: float, *, slots: dict[str, int] | None = None, emissive: bool = False):
-    """The material: strip 1 on TEXCOORD_0 as base colour; strip 2 and the shading rule in ``extras``;
-    the atlas textures (``slots``: their texture index) on TEXCOORD_2: the normal map as ``normalTexture``,
-    the marker atlas named in ``extras`` (and the ``emissiveTexture`` when ``emissive``)."""
+    """The core material: the tiled texture on TEXCOORD_0 as base colour (what any engine shows); the
+    strip pair for the two-texture shading in ``extras``; the atlas textures (``slots``: their texture
+    index) on TEXCOORD_2: the normal map as ``normalTexture``, the marker atlas named in ``extras``
+    (and the ``emissiveTexture`` when ``emissive``)."""
     import pygltflib as gl  # (pygltflib only for glTF export)
 
     slots = slots or {}
     normal_map = "normal_map" in slots
+    srgb = "sRGB (decoded to linear light before shading, as glTF's base colour)"
     notes = {
-        "method": "colour = texture1(TEXCOORD_0) + texture2(TEXCOORD_1) (rotated U, eq. 11-12)",
-        "texture1": {"index": 0, "texCoord": 0},
-        "texture2": {"index": 1, "texCoord": 1},
+        "base_color": {"index": 0, "texCoord": 0, "colour_space": srgb,
+                       "uv": "s = U (continuous across the cut: repeat), t = V x v_repeats"},
+        "method": "two-texture: colour = linear(texture1(TEXCOORD_1)) + linear(texture2(TEXCOORD_3)), in linear "
+        "light (U1 and U2, eq. 11-12); the project's shaders decode, add and encode back to sRGB",
+        "texture1": {"index": 1, "texCoord": 1, "colour_space": srgb},
+        "texture2": {"index": 2, "texCoord": 3, "colour_space": srgb},
         "v_repeats": repeats,
         "units": "metres; +X patient left, +Y superior, +Z anterior",
-        "tangent": "along TEXCOORD_2.s (the normal map's atlas)" if normal_map else "along TEXCOORD_0.s (U1)",
-    }
+        "tangent": "xyz along increasing U (TEXCOORD_0.s and TEXCOORD_2.s); cross(NORMAL, xyz) * w points to "
+        "decreasing t of both",
+    }  # fmt: skip
     if normal_map:
         notes["normal_map"] = {
-            "index": slots["normal_map"], "texCoord": 2, "atlas": "s = U / 2 (repeat), t = V; green = glTF +Y"
+            "index": slots["normal_map"], "texCoord": 2, "colour_space": "linear (not colour: unit vectors)",
+            "atlas": "s = U / 2 (repeat), t = V; green = glTF +Y",
         }  # fmt: skip
     if "markers" in slots:
         notes["markers"] = {
-            "index": slots["markers"], "texCoord": 2,
+            "index": slots["markers"], "texCoord": 2, "colour_space": "RGB sRGB (premultiplied), A linear coverage",
             "atlas": "s = U / 2 (repeat), t = V; A = marker disc coverage, RGB = colour x A", "emissive": emissive,
         }  # fmt: skip
     return gl.Material(
-        name="colon-two-texture",
+        name="colon",
         pbrMetallicRoughness=gl.PbrMetallicRoughness(
             baseColorTexture=gl.TextureInfo(index=0, texCoord=0), metallicFactor=0.0, roughnessFactor=0.6
         ),
@@ -626,8 +646,7 @@ def write_obj(
     triangles = arrays["triangles"]
     u = arrays["uv"][:, 0][triangles]
     # unwrap each triangle's corners to within half a turn of its first corner
-    u = u[:, :1] + wrap(u - u[:, :1], 2.0)
-    s = 0.5 * u
+    s = u[:, :1] + wrap(u - u[:, :1], 2.0)  # U itself: the glb's base-colour texels (TEXCOORD_0)
     t = arrays["uv"][:, 1][triangles] * repeats
     texture_file = path.with_name(f"{path.stem}_{texture}.png")
     with atomic_file(texture_file) as temporary:

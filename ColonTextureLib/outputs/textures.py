@@ -7,7 +7,10 @@ The two-texture pair comes from one periodic tile Q: texture 1 shows Q in the st
 ``s in [1/4, 3/4]`` (``x = 2 (s - 1/4)``), texture 2 shows Q mirrored (``x = 2 (3/4 - s)``), both
 black outside it. With U1 (eq. 11) and U2 (eq. 12) each strip covers a quarter of the
 circumference and the strips meet edge to edge; a narrow feathered band where the windows sum
-to one keeps texture filtering from drawing a dark line at the joins. The paper's mirroring is
+to one keeps texture filtering from drawing a dark line at the joins. The windows weigh the tile in
+linear light (the PNGs are sRGB, and a glTF or game engine decodes them to linear light before it
+adds anything), so the decoded strips sum to the decoded tile; the project's shaders decode, add and
+encode again (``Resources/Shaders/two_texture.frag``). The paper's mirroring is
 still there: the content of the second half of the circumference is the mirror image of the
 first half (two of the four joins are mirror axes), but every mirror boundary of a texture lies
 in its black region.
@@ -30,9 +33,11 @@ __all__ = [
     "TEXTURE_NAMES",
     "checker",
     "generate",
+    "linear_to_srgb",
     "mucosa",
     "noise",
     "read_png",
+    "srgb_to_linear",
     "strip_pair",
     "strips_tile",
     "write_all",
@@ -41,6 +46,18 @@ __all__ = [
 
 SIZE = 512
 FEATHER = 0.02  # half-width (in s) of the band where the two strip windows cross-fade
+
+
+def srgb_to_linear(values: np.ndarray) -> np.ndarray:
+    """sRGB-encoded values in [0, 1] to linear light (IEC 61966-2-1)."""
+    values = np.asarray(values, dtype=float)
+    return np.where(values <= 0.04045, values / 12.92, ((values + 0.055) / 1.055) ** 2.4)
+
+
+def linear_to_srgb(values: np.ndarray) -> np.ndarray:
+    """Linear light in [0, 1] to sRGB-encoded values (IEC 61966-2-1)."""
+    values = np.clip(np.asarray(values, dtype=float), 0.0, 1.0)
+    return np.where(values <= 0.0031308, 12.92 * values, 1.055 * values ** (1.0 / 2.4) - 0.055)
 
 
 def _periodic_noise(size: int, rng: np.random.Generator, low: float, high: float) -> np.ndarray:
@@ -123,7 +140,8 @@ def strip_pair(tile: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Returns
     -------
     texture1, texture2
-        ``(H, W, 3)`` uint8: the tile in the middle strip of each (texture 2 mirrored), black edges.
+        ``(H, W, 3)`` uint8 sRGB: the tile in the middle strip of each (texture 2 mirrored), black
+        edges; the windows weigh the tile's linear light, so the two decoded strips sum to it.
     """
     width = tile.shape[1]
     s = (np.arange(width) + 0.5) / width
@@ -131,9 +149,10 @@ def strip_pair(tile: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     # tile column for each texture column (periodic), forward for texture 1 and mirrored for texture 2
     first = np.floor(np.mod(2 * (s - 0.25), 1.0) * width).astype(int) % width
     second = np.floor(np.mod(2 * (0.75 - s), 1.0) * width).astype(int) % width
-    texture1 = tile[:, first].astype(float) * window[None, :, None]
-    texture2 = tile[:, second].astype(float) * window[None, :, None]
-    return np.rint(texture1).astype(np.uint8), np.rint(texture2).astype(np.uint8)
+    light = srgb_to_linear(np.asarray(tile, dtype=float) / 255.0)
+    texture1 = linear_to_srgb(light[:, first] * window[None, :, None])
+    texture2 = linear_to_srgb(light[:, second] * window[None, :, None])
+    return np.rint(255.0 * texture1).astype(np.uint8), np.rint(255.0 * texture2).astype(np.uint8)
 
 
 def generate() -> dict[str, np.ndarray]:

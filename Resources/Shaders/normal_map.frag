@@ -4,7 +4,7 @@
 // from [-1, 1] onto [0, 1]: T, B, N are the interpolated tangent, bitangent and normal,
 // re-orthonormalised here exactly as the bake did (N; T made orthogonal to N; B to both).
 //
-// Uniforms: texture1, texture2 (the strip pair, as two_texture.frag), normalMap (the atlas,
+// Uniforms: texture1, texture2 (the strip pair, summed in linear light as two_texture.frag), normalMap (the atlas,
 //           GL_REPEAT along s; t stays inside [0, 1]).
 
 uniform sampler2D texture1;
@@ -60,6 +60,7 @@ void main()
   vec3 n = colontextureMappedNormal(normalMap, colontextureAtlasST, normalVC, colontextureTangentVC,
                                     colontextureBitangentVC);
   float lambert = abs(dot(n, normalize(-positionVC))); // headlight, as on an endoscope
-  vec3 albedo = texture(texture1, colontextureUV1).rgb + texture(texture2, colontextureUV2).rgb;
+  vec3 albedo = pow(pow(texture(texture1, colontextureUV1).rgb, vec3(2.2)) + pow(texture(texture2, colontextureUV2).rgb,
+                    vec3(2.2)), vec3(1.0 / 2.2)); // linear light (two_texture.frag has the exact sRGB curve)
   fragmentColour = vec4(albedo * (0.15 + 0.85 * lambert), 1.0);
 }

@@ -2,7 +2,8 @@
 // ColonTexture: two-texture rotated-U shading, fragment stage.
 // Samples the two strip textures (black edges, detail strip in the middle) at U1 and U2 and
 // adds them: the black regions contribute nothing, and each texture's mirror boundary falls
-// where it is black and the other texture's detail strip is showing.
+// where it is black and the other texture's detail strip is showing. The strips are sRGB whose
+// windows sum to one in linear light: decode, add, encode (what a glTF engine's sum gives).
 //
 // Uniforms: texture1 (sampled at U1), texture2 (sampled at U2), both with GL_REPEAT along t.
 
@@ -17,9 +18,21 @@ in vec3 positionVC;
 out vec4 fragmentColour;
 
 // BEGIN colontexture fragment functions
+vec3 colontextureToLinear(vec3 c)
+{
+  return mix(c / 12.92, pow((c + 0.055) / 1.055, vec3(2.4)), step(vec3(0.04045), c));
+}
+
+vec3 colontextureToSRGB(vec3 c)
+{
+  c = clamp(c, 0.0, 1.0);
+  return mix(c * 12.92, 1.055 * pow(c, vec3(1.0 / 2.4)) - 0.055, step(vec3(0.0031308), c));
+}
+
 vec3 colontextureTwoTexture(sampler2D first, sampler2D second, vec2 uv1, vec2 uv2)
 {
-  return texture(first, uv1).rgb + texture(second, uv2).rgb;
+  vec3 light = colontextureToLinear(texture(first, uv1).rgb) + colontextureToLinear(texture(second, uv2).rgb);
+  return colontextureToSRGB(light);
 }
 // END colontexture fragment functions
 

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import points_of, tcoords_of
+from scipy.spatial import cKDTree
 
 EXECUTABLE = Path(sys.executable).parent / "colontexture"
 COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
@@ -51,38 +52,88 @@ def run_folder(tmp_path_factory, tube_result):
     return folder
 
 
+def uv_gradients(positions: np.ndarray, triangles: np.ndarray, st: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per triangle, the surface's derivatives dP/ds and dP/dt of a UV set (NaN where degenerate)."""
+    e1 = positions[triangles[:, 1]] - positions[triangles[:, 0]]
+    e2 = positions[triangles[:, 2]] - positions[triangles[:, 0]]
+    d1, d2 = st[triangles[:, 1]] - st[triangles[:, 0]], st[triangles[:, 2]] - st[triangles[:, 0]]
+    determinant = d1[:, 0] * d2[:, 1] - d2[:, 0] * d1[:, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ds = (e1 * d2[:, 1:] - e2 * d1[:, 1:]) / determinant[:, None]
+        dt = (e2 * d1[:, :1] - e1 * d2[:, :1]) / determinant[:, None]
+    return ds, dt
+
+
+def tangent_convention(document: dict, blob: bytes, texcoord: str) -> tuple[float, float]:
+    """Shares of triangles whose TANGENT runs along increasing s of a UV set, and whose glTF bitangent
+    ``w (N x T)`` runs along decreasing t (glTF's convention)."""
+    primitive = document["meshes"][0]["primitives"][0]
+    attributes = primitive["attributes"]
+    positions = accessor(document, blob, attributes["POSITION"]).astype(float)
+    normals = accessor(document, blob, attributes["NORMAL"]).astype(float)
+    tangents = accessor(document, blob, attributes["TANGENT"]).astype(float)
+    st = accessor(document, blob, attributes[texcoord]).astype(float)
+    triangles = accessor(document, blob, primitive["indices"]).reshape(-1, 3).astype(int)
+    ds, dt = uv_gradients(positions, triangles, st)
+    usable = np.isfinite(ds).all(axis=1) & np.isfinite(dt).all(axis=1)
+    corner = triangles[usable, 0]
+    bitangent = np.cross(normals[corner], tangents[corner, :3]) * tangents[corner, 3:]
+    along_s = np.mean(np.sum(tangents[corner, :3] * ds[usable], axis=1) > 0)
+    against_t = np.mean(np.sum(bitangent * dt[usable], axis=1) < 0)
+    return float(along_s), float(against_t)
+
+
 def test_glb_round_trip(run_folder, tube_result):
+    """The default glb: vertices split along the cut, the tiled texture on TEXCOORD_0 as the core base
+    colour (U continuous), the strips' U1 and U2 sets, the atlas set, glTF's tangent convention."""
     import trimesh
 
     out = run_folder / "colon.glb"
     subprocess.run([str(EXECUTABLE), "export", str(run_folder), "--glb", str(out)], check=True)
     from ColonTextureLib.outputs.export import LPS_TO_GLTF
+    from ColonTextureLib.outputs.render import resources_dir
 
     points = points_of(tube_result.surface)
     u, v = tcoords_of(tube_result.surface)
     repeats = tube_result.report["texture_v_repeats"]
     scene = trimesh.load(out)
     mesh = next(iter(scene.geometry.values()))
-    assert len(mesh.vertices) == len(points) and len(mesh.faces) == tube_result.report["counts"]["triangles"]
-    assert np.allclose(mesh.vertices, points @ LPS_TO_GLTF.T, atol=1e-6)
+    assert len(mesh.faces) == tube_result.report["counts"]["triangles"] and len(mesh.vertices) > len(points)
     document, blob = read_glb(out)
     attributes = document["meshes"][0]["primitives"][0]["attributes"]
-    assert set(attributes) == {"POSITION", "NORMAL", "TANGENT", "TEXCOORD_0", "TEXCOORD_1"}
-    t0 = accessor(document, blob, attributes["TEXCOORD_0"])
-    t1 = accessor(document, blob, attributes["TEXCOORD_1"])
-    assert np.allclose(t0[:, 0], np.where(u < 1, u, 2 - u), atol=1e-6)  # eq. 11
-    assert np.allclose(t1[:, 0], np.where(u <= 0.5, u + 0.5, np.where(u < 1.5, 1.5 - u, u - 1.5)), atol=1e-6)
-    assert np.allclose(t0[:, 1], v * repeats, atol=1e-4) and np.allclose(t1[:, 1], t0[:, 1])
+    assert set(attributes) == {"POSITION", "NORMAL", "TANGENT", *(f"TEXCOORD_{k}" for k in range(4))}
+    positions = accessor(document, blob, attributes["POSITION"]).astype(float)
+    source = cKDTree(points @ LPS_TO_GLTF.T).query(positions)[1]  # each glb vertex's colon.vtp vertex
+    assert np.allclose(positions, points[source] @ LPS_TO_GLTF.T, atol=1e-6)
+    assert np.array_equal(source[: len(points)], np.arange(len(points)))  # the copies come after
+    t0, t1, t2, t3 = (accessor(document, blob, attributes[f"TEXCOORD_{k}"]).astype(float) for k in range(4))
+    us, vs = u[source], v[source]
+    assert np.allclose(np.mod(t0[:, 0], 2.0), us, atol=1e-5) and np.allclose(t0[:, 1], vs * repeats, atol=1e-4)
+    assert np.allclose(t1[:, 0], np.where(us < 1, us, 2 - us), atol=1e-6)  # eq. 11
+    assert np.allclose(t3[:, 0], np.where(us <= 0.5, us + 0.5, np.where(us < 1.5, 1.5 - us, us - 1.5)), atol=1e-6)
+    assert np.allclose(t1[:, 1], t0[:, 1]) and np.allclose(t3[:, 1], t0[:, 1])
+    assert np.allclose(t2, np.column_stack([0.5 * t0[:, 0], vs]), atol=1e-6)
+    indices = accessor(document, blob, document["meshes"][0]["primitives"][0]["indices"]).reshape(-1, 3)
+    assert np.array_equal(indices, mesh.faces)
+    body = np.all((vs[indices] > 0.05) & (vs[indices] < 0.95), axis=1)  # off the end caps (U circles the pole)
+    assert np.ptp(t0[indices[body], 0], axis=1).max() < 0.2  # no triangle jumps by a turn: no cut line
     normals = accessor(document, blob, attributes["NORMAL"])
     tangents = accessor(document, blob, attributes["TANGENT"])
     assert np.allclose(np.linalg.norm(normals, axis=1), 1, atol=1e-4)
     assert np.allclose(np.abs(tangents[:, 3]), 1)
     assert np.abs(np.sum(tangents[:, :3] * normals, axis=1)).max() < 1e-3
-    indices = accessor(document, blob, document["meshes"][0]["primitives"][0]["indices"]).reshape(-1, 3)
-    assert np.array_equal(indices, mesh.faces)
-    assert len(document["images"]) == 2 and document["images"][0]["mimeType"] == "image/png"
-    extras = document["materials"][0]["extras"]["colontexture"]
-    assert extras["texture2"] == {"index": 1, "texCoord": 1}
+    along_s, against_t = tangent_convention(document, blob, "TEXCOORD_0")
+    assert along_s > 0.97 and against_t > 0.97, (along_s, against_t)
+    material = document["materials"][0]
+    assert material["pbrMetallicRoughness"]["baseColorTexture"] == {"index": 0, "texCoord": 0}
+    view = document["bufferViews"][document["images"][document["textures"][0]["source"]]["bufferView"]]
+    embedded = blob[view.get("byteOffset", 0) : view.get("byteOffset", 0) + view["byteLength"]]
+    assert embedded == (resources_dir() / "Textures" / "mucosa.png").read_bytes()  # the tiled texture itself
+    sampler = document["samplers"][document["textures"][0]["sampler"]]
+    assert sampler["wrapS"] == sampler["wrapT"] == 10497  # REPEAT
+    extras = material["extras"]["colontexture"]
+    assert extras["texture1"]["texCoord"] == 1 and extras["texture2"]["texCoord"] == 3
+    assert all("sRGB" in extras[key]["colour_space"] for key in ("base_color", "texture1", "texture2"))
 
 
 def test_obj_export(run_folder, tube_result):
@@ -98,8 +149,21 @@ def test_obj_export(run_folder, tube_result):
     uv = mesh.visual.uv[mesh.faces]
     repeats = tube_result.report["texture_v_repeats"]
     body = np.all((uv[..., 1] > 0.05 * repeats) & (uv[..., 1] < 0.95 * repeats), axis=1)
-    assert np.max(np.ptp(uv[body][..., 0], axis=1)) < 0.1
-    assert np.min(uv[body][..., 0]) < 0.01 and np.max(uv[body][..., 0]) > 0.99  # the seam is crossed, unwrapped
+    assert np.max(np.ptp(uv[body][..., 0], axis=1)) < 0.2
+    assert np.min(uv[body][..., 0]) < 0.02 and np.max(uv[body][..., 0]) > 1.98  # the seam is crossed, unwrapped
+    # the texels have the glb's aspect: its base colour's (TEXCOORD_0) wall per unit s and t, face by face
+    glb = run_folder / "aspect.glb"
+    subprocess.run([str(EXECUTABLE), "export", str(run_folder), "--glb", str(glb)], check=True)
+    document, blob = read_glb(glb)
+    primitive = document["meshes"][0]["primitives"][0]
+    st = accessor(document, blob, primitive["attributes"]["TEXCOORD_0"]).astype(float)
+    positions = accessor(document, blob, primitive["attributes"]["POSITION"]).astype(float) * 1e3
+    ds, dt = uv_gradients(positions, accessor(document, blob, primitive["indices"]).reshape(-1, 3).astype(int), st)
+    corner_uv = mesh.visual.uv.reshape(-1, 2) if len(mesh.visual.uv) == 3 * len(mesh.faces) else mesh.visual.uv
+    obj_ds, obj_dt = uv_gradients(np.asarray(mesh.vertices), np.asarray(mesh.faces), np.asarray(corner_uv))
+    glb_aspect = np.linalg.norm(ds, axis=1) / np.linalg.norm(dt, axis=1)
+    obj_aspect = np.linalg.norm(obj_ds, axis=1) / np.linalg.norm(obj_dt, axis=1)
+    assert np.nanmedian(obj_aspect) == pytest.approx(np.nanmedian(glb_aspect), rel=0.01)
 
 
 def test_tangents_run_along_increasing_u_and_v(tube_result):

@@ -388,7 +388,7 @@ def test_exports_without_markers_are_unchanged(tube, tmp_path):
     out = tmp_path / "plain.glb"
     assert colontexture("export", tube.folder, "--glb", out).returncode == 0
     document, _ = read_glb(out)
-    assert "TEXCOORD_2" not in document["meshes"][0]["primitives"][0]["attributes"]
+    assert "emissiveTexture" not in document["materials"][0] and len(document["textures"]) == 3
     assert len(document["nodes"]) == 1 and "extras" not in document["scenes"][0]
     assert not (tmp_path / "plain_markers.png").exists()
 
