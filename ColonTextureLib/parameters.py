@@ -31,7 +31,7 @@ __all__ = [
 ]
 
 DEFAULT_TEXEL_MM = 0.25  # the normal map's mm of wall per texel (half a 0.5 mm voxel: no detail of the mask is lost)
-DEFAULT_MAX_SIZE = 8192  # the normal map's texels along its longer side (what most GPUs take as one texture)
+DEFAULT_MAX_SIZE = 4096  # the normal map's texels along its longer side (what mobile and web GPUs take)
 RAY_MM = 4.0  # the bake's rays reach this far either side of the mesh: the decimated wall cuts bumps up to 3 mm high
 PIXEL_MM = 0.5  # the unfolded image's default pixel: mm of wall at the mean circumference
 DEPTH_MM = 3.0  # the default depth into the wall over which the unfolded image projects the CT

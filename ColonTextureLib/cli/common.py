@@ -39,14 +39,16 @@ def add_bake_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--texel-mm",
         type=float,
-        default=DEFAULT_TEXEL_MM,
-        help=f"normal map: mm of wall per texel ({DEFAULT_TEXEL_MM})",
+        default=None,
+        help=f"normal map: mm of wall per texel (default {DEFAULT_TEXEL_MM}, or the coarser texel at which the map "
+        "fits --max-size; the texel used is in report.json)",
     )
     parser.add_argument(
         "--max-size",
         type=int,
         default=DEFAULT_MAX_SIZE,
-        help=f"normal map: largest side in texels, a larger map is refused ({DEFAULT_MAX_SIZE})",
+        help=f"normal map: largest side in texels ({DEFAULT_MAX_SIZE}, what mobile and web GPUs take; raise it to "
+        "allow more); with --texel-mm a larger map is refused",
     )
     parser.add_argument(
         "--ray-mm", type=float, default=RAY_MM, help=f"normal map: ray reach either side of the mesh, mm ({RAY_MM})"

@@ -62,13 +62,12 @@ from vtk.util import numpy_support
 
 from ..arrays import unique, wrap
 from ..errors import InputError
-from ..fielddata import CENTRELINE_LENGTH_MM, MEAN_RADIUS_MM, field_value
 from ..io import atomic_file
 from ..markers import MARKER_RADIUS_MM, Marker, place_markers
 from ..stages.tcoords import mirrored_u, rotated_u, tangent_frames
 from ..unfold import uv_to_lps, wall_chart
 from . import DEFAULT_MAX_SIZE, DEFAULT_TEXEL_MM
-from .normal_map import atlas_size, encode
+from .normal_map import atlas_size, encode, fitted_texel_mm
 from .render import resources_dir, v_repeats_of
 from .textures import write_png
 
@@ -440,10 +439,7 @@ def marker_atlas_size(
     tuple of int
         ``(width, height)``.
     """
-    length, radius = field_value(surface, CENTRELINE_LENGTH_MM), field_value(surface, MEAN_RADIUS_MM)
-    longest = max(2.0 * np.pi * (radius or 0.0), length or 0.0)
-    fits = np.ceil(1e4 * longest / max_size) / 1e4  # (atlas_size refuses a mesh without that field data)
-    return atlas_size(surface, max(float(texel_mm), fits), max_size)
+    return atlas_size(surface, fitted_texel_mm(surface, max_size, texel_mm), max_size)
 
 
 def paint_markers(

@@ -75,6 +75,7 @@ __all__ = [
     "bake_normal_map",
     "decode",
     "encode",
+    "fitted_texel_mm",
     "mesh_frames",
     "rasterise_atlas",
     "sample_normal_map",
@@ -103,19 +104,19 @@ class BakeOptions:
     Attributes
     ----------
     texel_mm
-        Wall per texel (mm).
+        Wall per texel (mm); None: the default, or the coarser texel that fits ``max_size``.
     max_size
         Largest atlas side (texels).
     ray_mm
         Ray reach either side of the mesh (mm).
     """
 
-    texel_mm: float = DEFAULT_TEXEL_MM
+    texel_mm: float | None = None
     max_size: int = DEFAULT_MAX_SIZE
     ray_mm: float = RAY_MM
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.texel_mm) and self.texel_mm > 0):
+        if self.texel_mm is not None and not (np.isfinite(self.texel_mm) and self.texel_mm > 0):
             msg = f"--texel-mm must be a positive number of millimetres, got {self.texel_mm}"
             raise InputError(msg)
         if int(self.max_size) != self.max_size or not 16 <= self.max_size <= 65536:
@@ -162,8 +163,10 @@ class NormalMap:
         return int(self.normals.shape[0])
 
 
-def atlas_size(surface: vtk.vtkPolyData, texel_mm: float, max_size: int = DEFAULT_MAX_SIZE) -> tuple[int, int]:
+def atlas_size(surface: vtk.vtkPolyData, texel_mm: float | None, max_size: int = DEFAULT_MAX_SIZE) -> tuple[int, int]:
     """``(width, height)`` of the unique atlas of a ``colon.vtp`` mesh at ``texel_mm``.
+
+    ``texel_mm`` None: :func:`fitted_texel_mm` (the default texel, or the coarser one that fits).
 
     Raises
     ------
@@ -180,15 +183,15 @@ def atlas_size(surface: vtk.vtkPolyData, texel_mm: float, max_size: int = DEFAUL
     >>> _ = add_point_array(mesh, "MeanRadiusMM", [10.0], dtype=float, field=True)
     >>> atlas_size(mesh, 0.5)
     (126, 200)
+    >>> atlas_size(mesh, None, max_size=64)
+    (41, 64)
     """
+    if texel_mm is None:
+        texel_mm = fitted_texel_mm(surface, max_size)
     if not (np.isfinite(texel_mm) and texel_mm > 0):
         msg = f"--texel-mm must be a positive number of millimetres, got {texel_mm}"
         raise InputError(msg)
-    length, radius = field_value(surface, CENTRELINE_LENGTH_MM), field_value(surface, MEAN_RADIUS_MM)
-    if length is None or radius is None:
-        msg = "the mesh has no CentrelineLengthMM / MeanRadiusMM field data (a colon.vtp written by 'colontexture run')"
-        raise InputError(msg)
-    circumference = 2.0 * np.pi * radius
+    circumference, length = _atlas_extent(surface)
     width = max(8, int(np.ceil(circumference / texel_mm)))
     height = max(8, int(np.ceil(length / texel_mm)))
     if max(width, height) > max_size:
@@ -199,6 +202,38 @@ def atlas_size(surface: vtk.vtkPolyData, texel_mm: float, max_size: int = DEFAUL
         )
         raise InputError(msg)
     return width, height
+
+
+def _atlas_extent(surface: vtk.vtkPolyData) -> tuple[float, float]:
+    """(mean circumference, centreline length) of a ``colon.vtp`` mesh (mm), from its field data."""
+    length, radius = field_value(surface, CENTRELINE_LENGTH_MM), field_value(surface, MEAN_RADIUS_MM)
+    if length is None or radius is None:
+        msg = "the mesh has no CentrelineLengthMM / MeanRadiusMM field data (a colon.vtp written by 'colontexture run')"
+        raise InputError(msg)
+    return 2.0 * np.pi * radius, length
+
+
+def fitted_texel_mm(
+    surface: vtk.vtkPolyData, max_size: int = DEFAULT_MAX_SIZE, texel_mm: float = DEFAULT_TEXEL_MM
+) -> float:
+    """``texel_mm``, or the coarser texel (to 0.1 micrometre) at which the atlas fits ``max_size`` texels a side.
+
+    Parameters
+    ----------
+    surface
+        A ``colon.vtp`` mesh (``CentrelineLengthMM``, ``MeanRadiusMM``).
+    max_size
+        Largest atlas side (texels).
+    texel_mm
+        The finest texel wanted (mm).
+
+    Returns
+    -------
+    float
+        Wall per texel (mm).
+    """
+    fits = np.ceil(1e4 * max(_atlas_extent(surface)) / max_size) / 1e4
+    return float(max(float(texel_mm), fits))
 
 
 def _mesh_arrays(surface: vtk.vtkPolyData) -> dict[str, np.ndarray]:
@@ -454,7 +489,7 @@ def bake_normal_map(
     lumen: np.ndarray,
     geometry: ImageGeometry,
     *,
-    texel_mm: float = DEFAULT_TEXEL_MM,
+    texel_mm: float | None = None,
     max_size: int = DEFAULT_MAX_SIZE,
     ray_mm: float = RAY_MM,
     source_smoothing_mm: float | None = None,
@@ -473,9 +508,11 @@ def bake_normal_map(
     geometry
         Grid of ``lumen`` (LPS mm).
     texel_mm
-        Wall per texel (mm) at the mean circumference and along the centreline.
+        Wall per texel (mm) at the mean circumference and along the centreline; None: the default
+        texel, or the coarser one at which the atlas fits ``max_size`` (:func:`fitted_texel_mm`).
     max_size
-        Largest atlas side in texels; a larger atlas is refused with the texel size that fits.
+        Largest atlas side in texels; a larger atlas at a given ``texel_mm`` is refused with the
+        texel size that fits.
     ray_mm
         How far rays reach either side of the mesh (mm).
     source_smoothing_mm
@@ -505,6 +542,8 @@ def bake_normal_map(
     if not (np.isfinite(ray_mm) and ray_mm > 0):
         msg = f"the ray distance must be a positive number of millimetres, got {ray_mm}"
         raise InputError(msg)
+    if texel_mm is None:
+        texel_mm = fitted_texel_mm(surface, max_size)
     width, height = atlas_size(surface, texel_mm, max_size)
     arrays = _mesh_arrays(surface)
     closed = _is_closed(arrays["triangles"], arrays["uv"][:, 1])

@@ -169,9 +169,31 @@ def test_atlas_layout_and_the_png_round_trip(engine_tube, tmp_path):
 def test_an_atlas_over_max_size_is_refused_with_the_texel_size_that_fits(engine_tube):
     result, _ = engine_tube
     with pytest.raises(nm.InputError, match=r"--max-size 64; use --texel-mm (\d+\.\d+)") as refused:
-        nm.bake_normal_map(result.surface, result.lumen, result.lumen_geometry, max_size=64)
+        nm.bake_normal_map(result.surface, result.lumen, result.lumen_geometry, texel_mm=0.25, max_size=64)
     fits = float(refused.value.args[0].split("--texel-mm ")[1].split()[0])
     assert max(nm.atlas_size(result.surface, fits, 64)) <= 64
+
+
+def test_the_default_texel_is_coarsened_to_fit_max_size():
+    """No texel asked for: the default, or the finest texel at which the atlas fits (glTF engines on
+    mobile and web GPUs take 4096 texels a side)."""
+    import vtk
+
+    from ColonTextureLib.arrays import add_point_array
+
+    mesh = vtk.vtkPolyData()
+    add_point_array(mesh, "CentrelineLengthMM", [1262.0], dtype=float, field=True)  # as long as a real colon
+    add_point_array(mesh, "MeanRadiusMM", [12.9], dtype=float, field=True)
+    assert nm.DEFAULT_MAX_SIZE == 4096
+    texel = nm.fitted_texel_mm(mesh)
+    width, height = nm.atlas_size(mesh, None)
+    assert texel > nm.DEFAULT_TEXEL_MM and 4000 < max(width, height) <= 4096
+    assert width == np.ceil(2 * np.pi * 12.9 / texel)
+    assert max(nm.atlas_size(mesh, texel - 1e-4, 8192)) > 4096  # the finest that fits
+    short = vtk.vtkPolyData()
+    add_point_array(short, "CentrelineLengthMM", [100.0], dtype=float, field=True)
+    add_point_array(short, "MeanRadiusMM", [10.0], dtype=float, field=True)
+    assert nm.fitted_texel_mm(short) == nm.DEFAULT_TEXEL_MM
 
 
 # --- the command line: run --bake-normal-map, bake DIR, render and export --normal-map ---------------------
@@ -231,7 +253,7 @@ def test_bake_refusals_write_nothing(baked_run, tmp_path):
     report = (copy / "report.json").read_bytes()
     png = (copy / "normal_map.png").read_bytes()
     for arguments, wording in (
-        (["--max-size", "64"], "--texel-mm"),
+        (["--max-size", "64", "--texel-mm", "0.25"], "--texel-mm"),
         (["--texel-mm", "0"], "--texel-mm"),
         (["--ray-mm", "-1"], "--ray-mm"),
     ):
