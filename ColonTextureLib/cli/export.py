@@ -1,5 +1,5 @@
-"""``colontexture export``: simulator files (glTF binary, OBJ) from a run's colon.vtp, with its normal map
-and markers."""
+"""``colontexture export``: simulator and viewer files (glTF binary, OBJ, VTK's .vtp) from a run's colon.vtp,
+with its normal map and markers."""
 
 from __future__ import annotations
 
@@ -19,16 +19,24 @@ COMMANDS = ("export",)
 
 def add_parser(subparsers) -> None:
     """The ``export`` command's options: the files, the texture, the normal map and the markers."""
-    export = subparsers.add_parser("export", help="write simulator files (glTF binary, OBJ) from a run's colon.vtp")
+    export = subparsers.add_parser(
+        "export", help="write simulator and viewer files (glTF binary, OBJ, VTK .vtp) from a run's colon.vtp"
+    )
     export.add_argument("dir", type=path, help=RUN_FOLDER_HELP)
     export.add_argument("--glb", type=path, metavar="FILE", help="glTF 2.0 binary with both texture-coordinate sets")
     export.add_argument("--obj", type=path, metavar="FILE", help="OBJ + MTL with one UV set (repeating texture)")
+    export.add_argument(
+        "--vtp", type=path, metavar="FILE",
+        help="VTK polydata for pyvista, ParaView and Slicer: split along the cut, with the tiled texture's TCoords "
+        "(the texture written beside it), NormalMapTCoords and Tangents for VTK's own normal mapping (see README)",
+    )  # fmt: skip
     export.add_argument("--texture", default="mucosa", choices=USER_TEXTURES)
     export.add_argument("--repeats", type=float, default=None, help="texture repeats along V (default: from the mesh)")
     export.add_argument(
         "--normal-map",
         action="store_true",
-        help="glTF: add the run's DIR/normal_map.png as normalTexture on its own UV set (TEXCOORD_2; see README)",
+        help="glTF: add the run's DIR/normal_map.png as normalTexture on its own UV set (TEXCOORD_2; see README); "
+        "VTP: write <name>_normal_map.png beside it, the map VTK's normal mapping decodes",
     )
     export.add_argument(
         "--markers", type=path, metavar="FILE",
@@ -47,12 +55,14 @@ def add_parser(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Write the files asked for, and name them in the run's report."""
-    from ..outputs.export import write_obj  # (heavy: VTK)
+    from ..outputs.export import write_obj, write_vtp  # (heavy: VTK)
     from ..runfolder import RunFolder, check_output_file  # (imported here: --help stays fast)
 
     _check_arguments(args)
     atlas_png = args.glb.with_name(f"{args.glb.stem}_markers.png") if args.markers is not None else None
-    for flag, target in (("--glb", args.glb), ("--obj", args.obj), ("--markers (its atlas)", atlas_png)):
+    vtp_files = _vtp_files(args)
+    targets = [("--glb", args.glb), ("--obj", args.obj), ("--markers (its atlas)", atlas_png)]
+    for flag, target in targets + [("--vtp", file) for file in vtp_files]:
         if target is not None:
             check_output_file(target, flag)
     markers = _read_export_markers(args.markers) if args.markers is not None else None
@@ -68,20 +78,27 @@ def run(args: argparse.Namespace) -> int:
         args.obj.parent.mkdir(parents=True, exist_ok=True)
         for file in write_obj(surface, args.obj, texture=args.texture, v_repeats=args.repeats):
             written[str(file)] = file
+    if args.vtp is not None:
+        args.vtp.parent.mkdir(parents=True, exist_ok=True)
+        files = write_vtp(surface, args.vtp, texture=args.texture, v_repeats=args.repeats, normal_map=normals)
+        written.update({str(file): file for file in files})
     record_later_outputs(args.dir, written, by="export")
     return 0
 
 
 def _check_arguments(args: argparse.Namespace) -> None:
     """Refuse options that contradict each other, or are out of range, before anything is read."""
-    if args.glb is None and args.obj is None:
-        msg = "say what to write: --glb FILE and/or --obj FILE"
+    if args.glb is None and args.obj is None and args.vtp is None:
+        msg = "say what to write: --glb FILE, --obj FILE and/or --vtp FILE"
+        raise InputError(msg)
+    if args.vtp is not None and args.vtp.suffix.lower() != ".vtp":
+        msg = f"--vtp writes VTK XML polydata: give a FILE ending in .vtp, got '{args.vtp}'"
         raise InputError(msg)
     if args.repeats is not None and not (np.isfinite(args.repeats) and args.repeats > 0):
         msg = f"--repeats must be a positive finite number, got {args.repeats}"
         raise InputError(msg)
-    if args.normal_map and args.glb is None:
-        msg = "--normal-map goes into the glTF (--glb FILE); OBJ has one UV set and gets no normal map"
+    if args.normal_map and args.glb is None and args.vtp is None:
+        msg = "--normal-map goes with the glTF (--glb FILE) or the VTP (--vtp FILE); OBJ has one UV set and gets none"
         raise InputError(msg)
     if args.markers is None and (args.markers_emissive or args.marker_radius_mm != MARKER_RADIUS_MM):
         msg = "--markers-emissive and --marker-radius-mm are for the markers; give --markers FILE"
@@ -92,6 +109,14 @@ def _check_arguments(args: argparse.Namespace) -> None:
     if not (np.isfinite(args.marker_radius_mm) and 0.0 < args.marker_radius_mm <= 100.0):
         msg = f"--marker-radius-mm must be in (0, 100] mm, got {args.marker_radius_mm}"
         raise InputError(msg)
+
+
+def _vtp_files(args: argparse.Namespace) -> list[Path]:
+    """What ``--vtp`` writes: the mesh, its texture and, with ``--normal-map``, the map beside it."""
+    if args.vtp is None:
+        return []
+    files = [args.vtp, args.vtp.with_name(f"{args.vtp.stem}_{args.texture}.png")]
+    return files + ([args.vtp.with_name(f"{args.vtp.stem}_normal_map.png")] if args.normal_map else [])
 
 
 def _read_export_markers(file: Path):

@@ -60,9 +60,9 @@ from scipy import ndimage
 from scipy.spatial.transform import Rotation
 from vtk.util import numpy_support
 
-from ..arrays import unique, wrap
+from ..arrays import add_point_array, unique, wrap
 from ..errors import InputError
-from ..io import atomic_file
+from ..io import atomic_file, write_polydata
 from ..markers import MARKER_RADIUS_MM, Marker, place_markers
 from ..stages.tcoords import mirrored_u, rotated_u, tangent_frames
 from ..unfold import uv_to_lps, wall_chart
@@ -76,13 +76,16 @@ __all__ = [
     "MARKER_ATLAS_COLOUR",
     "MARKER_RADIUS_MM",
     "MarkerAtlas",
+    "cut_frame",
     "describe",
     "marker_atlas_size",
     "marker_records",
     "paint_markers",
+    "split_along_cut",
     "write_glb",
     "write_marker_atlas",
     "write_obj",
+    "write_vtp",
 ]
 
 # glTF axes (x, y, z) = (patient left, superior, anterior) in metres
@@ -673,6 +676,78 @@ def write_obj(
         faces = np.stack([vertices, corners, vertices], axis=2).reshape(len(triangles), 9)
         np.savetxt(handle, faces, fmt="f %d/%d/%d %d/%d/%d %d/%d/%d")
     return [path, mtl, texture_file]
+
+
+def write_vtp(
+    surface: vtk.vtkPolyData,
+    path: str | Path,
+    *,
+    texture: str = "mucosa",
+    v_repeats: float | None = None,
+    normal_map: np.ndarray | None = None,
+) -> list[Path]:
+    """Write the colon for VTK-based viewers (pyvista, ParaView, 3D Slicer): ``path`` (.vtp), the tiled
+    texture beside it and, with ``normal_map``, the normal map VTK's own normal mapping decodes.
+
+    The vertices are split along the U = 0/2 cut (as the glb's). Point data: ``Normals`` (active,
+    into the lumen), ``TextureCoordinates`` (active: ``(U, V x repeats)`` with U continuous across
+    the cut, for the tiled texture with repeat on: the glb's base-colour texels), ``NormalMapTCoords``
+    (``(U / 2, 1 - V)``: the normal map's, VTK's rows running bottom up), ``Tangents`` (active: along
+    increasing U, orthogonal to the normal; VTK's shader takes ``N x T`` as the bitangent, which
+    points to decreasing V), ``U`` and ``V``. The normal map written is the glb's image (green along
+    ``N x T``), 8 bit. The mesh's field data (``VRepeats``, ...) is kept.
+
+    Parameters
+    ----------
+    surface
+        A ``colon.vtp`` mesh.
+    path
+        Output ``.vtp`` file; the texture goes to ``<stem>_<texture>.png``, the normal map to
+        ``<stem>_normal_map.png``.
+    texture
+        Tiled texture: ``mucosa``, ``checker`` or ``strips``.
+    v_repeats
+        Texture repeats along V (default: the mesh's ``VRepeats``).
+    normal_map
+        A baked ``(height, width, 3)`` normal map (``normal_map.png`` decoded).
+
+    Returns
+    -------
+    list of Path
+        The files written.
+    """
+    path = Path(path)
+    repeats = v_repeats_of(surface) if v_repeats is None else float(v_repeats)
+    arrays = _arrays(surface)
+    source, corners, unwrapped = split_along_cut(arrays["triangles"], arrays["uv"][:, 0])
+    v = arrays["uv"][:, 1][source]
+    normals = arrays["normals"][source]
+    tangents, _ = cut_frame(normals, arrays["tangents"][source], arrays["bitangents"][source])
+    mesh = vtk.vtkPolyData()
+    points = vtk.vtkPoints()
+    points.SetData(numpy_support.numpy_to_vtk(arrays["points"][source].astype(np.float32), deep=True))
+    mesh.SetPoints(points)
+    cells = vtk.vtkCellArray()
+    cells.SetData(3, numpy_support.numpy_to_vtk(corners.astype(np.int64).reshape(-1), deep=True))
+    mesh.SetPolys(cells)
+    data = mesh.GetPointData()
+    data.SetNormals(add_point_array(mesh, "Normals", normals, dtype=np.float32))
+    data.SetTCoords(add_point_array(mesh, "TextureCoordinates", np.column_stack([unwrapped, v * repeats])))
+    add_point_array(mesh, "NormalMapTCoords", np.column_stack([0.5 * unwrapped, 1.0 - v]), dtype=np.float32)
+    data.SetTangents(add_point_array(mesh, "Tangents", tangents, dtype=np.float32))
+    add_point_array(mesh, "U", arrays["uv"][:, 0][source], dtype=np.float32)
+    add_point_array(mesh, "V", v, dtype=np.float32)
+    mesh.GetFieldData().ShallowCopy(surface.GetFieldData())
+    texture_file = path.with_name(f"{path.stem}_{texture}.png")
+    written = [write_polydata(mesh, path), texture_file]
+    with atomic_file(texture_file) as temporary:
+        shutil.copyfile(resources_dir() / "Textures" / f"{texture}.png", temporary)
+    if normal_map is not None:
+        normal_file = path.with_name(f"{path.stem}_normal_map.png")
+        with atomic_file(normal_file) as temporary:
+            Path(temporary).write_bytes(_gltf_normal_image(normal_map))
+        written.append(normal_file)
+    return written
 
 
 def describe(path: str | Path) -> dict:

@@ -294,3 +294,44 @@ def test_tangent_frames_are_unit_even_without_usable_triangles():
     assert np.allclose(np.linalg.norm(bitangents, axis=1), 1.0)
     assert np.allclose(np.sum(tangents * normals, axis=1), 0.0)
     assert np.allclose(np.sum(bitangents * tangents, axis=1), 0.0)
+
+
+def test_vtp_export_for_vtk_viewers(run_folder, tube_result, tmp_path):
+    """``export --vtp``: split along the cut, active TCoords the tiled texture shows seam-free with
+    repeat on (the glb's base-colour texels), the normal map's coordinates, and a tangent frame whose
+    N x T (VTK's bitangent) points to decreasing V; colon.vtp itself is left as it is."""
+    from vtk.util import numpy_support
+
+    from ColonTextureLib.io import read_polydata
+
+    before = (run_folder / "colon.vtp").read_bytes()
+    out = tmp_path / "viewer.vtp"
+    subprocess.run([str(EXECUTABLE), "export", str(run_folder), "--vtp", str(out)], check=True)
+    assert (tmp_path / "viewer_mucosa.png").is_file() and (run_folder / "colon.vtp").read_bytes() == before
+    mesh = read_polydata(out)
+    data = mesh.GetPointData()
+    st = numpy_support.vtk_to_numpy(data.GetTCoords()).astype(float)
+    atlas = numpy_support.vtk_to_numpy(data.GetArray("NormalMapTCoords")).astype(float)
+    normals = numpy_support.vtk_to_numpy(data.GetNormals()).astype(float)
+    tangents = numpy_support.vtk_to_numpy(data.GetTangents()).astype(float)
+    points = numpy_support.vtk_to_numpy(mesh.GetPoints().GetData()).astype(float)
+    triangles = numpy_support.vtk_to_numpy(mesh.GetPolys().GetConnectivityArray()).reshape(-1, 3)
+    u, v = tcoords_of(tube_result.surface)
+    source = cKDTree(points_of(tube_result.surface)).query(points)[1]
+    repeats = tube_result.report["texture_v_repeats"]
+    assert len(points) > len(u) and len(triangles) == tube_result.report["counts"]["triangles"]
+    assert np.allclose(np.mod(st[:, 0], 2.0), u[source], atol=1e-5) and np.allclose(st[:, 1], v[source] * repeats)
+    assert np.allclose(atlas, np.column_stack([0.5 * st[:, 0], 1.0 - v[source]]), atol=1e-5)
+    body = np.all((v[source][triangles] > 0.05) & (v[source][triangles] < 0.95), axis=1)
+    assert np.ptp(st[triangles[body], 0], axis=1).max() < 0.2  # no triangle jumps by a turn
+    ds, dt = uv_gradients(points, triangles, st)
+    usable = np.isfinite(ds).all(axis=1) & body
+    corner = triangles[usable, 0]
+    bitangent = np.cross(normals[corner], tangents[corner])  # VTK's shader's
+    assert np.mean(np.sum(tangents[corner] * ds[usable], axis=1) > 0) > 0.97
+    assert np.mean(np.sum(bitangent * dt[usable], axis=1) < 0) > 0.97
+    assert np.abs(np.sum(tangents * normals, axis=1)).max() < 1e-4
+    result = subprocess.run(
+        [str(EXECUTABLE), "export", str(run_folder), "--vtp", str(tmp_path / "x.obj")], capture_output=True, text=True
+    )
+    assert result.returncode == 2 and result.stderr.startswith("error:") and not (tmp_path / "x.obj").exists()

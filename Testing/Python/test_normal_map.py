@@ -551,3 +551,120 @@ def test_real_colon_bake_hits_the_full_resolution_surface(real_colon_result, tmp
     assert record["hit_fraction"] >= 0.99
     assert report["issues"]["numErrors"] == 0
     assert "UNUSED_MESH_TANGENT" not in {m["code"] for m in report["issues"]["messages"]}
+
+
+# --- VTK's own normal mapping on the export --vtp surface -------------------------------------------------
+
+
+def vtk_shading_normals(vtp: Path, normal_png: Path, surface, centreline, turn: int, size=(640, 480)):
+    """Render ``export --vtp``'s surface through VTK's normal mapping (``vtkProperty::SetNormalTexture``,
+    its shader's bitangent ``N x T``) from inside, facing the wall (``turn`` quarter turns round the
+    colon from the up-vector), and read the shading normal it makes per pixel (LPS; row 0 at the top),
+    the depth buffer and the camera."""
+    from vtk.util import numpy_support
+
+    from ColonTextureLib.io import read_polydata
+
+    mesh = read_polydata(vtp)
+    mesh.GetPointData().SetActiveTCoords("NormalMapTCoords")
+    reader = vtk.vtkPNGReader()
+    reader.SetFileName(str(normal_png))
+    texture = vtk.vtkTexture()
+    texture.SetInputConnection(reader.GetOutputPort())
+    texture.InterpolateOn()
+    texture.RepeatOn()
+    mapper = vtk.vtkPolyDataMapper()
+    mapper.SetInputData(mesh)
+    actor = vtk.vtkActor()
+    actor.SetMapper(mapper)
+    actor.GetProperty().SetInterpolationToPBR()
+    actor.GetProperty().SetNormalTexture(texture)
+    # the shading normal VTK computed, as the colour (after its lighting code, which it feeds)
+    actor.GetShaderProperty().AddFragmentShaderReplacement(
+        "//VTK::Light::Impl", False, "//VTK::Light::Impl\n  gl_FragData[0] = vec4(normalVCVSOutput * 0.5 + 0.5, 1.0);\n",
+        False,
+    )  # fmt: skip
+    renderer = vtk.vtkRenderer()
+    renderer.AddActor(actor)
+    window = render._render_window(size)
+    window.AddRenderer(renderer)
+    render.camera_for_view(renderer, surface, view="endoscopic", v=0.5, centreline=centreline)
+    camera = renderer.GetActiveCamera()  # turned from down the colon to face its wall
+    position, heading = np.array(camera.GetPosition()), np.array(camera.GetDirectionOfProjection())
+    up = np.array(camera.GetViewUp())
+    facing = [up, np.cross(heading, up), -up, -np.cross(heading, up)][turn]
+    camera.SetFocalPoint(*(position + 10.0 * facing))
+    camera.SetViewUp(*heading)
+    camera.SetViewAngle(90.0)
+    window.Render()
+    image = render._grab(window).astype(float)[..., :3] / 255.0 * 2.0 - 1.0
+    depth = vtk.vtkFloatArray()
+    window.GetZbufferData(0, 0, size[0] - 1, size[1] - 1, depth)
+    zbuffer = numpy_support.vtk_to_numpy(depth).reshape(size[1], size[0])[::-1]
+    camera = renderer.GetActiveCamera()
+    view = np.array([[camera.GetViewTransformMatrix().GetElement(i, j) for j in range(3)] for i in range(3)])
+    normals = image @ view  # view coordinates to LPS (the rotation's inverse is its transpose)
+    normals /= np.maximum(np.linalg.norm(normals, axis=2, keepdims=True), 1e-9)
+    return normals, zbuffer, renderer, window
+
+
+def vtk_errors_at(rendered, lps: np.ndarray, wanted: np.ndarray) -> list[float]:
+    """Angles (degrees) between VTK's shading normal and ``wanted`` at the wall points ``lps`` in sight:
+    near enough and face on enough for a pixel to be a point (bilinear between pixel centres)."""
+    normals, zbuffer, renderer, window = rendered
+    height, width = zbuffer.shape
+    coordinate = vtk.vtkCoordinate()
+    coordinate.SetCoordinateSystemToWorld()
+    eye = np.array(renderer.GetActiveCamera().GetPosition())
+    near, far = renderer.GetActiveCamera().GetClippingRange()
+
+    def distance(z):  # window depth to distance along the view (mm)
+        return near * far / (far - z * (far - near))
+
+    errors = []
+    for point, want in zip(lps, wanted):
+        sight = (point - eye) / np.linalg.norm(point - eye)
+        if np.linalg.norm(point - eye) > 60.0 or -np.dot(sight, want) < 0.5:
+            continue  # far (a pixel spans many texels) or grazing (a pixel spans the wall across)
+        coordinate.SetValue(*point)
+        x, y = coordinate.GetComputedDoubleDisplayValue(renderer)
+        column, row = int(np.floor(x)), height - 1 - int(np.floor(y))
+        if not (2 <= column < width - 2 and 2 <= row < height - 2):
+            continue
+        renderer.SetWorldPoint(*point, 1.0)
+        renderer.WorldToDisplay()
+        if abs(distance(zbuffer[row, column]) - distance(renderer.GetDisplayPoint()[2])) > 0.5:
+            continue  # hidden behind another wall (mm)
+        fx, fy = x - 0.5 - np.floor(x - 0.5), y - 0.5 - np.floor(y - 0.5)
+        left, bottom = int(np.floor(x - 0.5)), height - 1 - int(np.floor(y - 0.5))
+        shaded = (normals[bottom, left] * (1 - fx) + normals[bottom, left + 1] * fx) * (1 - fy)
+        shaded += (normals[bottom - 1, left] * (1 - fx) + normals[bottom - 1, left + 1] * fx) * fy
+        errors.append(float(angles_deg(shaded[None], want[None])[0]))
+    window.Finalize()
+    return errors
+
+
+def test_vtks_own_normal_mapping_on_the_vtp_export_matches_the_glb(baked_run, tmp_path):
+    """At the same wall points, VTK's normal mapping of ``export --vtp --normal-map`` shades with the
+    normals the glb's normalTexture decodes to in glTF's convention (within 2 degrees): the wall points
+    the glb's vertices seen from inside, near enough and face on enough for a pixel to be a point."""
+    from ColonTextureLib.io import read_polydata
+    from ColonTextureLib.outputs.export import LPS_TO_GLTF
+
+    vtp, glb = tmp_path / "colon.vtp", tmp_path / "colon.glb"
+    for flag, out in (("--vtp", vtp), ("--glb", glb)):
+        subprocess.run([str(EXECUTABLE), "export", str(baked_run), flag, str(out), "--normal-map"], check=True)
+    assert (tmp_path / "colon_normal_map.png").is_file() and (tmp_path / "colon_mucosa.png").is_file()
+    surface, centreline = read_polydata(baked_run / "colon.vtp"), read_polydata(baked_run / "centreline.vtp")
+    decoded, positions, _ = gltf_normals_at_vertices(glb)
+    rotation = LPS_TO_GLTF / 1e-3
+    lps, decoded_lps = positions @ np.linalg.inv(LPS_TO_GLTF).T, decoded @ rotation
+    errors = []
+    for turn in range(4):
+        errors += vtk_errors_at(vtk_shading_normals(vtp, tmp_path / "colon_normal_map.png", surface, centreline, turn),
+                                lps, decoded_lps)  # fmt: skip
+    errors = np.array(errors)
+    print(f"\nVTK normal mapping vs the glb's decode at {len(errors)} wall points: median {np.median(errors):.2f} deg, "
+          f"p95 {np.percentile(errors, 95):.2f} deg")  # fmt: skip
+    assert len(errors) > 100
+    assert np.median(errors) < 1.0 and np.percentile(errors, 95) < 2.0
