@@ -580,10 +580,8 @@ def vtk_shading_normals(vtp: Path, normal_png: Path, surface, centreline, turn: 
     actor.GetProperty().SetInterpolationToPBR()
     actor.GetProperty().SetNormalTexture(texture)
     # the shading normal VTK computed, as the colour (after its lighting code, which it feeds)
-    actor.GetShaderProperty().AddFragmentShaderReplacement(
-        "//VTK::Light::Impl", False, "//VTK::Light::Impl\n  gl_FragData[0] = vec4(normalVCVSOutput * 0.5 + 0.5, 1.0);\n",
-        False,
-    )  # fmt: skip
+    output = "//VTK::Light::Impl\n  gl_FragData[0] = vec4(normalVCVSOutput * 0.5 + 0.5, 1.0);\n"
+    actor.GetShaderProperty().AddFragmentShaderReplacement("//VTK::Light::Impl", False, output, False)
     renderer = vtk.vtkRenderer()
     renderer.AddActor(actor)
     window = render._render_window(size)
