@@ -1,28 +1,28 @@
-"""Files a simulator loads: glTF 2.0 binary with both texture-coordinate sets, and OBJ + MTL.
+"""Files a simulator or viewer loads: glTF 2.0 binary, OBJ + MTL, and VTK polydata split along the cut.
 
 glTF (``.glb``)
     Positions and normals in glTF's frame: metres, +Y = patient superior, +Z = patient anterior,
     +X = patient left (a proper rotation of LPS, so triangle winding is kept; front faces face
-    the lumen). ``TEXCOORD_0 = (U1, V * repeats)`` and ``TEXCOORD_1 = (U2, V * repeats)`` (eq. 11-12),
-    ``TANGENT`` along increasing ``TEXCOORD_0.s`` with the handedness in w. The two strip textures
-    are embedded: texture 1 is the material's base colour (on ``TEXCOORD_0``); texture 2 is
-    named in the material's ``extras.colontexture`` (on ``TEXCOORD_1``). The colour is
-    ``texture1(TEXCOORD_0) + texture2(TEXCOORD_1)``, as ``Resources/Shaders/two_texture.frag`` does;
-    a viewer that only knows the core material shows texture 1 alone (black bands).
+    the lumen). The vertices are split along one U = 0/2 cut (:func:`split_along_cut`: the
+    triangles that cross it get copies of their low-U corners with U one turn more), so U runs on
+    continuously in every triangle. ``TEXCOORD_0 = (U, V * repeats)`` carries the tiled texture as
+    the core material's base colour, sampled with REPEAT: any engine's default material shows the
+    colon fully textured, no custom shader needed. The two-texture shading's strips (eq. 11-12)
+    are in the material's ``extras.colontexture``: strip 1 on ``TEXCOORD_1 = (U1, V * repeats)``,
+    strip 2 on ``TEXCOORD_3 = (U2, V * repeats)``, summed in linear light (their windows are a
+    partition of unity there; ``Resources/Shaders/two_texture.frag``). ``TEXCOORD_2 = (U / 2, V)``
+    is the unique atlas's. ``TANGENT`` has one convention (:func:`cut_frame`): xyz along
+    increasing U (s of ``TEXCOORD_0`` and ``TEXCOORD_2``), ``cross(NORMAL, xyz) * w`` to
+    decreasing t of both (glTF's +Y, up in the image). The colour space of every texture is in
+    the extras (the colour textures sRGB, the normal map linear).
 
 glTF with a normal map (``normal_map=``, :mod:`ColonTextureLib.outputs.normal_map`)
-    The baked atlas is the material's ``normalTexture`` on ``TEXCOORD_2 = (U / 2, V)`` (its own
-    UV set: the atlas is unique, not repeated). glTF allows one ``TANGENT``, which must belong to
-    the normal texture's UV set, so with a normal map it follows ``TEXCOORD_2``: ``xyz`` along
-    increasing U (no flip at U = 1), ``w`` such that ``cross(NORMAL, TANGENT.xyz) * w`` points to
-    decreasing ``TEXCOORD_2.t`` (glTF's +Y, up in the image), and the embedded image's green
-    channel is flipped to match (glTF's convention; ``normal_map.png`` keeps +V). The vertices
-    are split along one U = 0/2 cut: the triangles that cross it get copies of their low-U
-    corners with ``TEXCOORD_2.s`` one more, so no triangle interpolates across the atlas; the
-    normal texture's sampler repeats along s (its columns wrap round the colon: the texels either
-    side of the cut are neighbours on the wall) and clamps along t. Texels outside the chart were
-    filled from their nearest covered texel when baking (padding), so filtering and mipmaps
-    never pull in empty texels.
+    The baked atlas is the material's ``normalTexture`` on ``TEXCOORD_2`` (the atlas is unique,
+    not repeated), its embedded image's green channel flipped to glTF's convention
+    (``normal_map.png`` keeps +V). Its sampler repeats along s (its columns wrap round the colon:
+    the texels either side of the cut are neighbours on the wall) and clamps along t. Texels
+    outside the chart were filled from their nearest covered texel when baking (padding), so
+    filtering and mipmaps never pull in empty texels.
 
 glTF with markers (``markers=``, :func:`paint_markers`)
     Markers (polyps, lesions, landmarks) painted as discs of ``radius_mm`` on the wall into a
@@ -30,8 +30,7 @@ glTF with markers (``markers=``, :func:`paint_markers`)
     the top; the baked map's size when there is one): RGBA 8 bit, ``A`` the disc's coverage of
     the texel (antialiased over one texel) and ``RGB`` the marker colour times ``A``
     (premultiplied, black elsewhere, so it can serve as an emissive map). It is embedded on the
-    atlas UV set ``TEXCOORD_2`` (the vertices split as above; ``TANGENT`` keeps the
-    ``TEXCOORD_0`` contract unless there is a normal map too), named in the material's
+    atlas UV set ``TEXCOORD_2``, named in the material's
     ``extras.colontexture.markers``, and with ``markers_emissive`` it is also the material's
     ``emissiveTexture`` so any viewer shows the discs. The marker list goes into the scene's
     ``extras.colontexture.markers`` and each marker is an empty child node of the colon node at
@@ -39,10 +38,15 @@ glTF with markers (``markers=``, :func:`paint_markers`)
     the colon (increasing V), so an engine can place an object at it.
 
 OBJ (``.obj`` + ``.mtl``)
-    LPS millimetres, one UV set ``(U / 2, V * repeats)`` with one ordinary repeating texture.
-    OBJ stores UVs per face corner, so the triangles across the U = 0/2 seam get U unwrapped by
-    one turn: with the texture set to repeat (the default in most tools) there is no seam; a
-    tool that clamps UVs to [0, 1] shows one along U = 0.
+    LPS millimetres, one UV set ``(U, V * repeats)`` (the glb's ``TEXCOORD_0``: its texels) with
+    the tiled texture. OBJ stores UVs per face corner, so the triangles across the U = 0/2 seam
+    get U unwrapped by one turn: with the texture set to repeat (the default in most tools) there
+    is no seam; a tool that clamps UVs to [0, 1] shows one.
+
+VTP for VTK viewers (:func:`write_vtp`)
+    The surface split along the cut, the tiled texture's coordinates active, the normal map's
+    beside them, and tangents whose ``N x T`` (VTK's normal-mapping bitangent) points to
+    decreasing V, with the normal map VTK decodes (the glb's image).
 """
 
 from __future__ import annotations
