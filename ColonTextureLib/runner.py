@@ -36,10 +36,13 @@ from .runfolder import (
 __all__ = ["bake_run_folder", "run_to_folder", "write_run"]
 
 
-def write_run(result, folder: Path, *, report_html: bool = False, extra: dict[str, Path] | None = None) -> Report:
+def write_run(
+    result, folder: Path, *, report_html: bool = False, extra: dict[str, Path] | None = None, case: str | None = None
+) -> Report:
     """Write a pipeline result's files into ``folder``, then ``report.json`` naming them; returns that report.
 
-    ``extra`` names files the caller already wrote into ``folder`` (the demo's scan and images).
+    ``extra`` names files the caller already wrote into ``folder`` (the demo's scan and images);
+    ``case`` the name the QC page gives the case (default: the folder's).
     """
     files = dict(extra or {})
     files["colon.vtp"] = write_polydata(result.surface, folder / "colon.vtp")
@@ -52,7 +55,7 @@ def write_run(result, folder: Path, *, report_html: bool = False, extra: dict[st
         files[NORMAL_MAP_NAME] = write_normal_map(result.normal_map, folder / NORMAL_MAP_NAME)
     if report_html:
         for path in write_qc_report(
-            folder, report=result.report, lumen=result.lumen, lumen_geometry=result.lumen_geometry
+            folder, report=result.report, lumen=result.lumen, lumen_geometry=result.lumen_geometry, case=case
         ):
             files[path.name] = path
     report = result.report.with_outputs(files, by="run", base=folder)
@@ -97,7 +100,7 @@ def run_to_folder(request: CaseRequest, out_dir: str | os.PathLike, *, report_ht
     out_dir = prepare_output_folder(out_dir, [*RUN_FILES, *extra])
     result = run(request, bake=bake)
     with atomic_output_dir(out_dir, previous=previous_outputs) as staging:
-        report = write_run(result, staging, report_html=report_html)
+        report = write_run(result, staging, report_html=report_html, case=Path(out_dir).name)
         if request.cancel is not None and request.cancel():  # (asked while writing: keep the old set)
             msg = "cancelled"
             raise CancelledError(msg)

@@ -19,6 +19,7 @@ from scipy import ndimage
 from vtk.util import numpy_support
 
 from ..arrays import polydata_points, polydata_triangles
+from ..fielddata import MEAN_RADIUS_MM, field_value
 from ..io import image_to_array, read_image, read_polydata
 from ..outputs.render import render_png, resources_dir
 from ..report import Report
@@ -81,10 +82,40 @@ def _figure_chart(points, triangles, u, v, length, mean_radius, closed, path: Pa
     axis.set_xlabel("V (rectum 0 -> caecum 1)")
     axis.set_ylabel("U")
     axis.set_title(f"flattened chart coloured by conformality K ({int(folded.sum())} folded triangles in red)")
-    figure.colorbar(collection, ax=axis, label="K")
+    bar = figure.colorbar(collection, ax=axis, label="K")
+    _plain_ticks(bar, CHART_K_TICKS)
     figure.tight_layout()
     figure.savefig(path)
     pyplot.close(figure)
+
+
+CHART_K_TICKS = (1.0, 1.5, 2.0, 3.0, 4.0)  # the chart's colour bar (log scale): plain numbers, no powers of ten
+HISTOGRAM_RANGES = {"l2": (0.0, 4.0), "conformality": (1.0, 6.0)}  # what the histograms show; the rest is counted
+
+
+def _plain_ticks(bar, ticks) -> None:
+    """A log colour bar's ticks as plain numbers (matplotlib's default reads 4 as "4×10⁰")."""
+    from matplotlib import ticker  # (heavy: matplotlib, only for the QC figures)
+
+    bar.ax.yaxis.set_major_locator(ticker.FixedLocator(ticks))
+    bar.ax.yaxis.set_minor_locator(ticker.NullLocator())
+    bar.ax.yaxis.set_major_formatter(ticker.FixedFormatter([f"{t:g}" for t in ticks]))
+
+
+def _histogram(axis, values: np.ndarray, value_range: tuple[float, float], colour: str, label: str) -> int:
+    """80 bins over ``value_range`` (values outside it are not piled into the edge bins, which would
+    look like a peak); the count outside is written on the axis and returned."""
+    low, high = value_range
+    inside = (values >= low) & (values <= high)
+    axis.hist(values[inside], bins=80, range=value_range, color=colour)
+    outside = int(np.count_nonzero(~inside))
+    axis.set_xlabel(label)
+    if outside:
+        axis.text(
+            0.98, 0.95, f"{outside} outside [{low:g}, {high:g}], not shown", transform=axis.transAxes, ha="right",
+            va="top", fontsize=8,
+        )  # fmt: skip
+    return outside
 
 
 def _figure_histograms(points, triangles, u, v, length, mean_radius, closed, path: Path) -> None:
@@ -95,10 +126,12 @@ def _figure_histograms(points, triangles, u, v, length, mean_radius, closed, pat
     valid = np.isfinite(per["l2"])
     scale = np.sqrt(np.sum(per["area_chart"][valid]) / np.sum(per["area_3d"][valid]))
     figure, axes = pyplot.subplots(1, 2, figsize=(10, 3.4), dpi=110)
-    axes[0].hist(np.clip(per["l2"][valid] * scale, 0, 4), bins=80, color="#3b75af")
-    axes[0].set_xlabel("L2 stretch per triangle (1 = ideal)")
-    axes[1].hist(np.clip(per["conformality"][valid], 1, 6), bins=80, color="#518d3b")
-    axes[1].set_xlabel("conformality K per triangle (1 = conformal)")
+    l2_label = "L2 stretch per triangle (1 = ideal)"
+    _histogram(axes[0], per["l2"][valid] * scale, HISTOGRAM_RANGES["l2"], "#3b75af", l2_label)
+    _histogram(
+        axes[1], per["conformality"][valid], HISTOGRAM_RANGES["conformality"], "#518d3b",
+        "conformality K per triangle (1 = conformal)",
+    )  # fmt: skip
     for axis in axes:
         axis.set_ylabel("triangles")
         axis.set_yscale("log")
@@ -300,6 +333,10 @@ def _repair_rows(report: Report) -> str:
     return "\n".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(v))}</td></tr>" for k, v in rows)
 
 
+def _rounded(value, digits: int = 3):
+    return round(float(value), digits) if isinstance(value, (int, float)) else value
+
+
 def write_qc_report(
     folder: str | Path,
     *,
@@ -309,6 +346,7 @@ def write_qc_report(
     ct=None,
     ct_geometry=None,
     size=(640, 480),
+    case: str | None = None,
 ) -> list[Path]:
     """Write ``report.html`` and its figures into a run folder.
 
@@ -326,6 +364,9 @@ def write_qc_report(
         tagged-fluid section (``qc_fluid.png``: a CT slice through each pool with what was kept).
     size
         Rendering size in pixels.
+    case
+        The case's name on the page (default: the folder's name; a run writing into its staging
+        folder gives the folder it will become).
 
     Returns
     -------
@@ -339,7 +380,7 @@ def write_qc_report(
     points, triangles, u, v = _arrays(surface)
     line = polydata_points(centreline)
     length = float(report.centreline_length_mm or np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1)))
-    mean_radius = float(report.quality.get("mean_radius_mm") or 10.0)
+    mean_radius = float(field_value(surface, MEAN_RADIUS_MM) or report.quality.get("mean_radius_mm") or 10.0)
     closed = report.closed
 
     render_png(surface, folder / _FIGURES[0], method="single", texture="checker", size=size)
@@ -370,8 +411,8 @@ def write_qc_report(
         "triangles": report.counts.get("triangles"),
         "vertices": report.counts.get("vertices"),
         "lumen voxels": report.counts.get("lumen_voxels"),
-        "mean radius (mm)": report.quality.get("mean_radius_mm"),
-        "stretch L2 (mesh, 1 = ideal)": report.quality.get("stretch_l2_mesh"),
+        "mean radius (mm, colon.vtp's MeanRadiusMM)": round(mean_radius, 3),
+        "stretch L2 (mesh, 1 = ideal)": _rounded(report.quality.get("stretch_l2_mesh")),
         "conformality K median / p95": "{:.3f} / {:.3f}".format(
             report.quality.get("conformality", {}).get("median", float("nan")),
             report.quality.get("conformality", {}).get("p95", float("nan")),
@@ -385,7 +426,7 @@ def write_qc_report(
         f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(val))}</td></tr>" for k, val in numbers.items()
     )
     page = string.Template((resources_dir() / "Templates" / "qc_report.html").read_text(encoding="utf-8")).substitute(
-        case=html.escape(folder.name),
+        case=html.escape(case or folder.name),
         source=html.escape(str(report.input.path or "")),
         verdict_class="fit" if fit else "unfit",
         verdict="Fit for the simulator" if fit else "Check before use",

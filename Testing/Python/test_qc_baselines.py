@@ -137,3 +137,40 @@ def test_qc_report_in_a_real_browser(qc_case):
     assert "folded" in text.lower()
     assert width <= 1280 + 1, "the report fits the window without sideways scrolling"
     assert len(screenshot) > 10_000
+
+
+def test_qc_page_names_the_case_and_shows_the_meshs_numbers(qc_case):
+    """The page run --report-html writes names the run folder (not its staging folder), shows the
+    mesh's own MeanRadiusMM and the stretch rounded."""
+    from ColonTextureLib.fielddata import MEAN_RADIUS_MM, field_value
+    from ColonTextureLib.io import read_polydata
+
+    page = (qc_case / "report.html").read_text()
+    assert "<title>ColonTexture QC: case</title>" in page and "staging" not in page
+    radius = field_value(read_polydata(qc_case / "colon.vtp"), MEAN_RADIUS_MM)
+    assert f"MeanRadiusMM)</td><td>{round(radius, 3)}</td>" in page
+    stretch = re.search(r"stretch L2 \(mesh, 1 = ideal\)</td><td>([^<]+)</td>", page).group(1)
+    assert len(stretch.split(".")[-1]) <= 3, stretch
+
+
+def test_qc_histograms_count_what_they_do_not_show_and_the_colour_bar_reads_plainly():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import colors, pyplot
+
+    from ColonTextureLib.evaluation import qc
+
+    figure, axis = pyplot.subplots()
+    values = np.concatenate([np.linspace(0.5, 1.5, 1000), np.full(300, 9.0)])  # 300 far over the range
+    outside = qc._histogram(axis, values, (0.0, 4.0), "#3b75af", "L2")
+    heights = [patch.get_height() for patch in axis.patches]
+    assert outside == 300 and sum(heights) == 1000 and heights[-1] == 0  # no overflow pile in the last bin
+    assert any("300 outside" in text.get_text() for text in axis.texts)
+    mappable = pyplot.cm.ScalarMappable(norm=colors.LogNorm(vmin=1.0, vmax=4.0))
+    bar = figure.colorbar(mappable, ax=axis)
+    qc._plain_ticks(bar, qc.CHART_K_TICKS)
+    figure.canvas.draw()
+    labels = [label.get_text() for label in bar.ax.get_yticklabels()]
+    assert labels == ["1", "1.5", "2", "3", "4"], labels
+    pyplot.close(figure)
