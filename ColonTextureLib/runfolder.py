@@ -310,6 +310,7 @@ def _commit(staging: Path, out_dir: Path, previous) -> None:
 
 RUN_FILES = ("colon.vtp", "centreline.vtp", REPORT_NAME)  # every run writes these
 CT_FILES = ("segmentation.nrrd",)
+CT_COPY = "ct.nrrd"  # the CT itself, where a run keeps it (the demo)
 VERSION_1_FILES = (*RUN_FILES, *CT_FILES)  # what a run wrote before reports named their outputs
 
 
@@ -556,6 +557,8 @@ class RunFolder:
                 msg = f"'{self.path}' is not a CT run (its report.json records no CT); give the CT: --ct FILE"
                 raise InputError(msg)
             path = report.input.path
+            if not Path(path).exists() and CT_COPY in report.outputs and (self.path / CT_COPY).is_file():
+                path = self.path / CT_COPY  # the run keeps the CT itself (the demo's built-in scan)
             if not Path(path).exists():
                 msg = f"the CT the run came from, '{path}', is no longer there; give it: --ct FILE"
                 raise InputError(msg)

@@ -131,18 +131,25 @@ def compose_png(
         (MARGIN_LEFT, y + 22), f"{image.pixel_mm:g} mm / pixel at the mean circumference", fill=TEXT_COLOUR,
         font=small, anchor="la",
     )  # fmt: skip
+    rings = Image.new("RGBA", (columns, rows))  # the image area only: a ring is clipped to it
+    ring_draw = ImageDraw.Draw(rings)
     for marker in markers:
         if marker.uv is None:
             continue
         row, column = image.uv_to_pixel([marker.uv])[0]
         cx, cy = MARGIN_LEFT + column + 0.5, top + row + 0.5
         radius = 6
-        draw.ellipse([(cx - radius, cy - radius), (cx + radius, cy + radius)], outline=MARKER_COLOUR, width=2)
+        for shift in (-columns, 0, columns):  # U wraps: a ring across one edge goes on at the other
+            x = column + 0.5 + shift
+            if -radius <= x <= columns + radius:
+                box = [(x - radius, row + 0.5 - radius), (x + radius, row + 0.5 + radius)]
+                ring_draw.ellipse(box, outline=(*MARKER_COLOUR, 255), width=2)
         right = draw.textlength(marker.name, font=small) + cx + radius + 3 <= MARGIN_LEFT + columns
         if right:  # the name beside the ring, on the side where it stays on the image
             draw.text((cx + radius + 3, cy), marker.name, fill=MARKER_COLOUR, font=small, anchor="lm")
         else:
             draw.text((cx - radius - 3, cy), marker.name, fill=MARKER_COLOUR, font=small, anchor="rm")
+    figure.paste(rings, (MARGIN_LEFT, top), rings)
     return np.asarray(figure)
 
 

@@ -507,3 +507,40 @@ def test_camera_looks_at_the_wall_point_from_the_centreline(tube_result, tube_ch
     assert np.linalg.norm(view_up) == pytest.approx(1.0)
     u, v = tcoords_of(tube_result.surface)
     assert np.all(np.isfinite(u + v))
+
+
+def test_a_marker_by_the_cut_is_ringed_at_both_edges_and_not_over_the_margin(tube_folder, tmp_path):
+    from ColonTextureLib.outputs import dissection
+    from ColonTextureLib.outputs.textures import read_png
+
+    png, markers = tmp_path / "edge.png", tmp_path / "markers.json"
+    markers.write_text(json.dumps({"markers": [{"name": "p", "uv": [0.02, 0.5]}]}), encoding="utf-8")
+    result = colontexture("unfold", tube_folder, "--png", png, "--markers", markers, "--pixel-mm", 0.5)
+    assert result.returncode == 0, result.stderr
+    picture = read_png(png)
+    ring = np.all(picture[..., :3] == dissection.MARKER_COLOUR, axis=2)
+    rows = picture.shape[0] - dissection.MARGIN_TOP - dissection.MARGIN_BOTTOM
+    top, left = dissection.MARGIN_TOP, dissection.MARGIN_LEFT
+    right = picture.shape[1] - dissection.MARGIN_RIGHT - 2 * dissection.STRIP_WIDTH - 4 - dissection.STRIP_GAP
+    band = slice(top + rows // 2 - 10, top + rows // 2 + 11)
+    assert not ring[band, left - 8 : left].any()  # nothing over the V labels' margin
+    assert ring[band, left : left + 6].sum() > 5 and ring[band, right - 6 : right].sum() > 5  # wrapped
+
+
+def test_unfold_ct_finds_the_ct_the_run_folder_keeps(tube_folder, tube_phantom, tmp_path):
+    """A run that keeps its CT as ct.nrrd (the demo, whose input was a built-in scan) unfolds with
+    ``--ct`` alone."""
+    import shutil
+
+    from ColonTextureLib.report import file_record
+
+    folder = tmp_path / "demo"
+    shutil.copytree(tube_folder, folder)
+    sitk.WriteImage(tube_phantom.geometry.to_sitk(tube_phantom.mask * 1000.0 - 500.0), str(folder / "ct.nrrd"))
+    report = json.loads((folder / "report.json").read_text())
+    report["input"].update(mode="ct", path="built-in synthetic CT colonography scan", sha256=None)
+    report["outputs"]["ct.nrrd"] = {**file_record(folder / "ct.nrrd"), "by": "run"}
+    (folder / "report.json").write_text(json.dumps(report))
+    result = colontexture("unfold", folder, "--ct", "--png", tmp_path / "ct.png", "--pixel-mm", 1.0)
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "ct.png").is_file()
