@@ -612,7 +612,11 @@ def _bake_texels(arrays: dict, triangle: np.ndarray, barycentric: np.ndarray, ra
         if rays.gate_fields is not None:
             normal = _gate_detail(normal, hit_zyx[:, good], rays.gate_fields, n[found], rays.detail_gate_deg)
         frame = np.stack([t[found], b[found], n[found]], axis=1)  # (K, 3 axes, 3 components)
-        tangent_space[part][found] = np.einsum("kad,kd->ka", frame, normal)
+        baked = np.einsum("kad,kd->ka", frame, normal)
+        # a surface facing away from the mesh normal is the far side of a fold the ray reached: no hit
+        facing = baked[:, 2] > 0.0
+        found[np.flatnonzero(found)[~facing]] = False
+        tangent_space[part][found] = baked[facing]
         hits[part] = found
     return tangent_space, hits
 

@@ -549,6 +549,7 @@ def test_real_colon_bake_hits_the_full_resolution_surface(real_colon_result, tmp
         f"{report['issues']['numInfos']} infos"
     )
     assert record["hit_fraction"] >= 0.99
+    assert np.all(baked.normals[..., 2] > 0.0)  # no texel more than 90 degrees from the mesh normal
     assert report["issues"]["numErrors"] == 0
     assert "UNUSED_MESH_TANGENT" not in {m["code"] for m in report["issues"]["messages"]}
 
