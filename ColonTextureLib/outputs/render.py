@@ -29,7 +29,7 @@ import vtk
 from vtk.util import numpy_support
 from vtkmodules import vtkRenderingOpenGL2
 
-from ..fielddata import V_REPEATS, field_value
+from ..fielddata import MEAN_RADIUS_MM, V_REPEATS, field_value
 from . import METHODS, TEXTURE_NAMES, VIEWS
 from .textures import read_png, strip_pair, write_png
 
@@ -405,11 +405,25 @@ def _grab(window: vtk.vtkRenderWindow, alpha: bool = False) -> np.ndarray:
     return pixels.reshape(height, width, -1)[::-1].copy()
 
 
-def render_actors(actors, *, size=(800, 600), background=(0.08, 0.08, 0.1), camera=None) -> np.ndarray:
+def endoscope_light(reach_mm: float) -> vtk.vtkLight:
+    """A point light at the camera whose light falls off with distance, as an endoscope's does: half
+    as bright ``reach_mm`` away (inverse square beyond)."""
+    light = vtk.vtkLight()
+    light.SetLightTypeToHeadlight()
+    light.SetPositional(True)
+    light.SetConeAngle(180.0)  # (not a spot)
+    light.SetAttenuationValues(1.0, 0.0, 1.0 / max(float(reach_mm), 1e-6) ** 2)
+    return light
+
+
+def render_actors(
+    actors, *, size=(800, 600), background=(0.08, 0.08, 0.1), camera=None, light: vtk.vtkLight | None = None
+) -> np.ndarray:
     """Render actors off screen and return ``(H, W, 3)`` uint8 (row 0 at the top).
 
-    ``camera(renderer)`` places the camera. Shader compile or link errors raise
-    :class:`ShaderError` instead of returning a black image.
+    ``camera(renderer)`` places the camera; ``light`` is the one light (default: a headlight, a
+    directional light along the view). Shader compile or link errors raise :class:`ShaderError`
+    instead of returning a black image.
     """
     errors, previous = _capture_errors()
     try:
@@ -424,8 +438,9 @@ def render_actors(actors, *, size=(800, 600), background=(0.08, 0.08, 0.1), came
         else:
             renderer.ResetCamera()
         renderer.RemoveAllLights()
-        light = vtk.vtkLight()
-        light.SetLightTypeToHeadlight()
+        if light is None:
+            light = vtk.vtkLight()
+            light.SetLightTypeToHeadlight()
         renderer.AddLight(light)
         window.Render()
         image = _grab(window)
@@ -475,10 +490,14 @@ def render(
         surface, method=method, texture=texture, v_repeats=v_repeats, lighting=lighting, normal_map=normal_map
     )
     background = (0.0, 0.0, 0.0) if view == "endoscopic" else (0.08, 0.08, 0.1)
+    # inside, a light at the camera that falls off as an endoscope's (a headlight's parallel light
+    # grazes the walls along the view and leaves them dark): half as bright four mean radii away
+    reach = 4.0 * float(field_value(surface, MEAN_RADIUS_MM, 10.0))
     return render_actors(
         [actor],
         size=size,
         background=background,
+        light=endoscope_light(reach) if view == "endoscopic" else None,
         camera=lambda r: camera_for_view(
             r, surface, view=view, v=v, centreline=centreline, direction_lps=direction_lps
         ),

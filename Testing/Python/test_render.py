@@ -66,6 +66,13 @@ def test_endoscopic_view(small_tube_result):
     )
     lit = image.astype(float).sum(axis=2) > 30
     assert lit.mean() > 0.9  # inside the lumen the wall fills the view
+    # lit as by an endoscope: a light at the camera (no wall left dark for running along the view) whose
+    # light falls off with distance (the far lumen, in the middle, darker than the near wall round it)
+    grey = image.astype(float).mean(axis=2)
+    assert (grey < 0.15 * grey.max()).mean() < 0.05
+    rows, columns = np.indices(grey.shape)
+    radius = np.hypot(rows - grey.shape[0] / 2, columns - grey.shape[1] / 2) / (grey.shape[0] / 2)
+    assert grey[radius < 0.15].mean() < 0.8 * grey[(radius > 0.7) & (radius < 0.95)].mean()
 
 
 def test_endoscopic_view_needs_a_centreline(small_tube_result):
