@@ -46,7 +46,7 @@ import time, json
 from ColonTextureLib.outputs.normal_map import BakeOptions
 from ColonTextureLib.runner import bake_run_folder
 start = time.perf_counter()
-bake_run_folder({out!r}, BakeOptions(texel_mm=0.25))
+bake_run_folder({out!r}, BakeOptions(texel_mm=0.25, max_size=8192))
 seconds = time.perf_counter() - start
 record = json.load(open({out!r} + '/report.json'))['normal_map']
 RESULT = {{'seconds': seconds, **{{k: record[k] for k in ('width', 'height', 'covered_texels', 'hit_fraction')}}}}
