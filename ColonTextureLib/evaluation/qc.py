@@ -385,16 +385,8 @@ def write_qc_report(
 
     render_png(surface, folder / _FIGURES[0], method="single", texture="checker", size=size)
     for name, position in zip(_FIGURES[1:3], (0.33, 0.66)):
-        render_png(
-            surface,
-            folder / name,
-            method="single",
-            texture="checker",
-            view="endoscopic",
-            v=position,
-            centreline=centreline,
-            size=size,
-        )
+        inside = {"view": "endoscopic", "v": position, "centreline": centreline}
+        render_png(surface, folder / name, method="single", texture="checker", size=size, **inside)
     _figure_chart(points, triangles, u, v, length, mean_radius, closed, folder / _FIGURES[3])
     _figure_histograms(points, triangles, u, v, length, mean_radius, closed, folder / _FIGURES[4])
     _figure_centreline(points, line, _lumen_points(folder, report, lumen, lumen_geometry), folder / _FIGURES[5])
