@@ -1,28 +1,28 @@
-"""Files a simulator loads: glTF 2.0 binary with both texture-coordinate sets, and OBJ + MTL.
+"""Files a simulator or viewer loads: glTF 2.0 binary, OBJ + MTL, and VTK polydata split along the cut.
 
 glTF (``.glb``)
     Positions and normals in glTF's frame: metres, +Y = patient superior, +Z = patient anterior,
     +X = patient left (a proper rotation of LPS, so triangle winding is kept; front faces face
-    the lumen). ``TEXCOORD_0 = (U1, V * repeats)`` and ``TEXCOORD_1 = (U2, V * repeats)`` (eq. 11-12),
-    ``TANGENT`` along increasing ``TEXCOORD_0.s`` with the handedness in w. The two strip textures
-    are embedded: texture 1 is the material's base colour (on ``TEXCOORD_0``); texture 2 is
-    named in the material's ``extras.colontexture`` (on ``TEXCOORD_1``). The colour is
-    ``texture1(TEXCOORD_0) + texture2(TEXCOORD_1)``, as ``Resources/Shaders/two_texture.frag`` does;
-    a viewer that only knows the core material shows texture 1 alone (black bands).
+    the lumen). The vertices are split along one U = 0/2 cut (:func:`split_along_cut`: the
+    triangles that cross it get copies of their low-U corners with U one turn more), so U runs on
+    continuously in every triangle. ``TEXCOORD_0 = (U, V * repeats)`` carries the tiled texture as
+    the core material's base colour, sampled with REPEAT: any engine's default material shows the
+    colon fully textured, no custom shader needed. The two-texture shading's strips (eq. 11-12)
+    are in the material's ``extras.colontexture``: strip 1 on ``TEXCOORD_1 = (U1, V * repeats)``,
+    strip 2 on ``TEXCOORD_3 = (U2, V * repeats)``, summed in linear light (their windows are a
+    partition of unity there; ``Resources/Shaders/two_texture.frag``). ``TEXCOORD_2 = (U / 2, V)``
+    is the unique atlas's. ``TANGENT`` has one convention (:func:`cut_frame`): xyz along
+    increasing U (s of ``TEXCOORD_0`` and ``TEXCOORD_2``), ``cross(NORMAL, xyz) * w`` to
+    decreasing t of both (glTF's +Y, up in the image). The colour space of every texture is in
+    the extras (the colour textures sRGB, the normal map linear).
 
 glTF with a normal map (``normal_map=``, :mod:`ColonTextureLib.outputs.normal_map`)
-    The baked atlas is the material's ``normalTexture`` on ``TEXCOORD_2 = (U / 2, V)`` (its own
-    UV set: the atlas is unique, not repeated). glTF allows one ``TANGENT``, which must belong to
-    the normal texture's UV set, so with a normal map it follows ``TEXCOORD_2``: ``xyz`` along
-    increasing U (no flip at U = 1), ``w`` such that ``cross(NORMAL, TANGENT.xyz) * w`` points to
-    decreasing ``TEXCOORD_2.t`` (glTF's +Y, up in the image), and the embedded image's green
-    channel is flipped to match (glTF's convention; ``normal_map.png`` keeps +V). The vertices
-    are split along one U = 0/2 cut: the triangles that cross it get copies of their low-U
-    corners with ``TEXCOORD_2.s`` one more, so no triangle interpolates across the atlas; the
-    normal texture's sampler repeats along s (its columns wrap round the colon: the texels either
-    side of the cut are neighbours on the wall) and clamps along t. Texels outside the chart were
-    filled from their nearest covered texel when baking (padding), so filtering and mipmaps
-    never pull in empty texels.
+    The baked atlas is the material's ``normalTexture`` on ``TEXCOORD_2`` (the atlas is unique,
+    not repeated), its embedded image's green channel flipped to glTF's convention
+    (``normal_map.png`` keeps +V). Its sampler repeats along s (its columns wrap round the colon:
+    the texels either side of the cut are neighbours on the wall) and clamps along t. Texels
+    outside the chart were filled from their nearest covered texel when baking (padding), so
+    filtering and mipmaps never pull in empty texels.
 
 glTF with markers (``markers=``, :func:`paint_markers`)
     Markers (polyps, lesions, landmarks) painted as discs of ``radius_mm`` on the wall into a
@@ -30,8 +30,7 @@ glTF with markers (``markers=``, :func:`paint_markers`)
     the top; the baked map's size when there is one): RGBA 8 bit, ``A`` the disc's coverage of
     the texel (antialiased over one texel) and ``RGB`` the marker colour times ``A``
     (premultiplied, black elsewhere, so it can serve as an emissive map). It is embedded on the
-    atlas UV set ``TEXCOORD_2`` (the vertices split as above; ``TANGENT`` keeps the
-    ``TEXCOORD_0`` contract unless there is a normal map too), named in the material's
+    atlas UV set ``TEXCOORD_2``, named in the material's
     ``extras.colontexture.markers``, and with ``markers_emissive`` it is also the material's
     ``emissiveTexture`` so any viewer shows the discs. The marker list goes into the scene's
     ``extras.colontexture.markers`` and each marker is an empty child node of the colon node at
@@ -39,10 +38,15 @@ glTF with markers (``markers=``, :func:`paint_markers`)
     the colon (increasing V), so an engine can place an object at it.
 
 OBJ (``.obj`` + ``.mtl``)
-    LPS millimetres, one UV set ``(U / 2, V * repeats)`` with one ordinary repeating texture.
-    OBJ stores UVs per face corner, so the triangles across the U = 0/2 seam get U unwrapped by
-    one turn: with the texture set to repeat (the default in most tools) there is no seam; a
-    tool that clamps UVs to [0, 1] shows one along U = 0.
+    LPS millimetres, one UV set ``(U, V * repeats)`` (the glb's ``TEXCOORD_0``: its texels) with
+    the tiled texture. OBJ stores UVs per face corner, so the triangles across the U = 0/2 seam
+    get U unwrapped by one turn: with the texture set to repeat (the default in most tools) there
+    is no seam; a tool that clamps UVs to [0, 1] shows one.
+
+VTP for VTK viewers (:func:`write_vtp`)
+    The surface split along the cut, the tiled texture's coordinates active, the normal map's
+    beside them, and tangents whose ``N x T`` (VTK's normal-mapping bitangent) points to
+    decreasing V, with the normal map VTK decodes (the glb's image).
 """
 
 from __future__ import annotations
@@ -60,15 +64,14 @@ from scipy import ndimage
 from scipy.spatial.transform import Rotation
 from vtk.util import numpy_support
 
-from ..arrays import unique, wrap
+from ..arrays import add_point_array, unique, wrap
 from ..errors import InputError
-from ..fielddata import CENTRELINE_LENGTH_MM, MEAN_RADIUS_MM, field_value
-from ..io import atomic_file
+from ..io import atomic_file, write_polydata
 from ..markers import MARKER_RADIUS_MM, Marker, place_markers
 from ..stages.tcoords import mirrored_u, rotated_u, tangent_frames
 from ..unfold import uv_to_lps, wall_chart
 from . import DEFAULT_MAX_SIZE, DEFAULT_TEXEL_MM
-from .normal_map import atlas_size, encode
+from .normal_map import atlas_size, encode, fitted_texel_mm
 from .render import resources_dir, v_repeats_of
 from .textures import write_png
 
@@ -77,13 +80,16 @@ __all__ = [
     "MARKER_ATLAS_COLOUR",
     "MARKER_RADIUS_MM",
     "MarkerAtlas",
+    "cut_frame",
     "describe",
     "marker_atlas_size",
     "marker_records",
     "paint_markers",
+    "split_along_cut",
     "write_glb",
     "write_marker_atlas",
     "write_obj",
+    "write_vtp",
 ]
 
 # glTF axes (x, y, z) = (patient left, superior, anterior) in metres
@@ -155,13 +161,10 @@ def write_glb(
         msg = "markers_emissive needs markers"
         raise ValueError(msg)
     repeats = v_repeats_of(surface) if v_repeats is None else float(v_repeats)
-    arrays = _arrays(surface)
-    if normal_map is None and markers is None:
-        vertex, indices = _gltf_vertex_data(arrays, repeats)
-    else:
-        vertex, indices = _gltf_atlas_vertex_data(arrays, repeats, atlas_tangent=normal_map is not None)
-    images = [(resources_dir() / "Textures" / f"{texture}_strip{k}.png").read_bytes() for k in (1, 2)]
-    names = [f"{texture}_strip1", f"{texture}_strip2"]
+    vertex, indices = _gltf_vertex_data(_arrays(surface), repeats)
+    textures = resources_dir() / "Textures"
+    names = [texture, f"{texture}_strip1", f"{texture}_strip2"]
+    images = [(textures / f"{name}.png").read_bytes() for name in names]
     slots = {}  # texture index of the atlas textures
     if normal_map is not None:
         slots["normal_map"] = len(images)
@@ -172,7 +175,7 @@ def write_glb(
         images.append(_png_bytes(markers.image))
         names.append("markers")
     binary = _GlbBuffer()
-    texcoords = {f"TEXCOORD_{k}": binary.attribute(vertex[f"texcoord{k}"], gl.VEC2) for k in range(3 if slots else 2)}
+    texcoords = {f"TEXCOORD_{k}": binary.attribute(vertex[f"texcoord{k}"], gl.VEC2) for k in range(4)}
     attributes = gl.Attributes(
         POSITION=binary.attribute(vertex["position"], gl.VEC3, bounds=True),
         NORMAL=binary.attribute(vertex["normal"], gl.VEC3),
@@ -202,7 +205,7 @@ def write_glb(
             gl.Sampler(magFilter=gl.LINEAR, minFilter=gl.LINEAR_MIPMAP_LINEAR, wrapS=gl.REPEAT, wrapT=gl.REPEAT),
             gl.Sampler(magFilter=gl.LINEAR, minFilter=gl.LINEAR_MIPMAP_LINEAR, wrapS=gl.REPEAT, wrapT=gl.CLAMP_TO_EDGE),
         ][: 2 if slots else 1],
-        textures=[gl.Texture(source=k, sampler=0 if k < 2 else 1) for k in range(len(images))],
+        textures=[gl.Texture(source=k, sampler=0 if k < 3 else 1) for k in range(len(images))],
         materials=[_two_texture_material(repeats, slots=slots, emissive=markers_emissive)],
     )
     gltf.set_binary_blob(binary.blob())
@@ -212,37 +215,25 @@ def write_glb(
     return path
 
 
-def _texcoord0_tangents(u: np.ndarray, normals: np.ndarray, tangents: np.ndarray, bitangents: np.ndarray):
-    """``TANGENT`` along increasing ``TEXCOORD_0.s`` = U1, which runs backwards where U >= 1 (LPS), and w."""
-    tangent = tangents * np.where(u < 1.0, 1.0, -1.0)[:, None]
-    handedness = np.sign(np.sum(np.cross(normals, tangent) * bitangents, axis=1))
-    handedness[handedness == 0] = 1.0
-    return tangent, handedness
+def split_along_cut(triangles: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Split a mesh's vertices along its U = 0/2 cut, so that U runs on continuously in every triangle.
 
+    Parameters
+    ----------
+    triangles
+        ``(M, 3)`` vertex indices.
+    u
+        Per-vertex U in [0, 2).
 
-def _gltf_vertex_data(arrays: dict, repeats: float) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Per-vertex glTF attributes (metres, glTF axes) and the triangle indices."""
-    u, v = arrays["uv"][:, 0], arrays["uv"][:, 1]
-    rotation = LPS_TO_GLTF / 1e-3
-    tangent_lps, handedness = _texcoord0_tangents(u, arrays["normals"], arrays["tangents"], arrays["bitangents"])
-    vertex = {
-        "position": (arrays["points"] @ LPS_TO_GLTF.T).astype(np.float32),
-        "normal": (arrays["normals"] @ rotation.T).astype(np.float32),
-        "tangent": np.concatenate([tangent_lps @ rotation.T, handedness[:, None]], axis=1).astype(np.float32),
-        "texcoord0": np.stack([mirrored_u(u), v * repeats], axis=1).astype(np.float32),
-        "texcoord1": np.stack([rotated_u(u), v * repeats], axis=1).astype(np.float32),
-    }
-    return vertex, arrays["triangles"].astype(np.uint32).reshape(-1)
-
-
-def _gltf_atlas_vertex_data(
-    arrays: dict, repeats: float, *, atlas_tangent: bool = True
-) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """The attributes with the atlas UV set: vertices split along the U = 0/2 cut, ``TEXCOORD_2``
-    = (U / 2, V) with the seam triangles' low-U corners one more along s, ``TANGENT`` along it
-    (``atlas_tangent``: a normal map's) or along ``TEXCOORD_0.s`` as without an atlas."""
-    triangles = arrays["triangles"]
-    u = arrays["uv"][:, 0]
+    Returns
+    -------
+    source
+        Each output vertex's mesh vertex (the mesh's own first, then the copies).
+    corners
+        ``(M, 3)`` output vertex indices.
+    unwrapped_u
+        Each output vertex's U: the copies (corners of triangles across the cut) have U + 2.
+    """
     corner_u = u[triangles]
     unwrapped = corner_u[:, :1] + wrap(corner_u - corner_u[:, :1], 2.0)  # as the bake unwrapped them
     unwrapped += np.where(unwrapped.min(axis=1, keepdims=True) < 0.0, 2.0, 0.0)
@@ -250,24 +241,52 @@ def _gltf_atlas_vertex_data(
     copies, inverse = unique(triangles[shifted], return_inverse=True)
     corners = triangles.copy()
     corners[shifted] = len(u) + inverse.reshape(-1)
-    source = np.concatenate([np.arange(len(u)), copies])  # each output vertex's mesh vertex
-    s = 0.5 * u[source] + np.concatenate([np.zeros(len(u)), np.ones(len(copies))])
-    v = arrays["uv"][:, 1][source]
+    source = np.concatenate([np.arange(len(u)), copies])
+    unwrapped_u = u[source] + np.concatenate([np.zeros(len(u)), np.full(len(copies), 2.0)])
+    return source, corners, unwrapped_u
+
+
+def cut_frame(normals: np.ndarray, tangents: np.ndarray, bitangents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The one tangent convention of every export: ``T`` along increasing U (orthogonal to ``N``), and
+    ``w`` = +1 or -1 such that ``w (N x T)`` points to decreasing V (glTF's: decreasing ``t``).
+
+    Parameters
+    ----------
+    normals, tangents, bitangents
+        ``(N, 3)`` per-vertex frames of a ``colon.vtp`` (``Bitangents`` along increasing V).
+
+    Returns
+    -------
+    tangents, handedness
+        ``(N, 3)`` unit tangents and ``(N,)`` w.
+    """
+    tangent = tangents - np.sum(tangents * normals, axis=1, keepdims=True) * normals
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+    handedness = -np.sign(np.sum(np.cross(normals, tangent) * bitangents, axis=1))
+    handedness[handedness == 0] = 1.0
+    return tangent, handedness
+
+
+def _gltf_vertex_data(arrays: dict, repeats: float) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Per-vertex glTF attributes (metres, glTF axes; vertices split along the cut) and the triangle indices.
+
+    ``TEXCOORD_0 = (U, V repeats)`` with U continuous across the cut (the core material's tiled
+    texture), ``TEXCOORD_1`` and ``TEXCOORD_3`` the strips' (U1 and U2, eq. 11-12, times the same
+    repeats along t), ``TEXCOORD_2 = (U / 2, V)`` the unique atlas's.
+    """
+    source, corners, unwrapped = split_along_cut(arrays["triangles"], arrays["uv"][:, 0])
+    u, v = arrays["uv"][:, 0][source], arrays["uv"][:, 1][source]
     rotation = LPS_TO_GLTF / 1e-3
-    normals, tangents, bitangents = arrays["normals"][source], arrays["tangents"][source], arrays["bitangents"][source]
-    if atlas_tangent:
-        # glTF: bitangent = cross(normal, tangent) * w points to decreasing t (+Y, up in the image) = decreasing V
-        handedness = -np.sign(np.sum(np.cross(normals, tangents) * bitangents, axis=1))
-        handedness[handedness == 0] = 1.0
-    else:
-        tangents, handedness = _texcoord0_tangents(u[source], normals, tangents, bitangents)
+    normals = arrays["normals"][source]
+    tangents, handedness = cut_frame(normals, arrays["tangents"][source], arrays["bitangents"][source])
     vertex = {
         "position": (arrays["points"][source] @ LPS_TO_GLTF.T).astype(np.float32),
         "normal": (normals @ rotation.T).astype(np.float32),
         "tangent": np.concatenate([tangents @ rotation.T, handedness[:, None]], axis=1).astype(np.float32),
-        "texcoord0": np.stack([mirrored_u(u[source]), v * repeats], axis=1).astype(np.float32),
-        "texcoord1": np.stack([rotated_u(u[source]), v * repeats], axis=1).astype(np.float32),
-        "texcoord2": np.stack([s, v], axis=1).astype(np.float32),
+        "texcoord0": np.stack([unwrapped, v * repeats], axis=1).astype(np.float32),
+        "texcoord1": np.stack([mirrored_u(u), v * repeats], axis=1).astype(np.float32),
+        "texcoord2": np.stack([0.5 * unwrapped, v], axis=1).astype(np.float32),
+        "texcoord3": np.stack([rotated_u(u), v * repeats], axis=1).astype(np.float32),
     }
     return vertex, corners.astype(np.uint32).reshape(-1)
 
@@ -327,32 +346,39 @@ class _GlbBuffer:
 
 
 def _two_texture_material(repeats: float, *, slots: dict[str, int] | None = None, emissive: bool = False):
-    """The material: strip 1 on TEXCOORD_0 as base colour; strip 2 and the shading rule in ``extras``;
-    the atlas textures (``slots``: their texture index) on TEXCOORD_2: the normal map as ``normalTexture``,
-    the marker atlas named in ``extras`` (and the ``emissiveTexture`` when ``emissive``)."""
+    """The core material: the tiled texture on TEXCOORD_0 as base colour (what any engine shows); the
+    strip pair for the two-texture shading in ``extras``; the atlas textures (``slots``: their texture
+    index) on TEXCOORD_2: the normal map as ``normalTexture``, the marker atlas named in ``extras``
+    (and the ``emissiveTexture`` when ``emissive``)."""
     import pygltflib as gl  # (pygltflib only for glTF export)
 
     slots = slots or {}
     normal_map = "normal_map" in slots
+    srgb = "sRGB (decoded to linear light before shading, as glTF's base colour)"
     notes = {
-        "method": "colour = texture1(TEXCOORD_0) + texture2(TEXCOORD_1) (rotated U, eq. 11-12)",
-        "texture1": {"index": 0, "texCoord": 0},
-        "texture2": {"index": 1, "texCoord": 1},
+        "base_color": {"index": 0, "texCoord": 0, "colour_space": srgb,
+                       "uv": "s = U (continuous across the cut: repeat), t = V x v_repeats"},
+        "method": "two-texture: colour = linear(texture1(TEXCOORD_1)) + linear(texture2(TEXCOORD_3)), in linear "
+        "light (U1 and U2, eq. 11-12); the project's shaders decode, add and encode back to sRGB",
+        "texture1": {"index": 1, "texCoord": 1, "colour_space": srgb},
+        "texture2": {"index": 2, "texCoord": 3, "colour_space": srgb},
         "v_repeats": repeats,
         "units": "metres; +X patient left, +Y superior, +Z anterior",
-        "tangent": "along TEXCOORD_2.s (the normal map's atlas)" if normal_map else "along TEXCOORD_0.s (U1)",
-    }
+        "tangent": "xyz along increasing U (TEXCOORD_0.s and TEXCOORD_2.s); cross(NORMAL, xyz) * w points to "
+        "decreasing t of both",
+    }  # fmt: skip
     if normal_map:
         notes["normal_map"] = {
-            "index": slots["normal_map"], "texCoord": 2, "atlas": "s = U / 2 (repeat), t = V; green = glTF +Y"
+            "index": slots["normal_map"], "texCoord": 2, "colour_space": "linear (not colour: unit vectors)",
+            "atlas": "s = U / 2 (repeat), t = V; green = glTF +Y",
         }  # fmt: skip
     if "markers" in slots:
         notes["markers"] = {
-            "index": slots["markers"], "texCoord": 2,
+            "index": slots["markers"], "texCoord": 2, "colour_space": "RGB sRGB (premultiplied), A linear coverage",
             "atlas": "s = U / 2 (repeat), t = V; A = marker disc coverage, RGB = colour x A", "emissive": emissive,
         }  # fmt: skip
     return gl.Material(
-        name="colon-two-texture",
+        name="colon",
         pbrMetallicRoughness=gl.PbrMetallicRoughness(
             baseColorTexture=gl.TextureInfo(index=0, texCoord=0), metallicFactor=0.0, roughnessFactor=0.6
         ),
@@ -420,10 +446,7 @@ def marker_atlas_size(
     tuple of int
         ``(width, height)``.
     """
-    length, radius = field_value(surface, CENTRELINE_LENGTH_MM), field_value(surface, MEAN_RADIUS_MM)
-    longest = max(2.0 * np.pi * (radius or 0.0), length or 0.0)
-    fits = np.ceil(1e4 * longest / max_size) / 1e4  # (atlas_size refuses a mesh without that field data)
-    return atlas_size(surface, max(float(texel_mm), fits), max_size)
+    return atlas_size(surface, fitted_texel_mm(surface, max_size, texel_mm), max_size)
 
 
 def paint_markers(
@@ -626,8 +649,7 @@ def write_obj(
     triangles = arrays["triangles"]
     u = arrays["uv"][:, 0][triangles]
     # unwrap each triangle's corners to within half a turn of its first corner
-    u = u[:, :1] + wrap(u - u[:, :1], 2.0)
-    s = 0.5 * u
+    s = u[:, :1] + wrap(u - u[:, :1], 2.0)  # U itself: the glb's base-colour texels (TEXCOORD_0)
     t = arrays["uv"][:, 1][triangles] * repeats
     texture_file = path.with_name(f"{path.stem}_{texture}.png")
     with atomic_file(texture_file) as temporary:
@@ -658,6 +680,78 @@ def write_obj(
         faces = np.stack([vertices, corners, vertices], axis=2).reshape(len(triangles), 9)
         np.savetxt(handle, faces, fmt="f %d/%d/%d %d/%d/%d %d/%d/%d")
     return [path, mtl, texture_file]
+
+
+def write_vtp(
+    surface: vtk.vtkPolyData,
+    path: str | Path,
+    *,
+    texture: str = "mucosa",
+    v_repeats: float | None = None,
+    normal_map: np.ndarray | None = None,
+) -> list[Path]:
+    """Write the colon for VTK-based viewers (pyvista, ParaView, 3D Slicer): ``path`` (.vtp), the tiled
+    texture beside it and, with ``normal_map``, the normal map VTK's own normal mapping decodes.
+
+    The vertices are split along the U = 0/2 cut (as the glb's). Point data: ``Normals`` (active,
+    into the lumen), ``TextureCoordinates`` (active: ``(U, V x repeats)`` with U continuous across
+    the cut, for the tiled texture with repeat on: the glb's base-colour texels), ``NormalMapTCoords``
+    (``(U / 2, 1 - V)``: the normal map's, VTK's rows running bottom up), ``Tangents`` (active: along
+    increasing U, orthogonal to the normal; VTK's shader takes ``N x T`` as the bitangent, which
+    points to decreasing V), ``U`` and ``V``. The normal map written is the glb's image (green along
+    ``N x T``), 8 bit. The mesh's field data (``VRepeats``, ...) is kept.
+
+    Parameters
+    ----------
+    surface
+        A ``colon.vtp`` mesh.
+    path
+        Output ``.vtp`` file; the texture goes to ``<stem>_<texture>.png``, the normal map to
+        ``<stem>_normal_map.png``.
+    texture
+        Tiled texture: ``mucosa``, ``checker`` or ``strips``.
+    v_repeats
+        Texture repeats along V (default: the mesh's ``VRepeats``).
+    normal_map
+        A baked ``(height, width, 3)`` normal map (``normal_map.png`` decoded).
+
+    Returns
+    -------
+    list of Path
+        The files written.
+    """
+    path = Path(path)
+    repeats = v_repeats_of(surface) if v_repeats is None else float(v_repeats)
+    arrays = _arrays(surface)
+    source, corners, unwrapped = split_along_cut(arrays["triangles"], arrays["uv"][:, 0])
+    v = arrays["uv"][:, 1][source]
+    normals = arrays["normals"][source]
+    tangents, _ = cut_frame(normals, arrays["tangents"][source], arrays["bitangents"][source])
+    mesh = vtk.vtkPolyData()
+    points = vtk.vtkPoints()
+    points.SetData(numpy_support.numpy_to_vtk(arrays["points"][source].astype(np.float32), deep=True))
+    mesh.SetPoints(points)
+    cells = vtk.vtkCellArray()
+    cells.SetData(3, numpy_support.numpy_to_vtk(corners.astype(np.int64).reshape(-1), deep=True))
+    mesh.SetPolys(cells)
+    data = mesh.GetPointData()
+    data.SetNormals(add_point_array(mesh, "Normals", normals, dtype=np.float32))
+    data.SetTCoords(add_point_array(mesh, "TextureCoordinates", np.column_stack([unwrapped, v * repeats])))
+    add_point_array(mesh, "NormalMapTCoords", np.column_stack([0.5 * unwrapped, 1.0 - v]), dtype=np.float32)
+    data.SetTangents(add_point_array(mesh, "Tangents", tangents, dtype=np.float32))
+    add_point_array(mesh, "U", arrays["uv"][:, 0][source], dtype=np.float32)
+    add_point_array(mesh, "V", v, dtype=np.float32)
+    mesh.GetFieldData().ShallowCopy(surface.GetFieldData())
+    texture_file = path.with_name(f"{path.stem}_{texture}.png")
+    written = [write_polydata(mesh, path), texture_file]
+    with atomic_file(texture_file) as temporary:
+        shutil.copyfile(resources_dir() / "Textures" / f"{texture}.png", temporary)
+    if normal_map is not None:
+        normal_file = path.with_name(f"{path.stem}_normal_map.png")
+        with atomic_file(normal_file) as temporary:
+            Path(temporary).write_bytes(_gltf_normal_image(normal_map))
+        written.append(normal_file)
+    return written
 
 
 def describe(path: str | Path) -> dict:
