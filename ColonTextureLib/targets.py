@@ -32,6 +32,7 @@ class Output:
     path: Path
     flag: str  # "--glb", or "the MTL beside --obj" for a side file
     named: bool = True  # False: a side file whose name the tool chose
+    content: str | None = None  # outputs with the same content (a texture two exports share) may share a file
 
 
 def check_outputs(
@@ -65,10 +66,11 @@ def check_outputs(
             raise InputError(msg)
         for what, path in inputs.items():
             if path is not None and same_file(output.path, path):
-                msg = f"{output.flag} '{output.path}' is {what} '{path}'; writing would destroy it: choose another name"
+                named = "" if str(path) == str(output.path) else f" '{path}'"
+                msg = f"{output.flag} '{output.path}' is {what}{named}; writing would destroy it: choose another name"
                 raise InputError(msg)
         for other in seen:
-            if same_file(output.path, other.path):
+            if same_file(output.path, other.path) and (output.content is None or output.content != other.content):
                 msg = f"{other.flag} and {output.flag} name the same file '{output.path}'; give each its own name"
                 raise InputError(msg)
         if not output.named and (output.path.exists() or output.path.is_symlink()) and not owned(output.path):
@@ -99,7 +101,7 @@ def run_folder_inputs(folder: Path) -> dict[str, Path]:
     for name in report.outputs:
         if not Path(name).is_absolute():
             inputs[f"the run folder's {name}"] = folder / name
-    for name in ("colon.vtp", "centreline.vtp", "segmentation.nrrd", "normal_map.png", "report.html"):
+    for name in ("colon.vtp", "centreline.vtp", "segmentation.nrrd", "normal_map.png", "report.html", "ct.nrrd"):
         inputs.setdefault(f"the run folder's {name}", folder / name)
     return inputs
 

@@ -55,20 +55,42 @@ def add_bake_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--max-size",
         type=int,
-        default=DEFAULT_MAX_SIZE,
+        default=None,
         help=f"normal map: largest side in texels ({DEFAULT_MAX_SIZE}, what mobile and web GPUs take; raise it to "
         "allow more); with --texel-mm a larger map is refused",
     )
     parser.add_argument(
-        "--ray-mm", type=float, default=RAY_MM, help=f"normal map: ray reach either side of the mesh, mm ({RAY_MM})"
+        "--ray-mm", type=float, default=None, help=f"normal map: ray reach either side of the mesh, mm ({RAY_MM})"
     )
+
+
+BAKE_FLAGS = {"texel_mm": "--texel-mm", "max_size": "--max-size", "ray_mm": "--ray-mm"}
+
+
+def given_bake_options(args: argparse.Namespace) -> list[str]:
+    """The bake options given on the command line (``run`` refuses them without ``--bake-normal-map``)."""
+    return [flag for name, flag in BAKE_FLAGS.items() if getattr(args, name) is not None]
 
 
 def bake_options(args: argparse.Namespace):
     """The :class:`~ColonTextureLib.outputs.normal_map.BakeOptions` the command line gave."""
     from ..outputs.normal_map import BakeOptions  # (heavy: VTK and SciPy, only when baking)
 
-    return BakeOptions(texel_mm=args.texel_mm, max_size=args.max_size, ray_mm=args.ray_mm)
+    return BakeOptions(
+        texel_mm=args.texel_mm,
+        max_size=DEFAULT_MAX_SIZE if args.max_size is None else args.max_size,
+        ray_mm=RAY_MM if args.ray_mm is None else args.ray_mm,
+    )
+
+
+def check_command_outputs(folder: Path, outputs, inputs: dict | None = None) -> None:
+    """The rule of every command that writes from a run folder (:func:`ColonTextureLib.targets.check_outputs`):
+    no output is one of the folder's own files, another input (``inputs``: ``{what: path}``) or another
+    output, and a side file replaces only a file this tool wrote."""
+    from ..targets import check_outputs, run_folder_inputs, written_by_this_tool  # (imported here: --help stays fast)
+
+    given = {what: Path(file) for what, file in (inputs or {}).items() if file is not None}
+    check_outputs(outputs, {**run_folder_inputs(folder), **given}, owned=written_by_this_tool(folder))
 
 
 def print_warnings(report) -> None:

@@ -12,9 +12,11 @@ import numpy as np
 from ..errors import InputError
 from ..markers import MARKER_RADIUS_MM, read_markers
 from ..outputs import USER_TEXTURES
-from .common import RUN_FOLDER_HELP, path, record_later_outputs
+from ..targets import Output
+from .common import RUN_FOLDER_HELP, check_command_outputs, path, record_later_outputs
 
 COMMANDS = ("export",)
+MAX_REPEATS = 10000.0  # texture repeats along V: far more than any texture resolves (float texture coordinates)
 
 
 def add_parser(subparsers) -> None:
@@ -56,15 +58,11 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     """Write the files asked for, and name them in the run's report."""
     from ..outputs.export import write_obj, write_vtp  # (heavy: VTK)
-    from ..runfolder import RunFolder, check_output_file  # (imported here: --help stays fast)
+    from ..runfolder import RunFolder  # (imported here: --help stays fast)
 
     _check_arguments(args)
     atlas_png = args.glb.with_name(f"{args.glb.stem}_markers.png") if args.markers is not None else None
-    vtp_files = _vtp_files(args)
-    targets = [("--glb", args.glb), ("--obj", args.obj), ("--markers (its atlas)", atlas_png)]
-    for flag, target in targets + [("--vtp", file) for file in vtp_files]:
-        if target is not None:
-            check_output_file(target, flag)
+    check_command_outputs(args.dir, _outputs(args, atlas_png), {"the markers file": args.markers})
     markers = _read_export_markers(args.markers) if args.markers is not None else None
     folder = RunFolder(args.dir)
     surface = folder.surface()
@@ -94,8 +92,8 @@ def _check_arguments(args: argparse.Namespace) -> None:
     if args.vtp is not None and args.vtp.suffix.lower() != ".vtp":
         msg = f"--vtp writes VTK XML polydata: give a FILE ending in .vtp, got '{args.vtp}'"
         raise InputError(msg)
-    if args.repeats is not None and not (np.isfinite(args.repeats) and args.repeats > 0):
-        msg = f"--repeats must be a positive finite number, got {args.repeats}"
+    if args.repeats is not None and not (np.isfinite(args.repeats) and 0 < args.repeats <= MAX_REPEATS):
+        msg = f"--repeats must be in (0, {MAX_REPEATS:g}], got {args.repeats}"
         raise InputError(msg)
     if args.normal_map and args.glb is None and args.vtp is None:
         msg = "--normal-map goes with the glTF (--glb FILE) or the VTP (--vtp FILE); OBJ has one UV set and gets none"
@@ -111,12 +109,26 @@ def _check_arguments(args: argparse.Namespace) -> None:
         raise InputError(msg)
 
 
-def _vtp_files(args: argparse.Namespace) -> list[Path]:
-    """What ``--vtp`` writes: the mesh, its texture and, with ``--normal-map``, the map beside it."""
-    if args.vtp is None:
-        return []
-    files = [args.vtp, args.vtp.with_name(f"{args.vtp.stem}_{args.texture}.png")]
-    return files + ([args.vtp.with_name(f"{args.vtp.stem}_normal_map.png")] if args.normal_map else [])
+def _outputs(args: argparse.Namespace, atlas_png: Path | None) -> list[Output]:
+    """Every file the export writes: the files named and the side files beside them (the marker atlas;
+    the OBJ's MTL and texture; the VTP's texture and, with ``--normal-map``, its map)."""
+    files = []
+    if args.glb is not None:
+        files.append(Output(args.glb, "--glb"))
+        if atlas_png is not None:
+            files.append(Output(atlas_png, "the marker atlas beside --glb", named=False))
+    if args.obj is not None:
+        files += [Output(args.obj, "--obj"), Output(args.obj.with_suffix(".mtl"), "the MTL beside --obj", named=False),
+                  Output(args.obj.with_name(f"{args.obj.stem}_{args.texture}.png"), "the texture beside --obj",
+                         named=False, content=args.texture)]  # fmt: skip
+    if args.vtp is not None:
+        files += [Output(args.vtp, "--vtp"),
+                  Output(args.vtp.with_name(f"{args.vtp.stem}_{args.texture}.png"), "the texture beside --vtp",
+                         named=False, content=args.texture)]  # fmt: skip
+        if args.normal_map:
+            files.append(Output(args.vtp.with_name(f"{args.vtp.stem}_normal_map.png"), "the normal map beside --vtp",
+                                named=False))  # fmt: skip
+    return files
 
 
 def _read_export_markers(file: Path):

@@ -6,7 +6,7 @@ import argparse
 
 from ..errors import InputError
 from ..outputs import METHODS, USER_TEXTURES, VIEWS
-from .common import RUN_FOLDER_HELP, path
+from .common import RUN_FOLDER_HELP, check_command_outputs, path
 
 COMMANDS = ("render",)
 
@@ -40,7 +40,8 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     """Render the run's surface to ``--png``."""
     from ..outputs.render import render_png  # (heavy: VTK rendering)
-    from ..runfolder import RunFolder, check_output_file  # (imported here: --help stays fast)
+    from ..runfolder import RunFolder  # (imported here: --help stays fast)
+    from ..targets import Output  # (imported here: --help stays fast)
 
     if not 0.0 <= args.v <= 1.0:
         msg = f"--v must be between 0 and 1, got {args.v}"
@@ -48,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     if min(args.size) < 16 or max(args.size) > 8192:
         msg = f"--size must be between 16 and 8192 pixels, got {args.size}"
         raise InputError(msg)
-    check_output_file(args.png, "--png")
+    check_command_outputs(args.dir, [Output(args.png, "--png")])
     folder = RunFolder(args.dir)
     surface = folder.surface()
     line = folder.centreline(ENDOSCOPIC_NEEDS_CENTRELINE) if args.view == "endoscopic" else None

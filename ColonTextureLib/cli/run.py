@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
+from pathlib import Path
 
+from ..errors import InputError
 from ..parameters import Parameters, SegmentationParameters
 from ..position import POSITIONS
-from .common import add_bake_options, bake_options, path, point, print_warnings, summary_line
+from .common import add_bake_options, bake_options, given_bake_options, path, point, print_warnings, summary_line
 from .progress import progress
 from .session import signalled
 
@@ -117,12 +119,26 @@ def _segmentation_parameters_from(args: argparse.Namespace):
     return SegmentationParameters(**given)
 
 
+def _check_input_outside_the_run(given, out) -> None:
+    """Refuse an input that is one of ``--out``'s own files: the new set replaces or removes them."""
+    from ..targets import run_folder_inputs, same_file  # (imported here: --help stays fast)
+
+    for what, file in run_folder_inputs(out).items():
+        if Path(given).is_file() and same_file(Path(given), file):
+            msg = f"the input '{given}' is one of --out's own files ({what}); the run replaces or removes it"
+            raise InputError(msg)
+
+
 def run(args: argparse.Namespace) -> int:
     """Texture the input into ``--out``; its warnings and, unless ``--quiet``, a summary line on stderr."""
     from ..request import CaseRequest  # (heavy: the request loads VTK and SciPy; --help stays fast)
     from ..runner import run_to_folder  # (heavy: the pipeline's VTK, SciPy and ITK; --help stays fast)
 
     start = time.perf_counter()
+    if not args.bake_normal_map and given_bake_options(args):
+        msg = f"{', '.join(given_bake_options(args))}: for the normal map; add --bake-normal-map (or use 'bake')"
+        raise InputError(msg)
+    _check_input_outside_the_run(args.input, args.out)
     bake = bake_options(args) if args.bake_normal_map else None
     request = CaseRequest(
         args.input,

@@ -12,7 +12,8 @@ import numpy as np
 from ..errors import InputError
 from ..markers import place_markers, read_markers
 from ..parameters import DEPTH_MM, PIXEL_MM
-from .common import RUN_FOLDER_HELP, path, record_later_outputs
+from ..targets import Output
+from .common import RUN_FOLDER_HELP, check_command_outputs, path, record_later_outputs
 
 COMMANDS = ("unfold",)
 
@@ -87,14 +88,12 @@ def run(args: argparse.Namespace) -> int:
 
 def _check_arguments(args: argparse.Namespace) -> list[tuple[str, Path]]:
     """The files to write, each with its option, once they and the options are found sound."""
-    from ..runfolder import check_output_file  # (imported here: --help stays fast)
-
     targets = [("--png", args.png), *([("--nrrd", args.nrrd)] if args.nrrd is not None else [])]
-    for flag, target in targets:
-        check_output_file(target, flag)
-    if args.nrrd is not None and Path(args.nrrd).resolve() == Path(args.png).resolve():
-        msg = "--png and --nrrd name the same file"
+    if args.nrrd is not None and args.nrrd.suffix.lower() != ".nrrd":
+        msg = f"--nrrd writes NRRD: give a FILE ending in .nrrd, got '{args.nrrd}'"
         raise InputError(msg)
+    check_command_outputs(args.dir, [Output(target, flag) for flag, target in targets],
+                          {"the CT": _ct_path(args), "the markers file": args.markers})  # fmt: skip
     if args.ct is None and (args.window is not None):
         msg = "--window is for the CT; give --ct"
         raise InputError(msg)
@@ -102,6 +101,21 @@ def _check_arguments(args: argparse.Namespace) -> list[tuple[str, Path]]:
         msg = f"--window needs a finite level and a positive width, got {args.window}"
         raise InputError(msg)
     return targets
+
+
+def _ct_path(args: argparse.Namespace) -> Path | None:
+    """The CT file ``--ct`` reads: the one given, or the one the run's report.json records."""
+    from ..report import Report  # (imported here: --help stays fast)
+
+    if args.ct is None:
+        return None
+    if args.ct != RECORDED_CT:
+        return Path(args.ct)
+    try:
+        recorded = Report.read(args.dir).input.path
+    except InputError:  # (the run folder is refused, with its reason, when it is read)
+        return None
+    return Path(recorded) if recorded else None
 
 
 def _read_ct(folder, given: str):

@@ -190,3 +190,38 @@ def test_a_side_file_replaces_only_what_the_tool_wrote(tube_run, tmp_path):
     texture.write_bytes(b"changed since")
     with pytest.raises(InputError, match="exists and was not written by colontexture"):
         check_outputs([side], {}, owned=written_by_this_tool(folder))
+
+
+WRITES_OVER_INPUTS = [
+    (["unfold", "{run}", "--png", "{run}/colon.vtp"], "--png '{run}/colon.vtp' is the run folder's colon.vtp"),
+    (["unfold", "{run}", "--png", "{run}/report.json"], "is the run folder's report.json"),
+    (["export", "{run}", "--glb", "{run}/colon.vtp"], "--glb '{run}/colon.vtp' is the run folder's colon.vtp"),
+    (["export", "{run}", "--obj", "{run}/report.json"], "is the run folder's report.json"),
+    (["export", "{run}", "--glb", "{run}/normal_map.png", "--normal-map"], "is the run folder's normal_map.png"),
+    (["render", "{run}", "--png", "{run}/centreline.vtp"], "is the run folder's centreline.vtp"),
+    (["unfold", "{run}", "--png", "{tmp}/u.png", "--ct", "{tmp}/c.nrrd", "--nrrd", "{tmp}/c.nrrd"], "the CT"),
+    (["export", "{run}", "--glb", "{tmp}/m.json", "--markers", "{tmp}/m.json"], "is the markers file"),
+    (["export", "{run}", "--glb", "{tmp}/x.obj", "--obj", "{tmp}/x.obj"], "--glb and --obj name the same file"),
+    (["export", "{run}", "--obj", "{tmp}/x.mtl"], "--obj and the MTL beside --obj name the same file"),
+    (["export", "{run}", "--obj", "{tmp}/mine.obj"], "'{tmp}/mine_mucosa.png' (the texture beside --obj) exists"),
+    (["export", "{run}", "--obj", "{tmp}/folder.obj"], "'{tmp}/folder.mtl' (the MTL beside --obj) is a folder"),
+    (["export", "{run}", "--glb", "{tmp}/a.glb", "--repeats", "1e300"], "--repeats must be in (0, 10000]"),
+    (["unfold", "{run}", "--png", "{tmp}/u.png", "--nrrd", "{tmp}/x.txt"], "--nrrd writes NRRD: give a FILE ending"),
+    (["run", "{run}/colon.vtp", "--mask", "--out", "{run}"], "one of --out's own files (the run folder's colon.vtp)"),
+    (["run", "{tmp}/c.nrrd", "--mask", "--out", "{tmp}/o", "--texel-mm", "0.3"], "--texel-mm: for the normal map"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("argv", "fragment"), WRITES_OVER_INPUTS, ids=[" ".join(a[2:]) for a, _ in WRITES_OVER_INPUTS])
+def test_no_command_writes_over_an_input_or_a_users_file(tube_run, tmp_path, capsys, argv, fragment):
+    run = tmp_path / "run"
+    shutil.copytree(tube_run, run)
+    (tmp_path / "c.nrrd").write_bytes(b"the user's CT")
+    (tmp_path / "m.json").write_text('{"markers": [{"name": "a", "uv": [0.5, 0.5]}]}')
+    (tmp_path / "mine_mucosa.png").write_bytes(b"the user's own picture")
+    (tmp_path / "folder.mtl").mkdir()
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    names = {"run": run, "tmp": tmp_path}
+    line = _error(capsys, [part.format(**names) for part in argv])
+    assert fragment.format(**names) in line
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before  # nothing written or lost
