@@ -45,6 +45,7 @@ __all__ = [
     "read_complete_run",
     "record_outputs",
     "recover_output_dir",
+    "remove_dead_partials",
 ]
 
 STAGING_PREFIX = ".colontexture-staging-"  # + 8 random characters: never near a file system's name limit
@@ -219,7 +220,13 @@ def _remove_leftovers(out_dir: Path) -> None:
         with contextlib.suppress(OSError):
             if time.time() - probe.stat().st_mtime > UNLOCKED_STAGING_AGE_S:
                 probe.rmdir()
-    for partial in out_dir.glob(".*.partial-*"):  # report.json's and every atomic_file's (a baked map's)
+    remove_dead_partials(out_dir, ".*.partial-*")  # report.json's and every atomic_file's (a baked map's)
+
+
+def remove_dead_partials(folder: Path, pattern: str) -> None:
+    """Remove the temporary files ``.NAME.partial-PID[.suffix]`` matching ``pattern`` in ``folder``
+    whose process is gone (a command killed while writing; a live one's stay)."""
+    for partial in Path(folder).glob(pattern):
         pid = re.match(r"\d+", partial.name.rsplit(".partial-", 1)[-1])
         if pid and partial.is_file() and not partial.is_symlink() and not _process_alive(int(pid[0])):
             with contextlib.suppress(OSError):

@@ -12,6 +12,7 @@ symbolic links resolved, and hard links by their inode where the files exist.
 from __future__ import annotations
 
 import contextlib
+import glob
 import os
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
@@ -20,7 +21,7 @@ from pathlib import Path
 from .errors import InputError
 from .files import input_sha256
 from .report import REPORT_NAME, Report
-from .runfolder import check_output_file
+from .runfolder import check_output_file, remove_dead_partials
 
 __all__ = ["Output", "check_outputs", "run_folder_inputs", "written_by_this_tool"]
 
@@ -78,6 +79,9 @@ def check_outputs(
                    "choose another name")  # fmt: skip
             raise InputError(msg)
         seen.append(output)
+    for output in seen:  # what a killed command left beside its outputs (atomic_file's temporary twins)
+        with contextlib.suppress(OSError):
+            remove_dead_partials(output.path.parent, f".{glob.escape(output.path.stem)}.partial-*")
 
 
 def same_file(a: Path, b: Path) -> bool:

@@ -7,6 +7,8 @@ import csv
 import io
 import json
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -225,3 +227,14 @@ def test_no_command_writes_over_an_input_or_a_users_file(tube_run, tmp_path, cap
     line = _error(capsys, [part.format(**names) for part in argv])
     assert fragment.format(**names) in line
     assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before  # nothing written or lost
+
+
+def test_an_export_cleans_up_what_a_killed_export_left_beside_its_file(tube_run, tmp_path):
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait()
+    left = tmp_path / f".colon.partial-{ended.pid}.glb"
+    left.write_bytes(b"glTF half")
+    run = tmp_path / "run"
+    shutil.copytree(tube_run, run)
+    assert main(["export", str(run), "--glb", str(tmp_path / "colon.glb")]) == 0
+    assert not left.exists() and (tmp_path / "colon.glb").is_file()
