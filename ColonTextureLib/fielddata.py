@@ -25,11 +25,12 @@ from __future__ import annotations
 
 import vtk
 
-__all__ = ["CENTRELINE_LENGTH_MM", "FIELD_NAMES", "MEAN_RADIUS_MM", "V_REPEATS", "field_value"]
+__all__ = ["CENTRELINE_LENGTH_MM", "CONFORMAL_REPEATS", "FIELD_NAMES", "MEAN_RADIUS_MM", "V_REPEATS", "field_value"]
 
 CENTRELINE_LENGTH_MM = "CentrelineLengthMM"
 MEAN_RADIUS_MM = "MeanRadiusMM"
 V_REPEATS = "VRepeats"
+CONFORMAL_REPEATS = "ConformalRepeats"  # W at the caecum pole: how many W units (square tiles along) the colon has
 FIELD_NAMES = (CENTRELINE_LENGTH_MM, MEAN_RADIUS_MM, V_REPEATS)
 
 

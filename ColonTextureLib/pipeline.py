@@ -23,11 +23,13 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
 import vtk
 from scipy.spatial import cKDTree
+from vtk.util import numpy_support
 
 from . import fielddata
 from .arrays import Threads, add_point_array, polydata_points, polydata_triangles, worker_threads
@@ -40,6 +42,7 @@ from .progress import Progress, StageTimer
 from .report import Report
 from .request import CaseRequest, LoadedCase, load
 from .stages import centreline as centreline_stage
+from .stages import conformal as conformal_stage
 from .stages import correspondence as correspondence_stage
 from .stages import prepare as prepare_stage
 from .stages import quality as quality_stage
@@ -267,6 +270,7 @@ class _Textured:
     topology: dict
     repairs: dict
     meshing: dict  # the report's surface section: the grid contoured, its triangles, the decimation
+    conformal: dict | None = None  # the report's conformal section (the second texture-coordinate set)
 
     @property
     def centreline(self) -> centreline_stage.Centreline:
@@ -364,6 +368,7 @@ def _stages_after_prepare(state: _LumenRun) -> _Textured:
         vertex = _vertex_tcoords(mesh.points, correspondence, textures, state.parameters, state.closed)
     map_repair, v_repeats = _repair_stage(state, mesh, vertex, traced.centreline)
     quality, topology, repairs = _quality_stage(state, mesh, vertex, corresponded, map_repair, traced.centreline)
+    conformal = _conformal_stage(state, mesh)
     surface = mesh.surface
     counts = {
         "lumen_voxels": int(np.count_nonzero(corresponded.lumen)),
@@ -373,7 +378,28 @@ def _stages_after_prepare(state: _LumenRun) -> _Textured:
         "triangles": int(surface.GetNumberOfPolys()),
     }
     prepared, laplace = state.prepared, corresponded.laplace
-    return _Textured(prepared, surface, traced, counts, laplace, v_repeats, quality, topology, repairs, mesh.meshing)
+    return _Textured(prepared, surface, traced, counts, laplace, v_repeats, quality, topology, repairs, mesh.meshing,
+                     conformal)  # fmt: skip
+
+
+def _conformal_stage(state: _LumenRun, mesh: _Meshed) -> dict:
+    """The conformal set (U', W) on the textured surface (:mod:`~ColonTextureLib.stages.conformal`) and
+    the report's section on it; a closed loop (or a wall the map cannot be made on) goes without."""
+    if state.closed:
+        return {"omitted": "a closed loop: the map is for a tube between two ends"}
+    state.timer.check()
+    began = time.perf_counter()  # (timed beside the stages, not one of the progress bar's)
+    uv = numpy_support.vtk_to_numpy(mesh.surface.GetPointData().GetTCoords()).astype(float)
+    try:
+        mapped = conformal_stage.conformal_map(mesh.points, mesh.triangles, uv[:, 0], uv[:, 1])
+    except ValueError as error:
+        return {"omitted": str(error)}
+    add_point_array(mesh.surface, conformal_stage.CONFORMAL_ARRAY, np.column_stack([mapped.u, mapped.w]),
+                    dtype=np.float32)  # fmt: skip
+    add_point_array(mesh.surface, fielddata.CONFORMAL_REPEATS, [mapped.repeats], dtype=float, field=True)
+    measured = conformal_stage.conformal_quality(mesh.points, mesh.triangles, mapped)
+    state.timer.timings["conformal"] = round(time.perf_counter() - began, 3)
+    return {"repeats": round(mapped.repeats, 4), **measured}
 
 
 def _centreline_stage(state: _LumenRun) -> _Traced:
@@ -639,6 +665,7 @@ def _build_report(
         },
         surface=textured.meshing,
         quality=textured.quality,
+        conformal=textured.conformal,
         topology=textured.topology,
         repairs=textured.repairs,
         timings_s=dict(timings),

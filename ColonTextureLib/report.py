@@ -119,6 +119,7 @@ class Report(Mapping):
     repairs: dict = field(default_factory=dict)
     segmentation: dict | None = None
     normal_map: dict | None = None
+    conformal: dict | None = None
     warnings: list = field(default_factory=list)
     request: dict = field(default_factory=dict)
     outputs: dict = field(default_factory=dict)
@@ -127,7 +128,7 @@ class Report(Mapping):
     created_utc: str = field(default_factory=_now)
 
     _FIRST = ("report_version", "colontexture_version", "created_utc")
-    _OPTIONAL = ("segmentation", "normal_map")  # sections written only when there is something in them
+    _OPTIONAL = ("segmentation", "normal_map", "conformal")  # sections written only when there is something in them
 
     def to_dict(self) -> dict:
         """The JSON form (sections in schema order; ``segmentation`` only for CT input)."""

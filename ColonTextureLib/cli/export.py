@@ -33,6 +33,11 @@ def add_parser(subparsers) -> None:
         "(the texture written beside it), NormalMapTCoords and Tangents for VTK's own normal mapping (see README)",
     )  # fmt: skip
     export.add_argument("--texture", default="mucosa", choices=USER_TEXTURES)
+    export.add_argument(
+        "--uv", choices=("paper", "conformal"), default="paper",
+        help="the tiled texture's coordinates: paper (U, V x repeats: the paper's map) or conformal (U', W: "
+        "square tiles everywhere, the colon.vtp's TextureCoordinatesConformal); the normal map keeps its own set",
+    )  # fmt: skip
     export.add_argument("--repeats", type=float, default=None, help="texture repeats along V (default: from the mesh)")
     export.add_argument(
         "--normal-map",
@@ -59,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
     """Write the files asked for, and name them in the run's report."""
     from ..outputs.export import write_obj, write_vtp  # (heavy: VTK)
     from ..runfolder import RunFolder  # (imported here: --help stays fast)
+    from ..stages.conformal import CONFORMAL_ARRAY  # (heavy: SciPy)
 
     _check_arguments(args)
     atlas_png = args.glb.with_name(f"{args.glb.stem}_markers.png") if args.markers is not None else None
@@ -66,6 +72,9 @@ def run(args: argparse.Namespace) -> int:
     markers = _read_export_markers(args.markers) if args.markers is not None else None
     folder = RunFolder(args.dir)
     surface = folder.surface()
+    if args.uv == "conformal" and surface.GetPointData().GetArray(CONFORMAL_ARRAY) is None:
+        msg = f"'{args.dir}' has no conformal set ({CONFORMAL_ARRAY}: a closed loop, or run before there was one)"
+        raise InputError(msg)
     normals = folder.normal_map() if args.normal_map else None
     atlas = _export_marker_atlas(args, folder, markers, normals) if markers is not None else None
     written = {}
@@ -74,11 +83,12 @@ def run(args: argparse.Namespace) -> int:
         written.update(_write_glb_set(args, surface, normals, atlas, atlas_png))
     if args.obj is not None:
         args.obj.parent.mkdir(parents=True, exist_ok=True)
-        for file in write_obj(surface, args.obj, texture=args.texture, v_repeats=args.repeats):
+        for file in write_obj(surface, args.obj, texture=args.texture, v_repeats=args.repeats, uv=args.uv):
             written[str(file)] = file
     if args.vtp is not None:
         args.vtp.parent.mkdir(parents=True, exist_ok=True)
-        files = write_vtp(surface, args.vtp, texture=args.texture, v_repeats=args.repeats, normal_map=normals)
+        files = write_vtp(surface, args.vtp, texture=args.texture, v_repeats=args.repeats, normal_map=normals,
+                          uv=args.uv)  # fmt: skip
         written.update({str(file): file for file in files})
     record_later_outputs(args.dir, written, by="export")
     return 0
@@ -91,6 +101,9 @@ def _check_arguments(args: argparse.Namespace) -> None:
         raise InputError(msg)
     if args.vtp is not None and args.vtp.suffix.lower() != ".vtp":
         msg = f"--vtp writes VTK XML polydata: give a FILE ending in .vtp, got '{args.vtp}'"
+        raise InputError(msg)
+    if args.repeats is not None and args.uv == "conformal":
+        msg = "--repeats scales the paper's V; the conformal set's W has square tiles already: leave --repeats out"
         raise InputError(msg)
     if args.repeats is not None and not (np.isfinite(args.repeats) and 0 < args.repeats <= MAX_REPEATS):
         msg = f"--repeats must be in (0, {MAX_REPEATS:g}], got {args.repeats}"
@@ -164,7 +177,7 @@ def _write_glb_set(args: argparse.Namespace, surface, normals, atlas, atlas_png:
         glb = stack.enter_context(atomic_file(args.glb))
         write_glb(
             surface, glb, texture=args.texture, v_repeats=args.repeats, normal_map=normals, markers=atlas,
-            markers_emissive=args.markers_emissive,
+            markers_emissive=args.markers_emissive, uv=args.uv,
         )  # fmt: skip
         if atlas is not None:
             write_marker_atlas(atlas, stack.enter_context(atomic_file(atlas_png)))

@@ -68,6 +68,7 @@ from ..arrays import add_point_array, unique, wrap
 from ..errors import InputError
 from ..io import atomic_file, write_polydata
 from ..markers import MARKER_RADIUS_MM, Marker, place_markers
+from ..stages.conformal import CONFORMAL_ARRAY
 from ..stages.tcoords import mirrored_u, rotated_u, tangent_frames
 from ..unfold import uv_to_lps, wall_chart
 from . import DEFAULT_MAX_SIZE, DEFAULT_TEXEL_MM
@@ -79,6 +80,7 @@ __all__ = [
     "LPS_TO_GLTF",
     "MARKER_ATLAS_COLOUR",
     "MARKER_RADIUS_MM",
+    "UV_SETS",
     "MarkerAtlas",
     "cut_frame",
     "describe",
@@ -109,6 +111,8 @@ def _arrays(surface: vtk.vtkPolyData) -> dict[str, np.ndarray]:
         "normals": numpy_support.vtk_to_numpy(data.GetNormals()).astype(float),
         "uv": numpy_support.vtk_to_numpy(data.GetTCoords()).astype(float),
     }
+    if data.GetArray(CONFORMAL_ARRAY) is not None:
+        arrays["conformal"] = numpy_support.vtk_to_numpy(data.GetArray(CONFORMAL_ARRAY)).astype(float)
     if data.GetArray("Tangents") is None or data.GetArray("Bitangents") is None:
         arrays["tangents"], arrays["bitangents"] = tangent_frames(
             arrays["points"], arrays["triangles"], arrays["normals"], arrays["uv"][:, 0], arrays["uv"][:, 1]
@@ -128,6 +132,7 @@ def write_glb(
     normal_map: np.ndarray | None = None,
     markers: MarkerAtlas | None = None,
     markers_emissive: bool = False,
+    uv: str = "paper",
 ) -> Path:
     """Write the textured colon as glTF 2.0 binary (see the module notes for the layout).
 
@@ -149,6 +154,9 @@ def write_glb(
         in the scene's ``extras`` and one node per marker (module notes).
     markers_emissive
         Also make the marker atlas the material's ``emissiveTexture`` (any viewer shows the discs).
+    uv
+        The tiled base-colour texture's set: ``paper`` ``(U, V x repeats)`` or ``conformal``
+        ``(U', W)`` (the mesh's ``TextureCoordinatesConformal``; the normal map keeps its atlas set).
 
     Returns
     -------
@@ -161,7 +169,7 @@ def write_glb(
         msg = "markers_emissive needs markers"
         raise ValueError(msg)
     repeats = v_repeats_of(surface) if v_repeats is None else float(v_repeats)
-    vertex, indices = _gltf_vertex_data(_arrays(surface), repeats)
+    vertex, indices = _gltf_vertex_data(_arrays(surface), repeats, uv)
     textures = resources_dir() / "Textures"
     names = [texture, f"{texture}_strip1", f"{texture}_strip2"]
     images = [(textures / f"{name}.png").read_bytes() for name in names]
@@ -206,7 +214,7 @@ def write_glb(
             gl.Sampler(magFilter=gl.LINEAR, minFilter=gl.LINEAR_MIPMAP_LINEAR, wrapS=gl.REPEAT, wrapT=gl.CLAMP_TO_EDGE),
         ][: 2 if slots else 1],
         textures=[gl.Texture(source=k, sampler=0 if k < 3 else 1) for k in range(len(images))],
-        materials=[_two_texture_material(repeats, slots=slots, emissive=markers_emissive)],
+        materials=[_two_texture_material(repeats, slots=slots, emissive=markers_emissive, uv=uv)],
     )
     gltf.set_binary_blob(binary.blob())
     path = Path(path)
@@ -246,6 +254,24 @@ def split_along_cut(triangles: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, n
     return source, corners, unwrapped_u
 
 
+UV_SETS = ("paper", "conformal")  # the tiled texture's coordinates: (U, V x repeats) or (U', W)
+
+
+def _tiled_split(arrays: dict, repeats: float, uv: str):
+    """The vertices split for the tiled texture's set: ``source``, ``corners``, each output vertex's U
+    (continuous across U's cut) and its tiled ``(s, t)``: ``(U, V repeats)`` for the paper's set,
+    ``(U', W)`` for the conformal one, whose own cut (U' = 0/2) splits the vertices as well."""
+    source, corners, unwrapped = split_along_cut(arrays["triangles"], arrays["uv"][:, 0])
+    if uv == "paper":
+        return source, corners, unwrapped, np.column_stack([unwrapped, arrays["uv"][:, 1][source] * repeats])
+    if "conformal" not in arrays:
+        msg = f"the mesh has no {CONFORMAL_ARRAY} (a closed loop, or made before there was one): use --uv paper"
+        raise ValueError(msg)
+    conformal = arrays["conformal"][source]
+    again, corners, around = split_along_cut(corners, conformal[:, 0])
+    return source[again], corners, unwrapped[again], np.column_stack([around, conformal[again, 1]])
+
+
 def cut_frame(normals: np.ndarray, tangents: np.ndarray, bitangents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The one tangent convention of every export: ``T`` along increasing U (orthogonal to ``N``), and
     ``w`` = +1 or -1 such that ``w (N x T)`` points to decreasing V (glTF's: decreasing ``t``).
@@ -267,14 +293,14 @@ def cut_frame(normals: np.ndarray, tangents: np.ndarray, bitangents: np.ndarray)
     return tangent, handedness
 
 
-def _gltf_vertex_data(arrays: dict, repeats: float) -> tuple[dict[str, np.ndarray], np.ndarray]:
+def _gltf_vertex_data(arrays: dict, repeats: float, uv: str = "paper") -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Per-vertex glTF attributes (metres, glTF axes; vertices split along the cut) and the triangle indices.
 
     ``TEXCOORD_0 = (U, V repeats)`` with U continuous across the cut (the core material's tiled
     texture), ``TEXCOORD_1`` and ``TEXCOORD_3`` the strips' (U1 and U2, eq. 11-12, times the same
     repeats along t), ``TEXCOORD_2 = (U / 2, V)`` the unique atlas's.
     """
-    source, corners, unwrapped = split_along_cut(arrays["triangles"], arrays["uv"][:, 0])
+    source, corners, unwrapped, tiled = _tiled_split(arrays, repeats, uv)
     u, v = arrays["uv"][:, 0][source], arrays["uv"][:, 1][source]
     rotation = LPS_TO_GLTF / 1e-3
     normals = arrays["normals"][source]
@@ -283,7 +309,7 @@ def _gltf_vertex_data(arrays: dict, repeats: float) -> tuple[dict[str, np.ndarra
         "position": (arrays["points"][source] @ LPS_TO_GLTF.T).astype(np.float32),
         "normal": (normals @ rotation.T).astype(np.float32),
         "tangent": np.concatenate([tangents @ rotation.T, handedness[:, None]], axis=1).astype(np.float32),
-        "texcoord0": np.stack([unwrapped, v * repeats], axis=1).astype(np.float32),
+        "texcoord0": tiled.astype(np.float32),
         "texcoord1": np.stack([mirrored_u(u), v * repeats], axis=1).astype(np.float32),
         "texcoord2": np.stack([0.5 * unwrapped, v], axis=1).astype(np.float32),
         "texcoord3": np.stack([rotated_u(u), v * repeats], axis=1).astype(np.float32),
@@ -345,7 +371,9 @@ class _GlbBuffer:
         return b"".join(self.chunks)
 
 
-def _two_texture_material(repeats: float, *, slots: dict[str, int] | None = None, emissive: bool = False):
+def _two_texture_material(
+    repeats: float, *, slots: dict[str, int] | None = None, emissive: bool = False, uv: str = "paper"
+):
     """The core material: the tiled texture on TEXCOORD_0 as base colour (what any engine shows); the
     strip pair for the two-texture shading in ``extras``; the atlas textures (``slots``: their texture
     index) on TEXCOORD_2: the normal map as ``normalTexture``, the marker atlas named in ``extras``
@@ -356,8 +384,9 @@ def _two_texture_material(repeats: float, *, slots: dict[str, int] | None = None
     normal_map = "normal_map" in slots
     srgb = "sRGB (decoded to linear light before shading, as glTF's base colour)"
     notes = {
-        "base_color": {"index": 0, "texCoord": 0, "colour_space": srgb,
-                       "uv": "s = U (continuous across the cut: repeat), t = V x v_repeats"},
+        "base_color": {"index": 0, "texCoord": 0, "colour_space": srgb, "uv_set": uv,
+                       "uv": "s = U (continuous across the cut: repeat), t = V x v_repeats" if uv == "paper" else
+                       "s = U' (continuous across its cut: repeat), t = W: the conformal set, square tiles"},
         "method": "two-texture: colour = linear(texture1(TEXCOORD_1)) + linear(texture2(TEXCOORD_3)), in linear "
         "light (U1 and U2, eq. 11-12); the project's shaders decode, add and encode back to sRGB",
         "texture1": {"index": 1, "texCoord": 1, "colour_space": srgb},
@@ -637,9 +666,11 @@ def write_marker_atlas(atlas: MarkerAtlas, path: str | Path) -> Path:
 
 
 def write_obj(
-    surface: vtk.vtkPolyData, path: str | Path, *, texture: str = "mucosa", v_repeats: float | None = None
+    surface: vtk.vtkPolyData, path: str | Path, *, texture: str = "mucosa", v_repeats: float | None = None,
+    uv: str = "paper",
 ) -> list[Path]:
-    """Write ``path`` (.obj), the ``.mtl`` beside it and the texture PNG (LPS millimetres).
+    """Write ``path`` (.obj), the ``.mtl`` beside it and the texture PNG (LPS millimetres); ``uv`` as
+    :func:`write_glb`'s.
 
     Returns the written files.
     """
@@ -647,10 +678,13 @@ def write_obj(
     repeats = v_repeats_of(surface) if v_repeats is None else float(v_repeats)
     path = Path(path)
     triangles = arrays["triangles"]
-    u = arrays["uv"][:, 0][triangles]
+    if uv == "conformal" and "conformal" not in arrays:
+        _tiled_split(arrays, repeats, uv)  # (raises: no conformal set)
+    around, along = (arrays["uv"][:, 0], arrays["uv"][:, 1] * repeats) if uv == "paper" else arrays["conformal"].T
+    u = around[triangles]
     # unwrap each triangle's corners to within half a turn of its first corner
-    s = u[:, :1] + wrap(u - u[:, :1], 2.0)  # U itself: the glb's base-colour texels (TEXCOORD_0)
-    t = arrays["uv"][:, 1][triangles] * repeats
+    s = u[:, :1] + wrap(u - u[:, :1], 2.0)  # the glb's base-colour texels (TEXCOORD_0)
+    t = along[triangles]
     texture_file = path.with_name(f"{path.stem}_{texture}.png")
     with atomic_file(texture_file) as temporary:
         shutil.copyfile(resources_dir() / "Textures" / f"{texture}.png", temporary)
@@ -689,6 +723,7 @@ def write_vtp(
     texture: str = "mucosa",
     v_repeats: float | None = None,
     normal_map: np.ndarray | None = None,
+    uv: str = "paper",
 ) -> list[Path]:
     """Write the colon for VTK-based viewers (pyvista, ParaView, 3D Slicer): ``path`` (.vtp), the tiled
     texture beside it and, with ``normal_map``, the normal map VTK's own normal mapping decodes.
@@ -714,6 +749,8 @@ def write_vtp(
         Texture repeats along V (default: the mesh's ``VRepeats``).
     normal_map
         A baked ``(height, width, 3)`` normal map (``normal_map.png`` decoded).
+    uv
+        The active TCoords' set, as :func:`write_glb`'s.
 
     Returns
     -------
@@ -723,7 +760,7 @@ def write_vtp(
     path = Path(path)
     repeats = v_repeats_of(surface) if v_repeats is None else float(v_repeats)
     arrays = _arrays(surface)
-    source, corners, unwrapped = split_along_cut(arrays["triangles"], arrays["uv"][:, 0])
+    source, corners, unwrapped, tiled = _tiled_split(arrays, repeats, uv)
     v = arrays["uv"][:, 1][source]
     normals = arrays["normals"][source]
     tangents, _ = cut_frame(normals, arrays["tangents"][source], arrays["bitangents"][source])
@@ -736,7 +773,7 @@ def write_vtp(
     mesh.SetPolys(cells)
     data = mesh.GetPointData()
     data.SetNormals(add_point_array(mesh, "Normals", normals, dtype=np.float32))
-    data.SetTCoords(add_point_array(mesh, "TextureCoordinates", np.column_stack([unwrapped, v * repeats])))
+    data.SetTCoords(add_point_array(mesh, "TextureCoordinates", tiled))
     add_point_array(mesh, "NormalMapTCoords", np.column_stack([0.5 * unwrapped, 1.0 - v]), dtype=np.float32)
     data.SetTangents(add_point_array(mesh, "Tangents", tangents, dtype=np.float32))
     add_point_array(mesh, "U", arrays["uv"][:, 0][source], dtype=np.float32)
