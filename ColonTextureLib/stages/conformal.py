@@ -35,7 +35,8 @@ from scipy.sparse.linalg import spsolve
 
 from . import quality as quality_stage
 
-__all__ = ["CONFORMAL_ARRAY", "POLE_AREA_FRACTION", "ConformalMap", "conformal_map", "conformal_quality"]
+__all__ = ["CONFORMAL_ARRAY", "POLE_AREA_FRACTION", "ConformalMap", "chart", "conformal_map", "conformal_quality",
+           "pole_band"]  # fmt: skip
 
 CONFORMAL_ARRAY = "TextureCoordinatesConformal"  # colon.vtp's point array (U', W)
 POLE_AREA_FRACTION = 0.05  # of the wall's area nearest each pole, measured apart from the rest
@@ -157,14 +158,14 @@ def conformal_quality(points: np.ndarray, triangles: np.ndarray, mapped: Conform
     ``texel_area`` is the wall area one texel covers (3D area over chart area per triangle),
     relative to its median over the wall: a square texel grows with the local circumference.
     """
-    chart = _chart(triangles, mapped)
-    per = quality_stage.triangle_distortion(points, triangles, chart)
-    pole_band = _pole_triangles(points, triangles, mapped.poles, per["area_3d"])
-    signed = quality_stage.signed_areas(chart)
+    corners = chart(triangles, mapped)
+    per = quality_stage.triangle_distortion(points, triangles, corners)
+    poles = pole_band(points, triangles, mapped.poles, per["area_3d"])
+    signed = quality_stage.signed_areas(corners)
     folded = (np.sign(signed) != np.sign(np.sum(signed))) & (signed != 0)
     with np.errstate(divide="ignore", invalid="ignore"):
         texel = per["area_3d"] / per["area_chart"]
-    texel = texel / np.nanmedian(np.where(np.isfinite(texel) & ~pole_band, texel, np.nan))
+    texel = texel / np.nanmedian(np.where(np.isfinite(texel) & ~poles, texel, np.nan))
 
     def part(mask: np.ndarray) -> dict:
         finite = texel[mask & np.isfinite(texel)]
@@ -177,17 +178,18 @@ def conformal_quality(points: np.ndarray, triangles: np.ndarray, mapped: Conform
         }
 
     fan = np.isin(triangles, mapped.poles).any(axis=1)  # (the pole vertices' own: no chart is regular there)
-    return {"wall": part(~pole_band), "poles": part(pole_band), "folded_triangles": int(np.sum(folded & ~fan)),
+    return {"wall": part(~poles), "poles": part(poles), "folded_triangles": int(np.sum(folded & ~fan)),
             "pole_area_fraction": POLE_AREA_FRACTION}  # fmt: skip
 
 
-def _chart(triangles: np.ndarray, mapped: ConformalMap) -> np.ndarray:
+def chart(triangles: np.ndarray, mapped: ConformalMap) -> np.ndarray:
+    """``(M, 3, 2)`` chart corners ``(U', W)`` of each triangle, U' unwrapped within the triangle."""
     corners = mapped.u[triangles]
     unwrapped = corners[:, :1] + quality_stage.circular_difference(corners, corners[:, :1], 2.0)
     return np.stack([unwrapped, mapped.w[triangles]], axis=-1)
 
 
-def _pole_triangles(points, triangles, poles, area) -> np.ndarray:
+def pole_band(points, triangles, poles, area) -> np.ndarray:
     """The triangles nearest each pole (by their centre's distance along the edges) holding the area fraction."""
     band = np.zeros(len(triangles), bool)
     centres = points[triangles].mean(axis=1)
