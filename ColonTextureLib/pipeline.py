@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -317,6 +318,19 @@ class _LumenRun:
     prepared: prepare_stage.Prepared
     jobs: _Jobs
     timer: StageTimer
+    local: topology_stage.LocalRepair | None = None  # the handles repaired on the mask before the centreline
+
+
+def _repair_local_handles(prepared, parameters: Parameters, timer: StageTimer):
+    """Strands, fold holes and pinholes cut or filled on the prepared lumen (its time is the handles stage's)."""
+    if parameters.keep_handles:
+        return None
+    start = time.perf_counter()
+    local = topology_stage.repair_local_handles(prepared.lumen, prepared.geometry)
+    if local.repairs:
+        prepared.lumen = local.lumen
+    timer.timings["handles"] = round(time.perf_counter() - start, 3)  # (the handles stage adds its own)
+    return local
 
 
 @dataclass
@@ -337,11 +351,16 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
         prepared = prepare_stage.prepare_lumen(
             mask, geometry, request.rectum, request.caecum, parameters, label=request.label
         )
+    uncut = prepared.lumen
+    local = _repair_local_handles(prepared, parameters, timer)
     # the surface of this lumen, meshed on the second core while the centreline and Laplace run on
     # the first; it is the surface when no cut changes the lumen, else the cut lumen is meshed again
-    jobs = _Jobs(prepared.geometry, parameters, prepared.lumen)
-    jobs.mesh(prepared.lumen)
-    state = _LumenRun(parameters, request.closed, not parameters.keep_handles, prepared, jobs, timer)
+    jobs = _Jobs(prepared.geometry, parameters, uncut)
+    if local is not None and local.repairs:
+        jobs.mesh_the_cut(prepared.lumen)
+    else:
+        jobs.mesh(prepared.lumen)
+    state = _LumenRun(parameters, request.closed, not parameters.keep_handles, prepared, jobs, timer, local)
     try:
         return _stages_after_prepare(state)
     except BaseException:  # a failed or cancelled run: stop the jobs beside it before the error (see Background)
@@ -381,7 +400,7 @@ def _centreline_stage(state: _LumenRun) -> _Traced:
     prepared, jobs = state.prepared, state.jobs
     with state.timer("centreline"):
         traced = _trace_centreline(prepared, state.closed, state.parameters, cut_shortcuts=state.repair_handles)
-        if prepared.lumen is not jobs.uncut:  # (the shortcut cuts' lumen)
+        if prepared.lumen is not jobs.meshed_lumen:  # (the shortcut cuts' lumen)
             jobs.mesh_the_cut(prepared.lumen)
     return traced
 
@@ -409,8 +428,9 @@ def _correspondence_stages(state: _LumenRun, traced: _Traced) -> _Corresponded:
             domain, grid, laplace, centre_lps, keep_nodes=state.repair_handles
         )
 
+    local_seconds = timer.timings.get("handles", 0.0)
     with timer("handles"):
-        handles = _HandleRepair(list(traced.cuts), traced.detached_voxels)
+        handles = _HandleRepair(list(traced.cuts), traced.detached_voxels, state.local)
         if state.repair_handles:
             lumen, correspondence = _cut_contacts(
                 prepared, traced, domain, correspondence, centre_lps, handles, parameters,
@@ -418,6 +438,7 @@ def _correspondence_stages(state: _LumenRun, traced: _Traced) -> _Corresponded:
             )  # fmt: skip
             prepared.lumen = lumen
         del domain
+    timer.timings["handles"] = round(timer.timings["handles"] + local_seconds, 3)
     return _Corresponded(lumen, correspondence, laplace, handles, int(centre_flat.size))
 
 
@@ -470,7 +491,7 @@ def _quality_stage(
         after = mesh.topology
         before, found = after, None if jobs.uncut_topology is None else jobs.uncut_topology.result()
         # the surface the mask had before the cuts (its marching-cubes mesh: same topology)
-        if corresponded.handles.cuts:
+        if corresponded.handles.cuts or (state.local is not None and state.local.repairs):
             before = _marching_cubes_topology(jobs.uncut) if found is None else found
         topology = {**after, "before_repair": before, "target_genus": 1.0 if state.closed else 0.0}
         repairs = {
@@ -539,6 +560,7 @@ def _mesh_beside(lumen: np.ndarray, grid: ImageGeometry, parameters: Parameters)
 class _HandleRepair:
     cuts: list
     detached_voxels: int
+    local: topology_stage.LocalRepair | None = None
 
 
 def _cut_contacts(
@@ -595,11 +617,50 @@ def _handle_report(handles: _HandleRepair, centreline, applied: bool) -> dict:
         if "s_mm" in cut:
             cut = {**cut, "v": [round(s / centreline.length, 4) for s in cut["s_mm"]]}
         cuts.append(cut)
+    local = [] if handles.local is None else [_local_record(r, centreline) for r in handles.local.repairs]
+    made = [{"kind": c["kind"], "repair": "cut", **{k: c[k] for k in ("voxels", "position_lps", "s_mm", "v") if k in c}}
+            for c in cuts if "voxels" in c]  # fmt: skip
+    repairs = sorted(local + made, key=lambda r: min(r.get("v") or [0.0]))
     return {
         "applied": applied,
+        "repairs": repairs,
+        "counts": {kind: sum(r["kind"] == kind for r in repairs) for kind in HANDLE_KINDS},
         "cuts": cuts,
-        "removed_voxels": int(sum(c.get("voxels", 0) for c in handles.cuts)),
+        "removed_voxels": int(sum(r["voxels"] for r in repairs if r["repair"] == "cut")),
+        "added_voxels": int(sum(r["voxels"] for r in repairs if r["repair"] == "fill")),
+        "refused": int(sum(c.get("refused", 0) for c in cuts)),
         "detached_voxels": handles.detached_voxels,
+    }
+
+
+HANDLE_KINDS = ("strand", "pinhole", "contact", "shortcut")
+ADJACENT_RADII = (
+    5.0  # a cut whose two sides lie within this many lumen radii along the centreline joins adjacent stretches
+)
+
+
+def _local_record(repair: dict, centreline: centreline_stage.Centreline) -> dict:
+    """A handle the mask's repair made, classified by where its sides lie along the centreline: a fill
+    is a strand (or fold bridge); a cut whose sides lie close along it a pinhole (between adjacent
+    stretches, or through a fold), else a contact between distant stretches."""
+    position = np.asarray(repair["position_lps"], dtype=float)
+    if repair["repair"] == "fill":
+        s = centreline.locate(position[None, :])
+        kind, s_mm = "strand", [round(float(s[0]), 2)]
+    else:
+        s_mm = topology_stage.two_sides(centreline.locate(np.asarray(repair["sides_lps"], dtype=float)))
+        radius = float(np.min(np.linalg.norm(centreline.points - position, axis=1)))
+        apart = abs(s_mm[1] - s_mm[0]) if np.isfinite(s_mm).all() else 0.0
+        if centreline.closed:
+            apart = min(apart, centreline.length - apart)
+        kind = "contact" if apart > ADJACENT_RADII * max(radius, 1.0) else "pinhole"
+    return {
+        "kind": kind,
+        "repair": repair["repair"],
+        "voxels": repair["voxels"],
+        "position_lps": repair["position_lps"],
+        "s_mm": s_mm,
+        "v": [round(s / centreline.length, 4) for s in s_mm],
     }
 
 

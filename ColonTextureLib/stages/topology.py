@@ -372,3 +372,199 @@ def shortcut_cuts(lumen: np.ndarray, geometry: ImageGeometry, necks: list[Neck],
         )
         result.lumen = keep.astype(np.uint8)
     return result
+
+
+# --- handles of every kind, found on the mask ---------------------------------------------------------
+#
+# The lumen is taken 6-connected and the background 26-connected, as the marching-cubes surface
+# separates voxels that share only an edge or a corner. Its Euler characteristic is that of the
+# cubical complex on the voxel centres (voxels, face-adjacent pairs, full 2 x 2 squares, full
+# 2 x 2 x 2 blocks), a sum of local terms: a change of a few voxels changes it by what a box round
+# them counts. Where a change keeps the lumen's and the background's parts (checked in a box round
+# it), it removes -dchi handles.
+
+
+def euler_characteristic(mask: np.ndarray) -> int:
+    """Euler characteristic of a mask, the lumen 6-connected and the background 26-connected.
+
+    Examples
+    --------
+    >>> ring = np.ones((3, 3, 1), bool); ring[1, 1, 0] = False
+    >>> euler_characteristic(ring), euler_characteristic(np.ones((4, 4, 4), bool))
+    (0, 1)
+    """
+    inside = np.asarray(mask) != 0
+    chi = 0
+    for spans in np.ndindex(2, 2, 2):  # the cell types: an axis spanned joins two voxels along it
+        cell = inside
+        for axis, spanned in enumerate(spans):
+            if spanned:
+                cell = cell[_shifted(axis, 0)] & cell[_shifted(axis, 1)]
+        chi += (-1) ** sum(spans) * int(np.count_nonzero(cell))
+    return chi
+
+
+def _shifted(axis: int, start: int) -> tuple:
+    """The slice that drops the last (``start`` 0) or the first (``start`` 1) layer along ``axis``."""
+    index = [slice(None)] * 3
+    index[axis] = slice(start, None if start else -1)
+    return tuple(index)
+
+
+@dataclass
+class LocalRepair:
+    """Handles repaired on the mask before the centreline: each a cut (lumen voxels removed) or a fill
+    (background voxels added), the smaller change first (as Ségonne et al. 2007 choose)."""
+
+    lumen: np.ndarray  # uint8
+    repairs: list = field(default_factory=list)  # each: repair, handles, voxels, position_lps, flat, sides_lps
+    candidates: int = 0  # thin parts tested
+    deferred: int = 0  # thin parts whose loop reaches beyond their box (left to the contact repair)
+
+
+HANDLE_MARGIN_MM = 30.0  # a local handle's loop closes within this of its change (a hairpin, a fold)
+THIN_RADII = (1, 2)  # the passes: channels and strands thinner than a cube of 2 r + 1 voxels
+
+
+def thin_parts(lumen: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """The lumen an opening by a cube of ``2 radius + 1`` voxels removes (thin channels: the candidate
+    cuts) and the background a closing adds (thin strands and plates: the candidate fills)."""
+    from scipy.ndimage import maximum_filter, minimum_filter  # (reason: separable cube filters, here only)
+
+    inside = (
+        (np.asarray(lumen) != 0).view(np.uint8) if np.asarray(lumen).dtype == bool else (lumen != 0).astype(np.uint8)
+    )
+    size = 2 * radius + 1
+    opened = maximum_filter(minimum_filter(inside, size, mode="constant", cval=0), size, mode="constant", cval=0)
+    cut = inside > opened
+    del opened
+    closed = minimum_filter(maximum_filter(inside, size, mode="constant", cval=0), size, mode="constant", cval=1)
+    fill = closed > inside
+    return cut, fill
+
+
+def repair_local_handles(
+    lumen: np.ndarray,
+    geometry: ImageGeometry,
+    *,
+    radii=THIN_RADII,
+    margin_mm: float = HANDLE_MARGIN_MM,
+    max_voxels: int = 20_000,
+) -> LocalRepair:
+    """Cut or fill every handle whose loop closes near it: tissue strands across the lumen, holes
+    through folds, pinholes between neighbouring stretches.
+
+    The candidates are the thin parts (:func:`thin_parts`) of each pass of ``radii``, tried
+    smallest first: a candidate is kept where it lowers the genus (its Euler characteristic
+    rises, counted in a box round it) and leaves the lumen's and the background's parts as they
+    were within ``margin_mm`` of it (no part split off, no cavity made). A handle has a cut and a
+    fill; the smaller is tried first and, once made, the other changes nothing and is dropped.
+    Loops that close farther away (contacts between distant stretches) are left to
+    :func:`find_contacts`.
+
+    Parameters
+    ----------
+    lumen
+        ``[z, y, x]`` lumen mask, one 6-connected part.
+    geometry
+        Its grid.
+    radii
+        The opening and closing cubes' half-widths, one pass each.
+    margin_mm
+        How far round a candidate its loop must close.
+    max_voxels
+        Larger thin parts are not tried (a repair never changes more).
+
+    Returns
+    -------
+    LocalRepair
+    """
+    from scipy.ndimage import find_objects  # (reason: only the handle search boxes its candidates)
+
+    work = np.asarray(lumen) != 0
+    margin = np.maximum(np.ceil(margin_mm / np.asarray(geometry.spacing_zyx)).astype(int), 2)
+    result = LocalRepair(work)
+    for radius in radii:
+        cut, fill = thin_parts(work, radius)
+        for kind, candidates in (("cut", cut), ("fill", fill)):
+            labels, count = ndimage.label(candidates, structure=np.ones((3, 3, 3)))
+            boxes = find_objects(labels)
+            sizes = np.bincount(labels.reshape(-1), minlength=count + 1)
+            for k in np.argsort(sizes[1:], kind="stable") + 1:
+                if sizes[k] > max_voxels:
+                    break
+                result.candidates += 1
+                record = _try_change(work, labels, int(k), boxes[k - 1], kind, margin)
+                if record == "deferred":
+                    result.deferred += 1
+                elif record is not None:
+                    record["position_lps"] = [
+                        round(float(x), 2) for x in geometry.zyx_to_lps(record.pop("centre_zyx")[None])[0]
+                    ]
+                    record["sides_lps"] = geometry.zyx_to_lps(record.pop("sides_zyx"))
+                    result.repairs.append(record)
+            del labels
+    result.lumen = work.astype(np.uint8)
+    return result
+
+
+def _box(box: tuple, grow, shape) -> tuple:
+    """``box`` (slices) grown by ``grow`` voxels on each side (per axis), clipped to ``shape``."""
+    grow = np.broadcast_to(grow, 3)
+    return tuple(slice(max(s.start - g, 0), min(s.stop + g, n)) for s, g, n in zip(box, grow, shape))
+
+
+def _try_change(work: np.ndarray, labels: np.ndarray, k: int, box: tuple, kind: str, margin) -> dict | str | None:
+    """Cut (``kind`` "cut") or fill candidate ``k`` in ``work`` where it removes handles and keeps the
+    parts round it; its record, "deferred" where its loop closes beyond the margin, else None."""
+    near = _box(box, 1, work.shape)
+    here = labels[near] == k
+    before = work[near]
+    after = before.copy()
+    after[here] = kind == "fill"
+    gained = euler_characteristic(after) - euler_characteristic(before)
+    if gained <= 0:
+        return None
+    wide = _box(box, np.maximum(margin, [s.stop - s.start for s in box]), work.shape)
+    mine = labels[wide] == k
+    old = work[wide]
+    new = old.copy()
+    new[mine] = kind == "fill"
+    if _parts(new) != _parts(old):
+        return "deferred" if kind == "cut" else None  # (a part split off, or a fill that joins parts)
+    if not _background_open(new, mine):
+        return None  # a cavity made
+    work[wide] = new
+    zyx = np.argwhere(mine) + [s.start for s in wide]
+    sides = np.argwhere(ndimage.binary_dilation(mine) & ~mine & (new if kind == "cut" else old)) + [
+        s.start for s in wide
+    ]
+    if len(sides) > 400:  # (enough to tell the two sides' places along the centreline)
+        sides = sides[np.linspace(0, len(sides) - 1, 400).astype(int)]
+    flat = np.ravel_multi_index(tuple(zyx.T), work.shape)
+    return {
+        "repair": kind,
+        "handles": int(gained),
+        "voxels": int(zyx.shape[0]),
+        "centre_zyx": zyx.mean(axis=0),
+        "sides_zyx": sides.astype(float),
+        "flat": flat,
+    }
+
+
+def _parts(mask: np.ndarray) -> int:
+    """Face-connected parts of a box's lumen."""
+    return int(ndimage.label(mask)[1])
+
+
+def _background_open(mask: np.ndarray, changed: np.ndarray) -> bool:
+    """Whether every part of the box's background (26-connected) next to the changed voxels reaches
+    the box's border (none enclosed by the change)."""
+    background, _ = ndimage.label(~mask, structure=np.ones((3, 3, 3)))
+    touching = unique(background[ndimage.binary_dilation(changed, structure=np.ones((3, 3, 3)))])
+    touching = touching[touching > 0]
+    border = np.zeros(int(background.max()) + 1, dtype=bool)
+    for axis in range(3):
+        for end in (0, -1):
+            border[background.take(end, axis=axis)] = True
+    return bool(border[touching].all())
