@@ -51,6 +51,7 @@ class _PeakMemory:
         self._thread.join()
         return round(max(self.peak, resident_mb() or 0.0), 1)
 
+
 Progress = Callable[[str, float], None]
 
 

@@ -110,7 +110,8 @@ def handles_phantom(
     """
     rng = np.random.default_rng(seed)
     wall = 2.0 * max(spacing)  # two voxels: the coarse contour joins the limbs
-    points, limb_of, pitch, lift = _serpentine(radius_mm, limb_mm, limbs, wall, 2.0 * wall + 1.0, 0.05)
+    layer_wall = 2.0 * wall + 1.0
+    points, limb_of, pitch, lift = _serpentine(radius_mm, limb_mm, limbs, wall, layer_wall, 0.05)
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
     # folds on the limbs only, clear of the bends; a fold is a narrow ring ridge
     along = points[:, 0]
@@ -157,9 +158,12 @@ def handles_phantom(
         handles.append(
             {"kind": kind, "position_lps": (0.5 * (start + end)).tolist(), "s_mm": [float(first), float(second)]}
         )
+    bend = np.flatnonzero(np.diff(np.r_[False, limb_of < 0, False].astype(int)))
+    bends = [[float(arc[a]), float(arc[b - 1])] for a, b in zip(bend[::2], bend[1::2])]
     phantom.truth.update(
-        handles=handles, radius_mm_nominal=radius_mm, wall_mm=wall, limb_pitch_mm=pitch, layer_pitch_mm=lift
-    )
+        handles=handles, radius_mm_nominal=radius_mm, wall_mm=wall, layer_wall_mm=layer_wall,
+        limb_pitch_mm=pitch, layer_pitch_mm=lift, bends_s_mm=bends,
+    )  # fmt: skip
     return Phantom(mask, geometry, phantom.truth)
 
 
@@ -182,7 +186,7 @@ def _slots(arc, limb_of, points, radius_mm, limb_mm, period, fold_s, per_kind, l
         k = hairpins[j % len(hairpins)]
         s_k, p_k = by_limb[k]
         s_n, p_n = by_limb[k + 1]
-        depth = 3.0 + 4.0 * ((j // len(hairpins)) % 3)  # mm into the limbs from the bend
+        depth = 6.0 + 2.0 * ((j // len(hairpins)) % 3)  # mm into the limbs from the bend
         end = s_k[-1] - depth
         i = int(np.searchsorted(s_k, end))
         facing = int(np.argmin(np.linalg.norm(p_n - p_k[i], axis=1)))

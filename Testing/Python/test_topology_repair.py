@@ -289,3 +289,108 @@ def test_region_growth_is_the_rings_of_the_mesh_graph():
         grown = repair._grow(seeds, adjacency, rings)
         assert np.array_equal(grown, hops <= rings)
     assert not repair._grow(np.zeros(n, dtype=bool), adjacency, 3).any()
+
+
+# --- handles of every kind: strands, fold holes, pinholes and contacts on one colon -----------------------
+
+
+@pytest.fixture(scope="module")
+def handles():
+    from ColonTextureLib.synthetic.handles import handles_phantom
+
+    phantom = handles_phantom()  # 4 handles of each kind, 0.8 x 0.8 x 0.7 mm
+    return phantom, _run(phantom)
+
+
+def _v_error_near(result, phantom, position, reach_mm=10.0) -> np.ndarray:
+    """|V L - s| / L of the vertices within ``reach_mm`` of a place, s the truth's arc length at the
+    vertex's closest truth point; where a point of another stretch (farther than four radii along
+    the truth) is within a wall's thickness of as near (the stub a cut leaves in a wall), the nearer
+    of the two truths. Vertices whose closest truth point lies on a bend are left out (there the
+    Laplace V departs from the closest point's, as on the touching limbs)."""
+    tolerance_mm = phantom.truth["layer_wall_mm"]
+    truth = np.asarray(phantom.truth["centreline_lps"])
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(truth, axis=0), axis=1))])
+    truth, arc = truth[::8], arc[::8]  # (every 0.4 mm: enough for a truth to 0.2 mm)
+    points = points_of(result.surface)
+    _, v = tcoords_of(result.surface)
+    near = points[np.linalg.norm(points - np.asarray(position), axis=1) < reach_mm]
+    mapped = v[np.linalg.norm(points - np.asarray(position), axis=1) < reach_mm]
+    mapped = mapped * result.report["centreline_length_mm"] - result.report["centreline_extension"]["rectum_mm"]
+    distance = np.linalg.norm(near[:, None, :] - truth[None, :, :], axis=2)
+    first = np.argmin(distance, axis=1)
+    other = np.abs(arc[None, :] - arc[first][:, None]) > 4.0 * phantom.truth["radius_mm_nominal"]
+    second = np.argmin(np.where(other, distance, np.inf), axis=1)
+    error = np.abs(mapped - arc[first])
+    rows = np.arange(len(near))
+    close = distance[rows, second] <= distance[rows, first] + tolerance_mm
+    error[close] = np.minimum(error[close], np.abs(mapped - arc[second])[close])
+    on_bend = np.zeros(len(near), dtype=bool)
+    reach = phantom.truth["radius_mm_nominal"]  # (a hairpin's inner corner: its closest point is ill-defined)
+    for start, end in phantom.truth["bends_s_mm"]:
+        on_bend |= (arc[first] >= start - reach) & (arc[first] <= end + reach)
+    return error[~on_bend] / phantom.truth["length_mm"]
+
+
+def test_every_kind_of_handle_is_repaired_to_genus_0(handles):
+    phantom, result = handles
+    report = result.report
+    topology, q = report["topology"], report["quality"]
+    repaired = report["repairs"]["handles"]
+    truth = phantom.truth["handles"]
+    worst = {h["kind"]: 0.0 for h in truth}
+    for handle in truth:
+        worst[handle["kind"]] = max(
+            worst[handle["kind"]], float(_v_error_near(result, phantom, handle["position_lps"]).max())
+        )
+    print(
+        f"\nhandles phantom: genus {topology['before_repair']['genus']} -> {topology['genus']}, repairs "
+        f"{repaired['counts']} ({repaired['removed_voxels']} voxels cut, {repaired['added_voxels']} filled); "
+        f"{q['folded_triangles']} folded, {q['tears']} tears; worst V error near each kind {worst}"
+    )
+    assert topology["before_repair"]["genus"] == len(truth)  # one handle each
+    assert topology["genus"] == 0.0 and topology["components"] == 1
+    assert topology["boundary_edges"] == 0 and topology["non_manifold_edges"] == 0
+    assert q["folded_triangles"] == 0 and q["tears"] == 0
+    # each kind as the truth has it: fills for the strands, cuts for the rest
+    per_kind = {kind: sum(h["kind"] == kind for h in truth) for kind in ("strand", "fold_hole", "pinhole", "contact")}
+    counts = repaired["counts"]
+    assert counts["strand"] == per_kind["strand"]
+    assert counts["pinhole"] == per_kind["fold_hole"] + per_kind["pinhole"]
+    assert counts["contact"] + counts["shortcut"] == per_kind["contact"]
+    assert all(r["repair"] == ("fill" if r["kind"] == "strand" else "cut") for r in repaired["repairs"])
+    # every repair near a handle of its kind, at its place along the colon
+    for r in repaired["repairs"]:
+        assert min(np.linalg.norm(np.asarray(h["position_lps"]) - r["position_lps"]) for h in truth) < 15.0
+    assert max(worst.values()) < 0.01  # of the colon's length, as the touching limbs
+    assert report["warnings"] == []
+
+
+def test_a_strand_is_filled_and_a_fold_hole_cut_with_few_voxels():
+    from ColonTextureLib.geometry import ImageGeometry
+    from ColonTextureLib.stages import topology
+
+    lumen = np.zeros((40, 24, 24), dtype=np.uint8)  # a square tube along z
+    lumen[2:38, 4:20, 4:20] = 1
+    lumen[10, 11, 4:20] = 0  # a strand one voxel thick across it
+    lumen[24:26, 4:20, 4:20] = 0  # a fold closing the tube ...
+    lumen[24:26, 8:16, 8:16] = 1  # ... but for its opening ...
+    lumen[24:26, 17, 17] = 1  # ... and a pinhole through it
+    genus = 1 - topology.euler_characteristic(lumen)
+    found = topology.repair_local_handles(lumen, ImageGeometry(lumen.shape, (0.8, 0.8, 0.7)))
+    kinds = sorted((r["repair"], r["voxels"]) for r in found.repairs)
+    assert genus == 2 and topology.euler_characteristic(found.lumen) == 1
+    assert kinds == [("cut", 2), ("fill", 16)]  # the strand's voxels, the pinhole's
+    assert np.count_nonzero(found.lumen != lumen) == 18
+
+
+def test_the_torus_keeps_its_loop_but_loses_a_strand(torus_phantom):
+    from ColonTextureLib.stages import topology
+
+    lumen = torus_phantom.mask.copy()
+    z = lumen.shape[0] // 2
+    lumen[z - 1 : z + 1, lumen.shape[1] // 2, : lumen.shape[2] // 4] = 0  # a strand across one side of the ring
+    found = topology.repair_local_handles(lumen, torus_phantom.geometry)
+    assert 1 - topology.euler_characteristic(lumen) == 2
+    assert 1 - topology.euler_characteristic(found.lumen) == 1  # the loop stays
+    assert [r["repair"] for r in found.repairs] == ["fill"]
