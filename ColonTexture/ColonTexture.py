@@ -37,6 +37,7 @@ _CHECKOUT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if os.path.isdir(os.path.join(_CHECKOUT, "ColonTextureLib")) and _CHECKOUT not in sys.path:
     sys.path.append(_CHECKOUT)
 
+from ColonTextureLib import warning_table  # noqa: E402 - the warnings as the report holds them (no dependencies)
 from ColonTextureLib.outputs import USER_TEXTURES as TEXTURES  # noqa: E402 - numpy-free choice lists, no VTK
 from ColonTextureLib.parameters import default, gui_range  # noqa: E402 - the one source of defaults and ranges
 from ColonTextureLib.position import POSITIONS  # noqa: E402
@@ -401,7 +402,7 @@ class ColonTextureWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             folded=quality["folded_triangles"],
             tears=quality["tears"],
         )
-        warnings = list(report.get("warnings") or [])
+        warnings = warning_table.messages(report.get("warnings"))  # (objects; an older report's lines)
         if not warnings:
             return _("Done: {summary}").format(summary=summary)
         lines = [_("Finished with {count} warning(s): {summary}").format(count=len(warnings), summary=summary)]

@@ -275,7 +275,7 @@ def _quality(report) -> dict:
         "folded_triangles": quality.get("folded_triangles"),
         "tears": quality.get("tears"),
         "filled_by_nearest": quality.get("filled_by_nearest"),
-        "warnings": list(report.warnings),  # input that textured, but maybe not as meant
+        "warnings": report.warning_messages,  # input that textured, but maybe not as meant
         "timings_s": report.timings_s,
     }
 

@@ -30,7 +30,7 @@ import numpy as np
 import vtk
 from scipy.spatial import cKDTree
 
-from . import fielddata
+from . import fielddata, warning_table
 from .arrays import Threads, add_point_array, polydata_points, polydata_triangles, worker_threads
 from .compat import VTK_RELEASES_GIL
 from .concurrency import Background
@@ -709,6 +709,7 @@ def _build_report(
             *textured.prepared.warnings,
             *_centreline_warnings(textured, request.closed),
             *_quality_warnings(textured.quality, textured.surface.GetNumberOfPolys()),
+            *_surface_warnings(textured),
         ],
         request=request.fingerprint(case.source.sha256, case.mode),
     )
@@ -865,12 +866,10 @@ def _open_endpoints(
     return {"rectum": rectum, "caecum": caecum}
 
 
-GEODESIC_WARNING_FRACTION = 0.5  # a centreline shorter than this share of the lumen's longest geodesic is partial
-BEYOND_ENDS_WARNING = 0.25  # of the surface beyond the centreline's ends (of a whole tube, only its two end caps)
 LOOP_END_FRACTION = 0.15  # a handle cut joining the first and the last this much of the centreline closes a loop
 
 
-def _centreline_warnings(textured: _Textured, closed: bool) -> list[str]:
+def _centreline_warnings(textured: _Textured, closed: bool) -> list[dict]:
     """Warnings about a centreline that does not follow the whole lumen (endpoints too close, a loop run open)."""
     centreline = textured.centreline
     if closed:
@@ -878,49 +877,58 @@ def _centreline_warnings(textured: _Textured, closed: bool) -> list[str]:
     points = polydata_points(textured.surface)
     nearest = centreline.nearest_sample(points)
     beyond = float(np.mean((nearest == 0) | (nearest == len(centreline.points) - 1)))
-    warnings = []
     joins_ends = [
         cut
         for cut in textured.repairs["handles"]["cuts"]
         if len(cut.get("v", [])) == 2 and min(cut["v"]) < LOOP_END_FRACTION and max(cut["v"]) > 1 - LOOP_END_FRACTION
     ]
     if joins_ends and textured.topology["before_repair"].get("genus") == 1:
-        warnings.append(
-            "the lumen looks like a closed loop (one handle, joining the centreline's two ends, was cut to open it); "
-            "if it is one, run with --closed"
-        )
-    elif beyond > BEYOND_ENDS_WARNING:
+        return [warning_table.make("loop-run-open")]
+    if beyond > warning_table.WARNINGS["surface-beyond-ends"].threshold:
         ends = [np.asarray(textured.prepared.endpoints[name].get("used_lps", np.nan)) for name in ("rectum", "caecum")]
-        warnings.append(
-            f"the centreline is {centreline.length:.0f} mm long but {100 * beyond:.0f} % of the surface lies beyond "
-            f"its ends (rectum and caecum {np.linalg.norm(ends[0] - ends[1]):.0f} mm apart): it follows only part "
-            "of the lumen; place --rectum and --caecum at the colon's two ends"
-        )
-    else:
-        diameter = centreline_stage.geodesic_diameter_mm(textured.prepared.lumen, textured.prepared.geometry)
-        if centreline.length < GEODESIC_WARNING_FRACTION * diameter:
-            warnings.append(
-                f"the centreline is {centreline.length:.0f} mm long, less than half the lumen's longest path "
-                f"({diameter:.0f} mm): it follows only part of the lumen; place the rectum and caecum points "
-                "(--rectum, --caecum) at the colon's two ends"
-            )
-    return warnings
+        apart = float(np.linalg.norm(ends[0] - ends[1]))
+        return [warning_table.make("surface-beyond-ends", length=centreline.length, percent=100 * beyond, apart=apart)]
+    diameter = centreline_stage.geodesic_diameter_mm(textured.prepared.lumen, textured.prepared.geometry)
+    if centreline.length < warning_table.WARNINGS["short-centreline"].threshold * diameter:
+        return [warning_table.make("short-centreline", length=centreline.length, diameter=diameter)]
+    return []
 
 
-QUALITY_WARNING_FRACTION = 0.001  # folds or tears above this share of the triangles (edges) are a map to check
-
-
-def _quality_warnings(quality: dict, triangles: int) -> list[str]:
+def _quality_warnings(quality: dict, triangles: int) -> list[dict]:
     """A warning when the map folds or tears on more than a small share of the mesh (the repairs leave
-    far less on a colon they can handle: more means wrong endpoints or a segmentation to check)."""
+    far less on a colon they can handle: more means wrong endpoints or a segmentation to check); a
+    milder one when it folds or tears at all (a nearly perfect map, not a perfect one)."""
     edges = 1.5 * max(triangles, 1)  # a closed triangle mesh has 3/2 edges per triangle
     folded, tears = quality.get("folded_triangles", 0), quality.get("tears", 0)
-    if folded <= QUALITY_WARNING_FRACTION * max(triangles, 1) and tears <= QUALITY_WARNING_FRACTION * edges:
-        return []
-    return [
-        f"the texture map folds on {folded} triangles ({100 * folded / max(triangles, 1):.2f} %) and tears on "
-        f"{tears} edges ({100 * tears / edges:.2f} %): check the rectum and caecum points and the segmentation"
-    ]
+    limit = warning_table.WARNINGS["map-defects"].threshold
+    if folded > limit * max(triangles, 1) or tears > limit * edges:
+        return [
+            warning_table.make(
+                "map-defects", folded=folded, folded_percent=100 * folded / max(triangles, 1), tears=tears,
+                tears_percent=100 * tears / edges,
+            )
+        ]  # fmt: skip
+    if folded or tears:
+        return [warning_table.make("map-defects-left", folded=folded, tears=tears)]
+    return []
+
+
+def _surface_warnings(textured: _Textured) -> list[dict]:
+    """Warnings for what the repairs left: handles (genus above the target), refused cuts, mesh defects."""
+    warnings = []
+    topology, handles = textured.topology, textured.repairs["handles"]
+    left = topology.get("genus", 0.0) - topology.get("target_genus", 0.0)
+    if left > 0:
+        warnings.append(
+            warning_table.make("handles-left", left=left, genus=topology["genus"], target=topology["target_genus"])
+        )
+    if handles.get("refused"):
+        warnings.append(warning_table.make("cut-refused", refused=handles["refused"]))
+    defects = {name: count for name, count in textured.meshing.get("defects", {}).items() if count}
+    if defects:
+        listed = ", ".join(f"{count} {name.replace('_', ' ')}" for name, count in defects.items())
+        warnings.append(warning_table.make("mesh-defects", defects=listed))
+    return warnings
 
 
 def _quality(points, triangles, u, v, centreline, edges) -> dict:

@@ -16,36 +16,44 @@ Schema, version :data:`REPORT_VERSION` (keys in this order; all lengths in mm, t
 - ``centreline_length_mm``, ``centreline_grid_factor``, ``centreline_extension``,
   ``texture_v_repeats``, ``centreline_holonomy_deg``, ``laplace``, ``surface`` (``grid_factor``:
   the grid contoured, 1 or 2, and ``grid_factor_requested``; ``contour_triangles``; ``decimation``,
-  the fraction of them removed), ``quality`` (of the map written,
+  the fraction of them removed; ``defects``, what keeps the mesh from being one closed, consistently
+  oriented 2-manifold, each counted (all 0 but where a warning says so); ``mesh_repair``, how the
+  surface stage repaired one, or null), ``quality`` (of the map written,
   after the map repair; the paper's map's counts are ``repairs.map.before``), ``timings_s``,
   ``peak_rss_mb`` (each stage's largest resident memory of the process, MB; sampled every 20 ms, on
   Linux; empty elsewhere)
 - ``topology`` of ``colon.vtp``: ``components``, ``euler_characteristic``, ``genus``,
   ``boundary_edges``, ``boundary_loops``, ``non_manifold_edges``, the same ``before_repair`` (the
   mask's surface before the handle cuts) and ``target_genus`` (0, or 1 for a closed loop)
-- ``repairs``: ``handles`` (``applied``, ``cuts``: each ``kind`` (``contact`` or ``shortcut``),
-  ``position_lps``, ``s_mm`` and ``v`` (the two places along the centreline it separates),
-  ``voxels``; ``removed_voxels``, ``detached_voxels``) and ``map`` (defect counts ``before`` and
-  ``after``, ``changed_vertices``, ``regions``, ``dv_mm``/``du_mm`` (how far the changed vertices
-  moved along V and around U), largest jumps per mm before and after)
+- ``repairs``: ``handles`` (``applied``; ``repairs``: every handle repaired, each ``kind``
+  (``strand``, ``pinhole``, ``contact`` or ``shortcut``), ``repair`` (``cut``: lumen voxels removed,
+  or ``fill``: background voxels added), ``voxels``, ``position_lps``, ``s_mm`` and ``v`` (its
+  place along the centreline; a cut's two sides); ``counts`` per kind; ``cuts``: the contact cuts,
+  each ``kind`` (``contact`` or ``shortcut``), ``position_lps``, ``s_mm``, ``v``, ``voxels``, or
+  ``refused``; ``removed_voxels``, ``added_voxels``, ``refused``, ``detached_voxels``) and ``map``
+  (defect counts ``before`` and ``after``, ``changed_vertices``, ``regions``, ``dv_mm``/``du_mm``
+  (how far the changed vertices moved along V and around U), largest jumps per mm before and after)
 - ``segmentation`` (CT input only: thresholds, position and where it came from, seeds, parameters)
 - ``normal_map`` (only when one was baked: ``run --bake-normal-map`` or ``bake``): ``file``, ``width``,
   ``height``, ``texel_mm``, ``bits``, ``covered_texels``, ``hit_texels``, ``hit_fraction``,
   ``no_hit_texels``, ``source_surface`` (in words), ``source_smoothing_mm``, ``detail_gate``,
   ``ray_mm``, ``ray_step_mm``, ``frame``, ``closed``, ``by`` (the command that baked it)
-- ``warnings``: one line each about input that textured but maybe not as meant (a kept part holding
-  less than half the lumen, several label values without a label chosen, a loop run open, a
-  centreline that follows only part of the lumen); empty when nothing looked wrong
+- ``warnings``: one object each, ``code``, ``message`` and ``threshold`` (where it has one), the
+  codes those of :data:`ColonTextureLib.warning_table.WARNINGS`: input that textured but maybe not
+  as meant (a kept part holding less than half the lumen, several label values without a label
+  chosen, a loop run open, a centreline that follows only part of the lumen) and what the repairs
+  left (handles, refused cuts, folds or tears, mesh defects); empty when the map is perfect
 - ``request``: every input that changes the result (see
   :meth:`ColonTextureLib.request.CaseRequest.fingerprint`); a run folder is up to date for a
   request when they are equal
 - ``outputs``: the files the tool wrote, ``{name: {"sha256", "bytes", "by"}}`` (names relative to
   the run folder, or absolute for files written elsewhere)
 
-Version 1 (no ``report_version``, ``topology``, ``repairs``, ``request`` or ``outputs``) reads as
-version 1 with those empty; a report without ``warnings`` (written before they were) reads with none,
-and one without ``surface`` (written before the surface could be contoured on a coarser grid) with
-that section empty.
+Version 3 holds the warnings as objects and the handles' ``repairs``; a version 2 report's warning
+lines read as warnings with no code. Version 1 (no ``report_version``, ``topology``, ``repairs``,
+``request`` or ``outputs``) reads as version 1 with those empty; a report without ``warnings``
+(written before they were) reads with none, and one without ``surface`` (written before the surface
+could be contoured on a coarser grid) with that section empty.
 """
 
 from __future__ import annotations
@@ -60,13 +68,13 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
+from . import __version__, warning_table
 from .errors import InputError
 from .files import input_sha256
 
 __all__ = ["REPORT_NAME", "REPORT_VERSION", "InputRecord", "Report", "file_record", "json_default"]
 
-REPORT_VERSION = 2
+REPORT_VERSION = 3
 REPORT_NAME = "report.json"
 
 
@@ -156,7 +164,13 @@ class Report(Mapping):
         given["input"] = InputRecord(**{k: v for k, v in values.get("input", {}).items() if k in _INPUT_FIELDS})
         given.setdefault("report_version", 1)
         given.setdefault("surface", {})  # older reports have no surface section
+        given["warnings"] = [warning_table.normalise(w) for w in given.get("warnings") or []]  # (older: lines)
         return cls(**given)
+
+    @property
+    def warning_messages(self) -> list[str]:
+        """The warnings' messages, one line each."""
+        return warning_table.messages(self.warnings)
 
     @classmethod
     def read(cls, folder_or_file: str | os.PathLike) -> Report:

@@ -7,6 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from .. import warning_table
 from ..errors import InputError
 from ..outputs import DEFAULT_MAX_SIZE, DEFAULT_TEXEL_MM, RAY_MM
 
@@ -62,8 +63,9 @@ def bake_options(args: argparse.Namespace):
 
 def print_warnings(report) -> None:
     """A run's warnings (also in its report.json), one ``warning:`` line each, even with --quiet."""
-    for line in report.warnings:
-        sys.stderr.write(f"warning: {line}\n")
+    for entry in report.warnings:
+        code = warning_table.code_of(entry)
+        sys.stderr.write(f"warning: {warning_table.message_of(entry)}" + (f" [{code}]" if code else "") + "\n")
 
 
 def summary_line(what: str, report, seconds: float) -> None:

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .. import warning_table
 from ..arrays import (
     border_has_zero,
     boundary_voxels,
@@ -227,23 +228,17 @@ def _label_values(mask: np.ndarray) -> list:
     return [v.item() for v in np.unique(mask) if v != 0]
 
 
-def _mask_warnings(mask: np.ndarray, label: int | None, sizes: np.ndarray, keep: int) -> list[str]:
+def _mask_warnings(mask: np.ndarray, label: int | None, sizes: np.ndarray, keep: int) -> list[dict]:
     """Warnings about a mask that textures, but maybe not as meant."""
     warnings = []
     values = _label_values(mask) if label is None else []
     if len(values) > 1:
         shown = ", ".join(f"{v:g}" for v in values[:8]) + (", ..." if len(values) > 8 else "")
-        warnings.append(
-            f"the mask holds {len(values)} label values ({shown}); all nonzero voxels were taken as the lumen: "
-            "give --label N to texture one label"
-        )
+        warnings.append(warning_table.make("several-labels", count=len(values), shown=shown))
     total = int(sizes.sum())
-    if sizes[keep - 1] < 0.5 * total:
-        warnings.append(
-            f"the part of the lumen textured holds only {100 * sizes[keep - 1] / total:.0f} % of the mask's "
-            f"{total} lumen voxels ({len(sizes)} separate parts, the rest discarded); check the segmentation, "
-            "or put --rectum and --caecum in the part to texture"
-        )
+    if sizes[keep - 1] < warning_table.WARNINGS["small-part-kept"].threshold * total:
+        percent = 100 * sizes[keep - 1] / total
+        warnings.append(warning_table.make("small-part-kept", percent=percent, total=total, parts=len(sizes)))
     return warnings
 
 

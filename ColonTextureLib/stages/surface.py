@@ -19,7 +19,7 @@ import numpy as np
 import vtk
 from vtk.util import numpy_support
 
-from ..arrays import polydata_points, polydata_triangles
+from ..arrays import polydata_points, polydata_triangles, unique_rows
 from ..compat import VTK_DECIMATION_REGULARIZES
 from ..errors import CancelledError
 from ..geometry import ImageGeometry, block_counts
@@ -180,15 +180,155 @@ def mesh_lumen(
     if smoothing_iterations > 0:
         surface = _windowed_sinc(surface, smoothing_iterations, passband)
         check()
+    smoothed = surface
     if reduction > 0:
         surface = _decimate(surface, reduction, decimation_regularization)
         check()
+    surface = _finish(surface, relaxation_iterations)
+    check()
+    defects = mesh_defects(surface)
+    repaired = None
+    if reduction > 0 and any(defects.values()):
+        # the quadric decimation can pinch the surface (an edge of three triangles, a bowtie vertex):
+        # decimated again by the edge collapses that keep the topology
+        repaired = _finish(_decimate_keeping_topology(smoothed, reduction), relaxation_iterations)
+        check()
+        again = mesh_defects(repaired)
+        if sum(again.values()) < sum(defects.values()):
+            surface, defects = repaired, again
+    if details is not None:
+        details.update(defects=defects, mesh_repair="topology-preserving decimation" if surface is repaired else None)
+    return surface
+
+
+def _finish(surface: vtk.vtkPolyData, relaxation_iterations: int) -> vtk.vtkPolyData:
+    """The relaxation, then the largest part with normals into the lumen, no degenerate triangle."""
     if relaxation_iterations > 0:
         surface = _windowed_sinc(surface, relaxation_iterations, RELAXATION_PASSBAND)
-        check()
-    surface = _largest_with_inward_normals(surface)
-    check()
-    return surface
+    return _without_degenerate(_largest_with_inward_normals(surface))
+
+
+def mesh_defects(surface: vtk.vtkPolyData) -> dict:
+    """What keeps a triangle mesh from being one closed, consistently oriented 2-manifold.
+
+    Returns
+    -------
+    dict
+        ``boundary_edges`` (edges of one triangle), ``non_manifold_edges`` (of three or more),
+        ``non_manifold_vertices`` (vertices whose triangles form more than one fan),
+        ``degenerate_triangles`` (a repeated vertex, or no area), ``misoriented_edges`` (edges that
+        both of their triangles run the same way) and ``extra_components`` (parts beyond the first).
+
+    Examples
+    --------
+    >>> sphere = vtk.vtkSphereSource(); sphere.Update()
+    >>> sorted(set(mesh_defects(sphere.GetOutput()).values()))
+    [0]
+    """
+    from scipy import sparse  # (reason: SciPy's sparse graphs, only for the fans and the parts)
+    from scipy.sparse.csgraph import connected_components  # (reason: as above)
+
+    triangles = polydata_triangles(surface).astype(np.int64)
+    points = polydata_points(surface)
+    n = max(surface.GetNumberOfPoints(), 1)
+    directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    key = np.minimum(directed[:, 0], directed[:, 1]) * n + np.maximum(directed[:, 0], directed[:, 1])
+    order = np.argsort(key, kind="stable")
+    _, first, counts = np.unique(key[order], return_index=True, return_counts=True)
+    pair = counts == 2
+    a, b = order[first[pair]], order[first[pair] + 1]
+    misoriented = int(np.count_nonzero(directed[a, 0] == directed[b, 0]))
+    # corners (triangle, vertex) joined across each two-triangle edge, at both of its vertices: a
+    # vertex of one fan has its corners in one part
+    face_a, face_b = a // 3, b // 3
+    corner_id = np.arange(3 * len(triangles)).reshape(-1, 3)
+    rows, cols = [], []
+    for end in (0, 1):
+        vertex = directed[a, end]
+        ca = corner_id[face_a, np.argmax(triangles[face_a] == vertex[:, None], axis=1)]
+        cb = corner_id[face_b, np.argmax(triangles[face_b] == vertex[:, None], axis=1)]
+        rows.append(ca)
+        cols.append(cb)
+    graph = sparse.coo_matrix(
+        (np.ones(sum(len(r) for r in rows)), (np.concatenate(rows), np.concatenate(cols))),
+        shape=(corner_id.size,) * 2,
+    )
+    _, fan = connected_components(graph, directed=False)
+    fans = unique_rows(np.stack([triangles.reshape(-1), fan], axis=1))[:, 0]
+    non_manifold_vertices = int(np.count_nonzero(np.bincount(fans, minlength=n) > 1))
+    vertex_graph = sparse.coo_matrix((np.ones(len(directed)), (directed[:, 0], directed[:, 1])), shape=(n, n))
+    used = np.unique(triangles)
+    parts = int(np.unique(connected_components(vertex_graph, directed=False)[1][used]).size) if used.size else 0
+    return {
+        "boundary_edges": int(np.count_nonzero(counts == 1)),
+        "non_manifold_edges": int(np.count_nonzero(counts > 2)),
+        "non_manifold_vertices": non_manifold_vertices,
+        "degenerate_triangles": int(np.count_nonzero(_degenerate(triangles, points))),
+        "misoriented_edges": misoriented,
+        "extra_components": max(parts - 1, 0),
+    }
+
+
+def _degenerate(triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Triangles with a repeated vertex or (next to nothing of) no area."""
+    repeated = (
+        (triangles[:, 0] == triangles[:, 1])
+        | (triangles[:, 1] == triangles[:, 2])
+        | (triangles[:, 0] == triangles[:, 2])
+    )
+    if not len(triangles):
+        return repeated
+    corners = points[triangles]
+    area2 = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    longest2 = np.max(np.sum((corners - np.roll(corners, 1, axis=1)) ** 2, axis=2), axis=1)
+    return repeated | (area2 <= DEGENERATE_AREA_RATIO * longest2)
+
+
+DEGENERATE_AREA_RATIO = (
+    1e-6  # twice the area over the longest edge squared: below this a triangle is a sliver of nothing
+)
+
+
+def _without_degenerate(surface: vtk.vtkPolyData) -> vtk.vtkPolyData:
+    """``surface`` with its degenerate triangles (:func:`_degenerate`) removed where there are any."""
+    bad = _degenerate(polydata_triangles(surface).astype(np.int64), polydata_points(surface))
+    if not bad.any():
+        return surface
+    keep = vtk.vtkIdTypeArray()
+    for index in np.flatnonzero(~bad):
+        keep.InsertNextValue(int(index))
+    selection = vtk.vtkSelectionNode()
+    selection.SetFieldType(vtk.vtkSelectionNode.CELL)
+    selection.SetContentType(vtk.vtkSelectionNode.INDICES)
+    selection.SetSelectionList(keep)
+    chosen = vtk.vtkSelection()
+    chosen.AddNode(selection)
+    extract = vtk.vtkExtractSelection()
+    extract.SetInputData(0, surface)
+    extract.SetInputData(1, chosen)
+    geometry = vtk.vtkGeometryFilter()
+    geometry.SetInputConnection(extract.GetOutputPort())
+    clean = vtk.vtkCleanPolyData()
+    clean.SetInputConnection(geometry.GetOutputPort())
+    clean.Update()
+    result = vtk.vtkPolyData()
+    result.DeepCopy(clean.GetOutput())
+    return result
+
+
+def _decimate_keeping_topology(surface: vtk.vtkPolyData, reduction: float) -> vtk.vtkPolyData:
+    """Edge-collapse decimation that never changes the surface's topology (no split, no hole)."""
+    triangles = vtk.vtkTriangleFilter()
+    triangles.SetInputData(surface)
+    decimate = vtk.vtkDecimatePro()
+    decimate.SetInputConnection(triangles.GetOutputPort())
+    decimate.SetTargetReduction(float(reduction))
+    decimate.PreserveTopologyOn()
+    decimate.SplittingOff()
+    decimate.BoundaryVertexDeletionOff()
+    decimate.SetMaximumError(vtk.VTK_DOUBLE_MAX)
+    decimate.Update()
+    return decimate.GetOutput()
 
 
 def _check_mesh_arguments(reduction: float, passband: float, grid_factor: int) -> None:

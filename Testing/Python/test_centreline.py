@@ -199,4 +199,4 @@ def test_a_centreline_along_part_of_a_branched_lumen_warns():
     geometry = phantoms.grid_around(curve, 12.0, (1.0, 1.0, 1.0))
     mask = phantoms.curve_tube_mask(curve, np.full(len(curve), 6.0), geometry)
     result = pipeline.texture_mask(mask, geometry, rectum=(-28.0, 0.0, 0.0), caecum=(28.0, 0.0, 0.0))
-    assert any("less than half the lumen's longest path" in w for w in result.report.warnings), result.report.warnings
+    assert any(w["code"] == "short-centreline" for w in result.report.warnings), result.report.warnings

@@ -38,8 +38,10 @@ def _run(capsys, args, out) -> tuple[list[str], list[str]]:
     lines = capsys.readouterr().err.strip().splitlines()
     assert all(line.startswith("warning: ") for line in lines), lines
     report = json.loads((out / "report.json").read_text(encoding="utf-8"))
-    assert [line.removeprefix("warning: ") for line in lines] == report["warnings"]
-    return lines, report["warnings"]
+    assert [line.removeprefix("warning: ") for line in lines] == [
+        f"{w['message']} [{w['code']}]" for w in report["warnings"]
+    ]
+    return lines, [w["message"] for w in report["warnings"]]
 
 
 def _ends(phantom) -> list[str]:

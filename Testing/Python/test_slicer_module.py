@@ -229,7 +229,7 @@ def test_a_run_with_warnings_does_not_say_done_and_lists_them(app, tube):
     assert warnings and not text.startswith("Done"), text
     assert text.startswith(f"Finished with {len(warnings)} warning(s)")
     for warning in warnings:
-        assert warning in text
+        assert warning["message"] in text
 
 
 def test_cancel_stops_the_run_and_leaves_the_scene_as_it_was(app, tube):
