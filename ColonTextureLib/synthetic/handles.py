@@ -193,6 +193,8 @@ def _slots(arc, limb_of, points, radius_mm, limb_mm, period, fold_s, per_kind, l
         pinholes.append((float(s_k[i]), float(s_n[facing]), "pinhole"))
     contacts = []
     for s in contact_spots:
+        if len(contacts) >= per_kind:
+            break
         k = int(limb_of[int(np.searchsorted(arc, s))])
         if k >= limbs - 1:  # a first-layer limb, not the one the layers' bend joins
             continue
@@ -202,6 +204,4 @@ def _slots(arc, limb_of, points, radius_mm, limb_mm, period, fold_s, per_kind, l
         if any(abs(s - c[0]) < 6.0 for c in contacts) or any(abs(s - x) < 6.0 for x in strands):
             continue
         contacts.append((float(s), float(s_up[facing]), "contact"))
-        if len(contacts) == per_kind:
-            break
     return {"strand": strands, "fold_hole": holes, "pinhole": pinholes, "contact": contacts}

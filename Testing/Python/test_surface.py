@@ -139,3 +139,67 @@ def test_a_run_reports_the_grid_its_surface_was_contoured_on():
     assert section["grid_factor"] == 2 and section["grid_factor_requested"] == 2
     assert coarse.report["quality"]["folded_triangles"] == 0 and coarse.report["quality"]["tears"] == 0
     assert abs(coarse.surface.GetNumberOfPolys() / default.surface.GetNumberOfPolys() - 1.0) < 0.05
+
+
+# --- mesh hygiene: one closed, consistently oriented 2-manifold -------------------------------------------
+
+
+def _polydata(points, triangles):
+    import vtk
+    from vtk.util import numpy_support
+
+    mesh = vtk.vtkPolyData()
+    vtk_points = vtk.vtkPoints()
+    vtk_points.SetData(numpy_support.numpy_to_vtk(np.asarray(points, dtype=float), deep=True))
+    mesh.SetPoints(vtk_points)
+    cells = vtk.vtkCellArray()
+    for triangle in triangles:
+        cells.InsertNextCell(3, [int(i) for i in triangle])
+    mesh.SetPolys(cells)
+    return mesh
+
+
+OCTAHEDRON = (
+    [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]],
+    [[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]],
+)
+
+
+def test_each_mesh_defect_is_counted():
+    points, triangles = OCTAHEDRON
+    assert set(surface.mesh_defects(_polydata(points, triangles)).values()) == {0}
+    flipped = [list(t) for t in triangles]
+    flipped[0] = flipped[0][::-1]  # one triangle the other way round: its three edges misoriented
+    assert surface.mesh_defects(_polydata(points, flipped))["misoriented_edges"] == 3
+    assert surface.mesh_defects(_polydata(points, triangles[1:]))["boundary_edges"] == 3  # a hole
+    fin = [*triangles, [0, 2, 6]]  # a third triangle on edge 0-2 (and a boundary round it)
+    counts = surface.mesh_defects(_polydata([*points, [1, 1, 1]], fin))
+    assert counts["non_manifold_edges"] == 1 and counts["boundary_edges"] == 2
+    # two octahedra sharing one vertex: a bowtie, one surface but two fans round the shared vertex
+    second = np.asarray(points, dtype=float) + [2, 0, 0]
+    joined = np.concatenate([points, second[[0, 2, 3, 4, 5]]])
+    renumber = np.r_[6, 0, np.arange(7, 11)]  # the second one's vertex 1 (at x = 1) is the first one's vertex 0
+    other = renumber[np.asarray(triangles)]
+    bowtie = surface.mesh_defects(_polydata(joined, [*triangles, *other]))
+    assert bowtie["non_manifold_vertices"] == 1 and bowtie["non_manifold_edges"] == 0
+    degenerate = [*points, [0.5, 0.0, 0.5]]  # the midpoint of edge 0-4: a triangle of no area on it
+    assert surface.mesh_defects(_polydata(degenerate, [*triangles, [0, 4, 6]]))["degenerate_triangles"] == 1
+    apart = np.concatenate([points, np.asarray(points, dtype=float) + [5, 0, 0]])
+    assert surface.mesh_defects(_polydata(apart, [*triangles, *(np.asarray(triangles) + 6)]))["extra_components"] == 1
+
+
+def test_a_run_reports_a_clean_mesh_and_checks_the_decimation(tube_result):
+    meshing = tube_result.report["surface"]
+    assert meshing["defects"] == dict.fromkeys(meshing["defects"], 0) and meshing["mesh_repair"] is None
+    assert set(surface.mesh_defects(tube_result.surface).values()) == {0}
+
+
+def test_the_topology_preserving_decimation_keeps_the_handles_phantoms_walls_apart():
+    from ColonTextureLib.synthetic.handles import handles_phantom
+
+    phantom = handles_phantom(spacing=(1.0, 1.0, 1.0), per_kind=0, limbs=2, limb_mm=50.0)
+    contour = surface.marching_cubes(phantom.mask)
+    kept = surface._decimate_keeping_topology(contour, 0.75)
+    assert set(surface.mesh_defects(kept).values()) == {0}
+    assert kept.GetNumberOfPolys() < 0.5 * contour.GetNumberOfPolys()
+    assert surface_topology(polydata_triangles(kept))["genus"] == 0.0
