@@ -176,7 +176,7 @@ def test_each_mesh_defect_is_counted():
     counts = surface.mesh_defects(_polydata([*points, [1, 1, 1]], fin))
     assert counts["non_manifold_edges"] == 1 and counts["boundary_edges"] == 2
     # two octahedra sharing one vertex: a bowtie, one surface but two fans round the shared vertex
-    second = np.asarray(points, dtype=float) + [2, 0, 0]
+    second = np.add(points, [2.0, 0.0, 0.0])
     joined = np.concatenate([points, second[[0, 2, 3, 4, 5]]])
     renumber = np.r_[6, 0, np.arange(7, 11)]  # the second one's vertex 1 (at x = 1) is the first one's vertex 0
     other = renumber[np.asarray(triangles)]
@@ -184,7 +184,7 @@ def test_each_mesh_defect_is_counted():
     assert bowtie["non_manifold_vertices"] == 1 and bowtie["non_manifold_edges"] == 0
     degenerate = [*points, [0.5, 0.0, 0.5]]  # the midpoint of edge 0-4: a triangle of no area on it
     assert surface.mesh_defects(_polydata(degenerate, [*triangles, [0, 4, 6]]))["degenerate_triangles"] == 1
-    apart = np.concatenate([points, np.asarray(points, dtype=float) + [5, 0, 0]])
+    apart = np.concatenate([points, np.add(points, [5.0, 0.0, 0.0])])
     assert surface.mesh_defects(_polydata(apart, [*triangles, *(np.asarray(triangles) + 6)]))["extra_components"] == 1
 
 
