@@ -661,7 +661,25 @@ def _local_record(repair: dict, centreline: centreline_stage.Centreline) -> dict
         "position_lps": repair["position_lps"],
         "s_mm": s_mm,
         "v": [round(s / centreline.length, 4) for s in s_mm],
+        "_flat": repair["flat"],  # (on the lumen's grid: _input_voxels puts them on the input's)
     }
+
+
+def _input_voxels(repairs: dict, lumen_grid: ImageGeometry, input_grid: ImageGeometry) -> dict:
+    """The repairs with each mask repair's voxels as flat indices of the input grid (``input_voxels``,
+    C order over ``[z, y, x]``), which the bake replays on the input mask (``runfolder.replay_repairs``)."""
+    handles = dict(repairs["handles"])
+    listed = []
+    for repair in handles.get("repairs", []):
+        repair = dict(repair)
+        flat = repair.pop("_flat", None)
+        if flat is not None:
+            zyx = np.stack(np.unravel_index(np.asarray(flat), lumen_grid.shape), axis=1)
+            index = np.rint(input_grid.lps_to_zyx(lumen_grid.zyx_to_lps(zyx))).astype(np.int64)
+            repair["input_voxels"] = np.ravel_multi_index(tuple(index.T), input_grid.shape).tolist()
+        listed.append(repair)
+    handles["repairs"] = listed
+    return {**repairs, "handles": handles}
 
 
 def _build_report(
@@ -701,7 +719,7 @@ def _build_report(
         surface=textured.meshing,
         quality=textured.quality,
         topology=textured.topology,
-        repairs=textured.repairs,
+        repairs=_input_voxels(textured.repairs, textured.prepared.geometry, case.geometry),
         timings_s=dict(timings),
         peak_rss_mb=dict(peak_rss_mb),
         segmentation=segmentation,

@@ -44,6 +44,7 @@ __all__ = [
     "read_complete_run",
     "record_outputs",
     "recover_output_dir",
+    "replay_repairs",
 ]
 
 STAGING_PREFIX = ".colontexture-staging-"  # + 8 random characters: never near a file system's name limit
@@ -563,3 +564,16 @@ class RunFolder:
         if report.input.sha256 and input_sha256(path) != report.input.sha256:
             return image, f"'{path}' is not the file the run came from (its sha256 differs)"
         return image, None
+
+
+def replay_repairs(lumen, report: Report):
+    """The input mask's lumen as the run repaired it: each handle the mask's repair cut or filled
+    (``repairs.handles.repairs[*].input_voxels``) cut or filled again, in place; returns ``lumen``.
+    Reports written before the fills were recorded replay nothing."""
+    flat = lumen.reshape(-1)
+    for repair in ((report.repairs or {}).get("handles") or {}).get("repairs", []):
+        voxels = repair.get("input_voxels")
+        if voxels:
+            flat[voxels] = repair.get("repair") == "fill"
+    return lumen
+

@@ -31,6 +31,7 @@ from .runfolder import (
     folder_lock,
     prepare_output_folder,
     previous_outputs,
+    replay_repairs,
 )
 
 __all__ = ["bake_run_folder", "run_to_folder", "write_run"]
@@ -131,6 +132,7 @@ def _run_lumen(folder: Path, report: Report):
     lumen = case.array != 0 if label is None else case.array == label
     if (report.parameters or {}).get("fill_holes", True):
         lumen = fill_holes(lumen)
+    lumen = replay_repairs(np.ascontiguousarray(lumen), report)  # (the strands filled, the pinholes cut)
     return lumen, case.geometry, f"'{path.name}'"
 
 

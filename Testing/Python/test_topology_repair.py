@@ -394,3 +394,19 @@ def test_the_torus_keeps_its_loop_but_loses_a_strand(torus_phantom):
     assert 1 - topology.euler_characteristic(lumen) == 2
     assert 1 - topology.euler_characteristic(found.lumen) == 1  # the loop stays
     assert [r["repair"] for r in found.repairs] == ["fill"]
+
+
+def test_the_mask_repairs_replay_on_the_input_mask(handles):
+    from ColonTextureLib.runfolder import replay_repairs
+    from ColonTextureLib.stages import topology
+
+    phantom, result = handles
+    listed = result.report["repairs"]["handles"]["repairs"]
+    on_mask = [r for r in listed if "input_voxels" in r]
+    assert {r["kind"] for r in on_mask} >= {"strand", "pinhole"}
+    for r in on_mask:  # a fill's voxels were background, a cut's lumen, as many as it says
+        assert len(r["input_voxels"]) == r["voxels"]
+        assert set(phantom.mask.reshape(-1)[r["input_voxels"]]) == {0 if r["repair"] == "fill" else 1}
+    replayed = replay_repairs(phantom.mask.copy(), result.report)
+    contact_cuts = sum(1 for r in listed if "input_voxels" not in r)  # (cut on the correspondence: not replayed)
+    assert 1 - topology.euler_characteristic(replayed) == contact_cuts

@@ -59,3 +59,8 @@ def test_a_run_with_folds_left_tells_a_nearly_perfect_map_from_a_perfect_one():
     (bad,) = _quality_warnings({"folded_triangles": 300, "tears": 0}, 100_000)
     assert nearly["code"] == "map-defects-left" and bad["code"] == "map-defects"
     assert bad["threshold"] == warning_table.WARNINGS["map-defects"].threshold
+
+
+def test_the_outputs_page_lists_every_warning():
+    page = (PACKAGE.parent / "docs" / "user" / "outputs.md").read_text(encoding="utf-8")
+    assert all(f"| `{code}` |" in page for code in warning_table.WARNINGS)
