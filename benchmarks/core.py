@@ -3,7 +3,9 @@
 Cases: the torus at 0.5 mm; the real colon mask in ../shared/data/gca-edin-00090 (with the handle
 repair, the default, and with --keep-handles: the repairs' time bound is 1.3 x); the same colon
 resampled to 0.4 mm isotropic (about 7 M lumen voxels, a real colon at the size of a fine scan);
-the synthetic insufflated-colon lumen of about 8 million voxels at 0.8 x 0.8 x 0.7 mm; and the
+the synthetic insufflated-colon lumen of about 8 million voxels at 0.8 x 0.8 x 0.7 mm; a lumen of
+that size with 24 handles of each kind (synthetic/handles.py: strands, fold holes, pinholes,
+contacts; its walls two voxels thick, so the coarse contour changes its topology); and the
 same lumen on coarser grids (1, 2 and 4 M voxels) for the scaling. Each case runs in its own
 process; phantom generation and file reading are not counted in the pipeline time.
 
@@ -64,6 +66,12 @@ from ColonTextureLib import pipeline
 p = phantoms.colon_frame_phantom()
 r = pipeline.texture_mask(p.mask, p.geometry, rectum=p.truth['rectum_lps'], caecum=p.truth['caecum_lps'])
 """,
+    "8M-voxel lumen with 96 handles": """
+from ColonTextureLib.synthetic.handles import handles_phantom
+from ColonTextureLib import pipeline
+p = handles_phantom(**HANDLES_PHANTOM)
+r = pipeline.texture_mask(p.mask, p.geometry, rectum=p.truth['rectum_lps'], caecum=p.truth['caecum_lps'])
+""".replace("**HANDLES_PHANTOM", "radius_mm=21.5, limb_mm=200.0, limbs=5, per_kind=24"),
 }
 BASE_SPACING = (0.8, 0.8, 0.7)  # the 8M-voxel lumen's grid
 for _millions in (4, 2, 1):  # the same lumen on coarser grids: voxels scale as 1 / spacing^3
@@ -87,7 +95,9 @@ if 'p' in dir() and 'centreline_lps' in p.truth:
 RESULT = {'voxels': r.report['counts']['lumen_voxels'], 'triangles': r.report['counts']['triangles'],
           'total_s': sum(t.values()), **{k + '_s': v for k, v in t.items()},
           'folded': r.report['quality']['folded_triangles'], 'tears': r.report['quality']['tears'],
-          'centreline_error_mm': error, 'grid': r.report['centreline_grid_factor']}
+          'centreline_error_mm': error, 'grid': r.report['centreline_grid_factor'],
+          'genus': f"{r.report['topology']['before_repair']['genus']:g} -> {r.report['topology']['genus']:g}",
+          'surface_grid': r.report['surface']['grid_factor']}
 """
 
 
@@ -133,6 +143,8 @@ def main(selected: list[str], *, python: str | None = None, plot: str | None = N
         ("centreline_error_mm", "centreline error mm"),
         ("folded", "folded"),
         ("tears", "tears"),
+        ("genus", "genus"),
+        ("surface_grid", "surface grid"),
     ]
     shares = table(rows, [("case", "case"), *((f"{s}_share", s) for s in stages)])
     publish("core", f"{table(rows, columns)}\n\nShare of each stage in the total (the same runs):\n\n{shares}")

@@ -252,11 +252,13 @@ def apply_cuts(
         ids = {int(labels[e]) for e in ends}
         return labels, len(ids) > 1 or 0 in ids
 
-    accepted = np.ones(count, dtype=bool)
+    accepted = _removes_no_loop(inside, flat, group, count)  # (a cut that opens a tunnel adds a handle)
+    adding = int(count - accepted.sum())
     labels, broken = labelled(without(accepted))
     if broken:  # add the cuts one at a time, each against those already made (two can split where one does not)
+        allowed = accepted.copy()
         accepted[:] = False
-        for k in range(count):
+        for k in np.flatnonzero(allowed):
             trial = accepted.copy()
             trial[k] = True
             if not labelled(without(trial))[1]:
@@ -282,10 +284,31 @@ def apply_cuts(
                 "voxels": int(members.sum()),
             }
         )
-    refused = int(count - accepted.sum())
+    refused = int(count - accepted.sum()) - adding
     if refused:
         cuts.append({"kind": kind, "refused": refused, "reason": "it would disconnect the rectum from the caecum"})
+    if adding:
+        cuts.append({"kind": kind, "left": adding, "reason": "it would open a tunnel (add a handle), not remove one"})
     return CutResult(keep.astype(np.uint8), cuts, int(np.count_nonzero(cut & ~keep)))
+
+
+def _removes_no_loop(inside: np.ndarray, flat: np.ndarray, group: np.ndarray, count: int) -> np.ndarray:
+    """Which cut groups keep or lower the genus: removing a group whose Euler characteristic falls
+    (counted in its box) opens a tunnel through the lumen, as a watershed of the correspondence
+    inside a tight bend can, where no stretches touch."""
+    zyx = np.stack(np.unravel_index(flat, inside.shape), axis=1)
+    order = np.argsort(group, kind="stable")
+    starts = np.searchsorted(group[order], np.arange(count + 1))
+    keep = np.ones(count, dtype=bool)
+    for k in range(count):
+        members = zyx[order[starts[k] : starts[k + 1]]]
+        lower, upper = np.maximum(members.min(axis=0) - 1, 0), np.minimum(members.max(axis=0) + 2, inside.shape)
+        box = tuple(slice(a, b) for a, b in zip(lower, upper))
+        before = inside[box]
+        after = before.copy()
+        after[tuple((members - lower).T)] = False
+        keep[k] = euler_characteristic(after) >= euler_characteristic(before)
+    return keep
 
 
 @dataclass
