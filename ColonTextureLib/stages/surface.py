@@ -186,19 +186,25 @@ def mesh_lumen(
         check()
     surface = _finish(surface, relaxation_iterations)
     check()
-    defects = mesh_defects(surface)
-    repaired = None
-    if reduction > 0 and any(defects.values()):
-        # the quadric decimation can pinch the surface (an edge of three triangles, a bowtie vertex):
-        # decimated again by the edge collapses that keep the topology
-        repaired = _finish(_decimate_keeping_topology(smoothed, reduction), relaxation_iterations)
-        check()
-        again = mesh_defects(repaired)
-        if sum(again.values()) < sum(defects.values()):
-            surface, defects = repaired, again
+    surface, defects, repair = _checked(surface, smoothed, reduction, relaxation_iterations, check)
     if details is not None:
-        details.update(defects=defects, mesh_repair="topology-preserving decimation" if surface is repaired else None)
+        details.update(defects=defects, mesh_repair=repair)
     return surface
+
+
+def _checked(surface, smoothed, reduction: float, relaxation_iterations: int, check):
+    """The finished surface's defects (:func:`mesh_defects`) and, where the quadric decimation pinched
+    it (an edge of three triangles, a bowtie vertex), the smoothed contour decimated again by edge
+    collapses that keep the topology, kept where it has fewer: ``(surface, defects, repair or None)``."""
+    defects = mesh_defects(surface)
+    if reduction <= 0 or not any(defects.values()):
+        return surface, defects, None
+    repaired = _finish(_decimate_keeping_topology(smoothed, reduction), relaxation_iterations)
+    check()
+    again = mesh_defects(repaired)
+    if sum(again.values()) < sum(defects.values()):
+        return repaired, again, "topology-preserving decimation"
+    return surface, defects, None
 
 
 def _finish(surface: vtk.vtkPolyData, relaxation_iterations: int) -> vtk.vtkPolyData:
