@@ -321,12 +321,13 @@ class _LumenRun:
     local: topology_stage.LocalRepair | None = None  # the handles repaired on the mask before the centreline
 
 
-def _repair_local_handles(prepared, parameters: Parameters, timer: StageTimer):
-    """Strands, fold holes and pinholes cut or filled on the prepared lumen (its time is the handles stage's)."""
+def _repair_local_handles(prepared, parameters: Parameters, timer: StageTimer, *, closed: bool):
+    """Strands, fold holes, pinholes and thin contacts cut or filled on the prepared lumen (its time is
+    the handles stage's)."""
     if parameters.keep_handles:
         return None
     start = time.perf_counter()
-    local = topology_stage.repair_local_handles(prepared.lumen, prepared.geometry)
+    local = topology_stage.repair_local_handles(prepared.lumen, prepared.geometry, cut_far=not closed)
     if local.repairs:
         prepared.lumen = local.lumen
     timer.timings["handles"] = round(time.perf_counter() - start, 3)  # (the handles stage adds its own)
@@ -352,7 +353,7 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
             mask, geometry, request.rectum, request.caecum, parameters, label=request.label
         )
     uncut = prepared.lumen
-    local = _repair_local_handles(prepared, parameters, timer)
+    local = _repair_local_handles(prepared, parameters, timer, closed=request.closed)
     # the surface of this lumen, meshed on the second core while the centreline and Laplace run on
     # the first; it is the surface when no cut changes the lumen, else the cut lumen is meshed again
     jobs = _Jobs(prepared.geometry, parameters, uncut)

@@ -576,4 +576,3 @@ def replay_repairs(lumen, report: Report):
         if voxels:
             flat[voxels] = repair.get("repair") == "fill"
     return lumen
-

@@ -473,6 +473,7 @@ def repair_local_handles(
     radii=THIN_RADII,
     margin_mm: float = HANDLE_MARGIN_MM,
     max_voxels: int = 20_000,
+    cut_far: bool = True,
 ) -> LocalRepair:
     """Cut or fill every handle whose loop closes near it: tissue strands across the lumen, holes
     through folds, pinholes between neighbouring stretches.
@@ -482,7 +483,9 @@ def repair_local_handles(
     rises, counted in a box round it) and leaves the lumen's and the background's parts as they
     were within ``margin_mm`` of it (no part split off, no cavity made). A handle has a cut and a
     fill; the smaller is tried first and, once made, the other changes nothing and is dropped.
-    Loops that close farther away (contacts between distant stretches) are left to
+    A thin channel whose loop closes farther away (a contact between distant stretches, a few
+    voxels across) is cut afterwards where the lumen stays one part (``cut_far``; a closed loop's
+    own channel would be one, so a closed lumen passes False); wider contacts are left to
     :func:`find_contacts`.
 
     Parameters
@@ -497,6 +500,8 @@ def repair_local_handles(
         How far round a candidate its loop must close.
     max_voxels
         Larger thin parts are not tried (a repair never changes more).
+    cut_far
+        Whether thin channels whose loop closes beyond ``margin_mm`` are cut.
 
     Returns
     -------
@@ -507,6 +512,7 @@ def repair_local_handles(
     work = np.asarray(lumen) != 0
     margin = np.maximum(np.ceil(margin_mm / np.asarray(geometry.spacing_zyx)).astype(int), 2)
     result = LocalRepair(work)
+    far: list = []
     for radius in radii:
         cut, fill = thin_parts(work, radius)
         for kind, candidates in (("cut", cut), ("fill", fill)):
@@ -518,15 +524,17 @@ def repair_local_handles(
                     break
                 result.candidates += 1
                 record = _try_change(work, labels, int(k), boxes[k - 1], kind, margin)
-                if record == "deferred":
+                if record is not None and record.pop("deferred"):
                     result.deferred += 1
+                    if cut_far and radius == radii[0]:  # (only the thinnest: a narrowed colon is wider)
+                        far.append(record)
                 elif record is not None:
-                    record["position_lps"] = [
-                        round(float(x), 2) for x in geometry.zyx_to_lps(record.pop("centre_zyx")[None])[0]
-                    ]
-                    record["sides_lps"] = geometry.zyx_to_lps(record.pop("sides_zyx"))
                     result.repairs.append(record)
             del labels
+    result.repairs += _cut_far_loops(work, far)
+    for record in result.repairs:
+        record["position_lps"] = [round(float(x), 2) for x in geometry.zyx_to_lps(record.pop("centre_zyx")[None])[0]]
+        record["sides_lps"] = geometry.zyx_to_lps(record.pop("sides_zyx"))
     result.lumen = work.astype(np.uint8)
     return result
 
@@ -554,10 +562,14 @@ def _try_change(work: np.ndarray, labels: np.ndarray, k: int, box: tuple, kind: 
     new = old.copy()
     new[mine] = kind == "fill"
     if _parts(new) != _parts(old):
-        return "deferred" if kind == "cut" else None  # (a part split off, or a fill that joins parts)
-    if not _background_open(new, mine):
+        if kind == "fill":
+            return None  # (a fill that joins parts)
+        deferred = True  # a part split off here, or a loop that closes farther away
+    elif not _background_open(new, mine):
         return None  # a cavity made
-    work[wide] = new
+    else:
+        deferred = False
+        work[wide] = new
     zyx = np.argwhere(mine) + [s.start for s in wide]
     sides = np.argwhere(ndimage.binary_dilation(mine) & ~mine & (new if kind == "cut" else old)) + [
         s.start for s in wide
@@ -572,7 +584,32 @@ def _try_change(work: np.ndarray, labels: np.ndarray, k: int, box: tuple, kind: 
         "centre_zyx": zyx.mean(axis=0),
         "sides_zyx": sides.astype(float),
         "flat": flat,
+        "deferred": deferred,
     }
+
+
+def _cut_far_loops(work: np.ndarray, deferred: list) -> list:
+    """The thin channels whose loop closes beyond their box (a contact between stretches far apart),
+    cut where the lumen stays one part: all together where that holds, else one at a time (smallest
+    first). Returns those cut."""
+    if not deferred:
+        return []
+    flat = work.reshape(-1)
+    trial = work.copy()
+    for record in deferred:
+        trial.reshape(-1)[record["flat"]] = False
+    if label_components(trial)[1] == 1:
+        for record in deferred:
+            flat[record["flat"]] = False
+        return list(deferred)
+    made = []
+    for record in sorted(deferred, key=lambda r: r["voxels"]):
+        trial = work.copy()
+        trial.reshape(-1)[record["flat"]] = False
+        if label_components(trial)[1] == 1:
+            flat[record["flat"]] = False
+            made.append(record)
+    return made
 
 
 def _parts(mask: np.ndarray) -> int:
