@@ -410,3 +410,18 @@ def test_the_mask_repairs_replay_on_the_input_mask(handles):
     replayed = replay_repairs(phantom.mask.copy(), result.report)
     contact_cuts = sum(1 for r in listed if "input_voxels" not in r)  # (cut on the correspondence: not replayed)
     assert 1 - topology.euler_characteristic(replayed) == contact_cuts
+
+
+def test_a_contact_cut_that_would_open_a_tunnel_is_left():
+    from ColonTextureLib.geometry import ImageGeometry
+    from ColonTextureLib.stages import topology
+
+    lumen = np.zeros((12, 12, 30), dtype=np.uint8)
+    lumen[2:10, 2:10, 1:29] = 1  # a straight block from x = 1 to 28
+    column = np.ravel_multi_index((np.arange(2, 10), np.full(8, 5), np.full(8, 14)), lumen.shape)  # z through it
+    ends = [np.array([5, 5, 1]), np.array([5, 5, 28])]
+    cut = topology.apply_cuts(lumen, np.sort(column), np.full(8, np.nan), ImageGeometry(lumen.shape), ends)
+    assert np.array_equal(cut.lumen, lumen)  # (a column through a solid: a tunnel, genus 1)
+    assert cut.cuts == [
+        {"kind": "contact", "left": 1, "reason": "it would open a tunnel (add a handle), not remove one"}
+    ]
