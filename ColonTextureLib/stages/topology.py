@@ -512,6 +512,9 @@ def repair_local_handles(
     work = np.asarray(lumen) != 0
     margin = np.maximum(np.ceil(margin_mm / np.asarray(geometry.spacing_zyx)).astype(int), 2)
     result = LocalRepair(work)
+    if euler_characteristic(work) >= 1:  # one part with no handle (nor, filled, cavity): nothing to find
+        result.lumen = np.asarray(lumen)
+        return result
     far: list = []
     for radius in radii:
         cut, fill = thin_parts(work, radius)
