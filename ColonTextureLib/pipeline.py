@@ -327,7 +327,9 @@ def _repair_local_handles(prepared, parameters: Parameters, timer: StageTimer, *
     if parameters.keep_handles:
         return None
     start = time.perf_counter()
-    local = topology_stage.repair_local_handles(prepared.lumen, prepared.geometry, cut_far=not closed)
+    local = topology_stage.repair_local_handles(
+        prepared.lumen, prepared.geometry, cut_far=not closed, target_genus=int(closed)
+    )
     if local.repairs:
         prepared.lumen = local.lumen
     timer.timings["handles"] = round(time.perf_counter() - start, 3)  # (the handles stage adds its own)

@@ -474,6 +474,7 @@ def repair_local_handles(
     margin_mm: float = HANDLE_MARGIN_MM,
     max_voxels: int = 20_000,
     cut_far: bool = True,
+    target_genus: int = 0,
 ) -> LocalRepair:
     """Cut or fill every handle whose loop closes near it: tissue strands across the lumen, holes
     through folds, pinholes between neighbouring stretches.
@@ -502,6 +503,9 @@ def repair_local_handles(
         Larger thin parts are not tried (a repair never changes more).
     cut_far
         Whether thin channels whose loop closes beyond ``margin_mm`` are cut.
+    target_genus
+        The search ends once the lumen's genus (counted at the start, less each repair's handles)
+        is down to this (0; 1 for a closed loop): a lumen of genus 0 costs one count over its box.
 
     Returns
     -------
@@ -512,18 +516,18 @@ def repair_local_handles(
     work = np.asarray(lumen) != 0
     margin = np.maximum(np.ceil(margin_mm / np.asarray(geometry.spacing_zyx)).astype(int), 2)
     result = LocalRepair(work)
-    if euler_characteristic(work) >= 1:  # one part with no handle (nor, filled, cavity): nothing to find
-        result.lumen = np.asarray(lumen)
-        return result
+    left = 1 - euler_characteristic(work) - target_genus  # (one part, its cavities filled: its genus)
     far: list = []
     for radius in radii:
+        if left <= 0:
+            break
         cut, fill = thin_parts(work, radius)
         for kind, candidates in (("cut", cut), ("fill", fill)):
             labels, count = ndimage.label(candidates, structure=np.ones((3, 3, 3)))
             boxes = find_objects(labels)
             sizes = np.bincount(labels.reshape(-1), minlength=count + 1)
             for k in np.argsort(sizes[1:], kind="stable") + 1:
-                if sizes[k] > max_voxels:
+                if sizes[k] > max_voxels or left <= 0:
                     break
                 result.candidates += 1
                 record = _try_change(work, labels, int(k), boxes[k - 1], kind, margin)
@@ -531,9 +535,14 @@ def repair_local_handles(
                     result.deferred += 1
                     if cut_far and radius == radii[0]:  # (only the thinnest: a narrowed colon is wider)
                         far.append(record)
+                        left -= record["handles"]
                 elif record is not None:
                     result.repairs.append(record)
+                    left -= record["handles"]
             del labels
+    if not result.repairs and not far:
+        result.lumen = np.asarray(lumen)
+        return result
     result.repairs += _cut_far_loops(work, far)
     for record in result.repairs:
         record["position_lps"] = [round(float(x), 2) for x in geometry.zyx_to_lps(record.pop("centre_zyx")[None])[0]]
