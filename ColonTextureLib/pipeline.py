@@ -31,7 +31,7 @@ import vtk
 from scipy.spatial import cKDTree
 from vtk.util import numpy_support
 
-from . import fielddata
+from . import fielddata, warning_table
 from .arrays import Threads, add_point_array, polydata_points, polydata_triangles, worker_threads
 from .compat import VTK_RELEASES_GIL
 from .concurrency import Background
@@ -321,6 +321,22 @@ class _LumenRun:
     prepared: prepare_stage.Prepared
     jobs: _Jobs
     timer: StageTimer
+    local: topology_stage.LocalRepair | None = None  # the handles repaired on the mask before the centreline
+
+
+def _repair_local_handles(prepared, parameters: Parameters, timer: StageTimer, *, closed: bool):
+    """Strands, fold holes, pinholes and thin contacts cut or filled on the prepared lumen (its time is
+    the handles stage's)."""
+    if parameters.keep_handles:
+        return None
+    start = time.perf_counter()
+    local = topology_stage.repair_local_handles(
+        prepared.lumen, prepared.geometry, cut_far=not closed, target_genus=int(closed)
+    )
+    if local.repairs:
+        prepared.lumen = local.lumen
+    timer.timings["handles"] = round(time.perf_counter() - start, 3)  # (the handles stage adds its own)
+    return local
 
 
 @dataclass
@@ -341,11 +357,16 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
         prepared = prepare_stage.prepare_lumen(
             mask, geometry, request.rectum, request.caecum, parameters, label=request.label
         )
+    uncut = prepared.lumen
+    local = _repair_local_handles(prepared, parameters, timer, closed=request.closed)
     # the surface of this lumen, meshed on the second core while the centreline and Laplace run on
     # the first; it is the surface when no cut changes the lumen, else the cut lumen is meshed again
-    jobs = _Jobs(prepared.geometry, parameters, prepared.lumen)
-    jobs.mesh(prepared.lumen)
-    state = _LumenRun(parameters, request.closed, not parameters.keep_handles, prepared, jobs, timer)
+    jobs = _Jobs(prepared.geometry, parameters, uncut)
+    if local is not None and local.repairs:
+        jobs.mesh_the_cut(prepared.lumen)
+    else:
+        jobs.mesh(prepared.lumen)
+    state = _LumenRun(parameters, request.closed, not parameters.keep_handles, prepared, jobs, timer, local)
     try:
         return _stages_after_prepare(state)
     except BaseException:  # a failed or cancelled run: stop the jobs beside it before the error (see Background)
@@ -407,7 +428,7 @@ def _centreline_stage(state: _LumenRun) -> _Traced:
     prepared, jobs = state.prepared, state.jobs
     with state.timer("centreline"):
         traced = _trace_centreline(prepared, state.closed, state.parameters, cut_shortcuts=state.repair_handles)
-        if prepared.lumen is not jobs.uncut:  # (the shortcut cuts' lumen)
+        if prepared.lumen is not jobs.meshed_lumen:  # (the shortcut cuts' lumen)
             jobs.mesh_the_cut(prepared.lumen)
     return traced
 
@@ -435,8 +456,9 @@ def _correspondence_stages(state: _LumenRun, traced: _Traced) -> _Corresponded:
             domain, grid, laplace, centre_lps, keep_nodes=state.repair_handles
         )
 
+    local_seconds = timer.timings.get("handles", 0.0)
     with timer("handles"):
-        handles = _HandleRepair(list(traced.cuts), traced.detached_voxels)
+        handles = _HandleRepair(list(traced.cuts), traced.detached_voxels, state.local)
         if state.repair_handles:
             lumen, correspondence = _cut_contacts(
                 prepared, traced, domain, correspondence, centre_lps, handles, parameters,
@@ -444,6 +466,7 @@ def _correspondence_stages(state: _LumenRun, traced: _Traced) -> _Corresponded:
             )  # fmt: skip
             prepared.lumen = lumen
         del domain
+    timer.timings["handles"] = round(timer.timings["handles"] + local_seconds, 3)
     return _Corresponded(lumen, correspondence, laplace, handles, int(centre_flat.size))
 
 
@@ -496,7 +519,7 @@ def _quality_stage(
         after = mesh.topology
         before, found = after, None if jobs.uncut_topology is None else jobs.uncut_topology.result()
         # the surface the mask had before the cuts (its marching-cubes mesh: same topology)
-        if corresponded.handles.cuts:
+        if corresponded.handles.cuts or (state.local is not None and state.local.repairs):
             before = _marching_cubes_topology(jobs.uncut) if found is None else found
         topology = {**after, "before_repair": before, "target_genus": 1.0 if state.closed else 0.0}
         repairs = {
@@ -565,6 +588,7 @@ def _mesh_beside(lumen: np.ndarray, grid: ImageGeometry, parameters: Parameters)
 class _HandleRepair:
     cuts: list
     detached_voxels: int
+    local: topology_stage.LocalRepair | None = None
 
 
 def _cut_contacts(
@@ -621,12 +645,69 @@ def _handle_report(handles: _HandleRepair, centreline, applied: bool) -> dict:
         if "s_mm" in cut:
             cut = {**cut, "v": [round(s / centreline.length, 4) for s in cut["s_mm"]]}
         cuts.append(cut)
+    local = [] if handles.local is None else [_local_record(r, centreline) for r in handles.local.repairs]
+    made = [{"kind": c["kind"], "repair": "cut", **{k: c[k] for k in ("voxels", "position_lps", "s_mm", "v") if k in c}}
+            for c in cuts if "voxels" in c]  # fmt: skip
+    repairs = sorted(local + made, key=lambda r: min(r.get("v") or [0.0]))
     return {
         "applied": applied,
+        "repairs": repairs,
+        "counts": {kind: sum(r["kind"] == kind for r in repairs) for kind in HANDLE_KINDS},
         "cuts": cuts,
-        "removed_voxels": int(sum(c.get("voxels", 0) for c in handles.cuts)),
+        "removed_voxels": int(sum(r["voxels"] for r in repairs if r["repair"] == "cut")),
+        "added_voxels": int(sum(r["voxels"] for r in repairs if r["repair"] == "fill")),
+        "refused": int(sum(c.get("refused", 0) for c in cuts)),
         "detached_voxels": handles.detached_voxels,
     }
+
+
+HANDLE_KINDS = ("strand", "pinhole", "contact", "shortcut")
+ADJACENT_RADII = (
+    5.0  # a cut whose two sides lie within this many lumen radii along the centreline joins adjacent stretches
+)
+
+
+def _local_record(repair: dict, centreline: centreline_stage.Centreline) -> dict:
+    """A handle the mask's repair made, classified by where its sides lie along the centreline: a fill
+    is a strand (or fold bridge); a cut whose sides lie close along it a pinhole (between adjacent
+    stretches, or through a fold), else a contact between distant stretches."""
+    position = np.asarray(repair["position_lps"], dtype=float)
+    if repair["repair"] == "fill":
+        s = centreline.locate(position[None, :])
+        kind, s_mm = "strand", [round(float(s[0]), 2)]
+    else:
+        s_mm = topology_stage.two_sides(centreline.locate(np.asarray(repair["sides_lps"], dtype=float)))
+        radius = float(np.min(np.linalg.norm(centreline.points - position, axis=1)))
+        apart = abs(s_mm[1] - s_mm[0]) if np.isfinite(s_mm).all() else 0.0
+        if centreline.closed:
+            apart = min(apart, centreline.length - apart)
+        kind = "contact" if apart > ADJACENT_RADII * max(radius, 1.0) else "pinhole"
+    return {
+        "kind": kind,
+        "repair": repair["repair"],
+        "voxels": repair["voxels"],
+        "position_lps": repair["position_lps"],
+        "s_mm": s_mm,
+        "v": [round(s / centreline.length, 4) for s in s_mm],
+        "_flat": repair["flat"],  # (on the lumen's grid: _input_voxels puts them on the input's)
+    }
+
+
+def _input_voxels(repairs: dict, lumen_grid: ImageGeometry, input_grid: ImageGeometry) -> dict:
+    """The repairs with each mask repair's voxels as flat indices of the input grid (``input_voxels``,
+    C order over ``[z, y, x]``), which the bake replays on the input mask (``runfolder.replay_repairs``)."""
+    handles = dict(repairs["handles"])
+    listed = []
+    for repair in handles.get("repairs", []):
+        repair = dict(repair)
+        flat = repair.pop("_flat", None)
+        if flat is not None:
+            zyx = np.stack(np.unravel_index(np.asarray(flat), lumen_grid.shape), axis=1)
+            index = np.rint(input_grid.lps_to_zyx(lumen_grid.zyx_to_lps(zyx))).astype(np.int64)
+            repair["input_voxels"] = np.ravel_multi_index(tuple(index.T), input_grid.shape).tolist()
+        listed.append(repair)
+    handles["repairs"] = listed
+    return {**repairs, "handles": handles}
 
 
 def _build_report(
@@ -667,7 +748,7 @@ def _build_report(
         quality=textured.quality,
         conformal=textured.conformal,
         topology=textured.topology,
-        repairs=textured.repairs,
+        repairs=_input_voxels(textured.repairs, textured.prepared.geometry, case.geometry),
         timings_s=dict(timings),
         peak_rss_mb=dict(peak_rss_mb),
         segmentation=segmentation,
@@ -675,6 +756,7 @@ def _build_report(
             *textured.prepared.warnings,
             *_centreline_warnings(textured, request.closed),
             *_quality_warnings(textured.quality, textured.surface.GetNumberOfPolys()),
+            *_surface_warnings(textured),
         ],
         request=request.fingerprint(case.source.sha256, case.mode),
     )
@@ -831,12 +913,10 @@ def _open_endpoints(
     return {"rectum": rectum, "caecum": caecum}
 
 
-GEODESIC_WARNING_FRACTION = 0.5  # a centreline shorter than this share of the lumen's longest geodesic is partial
-BEYOND_ENDS_WARNING = 0.25  # of the surface beyond the centreline's ends (of a whole tube, only its two end caps)
 LOOP_END_FRACTION = 0.15  # a handle cut joining the first and the last this much of the centreline closes a loop
 
 
-def _centreline_warnings(textured: _Textured, closed: bool) -> list[str]:
+def _centreline_warnings(textured: _Textured, closed: bool) -> list[dict]:
     """Warnings about a centreline that does not follow the whole lumen (endpoints too close, a loop run open)."""
     centreline = textured.centreline
     if closed:
@@ -844,49 +924,58 @@ def _centreline_warnings(textured: _Textured, closed: bool) -> list[str]:
     points = polydata_points(textured.surface)
     nearest = centreline.nearest_sample(points)
     beyond = float(np.mean((nearest == 0) | (nearest == len(centreline.points) - 1)))
-    warnings = []
     joins_ends = [
         cut
         for cut in textured.repairs["handles"]["cuts"]
         if len(cut.get("v", [])) == 2 and min(cut["v"]) < LOOP_END_FRACTION and max(cut["v"]) > 1 - LOOP_END_FRACTION
     ]
     if joins_ends and textured.topology["before_repair"].get("genus") == 1:
-        warnings.append(
-            "the lumen looks like a closed loop (one handle, joining the centreline's two ends, was cut to open it); "
-            "if it is one, run with --closed"
-        )
-    elif beyond > BEYOND_ENDS_WARNING:
+        return [warning_table.make("loop-run-open")]
+    if beyond > warning_table.WARNINGS["surface-beyond-ends"].threshold:
         ends = [np.asarray(textured.prepared.endpoints[name].get("used_lps", np.nan)) for name in ("rectum", "caecum")]
-        warnings.append(
-            f"the centreline is {centreline.length:.0f} mm long but {100 * beyond:.0f} % of the surface lies beyond "
-            f"its ends (rectum and caecum {np.linalg.norm(ends[0] - ends[1]):.0f} mm apart): it follows only part "
-            "of the lumen; place --rectum and --caecum at the colon's two ends"
-        )
-    else:
-        diameter = centreline_stage.geodesic_diameter_mm(textured.prepared.lumen, textured.prepared.geometry)
-        if centreline.length < GEODESIC_WARNING_FRACTION * diameter:
-            warnings.append(
-                f"the centreline is {centreline.length:.0f} mm long, less than half the lumen's longest path "
-                f"({diameter:.0f} mm): it follows only part of the lumen; place the rectum and caecum points "
-                "(--rectum, --caecum) at the colon's two ends"
-            )
-    return warnings
+        apart = float(np.linalg.norm(ends[0] - ends[1]))
+        return [warning_table.make("surface-beyond-ends", length=centreline.length, percent=100 * beyond, apart=apart)]
+    diameter = centreline_stage.geodesic_diameter_mm(textured.prepared.lumen, textured.prepared.geometry)
+    if centreline.length < warning_table.WARNINGS["short-centreline"].threshold * diameter:
+        return [warning_table.make("short-centreline", length=centreline.length, diameter=diameter)]
+    return []
 
 
-QUALITY_WARNING_FRACTION = 0.001  # folds or tears above this share of the triangles (edges) are a map to check
-
-
-def _quality_warnings(quality: dict, triangles: int) -> list[str]:
+def _quality_warnings(quality: dict, triangles: int) -> list[dict]:
     """A warning when the map folds or tears on more than a small share of the mesh (the repairs leave
-    far less on a colon they can handle: more means wrong endpoints or a segmentation to check)."""
+    far less on a colon they can handle: more means wrong endpoints or a segmentation to check); a
+    milder one when it folds or tears at all (a nearly perfect map, not a perfect one)."""
     edges = 1.5 * max(triangles, 1)  # a closed triangle mesh has 3/2 edges per triangle
     folded, tears = quality.get("folded_triangles", 0), quality.get("tears", 0)
-    if folded <= QUALITY_WARNING_FRACTION * max(triangles, 1) and tears <= QUALITY_WARNING_FRACTION * edges:
-        return []
-    return [
-        f"the texture map folds on {folded} triangles ({100 * folded / max(triangles, 1):.2f} %) and tears on "
-        f"{tears} edges ({100 * tears / edges:.2f} %): check the rectum and caecum points and the segmentation"
-    ]
+    limit = warning_table.WARNINGS["map-defects"].threshold
+    if folded > limit * max(triangles, 1) or tears > limit * edges:
+        return [
+            warning_table.make(
+                "map-defects", folded=folded, folded_percent=100 * folded / max(triangles, 1), tears=tears,
+                tears_percent=100 * tears / edges,
+            )
+        ]  # fmt: skip
+    if folded or tears:
+        return [warning_table.make("map-defects-left", folded=folded, tears=tears)]
+    return []
+
+
+def _surface_warnings(textured: _Textured) -> list[dict]:
+    """Warnings for what the repairs left: handles (genus above the target), refused cuts, mesh defects."""
+    warnings = []
+    topology, handles = textured.topology, textured.repairs["handles"]
+    left = topology.get("genus", 0.0) - topology.get("target_genus", 0.0)
+    if left > 0:
+        warnings.append(
+            warning_table.make("handles-left", left=left, genus=topology["genus"], target=topology["target_genus"])
+        )
+    if handles.get("refused"):
+        warnings.append(warning_table.make("cut-refused", refused=handles["refused"]))
+    defects = {name: count for name, count in textured.meshing.get("defects", {}).items() if count}
+    if defects:
+        listed = ", ".join(f"{count} {name.replace('_', ' ')}" for name, count in defects.items())
+        warnings.append(warning_table.make("mesh-defects", defects=listed))
+    return warnings
 
 
 def _quality(points, triangles, u, v, centreline, edges) -> dict:

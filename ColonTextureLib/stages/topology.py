@@ -252,11 +252,13 @@ def apply_cuts(
         ids = {int(labels[e]) for e in ends}
         return labels, len(ids) > 1 or 0 in ids
 
-    accepted = np.ones(count, dtype=bool)
+    accepted = _removes_no_loop(inside, flat, group, count)  # (a cut that opens a tunnel adds a handle)
+    adding = int(count - accepted.sum())
     labels, broken = labelled(without(accepted))
     if broken:  # add the cuts one at a time, each against those already made (two can split where one does not)
+        allowed = accepted.copy()
         accepted[:] = False
-        for k in range(count):
+        for k in np.flatnonzero(allowed):
             trial = accepted.copy()
             trial[k] = True
             if not labelled(without(trial))[1]:
@@ -282,10 +284,31 @@ def apply_cuts(
                 "voxels": int(members.sum()),
             }
         )
-    refused = int(count - accepted.sum())
+    refused = int(count - accepted.sum()) - adding
     if refused:
         cuts.append({"kind": kind, "refused": refused, "reason": "it would disconnect the rectum from the caecum"})
+    if adding:
+        cuts.append({"kind": kind, "left": adding, "reason": "it would open a tunnel (add a handle), not remove one"})
     return CutResult(keep.astype(np.uint8), cuts, int(np.count_nonzero(cut & ~keep)))
+
+
+def _removes_no_loop(inside: np.ndarray, flat: np.ndarray, group: np.ndarray, count: int) -> np.ndarray:
+    """Which cut groups keep or lower the genus: removing a group whose Euler characteristic falls
+    (counted in its box) opens a tunnel through the lumen, as a watershed of the correspondence
+    inside a tight bend can, where no stretches touch."""
+    zyx = np.stack(np.unravel_index(flat, inside.shape), axis=1)
+    order = np.argsort(group, kind="stable")
+    starts = np.searchsorted(group[order], np.arange(count + 1))
+    keep = np.ones(count, dtype=bool)
+    for k in range(count):
+        members = zyx[order[starts[k] : starts[k + 1]]]
+        lower, upper = np.maximum(members.min(axis=0) - 1, 0), np.minimum(members.max(axis=0) + 2, inside.shape)
+        box = tuple(slice(a, b) for a, b in zip(lower, upper))
+        before = inside[box]
+        after = before.copy()
+        after[tuple((members - lower).T)] = False
+        keep[k] = euler_characteristic(after) >= euler_characteristic(before)
+    return keep
 
 
 @dataclass
@@ -372,3 +395,248 @@ def shortcut_cuts(lumen: np.ndarray, geometry: ImageGeometry, necks: list[Neck],
         )
         result.lumen = keep.astype(np.uint8)
     return result
+
+
+# --- handles of every kind, found on the mask ---------------------------------------------------------
+#
+# The lumen is taken 6-connected and the background 26-connected, as the marching-cubes surface
+# separates voxels that share only an edge or a corner. Its Euler characteristic is that of the
+# cubical complex on the voxel centres (voxels, face-adjacent pairs, full 2 x 2 squares, full
+# 2 x 2 x 2 blocks), a sum of local terms: a change of a few voxels changes it by what a box round
+# them counts. Where a change keeps the lumen's and the background's parts (checked in a box round
+# it), it removes -dchi handles.
+
+
+def euler_characteristic(mask: np.ndarray) -> int:
+    """Euler characteristic of a mask, the lumen 6-connected and the background 26-connected.
+
+    Examples
+    --------
+    >>> ring = np.ones((3, 3, 1), bool); ring[1, 1, 0] = False
+    >>> euler_characteristic(ring), euler_characteristic(np.ones((4, 4, 4), bool))
+    (0, 1)
+    """
+    inside = np.asarray(mask) != 0
+    chi = 0
+    for spans in np.ndindex(2, 2, 2):  # the cell types: an axis spanned joins two voxels along it
+        cell = inside
+        for axis, spanned in enumerate(spans):
+            if spanned:
+                cell = cell[_shifted(axis, 0)] & cell[_shifted(axis, 1)]
+        chi += (-1) ** sum(spans) * int(np.count_nonzero(cell))
+    return chi
+
+
+def _shifted(axis: int, start: int) -> tuple:
+    """The slice that drops the last (``start`` 0) or the first (``start`` 1) layer along ``axis``."""
+    index = [slice(None)] * 3
+    index[axis] = slice(start, None if start else -1)
+    return tuple(index)
+
+
+@dataclass
+class LocalRepair:
+    """Handles repaired on the mask before the centreline: each a cut (lumen voxels removed) or a fill
+    (background voxels added), the smaller change first (as Ségonne et al. 2007 choose)."""
+
+    lumen: np.ndarray  # uint8
+    repairs: list = field(default_factory=list)  # each: repair, handles, voxels, position_lps, flat, sides_lps
+    candidates: int = 0  # thin parts tested
+    deferred: int = 0  # thin parts whose loop reaches beyond their box (left to the contact repair)
+
+
+HANDLE_MARGIN_MM = 30.0  # a local handle's loop closes within this of its change (a hairpin, a fold)
+THIN_RADII = (1, 2)  # the passes: channels and strands thinner than a cube of 2 r + 1 voxels
+
+
+def thin_parts(lumen: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """The lumen an opening by a cube of ``2 radius + 1`` voxels removes (thin channels: the candidate
+    cuts) and the background a closing adds (thin strands and plates: the candidate fills)."""
+    from scipy.ndimage import maximum_filter, minimum_filter  # (reason: separable cube filters, here only)
+
+    inside = (
+        (np.asarray(lumen) != 0).view(np.uint8) if np.asarray(lumen).dtype == bool else (lumen != 0).astype(np.uint8)
+    )
+    size = 2 * radius + 1
+    opened = maximum_filter(minimum_filter(inside, size, mode="constant", cval=0), size, mode="constant", cval=0)
+    cut = inside > opened
+    del opened
+    closed = minimum_filter(maximum_filter(inside, size, mode="constant", cval=0), size, mode="constant", cval=1)
+    fill = closed > inside
+    return cut, fill
+
+
+def repair_local_handles(
+    lumen: np.ndarray,
+    geometry: ImageGeometry,
+    *,
+    radii=THIN_RADII,
+    margin_mm: float = HANDLE_MARGIN_MM,
+    max_voxels: int = 20_000,
+    cut_far: bool = True,
+    target_genus: int = 0,
+) -> LocalRepair:
+    """Cut or fill every handle whose loop closes near it: tissue strands across the lumen, holes
+    through folds, pinholes between neighbouring stretches.
+
+    The candidates are the thin parts (:func:`thin_parts`) of each pass of ``radii``, tried
+    smallest first: a candidate is kept where it lowers the genus (its Euler characteristic
+    rises, counted in a box round it) and leaves the lumen's and the background's parts as they
+    were within ``margin_mm`` of it (no part split off, no cavity made). A handle has a cut and a
+    fill; the smaller is tried first and, once made, the other changes nothing and is dropped.
+    A thin channel whose loop closes farther away (a contact between distant stretches, a few
+    voxels across) is cut afterwards where the lumen stays one part (``cut_far``; a closed loop's
+    own channel would be one, so a closed lumen passes False); wider contacts are left to
+    :func:`find_contacts`.
+
+    Parameters
+    ----------
+    lumen
+        ``[z, y, x]`` lumen mask, one 6-connected part.
+    geometry
+        Its grid.
+    radii
+        The opening and closing cubes' half-widths, one pass each.
+    margin_mm
+        How far round a candidate its loop must close.
+    max_voxels
+        Larger thin parts are not tried (a repair never changes more).
+    cut_far
+        Whether thin channels whose loop closes beyond ``margin_mm`` are cut.
+    target_genus
+        The search ends once the lumen's genus (counted at the start, less each repair's handles)
+        is down to this (0; 1 for a closed loop): a lumen of genus 0 costs one count over its box.
+
+    Returns
+    -------
+    LocalRepair
+    """
+    from scipy.ndimage import find_objects  # (reason: only the handle search boxes its candidates)
+
+    work = np.asarray(lumen) != 0
+    margin = np.maximum(np.ceil(margin_mm / np.asarray(geometry.spacing_zyx)).astype(int), 2)
+    result = LocalRepair(work)
+    left = 1 - euler_characteristic(work) - target_genus  # (one part, its cavities filled: its genus)
+    far: list = []
+    for radius in radii:
+        if left <= 0:
+            break
+        cut, fill = thin_parts(work, radius)
+        for kind, candidates in (("cut", cut), ("fill", fill)):
+            labels, count = ndimage.label(candidates, structure=np.ones((3, 3, 3)))
+            boxes = find_objects(labels)
+            sizes = np.bincount(labels.reshape(-1), minlength=count + 1)
+            for k in np.argsort(sizes[1:], kind="stable") + 1:
+                if sizes[k] > max_voxels or left <= 0:
+                    break
+                result.candidates += 1
+                record = _try_change(work, labels, int(k), boxes[k - 1], kind, margin)
+                if record is not None and record.pop("deferred"):
+                    result.deferred += 1
+                    if cut_far and radius == radii[0]:  # (only the thinnest: a narrowed colon is wider)
+                        far.append(record)
+                        left -= record["handles"]
+                elif record is not None:
+                    result.repairs.append(record)
+                    left -= record["handles"]
+            del labels
+    if not result.repairs and not far:
+        result.lumen = np.asarray(lumen)
+        return result
+    result.repairs += _cut_far_loops(work, far)
+    for record in result.repairs:
+        record["position_lps"] = [round(float(x), 2) for x in geometry.zyx_to_lps(record.pop("centre_zyx")[None])[0]]
+        record["sides_lps"] = geometry.zyx_to_lps(record.pop("sides_zyx"))
+    result.lumen = work.astype(np.uint8)
+    return result
+
+
+def _box(box: tuple, grow, shape) -> tuple:
+    """``box`` (slices) grown by ``grow`` voxels on each side (per axis), clipped to ``shape``."""
+    grow = np.broadcast_to(grow, 3)
+    return tuple(slice(max(s.start - g, 0), min(s.stop + g, n)) for s, g, n in zip(box, grow, shape))
+
+
+def _try_change(work: np.ndarray, labels: np.ndarray, k: int, box: tuple, kind: str, margin) -> dict | str | None:
+    """Cut (``kind`` "cut") or fill candidate ``k`` in ``work`` where it removes handles and keeps the
+    parts round it; its record, "deferred" where its loop closes beyond the margin, else None."""
+    near = _box(box, 1, work.shape)
+    here = labels[near] == k
+    before = work[near]
+    after = before.copy()
+    after[here] = kind == "fill"
+    gained = euler_characteristic(after) - euler_characteristic(before)
+    if gained <= 0:
+        return None
+    wide = _box(box, np.maximum(margin, [s.stop - s.start for s in box]), work.shape)
+    mine = labels[wide] == k
+    old = work[wide]
+    new = old.copy()
+    new[mine] = kind == "fill"
+    if _parts(new) != _parts(old):
+        if kind == "fill":
+            return None  # (a fill that joins parts)
+        deferred = True  # a part split off here, or a loop that closes farther away
+    elif not _background_open(new, mine):
+        return None  # a cavity made
+    else:
+        deferred = False
+        work[wide] = new
+    zyx = np.argwhere(mine) + [s.start for s in wide]
+    sides = np.argwhere(ndimage.binary_dilation(mine) & ~mine & (new if kind == "cut" else old)) + [
+        s.start for s in wide
+    ]
+    if len(sides) > 400:  # (enough to tell the two sides' places along the centreline)
+        sides = sides[np.linspace(0, len(sides) - 1, 400).astype(int)]
+    flat = np.ravel_multi_index(tuple(zyx.T), work.shape)
+    return {
+        "repair": kind,
+        "handles": int(gained),
+        "voxels": int(zyx.shape[0]),
+        "centre_zyx": zyx.mean(axis=0),
+        "sides_zyx": sides.astype(float),
+        "flat": flat,
+        "deferred": deferred,
+    }
+
+
+def _cut_far_loops(work: np.ndarray, deferred: list) -> list:
+    """The thin channels whose loop closes beyond their box (a contact between stretches far apart),
+    cut where the lumen stays one part: all together where that holds, else one at a time (smallest
+    first). Returns those cut."""
+    if not deferred:
+        return []
+    flat = work.reshape(-1)
+    trial = work.copy()
+    for record in deferred:
+        trial.reshape(-1)[record["flat"]] = False
+    if label_components(trial)[1] == 1:
+        for record in deferred:
+            flat[record["flat"]] = False
+        return list(deferred)
+    made = []
+    for record in sorted(deferred, key=lambda r: r["voxels"]):
+        trial = work.copy()
+        trial.reshape(-1)[record["flat"]] = False
+        if label_components(trial)[1] == 1:
+            flat[record["flat"]] = False
+            made.append(record)
+    return made
+
+
+def _parts(mask: np.ndarray) -> int:
+    """Face-connected parts of a box's lumen."""
+    return int(ndimage.label(mask)[1])
+
+
+def _background_open(mask: np.ndarray, changed: np.ndarray) -> bool:
+    """Whether every part of the box's background (26-connected) next to the changed voxels reaches
+    the box's border (none enclosed by the change)."""
+    background, _ = ndimage.label(~mask, structure=np.ones((3, 3, 3)))
+    touching = unique(background[ndimage.binary_dilation(changed, structure=np.ones((3, 3, 3)))])
+    touching = touching[touching > 0]
+    border = np.zeros(int(background.max()) + 1, dtype=bool)
+    for axis in range(3):
+        for end in (0, -1):
+            border[background.take(end, axis=axis)] = True
+    return bool(border[touching].all())
