@@ -55,7 +55,8 @@ from .stages.segmentation import SegmentationParameters, SegmentationResult, seg
 
 __all__ = ["CT_STAGES", "STAGES", "CaseRequest", "Parameters", "Result", "run", "texture_ct", "texture_mask"]
 
-STAGES = ("prepare", "centreline", "laplace", "correspondence", "handles", "surface", "texture", "repair", "quality")
+STAGES = ("prepare", "centreline", "laplace", "correspondence", "handles", "surface", "texture", "repair", "quality",
+          "conformal")  # fmt: skip
 CT_STAGES = ("segment", *STAGES)
 AUTO_COARSE_CENTRELINE_VOXELS = 3_000_000  # above this, the centreline is traced on a grid twice as coarse
 AUTO_COARSE_SURFACE_VOXELS = 3_000_000  # above this, the surface is contoured on a grid twice as coarse
@@ -322,21 +323,21 @@ class _LumenRun:
     jobs: _Jobs
     timer: StageTimer
     local: topology_stage.LocalRepair | None = None  # the handles repaired on the mask before the centreline
+    local_seconds: float = 0.0  # what that took (counted in the handles stage's time)
 
 
-def _repair_local_handles(prepared, parameters: Parameters, timer: StageTimer, *, closed: bool):
-    """Strands, fold holes, pinholes and thin contacts cut or filled on the prepared lumen (its time is
-    the handles stage's)."""
+def _repair_local_handles(prepared, parameters: Parameters, *, closed: bool):
+    """Strands, fold holes, pinholes and thin contacts cut or filled on the prepared lumen, and the
+    seconds it took (the handles stage's time includes them)."""
     if parameters.keep_handles:
-        return None
+        return None, 0.0
     start = time.perf_counter()
     local = topology_stage.repair_local_handles(
         prepared.lumen, prepared.geometry, cut_far=not closed, target_genus=int(closed)
     )
     if local.repairs:
         prepared.lumen = local.lumen
-    timer.timings["handles"] = round(time.perf_counter() - start, 3)  # (the handles stage adds its own)
-    return local
+    return local, time.perf_counter() - start
 
 
 @dataclass
@@ -358,7 +359,7 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
             mask, geometry, request.rectum, request.caecum, parameters, label=request.label
         )
     uncut = prepared.lumen
-    local = _repair_local_handles(prepared, parameters, timer, closed=request.closed)
+    local, local_seconds = _repair_local_handles(prepared, parameters, closed=request.closed)
     # the surface of this lumen, meshed on the second core while the centreline and Laplace run on
     # the first; it is the surface when no cut changes the lumen, else the cut lumen is meshed again
     jobs = _Jobs(prepared.geometry, parameters, uncut)
@@ -366,7 +367,8 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
         jobs.mesh_the_cut(prepared.lumen)
     else:
         jobs.mesh(prepared.lumen)
-    state = _LumenRun(parameters, request.closed, not parameters.keep_handles, prepared, jobs, timer, local)
+    state = _LumenRun(parameters, request.closed, not parameters.keep_handles, prepared, jobs, timer, local,
+                      local_seconds)  # fmt: skip
     try:
         return _stages_after_prepare(state)
     except BaseException:  # a failed or cancelled run: stop the jobs beside it before the error (see Background)
@@ -408,18 +410,16 @@ def _conformal_stage(state: _LumenRun, mesh: _Meshed) -> dict:
     the report's section on it; a closed loop (or a wall the map cannot be made on) goes without."""
     if state.closed:
         return {"omitted": "a closed loop: the map is for a tube between two ends"}
-    state.timer.check()
-    began = time.perf_counter()  # (timed beside the stages, not one of the progress bar's)
-    uv = numpy_support.vtk_to_numpy(mesh.surface.GetPointData().GetTCoords()).astype(float)
-    try:
-        mapped = conformal_stage.conformal_map(mesh.points, mesh.triangles, uv[:, 0], uv[:, 1])
-    except ValueError as error:
-        return {"omitted": str(error)}
-    add_point_array(mesh.surface, conformal_stage.CONFORMAL_ARRAY, np.column_stack([mapped.u, mapped.w]),
-                    dtype=np.float32)  # fmt: skip
-    add_point_array(mesh.surface, fielddata.CONFORMAL_REPEATS, [mapped.repeats], dtype=float, field=True)
-    measured = conformal_stage.conformal_quality(mesh.points, mesh.triangles, mapped)
-    state.timer.timings["conformal"] = round(time.perf_counter() - began, 3)
+    with state.timer("conformal"):
+        uv = numpy_support.vtk_to_numpy(mesh.surface.GetPointData().GetTCoords()).astype(float)
+        try:
+            mapped = conformal_stage.conformal_map(mesh.points, mesh.triangles, uv[:, 0], uv[:, 1])
+        except ValueError as error:
+            return {"omitted": str(error)}
+        add_point_array(mesh.surface, conformal_stage.CONFORMAL_ARRAY, np.column_stack([mapped.u, mapped.w]),
+                        dtype=np.float32)  # fmt: skip
+        add_point_array(mesh.surface, fielddata.CONFORMAL_REPEATS, [mapped.repeats], dtype=float, field=True)
+        measured = conformal_stage.conformal_quality(mesh.points, mesh.triangles, mapped)
     return {"repeats": round(mapped.repeats, 4), **measured}
 
 
@@ -456,7 +456,6 @@ def _correspondence_stages(state: _LumenRun, traced: _Traced) -> _Corresponded:
             domain, grid, laplace, centre_lps, keep_nodes=state.repair_handles
         )
 
-    local_seconds = timer.timings.get("handles", 0.0)
     with timer("handles"):
         handles = _HandleRepair(list(traced.cuts), traced.detached_voxels, state.local)
         if state.repair_handles:
@@ -466,7 +465,7 @@ def _correspondence_stages(state: _LumenRun, traced: _Traced) -> _Corresponded:
             )  # fmt: skip
             prepared.lumen = lumen
         del domain
-    timer.timings["handles"] = round(timer.timings["handles"] + local_seconds, 3)
+    timer.timings["handles"] = round(timer.timings["handles"] + state.local_seconds, 3)
     return _Corresponded(lumen, correspondence, laplace, handles, int(centre_flat.size))
 
 
