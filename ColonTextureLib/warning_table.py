@@ -49,6 +49,13 @@ WARNINGS = {
             "of the lumen voxels",
         ),
         WarningSpec(
+            "second-part-left",
+            "a second separate part of the lumen ({voxels} voxels, {percent:.0f} % of the part textured) was left "
+            "untextured; check the segmentation, or put --rectum and --caecum in the part to texture",
+            0.1,
+            "of the part textured",
+        ),
+        WarningSpec(
             "loop-run-open",
             "the lumen looks like a closed loop (one handle, joining the centreline's two ends, was cut to open "
             "it); if it is one, run with --closed",

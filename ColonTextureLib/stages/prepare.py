@@ -236,9 +236,15 @@ def _mask_warnings(mask: np.ndarray, label: int | None, sizes: np.ndarray, keep:
         shown = ", ".join(f"{v:g}" for v in values[:8]) + (", ..." if len(values) > 8 else "")
         warnings.append(warning_table.make("several-labels", count=len(values), shown=shown))
     total = int(sizes.sum())
-    if sizes[keep - 1] < warning_table.WARNINGS["small-part-kept"].threshold * total:
-        percent = 100 * sizes[keep - 1] / total
+    kept = int(sizes[keep - 1])
+    if kept < warning_table.WARNINGS["small-part-kept"].threshold * total:
+        percent = 100 * kept / total
         warnings.append(warning_table.make("small-part-kept", percent=percent, total=total, parts=len(sizes)))
+    else:
+        others = np.delete(sizes, keep - 1)
+        second = int(others.max()) if others.size else 0
+        if second > warning_table.WARNINGS["second-part-left"].threshold * kept:
+            warnings.append(warning_table.make("second-part-left", voxels=second, percent=100 * second / kept))
     return warnings
 
 

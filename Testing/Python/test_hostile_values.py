@@ -12,6 +12,7 @@ import sys
 
 import numpy as np
 import pytest
+import SimpleITK as sitk
 import vtk
 from vtk.util import numpy_support
 
@@ -238,3 +239,19 @@ def test_an_export_cleans_up_what_a_killed_export_left_beside_its_file(tube_run,
     shutil.copytree(tube_run, run)
     assert main(["export", str(run), "--glb", str(tmp_path / "colon.glb")]) == 0
     assert not left.exists() and (tmp_path / "colon.glb").is_file()
+
+
+def test_a_second_part_larger_than_a_tenth_of_the_textured_one_is_a_warning(tmp_path, capsys):
+    """Two disconnected pieces of colon: the larger is textured, and the one left is named."""
+    tube = phantoms.tube_phantom(spacing=(1.5, 1.5, 1.5))
+    mask = tube.mask.copy()
+    zs = np.flatnonzero(mask.any(axis=(1, 2)))
+    cut = zs[len(zs) * 3 // 4]
+    mask[cut - 2 : cut + 2] = 0  # (the stretch beyond the gap: a quarter of the colon, on its own)
+    path = tmp_path / "two.nrrd"
+    sitk.WriteImage(tube.geometry.to_sitk(mask), str(path))
+    assert main(["run", str(path), "--mask", "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert any("second separate part of the lumen" in line and "[second-part-left]" in line for line in lines), lines
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert [w["code"] for w in report["warnings"]].count("second-part-left") == 1
