@@ -271,9 +271,11 @@ def segment_colon(
 
     with step("select", 0.85):
         gravity_ = _Gravity(axis, sign, found.gap)
+        faces = [(lo == 0, hi == n) for lo, hi, n in zip(lower, upper, ct.shape)]  # the box's faces on the image's
         selection = _select_colon(
-            found.air, found.fluid_labels, found.layer, gravity_, crop_geometry, body[box], points, parameters, smooth
-        )
+            found.air, found.fluid_labels, found.layer, gravity_, crop_geometry, body[box], points, parameters, smooth,
+            faces,
+        )  # fmt: skip
         keep = fill_holes(selection.mask)
 
     mask = np.zeros(ct.shape, dtype=np.uint8)
@@ -423,7 +425,7 @@ POOL_REPORT_MIN_ML = 0.5  # fluid regions touching the colon are listed in repor
 
 
 def _select_colon(
-    air, fluid_labels, layer, gravity: _Gravity, geometry, body, points, parameters, smooth
+    air, fluid_labels, layer, gravity: _Gravity, geometry, body, points, parameters, smooth, box_faces=None
 ) -> _Selection:
     """The colon: air components (with the merged layer) holding the points, or the largest; plus the
     fluid regions that lie in it like pools; and the air resting on those, link by link; joined
@@ -442,7 +444,8 @@ def _select_colon(
     air_labels, air_count = label_components(gaseous)
     chain = _Chain(air_labels, air_count, gaseous, fluid_labels, int(fluid_labels.max()))
     voxels = _seed_components(chain, air, points, geometry, body, parameters)
-    decided = _chain_fluid(chain, gravity, parameters)
+    judge = _Judge(gravity, geometry, smooth, parameters, _image_faces(box_faces, air.shape))
+    decided = _chain_fluid(chain, gravity, parameters, judge)
     del air_labels
     colon_air = chain.colon_air()
     chain.air_labels = None
@@ -516,9 +519,170 @@ def _fluid_rule(top: float, contact: float, surface: float, met: bool, parameter
     return None
 
 
-def _chain_fluid(chain: _Chain, gravity: _Gravity, parameters) -> dict:
-    """Fluid regions join the colon's air by the rules, then the air resting on them, link by link:
-    ``{fluid label: what was decided}``."""
+LEVEL_SPREAD_MM = 1.5  # a pool's contact with the air lies within this of a plane (its level), beyond a voxel
+TOP_SHARE_MIN = 0.3  # a pool (or a drowned stretch, at its two levels) has the air above this share of its top
+CUT_MIN_ML = 0.2  # a piece of a joining region's rest smaller than this stays with it (its rim's crumbs)
+LUMP_MAX_ML = 1.0  # a tagged region this small standing in the air is a lump: it needs no level
+FAR_FROM_AIR_MM = 50.0  # colon content lies within this of the colon's air
+FAR_SHARE = 0.25  # a region with more than this share of its voxels further from the air is not colon content
+AIR_REACH_MM = 30.0  # the air stretch a region touches: the colon's air within this of it
+LARGEST_AIR_RATIO = 4.0  # colon content is at most this many times the air stretch it touches
+SPLIT_CORE_FRACTION = 0.7  # a region splits at cores this share of the way from wall_hu to its content
+SPLIT_GROW_FRACTION = 0.5  # and the cores grow through voxels this share of the way
+
+
+@dataclass
+class _Judge:
+    """What :func:`_judge_region` needs besides the chain."""
+
+    gravity: _Gravity
+    geometry: ImageGeometry
+    smooth: np.ndarray
+    parameters: SegmentationParameters
+    faces: np.ndarray  # the grid's faces that are the image's: (axis, low/high) booleans
+
+
+def _image_faces(box_faces, shape) -> np.ndarray:
+    if box_faces is None:  # (a caller without the crop: the grid is the image)
+        return np.ones((len(shape), 2), dtype=bool)
+    return np.asarray(box_faces, dtype=bool).reshape(len(shape), 2)
+
+
+def _judge_region(chain: _Chain, label: int, rule: str, colon_air, judge: _Judge, decided: dict) -> str | None:
+    """Why fluid region ``label``, which the rule would join, is refused (None: it joins, perhaps cut).
+
+    Only its parts that are plausibly colon content may join. The region is split at the HU
+    valleys of walls (:func:`_split_at_walls`); each part that meets the colon's air is judged
+    (:func:`_refusal`): it is refused when it is not a lump and its contact with the air is not a
+    level, when it reaches the image's border, when much of it lies far from the colon's air, or
+    when it is much larger than the air stretch it touches. The accepted parts (with their rim)
+    join; the rest of the region is cut away (relabelled and recorded in ``decided``).
+    """
+    box = _label_box(chain.fluid_labels, label, judge, margin_mm=AIR_REACH_MM)
+    region = chain.fluid_labels[box] == label
+    air = colon_air[box]
+    gravity = judge.gravity
+    above = _shift_against_gravity(air, gravity.axis, -gravity.sign, max(gravity.gap, 1))
+    parts, count = _split_at_walls(region, air, above, judge.smooth[box], judge.parameters)
+    if count == 0:
+        return _refusal(region, air, above, box, rule, judge, decided[label])
+    meeting = unique(parts[dilate(air, 2, cube=True) & (parts > 0)])
+    accepted, reasons = np.zeros_like(region), []
+    for part in (int(m) for m in meeting):
+        piece = parts == part
+        why = _refusal(piece, air, above, box, rule, judge, decided[label] if count == 1 else {})
+        if why is None:
+            accepted |= piece
+        else:
+            reasons.append((np.count_nonzero(piece), why))
+    if not accepted.any():
+        return max(reasons)[1] if reasons else "no part of it meets the colon's air"
+    accepted |= dilate(accepted) & region & (parts == 0)  # the accepted parts' rim, one voxel deep
+    rest = region & ~accepted
+    pieces, count = label_components(rest)
+    sizes = np.bincount(pieces.reshape(-1), minlength=count + 1) * judge.geometry.voxel_volume_mm3 / 1000.0
+    crumbs = np.flatnonzero(sizes < CUT_MIN_ML)  # the rim's crumbs stay (label 0 is outside rest)
+    rest &= ~in_labels(pieces, crumbs, count)
+    _cut_away(chain, box, rest, label, decided, judge.geometry)
+    return None
+
+
+def _refusal(region, air, above, box, rule: str, judge: _Judge, record: dict) -> str | None:
+    """Why ``region`` (meeting the colon's air) is not colon content (None: it may be)."""
+    volume_ml = np.count_nonzero(region) * judge.geometry.voxel_volume_mm3 / 1000.0
+    if rule != "surrounded by air" and volume_ml > LUMP_MAX_ML:
+        gravity = judge.gravity
+        top = region & ~_shift_against_gravity(region, gravity.axis, -gravity.sign, 1)
+        share = np.count_nonzero(top & above) / max(np.count_nonzero(top), 1)
+        record["air_on_top_of_part"] = round(float(share), 3)
+        if share < TOP_SHARE_MIN:  # what lies under the air behind a wall meets it with a small patch
+            return f"only {100 * share:.0f} % of its top has the colon's air above: it lies beyond the wall"
+        spread = _level_spread(top & above, box, judge)
+        record["level_spread_mm"] = None if spread is None else round(spread, 2)
+        if spread is not None and spread > LEVEL_SPREAD_MM + 0.5 * max(judge.geometry.spacing_zyx):
+            return f"no level: its contact with the air is not flat ({spread:.1f} mm from a plane)"
+    return _implausible(region, air, box, judge, volume_ml)
+
+
+def _label_box(labels: np.ndarray, label: int, judge: _Judge, *, margin_mm: float) -> tuple[slice, ...]:
+    """The bounding box of ``label``'s voxels grown by ``margin_mm`` (clipped to the grid)."""
+    where = np.nonzero(labels == label)
+    window = [2 * int(np.ceil(margin_mm / s)) + 1 for s in judge.geometry.spacing_zyx]
+    return _box_around(where, window, labels.shape)
+
+
+def _split_at_walls(region, air, above, smooth, parameters) -> tuple[np.ndarray, int]:
+    """``region`` split at the HU valleys of walls: labelled parts and their count (voxels of the
+    region in none, 0, are its partial-volume rim).
+
+    The cores lie ``SPLIT_CORE_FRACTION`` of the way from ``wall_hu`` to the content next to the
+    air (below the level's partial volume: the pool's fluid, not the bone or bowel beyond its
+    wall) and grow through the voxels ``SPLIT_GROW_FRACTION`` of the way, so that they do not
+    cross a wall's valley.
+    """
+    near = dilate(air, 3, cube=True) & region & ~above & erode(region)
+    value = float(np.median(smooth[near] if np.count_nonzero(near) >= 8 else smooth[region]))
+    wall = parameters.wall_hu
+    core = region & (smooth >= max(parameters.fluid_threshold_hu, wall + SPLIT_CORE_FRACTION * (value - wall)))
+    low = region & (smooth >= max(parameters.fluid_low_hu, wall + SPLIT_GROW_FRACTION * (value - wall)))
+    parts = _fluid_regions(low, core)
+    return parts, int(parts.max())
+
+
+def _cut_away(chain: _Chain, box, rest: np.ndarray, label: int, decided: dict, geometry: ImageGeometry) -> None:
+    """Give the voxels ``rest`` of region ``label`` a label of their own, recorded as cut away."""
+    if not rest.any():
+        return
+    chain.fluid_count += 1
+    new = chain.fluid_count
+    chain.fluid_labels[box][rest] = new
+    volume_ml = np.count_nonzero(rest) * geometry.voxel_volume_mm3 / 1000.0
+    reason = "beyond a wall from the part that meets the colon's air"
+    decided[new] = {"rule": f"cut from a region that joined; refused: {reason}", "reason": reason}
+    decided[label]["cut_ml"] = round(float(decided[label].get("cut_ml", 0.0) + volume_ml), 2)
+
+
+def _level_spread(contact: np.ndarray, box, judge: _Judge) -> float | None:
+    """How far (mm; 80th percentile) the contact voxels lie from their best-fitting plane across
+    gravity (None: too few voxels to tell)."""
+    where = np.nonzero(contact)
+    if where[0].size < 12:
+        return None
+    spacing = np.asarray(judge.geometry.spacing_zyx)
+    mm = np.stack([(w + b.start) * s for w, b, s in zip(where, box, spacing)], axis=1)
+    axis = judge.gravity.axis
+    height = mm[:, axis]
+    across = np.delete(mm, axis, axis=1)
+    design = np.column_stack([across - across.mean(axis=0), np.ones(len(height))])
+    fit, *_ = np.linalg.lstsq(design, height, rcond=None)
+    return float(np.percentile(np.abs(height - design @ fit), 80))
+
+
+def _implausible(region, air, box, judge: _Judge, volume_ml: float) -> str | None:
+    """Why a region meeting the colon's air is not colon content by its extent (None: it may be)."""
+    touches = []
+    for axis in range(region.ndim):
+        for side, at in ((0, 0), (1, -1)):
+            grid_face = (box[axis].start == 0) if side == 0 else (box[axis].stop == judge.smooth.shape[axis])
+            if grid_face and judge.faces[axis, side]:
+                touches.append(np.take(region, at, axis=axis).any())
+    if any(touches):
+        return "reaches the image border"
+    spacing = judge.geometry.spacing_zyx
+    if air.any():
+        far = ndimage.distance_transform_edt(~air, sampling=spacing)[region] > FAR_FROM_AIR_MM
+        if far.mean() > FAR_SHARE:
+            return f"{100 * far.mean():.0f} % of it lies more than {FAR_FROM_AIR_MM:g} mm from the colon's air"
+    near_region = ndimage.distance_transform_edt(~region, sampling=spacing) <= AIR_REACH_MM
+    air_ml = np.count_nonzero(air & near_region) * judge.geometry.voxel_volume_mm3 / 1000.0
+    if volume_ml > LARGEST_AIR_RATIO * max(air_ml, 1e-9):
+        return f"{volume_ml:.0f} mL, larger than {LARGEST_AIR_RATIO:g} times the {air_ml:.0f} mL of air it touches"
+    return None
+
+
+def _chain_fluid(chain: _Chain, gravity: _Gravity, parameters, judge: _Judge) -> dict:
+    """Fluid regions join the colon's air by the rules (the part of them :func:`_judge_region`
+    finds plausible), then the air resting on them, link by link: ``{fluid label: what was decided}``."""
     decided = {}
     reach = max(gravity.gap, 1)
     fluid = chain.fluid_labels > 0
@@ -546,7 +710,11 @@ def _chain_fluid(chain: _Chain, gravity: _Gravity, parameters) -> dict:
                 "rule": rule or "meets the air from the side",
             }
             if rule:
-                chain.kept.add(label)
+                refused = _judge_region(chain, label, rule, colon_air, judge, decided)
+                if refused:
+                    decided[label].update(rule=f"{rule}; refused: {refused}", reason=refused)
+                else:
+                    chain.kept.add(label)
         # the air resting on the pools just joined (beyond a drowned stretch, between two pools)
         pooled = in_labels(chain.fluid_labels, chain.kept, chain.fluid_count)
         above = _shift_against_gravity(pooled, gravity.axis, gravity.sign, reach)

@@ -21,7 +21,7 @@ from ..geometry import ImageGeometry
 from ..position import canonical, gravity_lps
 from .phantoms import COLON_FRAME, Phantom, colon_frame_centreline
 
-__all__ = ["CONTRAST_HU", "HU", "abdomen_phantom", "colon_mask_ct_phantom"]
+__all__ = ["CONTRAST_HU", "HU", "abdomen_phantom", "colon_mask_ct_phantom", "hard_abdomen_phantom"]
 
 # Hounsfield units of the tissues
 HU = {
@@ -178,6 +178,44 @@ def abdomen_phantom(
         ``mask`` is the CT in HU (``int16``); ``truth`` holds ``lumen_mask`` (uint8 array, same grid),
         ``fluid_mask``, ``rectum_lps``, ``caecum_lps``, ``position`` and the colon centreline.
     """
+    return _abdomen(size, spacing, position, seed, noise_hu, blur_mm, direction, collapse, hard=False)
+
+
+def hard_abdomen_phantom(
+    *,
+    size=(256, 256, 225),
+    spacing=(1.4, 1.4, 2.0),
+    position: str = "supine",
+    seed: int = 0,
+    noise_hu: float = 20.0,
+    blur_mm: float = 0.6,
+    direction=None,
+) -> Phantom:
+    """:func:`abdomen_phantom` with tagged structures that touch the colon: the CT front end's
+    adversarial phantom.
+
+    Added to the anatomy, each placed against the colon (directly, with no wall, or across a wall
+    of soft tissue 1-3 mm thick): a sacrum under the rectum (across a wall), a vertebral column
+    the transverse colon crosses (directly; it runs to the top of the scan), an iliac blade beside
+    the descending colon (across a wall), small-bowel loops with tagged contents (200-800 HU; one
+    touching the caecum directly, the others across thin walls), contrast-filled vessels beside
+    the descending and ascending colon, and in the supine scan a stretch of the descending colon
+    drowned from wall to wall next to the iliac blade.
+
+    Parameters are those of :func:`abdomen_phantom`.
+
+    Returns
+    -------
+    Phantom
+        As :func:`abdomen_phantom`'s, and in ``truth``: ``bone_mask``, ``bowel_mask`` (small-bowel
+        contents), ``vessel_mask`` (the added structures) and ``contrast_mask`` (every voxel outside
+        the lumen whose tissue is at or above the tagged range: added structures, kidneys, aorta,
+        spine, pelvis).
+    """
+    return _abdomen(size, spacing, position, seed, noise_hu, blur_mm, direction, None, hard=True)
+
+
+def _abdomen(size, spacing, position, seed, noise_hu, blur_mm, direction, collapse, *, hard: bool) -> Phantom:
     rng = np.random.default_rng(seed)
     size = tuple(int(n) for n in size)
     spacing = tuple(float(s) for s in spacing)
@@ -187,17 +225,29 @@ def abdomen_phantom(
     geometry = ImageGeometry((size[2], size[1], size[0]), spacing, tuple(origin), tuple(direction.reshape(-1)))
     gravity = gravity_lps(position)
     frame = _haustral_frame(rng)
-    pool_levels = _pool_levels(frame, gravity, position)
+    pools = _HARD_POOLS if hard else _POOLS
+    pool_levels = _pool_levels(frame, gravity, position, pools)
     hu = np.empty(geometry.shape, dtype=np.float32)
     _, ny, nx = geometry.shape
     yy, xx = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
     for z in range(geometry.shape[0]):
         zyx = np.stack([np.full(yy.size, z), yy.ravel(), xx.ravel()], axis=1)
         hu[z] = _tissues(geometry.zyx_to_lps(zyx)).reshape(ny, nx)
+    added = _touching_anatomy(hu, geometry, frame, rng) if hard else {}
+    contrast = hu >= CONTRAST_FLOOR_HU if hard else None
     lumen, fluid = _paint_colon(hu, geometry, frame, gravity, pool_levels, collapse)
     ct = _scan(hu, blur_mm, geometry.spacing_zyx, noise_hu, rng)
+    truth = _abdomen_truth(frame, position, gravity, lumen, fluid, seed)
+    if hard:
+        truth["kind"] = "hard-abdomen"
+        truth.update({name: mask.astype(np.uint8) for name, mask in added.items()})
+        truth["contrast_mask"] = (contrast & (lumen == 0)).astype(np.uint8)
+    return Phantom(ct, geometry, truth)
+
+
+def _abdomen_truth(frame, position, gravity, lumen, fluid, seed) -> dict:
     arc = frame.arc
-    truth = {
+    return {
         "kind": "abdomen",
         "position": canonical(position),
         "gravity_lps": gravity.tolist(),
@@ -210,7 +260,6 @@ def abdomen_phantom(
         "caecum_lps": frame.points[int(np.searchsorted(arc, arc[-1] - 20.0))].tolist(),
         "seed": seed,
     }
-    return Phantom(ct, geometry, truth)
 
 
 @dataclass
@@ -234,17 +283,125 @@ def _haustral_frame(rng) -> _Frame:
     return _Frame(frame_points, arc, control_arc, frame_radius * (1.0 - folds))
 
 
-def _pool_levels(frame: _Frame, gravity: np.ndarray, position: str) -> list[tuple[int, int, float]]:
-    """``(first, last sample, level)`` of each pool: its deepest cross-section filled to its depth."""
+def _pool_levels(frame: _Frame, gravity: np.ndarray, position: str, pools=None) -> list[tuple[int, int, float]]:
+    """``(first, last sample, level)`` of each pool: its deepest cross-section filled to its depth.
+
+    A pool deeper than the lumen (depth > 1) drowns its stretch: it runs on either side until the
+    lumen's lowest point rises above the level, so that it ends in a level against the air.
+    """
     levels = []
-    for pool in _POOLS[canonical(position)]:
+    lowest = frame.points @ gravity + frame.radius
+    for pool in (pools or _POOLS)[canonical(position)]:
         lo = np.searchsorted(frame.arc, frame.control_arc[pool.first])
         hi = np.searchsorted(frame.arc, frame.control_arc[pool.last])
         along = frame.points[lo:hi] @ gravity
         deepest = int(np.argmax(along + frame.radius[lo:hi]))
         level = along[deepest] + frame.radius[lo + deepest] * (1 - 2 * pool.depth)
+        if pool.depth > 1.0:
+            while lo > 0 and lowest[lo - 1] > level:
+                lo -= 1
+            while hi < len(lowest) and lowest[hi] > level:
+                hi += 1
         levels.append((lo, hi, level))
     return levels
+
+
+# the adversarial phantom's pools: supine drowns the descending colon beside the iliac blade
+_HARD_POOLS = {**_POOLS, "supine": [_Pool(1, 3, 0.35), _Pool(9, 10, 1.08), _Pool(19, 22, 0.35), _Pool(5, 6, 0.2)]}
+CONTRAST_FLOOR_HU = 200.0  # tissue at or above this is in the tagged range (the truth's contrast mask)
+
+
+@dataclass
+class _Touching:
+    """A tagged structure placed against the colon at a frame control point (fractional)."""
+
+    kind: str  # bone_mask, bowel_mask or vessel_mask
+    control: float
+    direction: tuple  # from the colon's axis towards the structure (LPS)
+    wall_mm: float  # soft tissue kept between it and the lumen (0: they touch)
+    shape: str  # ellipsoid, column, ring or tube
+    size: tuple  # semi-axes (x, y, z) mm; a ring's (major radius, minor radius); a tube's (radius, half-length)
+    hu: float
+
+
+_TOUCHING = (
+    _Touching("bone_mask", 1.0, (0, 1, 0), 1.5, "ellipsoid", (30.0, 9.0, 40.0), HU["bone"]),  # sacrum
+    _Touching("bone_mask", 14.4, (0, 1, 0), 0.0, "column", (15.0, 13.0, 40.0), HU["bone"]),  # vertebral column
+    _Touching("bone_mask", 9.5, (1, 0, 0), 2.0, "ellipsoid", (6.0, 25.0, 45.0), HU["bone"]),  # iliac blade
+    _Touching("bowel_mask", 21.5, (1, -1, 0), 0.0, "ring", (18.0, 8.0), 500.0),
+    _Touching("bowel_mask", 20.0, (1, 0, 0), 1.0, "ring", (16.0, 8.0), 800.0),
+    _Touching("bowel_mask", 16.5, (0, 1, 0), 1.5, "ring", (16.0, 7.0), 400.0),
+    _Touching("bowel_mask", 4.5, (-1, 0, 0), 2.5, "ring", (14.0, 7.0), 250.0),
+    _Touching("vessel_mask", 10.5, (-1, 0, 0), 1.5, "tube", (4.0, 60.0), 300.0),
+    _Touching("vessel_mask", 19.5, (0, 1, 0), 1.0, "tube", (4.0, 60.0), 320.0),
+)
+
+
+def _touching_anatomy(hu: np.ndarray, geometry: ImageGeometry, frame: _Frame, rng) -> dict:
+    """Paint :data:`_TOUCHING` into ``hu`` (outside the colon and its wall): ``{kind: mask}``."""
+    tree = cKDTree(frame.points)
+    masks = {kind: np.zeros(geometry.shape, dtype=bool) for kind in ("bone_mask", "bowel_mask", "vessel_mask")}
+    for item in _TOUCHING:
+        sample = int(np.searchsorted(frame.arc, np.interp(item.control, np.arange(len(frame.control_arc)), frame.control_arc)))
+        sample = min(sample, len(frame.arc) - 1)
+        centre, radius = frame.points[sample], float(frame.radius[sample])
+        tangent = frame.points[min(sample + 3, len(frame.arc) - 1)] - frame.points[max(sample - 3, 0)]
+        tangent /= np.linalg.norm(tangent)
+        u = np.asarray(item.direction, dtype=float)
+        u -= (u @ tangent) * tangent  # square to the colon's axis
+        u /= np.linalg.norm(u)
+        voxels, points = _box_points(geometry, centre, radius, item)
+        inside = _inside(points, centre, radius, u, tangent, item)
+        voxels, points = voxels[inside], points[inside]
+        distance, index = tree.query(points, workers=-1)
+        clear = distance - frame.radius[index] > item.wall_mm
+        voxels = tuple(voxels[clear].T)
+        value = item.hu * (1.0 + 0.05 * rng.standard_normal())
+        if item.shape == "column":  # cortical shell, marrow inside
+            core = _inside(points[clear], centre, radius, u, tangent, item, scale=0.7)
+            hu[voxels] = np.where(core, HU["marrow"], value)
+        else:
+            hu[voxels] = value
+        masks[item.kind][voxels] = True
+    return masks
+
+
+def _box_points(geometry: ImageGeometry, centre, radius: float, item: _Touching):
+    """The grid's voxels (and their LPS points) within the structure's reach of ``centre``."""
+    reach = radius + item.wall_mm + 2.0 * max(item.size) + 2.0 * item.size[-1]
+    corners = np.array([[dx, dy, dz] for dx in (-1, 1) for dy in (-1, 1) for dz in (-1, 1)]) * reach + centre
+    if item.shape == "column":  # from below the contact to the top of the scan
+        corners[:, 2] = np.where(corners[:, 2] > centre[2], 1e4, centre[2] - item.size[2])
+    zyx = geometry.lps_to_zyx(corners)
+    lower = np.clip(np.floor(zyx.min(axis=0)).astype(int), 0, geometry.shape)
+    upper = np.clip(np.ceil(zyx.max(axis=0)).astype(int) + 1, 0, geometry.shape)
+    grid = np.stack(np.meshgrid(*[np.arange(lo, hi) for lo, hi in zip(lower, upper)], indexing="ij"), axis=-1)
+    voxels = grid.reshape(-1, 3)
+    return voxels, geometry.zyx_to_lps(voxels)
+
+
+def _inside(points, centre, radius: float, u, tangent, item: _Touching, scale: float = 1.0) -> np.ndarray:
+    """Whether LPS ``points`` lie in the structure (its near side reaching into the colon's wall)."""
+    size = np.asarray(item.size, dtype=float)
+    if item.shape == "ellipsoid":
+        middle = centre + u * (radius + item.wall_mm + 0.7 * float(np.abs(u) @ size))
+        return _ellipse(points, middle, size * scale) <= 1.0
+    if item.shape == "column":  # along z, elliptic in x and y
+        middle = centre + u * (radius + item.wall_mm + 0.7 * float(np.abs(u[:2]) @ size[:2]))
+        return (_ellipse(points[:, :2], middle[:2], size[:2] * scale) <= 1.0) & (points[:, 2] >= centre[2] - size[2])
+    if item.shape == "ring":  # a loop in the plane of u and the colon's axis
+        major, minor = size
+        middle = centre + u * (radius + item.wall_mm + major + 0.6 * minor)
+        q = points - middle
+        a, b = q @ u, q @ tangent
+        c = np.linalg.norm(q - np.outer(a, u) - np.outer(b, tangent), axis=1)
+        return np.hypot(np.hypot(a, b) - major, c) <= minor
+    # a straight tube along the colon's axis
+    tube_radius, half_length = size
+    middle = centre + u * (radius + item.wall_mm + 0.6 * tube_radius)
+    q = points - middle
+    along = q @ tangent
+    return (np.linalg.norm(q - np.outer(along, tangent), axis=1) <= tube_radius) & (np.abs(along) <= half_length)
 
 
 def _paint_colon(hu: np.ndarray, geometry: ImageGeometry, frame: _Frame, gravity, pool_levels, collapse):
