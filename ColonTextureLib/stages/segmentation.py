@@ -451,7 +451,10 @@ def _select_colon(
     chain.air_labels = None
     pooled = _pool_edges(chain, colon_air, smooth, geometry, parameters)
     keep = colon_air | pooled
-    keep |= _partial_volume_skin(keep, colon_air, pooled, smooth, body, gravity.axis, parameters)
+    skin = _partial_volume_skin(keep, colon_air, pooled, smooth, body, gravity.axis, parameters)
+    # a refused region (bone, bowel, a vessel against the wall) is not the lumen's skin
+    skin &= (chain.fluid_labels == 0) | in_labels(chain.fluid_labels, chain.kept, chain.fluid_count)
+    keep |= skin
     for label in chain.kept:
         decided.setdefault(label, {"rule": "holds a point"})
     pools = _pool_records(chain, decided, smooth, geometry)
@@ -562,7 +565,8 @@ def _judge_region(chain: _Chain, label: int, rule: str, colon_air, judge: _Judge
     region = chain.fluid_labels[box] == label
     air = colon_air[box]
     gravity = judge.gravity
-    above = _shift_against_gravity(air, gravity.axis, -gravity.sign, max(gravity.gap, 1))
+    # any bowel gas above counts (the chain takes the air resting on a pool after the pool)
+    above = _shift_against_gravity(chain.gaseous[box], gravity.axis, -gravity.sign, max(gravity.gap, 1))
     parts, count = _split_at_walls(region, air, above, judge.smooth[box], judge.parameters)
     if count == 0:
         return _refusal(region, air, above, box, rule, judge, decided[label])
@@ -581,8 +585,8 @@ def _judge_region(chain: _Chain, label: int, rule: str, colon_air, judge: _Judge
     rest = region & ~accepted
     pieces, count = label_components(rest)
     sizes = np.bincount(pieces.reshape(-1), minlength=count + 1) * judge.geometry.voxel_volume_mm3 / 1000.0
-    crumbs = np.flatnonzero(sizes < CUT_MIN_ML)  # the rim's crumbs stay (label 0 is outside rest)
-    rest &= ~in_labels(pieces, crumbs, count)
+    crumbs = np.flatnonzero(sizes < CUT_MIN_ML)  # the rim's crumbs by the part stay (label 0 is outside rest)
+    rest &= ~(in_labels(pieces, crumbs, count) & dilate(accepted, 2, cube=True))
     _cut_away(chain, box, rest, label, decided, judge.geometry)
     return None
 
@@ -592,7 +596,8 @@ def _refusal(region, air, above, box, rule: str, judge: _Judge, record: dict) ->
     volume_ml = np.count_nonzero(region) * judge.geometry.voxel_volume_mm3 / 1000.0
     if rule != "surrounded by air" and volume_ml > LUMP_MAX_ML:
         gravity = judge.gravity
-        top = region & ~_shift_against_gravity(region, gravity.axis, -gravity.sign, 1)
+        # its top: no voxel of it above within the vertical filter's reach (noise's holes are no top)
+        top = region & ~_shift_against_gravity(region, gravity.axis, -gravity.sign, max(gravity.gap, 1))
         share = np.count_nonzero(top & above) / max(np.count_nonzero(top), 1)
         record["air_on_top_of_part"] = round(float(share), 3)
         if share < TOP_SHARE_MIN:  # what lies under the air behind a wall meets it with a small patch
