@@ -452,8 +452,7 @@ def _select_colon(
     pooled = _pool_edges(chain, colon_air, smooth, geometry, parameters)
     keep = colon_air | pooled
     skin = _partial_volume_skin(keep, colon_air, pooled, smooth, body, gravity.axis, parameters)
-    # a refused region (bone, bowel, a vessel against the wall) is not the lumen's skin
-    skin &= (chain.fluid_labels == 0) | in_labels(chain.fluid_labels, chain.kept, chain.fluid_count)
+    skin &= ~_refused_structures(chain, geometry)
     keep |= skin
     for label in chain.kept:
         decided.setdefault(label, {"rule": "holds a point"})
@@ -461,6 +460,15 @@ def _select_colon(
     keep, bridges = _join_parts(keep, voxels, geometry, parameters)
     rejected = sum(1 for label in decided if label not in chain.kept)
     return _Selection(keep, len(chain.chosen_air), bridges, len(chain.kept), rejected, pools)
+
+
+def _refused_structures(chain: _Chain, geometry: ImageGeometry) -> np.ndarray:
+    """The voxels of the fluid regions not joined that are larger than a lump (bone, bowel, a vessel
+    against the wall): not the lumen's skin. Smaller ones (a weak pool's fragments) may be."""
+    labels = chain.fluid_labels
+    sizes = np.bincount(labels.reshape(-1), minlength=chain.fluid_count + 1) * geometry.voxel_volume_mm3 / 1000.0
+    large = {int(label) for label in np.flatnonzero(sizes > LUMP_MAX_ML) if label} - chain.kept
+    return in_labels(labels, large, chain.fluid_count)
 
 
 @dataclass
