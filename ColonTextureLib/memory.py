@@ -1,4 +1,5 @@
-"""How the process's large buffers are backed: glibc's ``malloc`` and transparent huge pages.
+"""How the process's large buffers are backed (glibc's ``malloc`` and transparent huge pages), and
+its peak resident memory as the operating system counts it (:func:`peak_resident_mb`).
 
 NumPy asks the kernel for transparent huge pages for its own large arrays (``madvise``). The
 buffers that ITK, VTK and SciPy's SuperLU allocate come from ``malloc``, and glibc asks for huge
@@ -25,7 +26,13 @@ import os
 import sys
 from collections.abc import Mapping
 
-__all__ = ["HUGE_PAGE_TUNABLE", "huge_page_environment", "restart_with_huge_pages", "without_huge_pages"]
+__all__ = [
+    "HUGE_PAGE_TUNABLE",
+    "huge_page_environment",
+    "peak_resident_mb",
+    "restart_with_huge_pages",
+    "without_huge_pages",
+]
 
 HUGE_PAGE_TUNABLE = "glibc.malloc.hugetlb=1"
 _TUNABLE_NAME = HUGE_PAGE_TUNABLE.split("=")[0]
@@ -145,3 +152,41 @@ def restart_with_huge_pages() -> None:
         os.execve(sys.executable, command, environ)
     except OSError:  # (the interpreter cannot be run again: go on as it is)
         return
+
+
+def _high_water_mark_kib() -> int | None:
+    """``VmHWM`` of ``/proc/self/status`` (KiB), None where there is none."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def peak_resident_mb() -> float | None:
+    """The peak resident memory of this process and of its children, as the operating system counts
+    it (MB of 2**20 bytes): the largest of ``ru_maxrss`` of the process, of its waited-for children
+    and ``VmHWM``. None where the system keeps none (Windows).
+
+    Unlike a sampler it misses no short peak; it is the process's peak since it started (in
+    Slicer, the application's), what ``/usr/bin/time -v`` reports as its maximum resident set.
+
+    Examples
+    --------
+    >>> peak_resident_mb() is None or peak_resident_mb() > 1.0
+    True
+    """
+    try:
+        import resource  # (POSIX only: not on Windows)
+    except ImportError:
+        return None
+    # ru_maxrss is in KiB on Linux and in bytes on macOS
+    unit = 1.0 / 2**20 if sys.platform == "darwin" else 1.0 / 2**10
+    peaks = [resource.getrusage(who).ru_maxrss * unit for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+    high_water = _high_water_mark_kib()
+    if high_water is not None:
+        peaks.append(high_water / 2**10)
+    return round(max(peaks), 1)

@@ -35,6 +35,7 @@ from .compat import VTK_RELEASES_GIL
 from .concurrency import Background
 from .errors import CancelledError, InputError
 from .geometry import ImageGeometry, downsample_mask
+from .memory import peak_resident_mb
 from .parameters import Parameters
 from .progress import Progress, StageTimer
 from .report import Report
@@ -603,6 +604,15 @@ def _handle_report(handles: _HandleRepair, centreline, applied: bool) -> dict:
     }
 
 
+def _with_total(peak_rss_mb: dict) -> dict:
+    """The stages' sampled peaks and ``total``, the operating system's peak for the process tree
+    (never below a stage's: the sampler reads the same resident memory)."""
+    total = peak_resident_mb()
+    if total is None:
+        return dict(peak_rss_mb)
+    return {**peak_rss_mb, "total": max([total, *peak_rss_mb.values()])}
+
+
 def _build_report(
     case: LoadedCase,
     request: CaseRequest,
@@ -642,7 +652,7 @@ def _build_report(
         topology=textured.topology,
         repairs=textured.repairs,
         timings_s=dict(timings),
-        peak_rss_mb=dict(peak_rss_mb),
+        peak_rss_mb=_with_total(peak_rss_mb),
         segmentation=segmentation,
         warnings=[
             *textured.prepared.warnings,

@@ -19,7 +19,8 @@ Schema, version :data:`REPORT_VERSION` (keys in this order; all lengths in mm, t
   the fraction of them removed), ``quality`` (of the map written,
   after the map repair; the paper's map's counts are ``repairs.map.before``), ``timings_s``,
   ``peak_rss_mb`` (each stage's largest resident memory of the process, MB; sampled every 20 ms, on
-  Linux; empty elsewhere)
+  Linux; empty elsewhere; and ``total``, the operating system's peak for the process and its
+  children, ``ru_maxrss`` or ``VmHWM``, which no stage's exceeds; where the system keeps one)
 - ``topology`` of ``colon.vtp``: ``components``, ``euler_characteristic``, ``genus``,
   ``boundary_edges``, ``boundary_loops``, ``non_manifold_edges``, the same ``before_repair`` (the
   mask's surface before the handle cuts) and ``target_genus`` (0, or 1 for a closed loop)

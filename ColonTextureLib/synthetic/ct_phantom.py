@@ -368,7 +368,9 @@ def _touching_anatomy(hu: np.ndarray, geometry: ImageGeometry, frame: _Frame, rn
 
 def _box_points(geometry: ImageGeometry, centre, radius: float, item: _Touching):
     """The grid's voxels (and their LPS points) within the structure's reach of ``centre``."""
-    reach = radius + item.wall_mm + 2.0 * max(item.size) + 2.0 * item.size[-1]
+    size = item.size
+    extent = {"ring": 2.0 * (size[0] + size[1]), "tube": size[0] + size[1], "column": 2.0 * max(size[:2])}
+    reach = radius + item.wall_mm + extent.get(item.shape, 1.8 * max(size))
     corners = np.array([[dx, dy, dz] for dx in (-1, 1) for dy in (-1, 1) for dz in (-1, 1)]) * reach + centre
     if item.shape == "column":  # from below the contact to the top of the scan
         corners[:, 2] = np.where(corners[:, 2] > centre[2], 1e4, centre[2] - item.size[2])

@@ -96,8 +96,9 @@ def test_outputs_follow_the_contract(tube_run):
         assert report["counts"][key] > 0
     assert report["counts"]["vertices"] == colon.n_points
     if sys.platform.startswith("linux"):  # each stage's peak resident memory, sampled from /proc
-        assert list(report["peak_rss_mb"]) == list(report["timings_s"])
+        assert list(report["peak_rss_mb"]) == [*report["timings_s"], "total"]
         assert all(10 < mb < 1e5 for mb in report["peak_rss_mb"].values())
+        assert report["peak_rss_mb"]["total"] == max(report["peak_rss_mb"].values())
     assert len(report["input"]["sha256"]) == 64 and report["input"]["spacing"] == pytest.approx([1.2] * 3)
     for key in ("folded_triangles", "tears", "filled_by_nearest"):
         assert key in report["quality"]

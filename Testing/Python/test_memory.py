@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -117,3 +118,37 @@ def test_itk_buffers_are_on_huge_pages_with_the_tunable():
 
     assert huge_mib(memory.huge_page_environment(without_tunables())) >= 120
     assert huge_mib({**without_tunables(), "GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}) < 16
+
+
+PEAK_CHILD = """
+import json, sys, numpy as np
+from ColonTextureLib import memory, progress
+timer = progress.StageTimer()
+with timer("short peak"):
+    block = np.ones(400 * 2**20 // 8)  # touched at once and freed: a peak between two samples
+    del block
+print(json.dumps({"total": memory.peak_resident_mb(), "stage": timer.peak_rss_mb.get("short peak")}))
+"""
+
+
+@pytest.mark.skipif(not (sys.platform.startswith("linux") and os.path.exists("/usr/bin/time")), reason="needs GNU time on Linux")
+def test_peak_resident_memory_is_the_os_measure():
+    """The process's peak as GNU time reports it (within 5 %), however short, never below a stage's sample."""
+    run = subprocess.run(
+        ["/usr/bin/time", "-v", sys.executable, "-c", PEAK_CHILD], capture_output=True, text=True, check=True,
+        env={**without_tunables(), "PYTHONPATH": os.pathsep.join(sys.path)},
+    )  # fmt: skip
+    reported = json.loads(run.stdout.strip().splitlines()[-1])
+    line = next(line for line in run.stderr.splitlines() if "Maximum resident set size" in line)
+    time_mb = int(line.split()[-1]) / 1024
+    assert time_mb > 400  # the block was resident
+    assert abs(reported["total"] - time_mb) <= 0.05 * time_mb
+    assert reported["stage"] is None or reported["stage"] <= reported["total"]
+
+
+def test_peak_counts_the_children():
+    """A child's peak, once waited for, is part of the process tree's."""
+    size_mb = int(memory.peak_resident_mb()) + 200  # more than this process has ever held
+    child = f"import numpy as np; block = np.ones({size_mb} * 2**20 // 8); print(block.sum() > 0)"
+    subprocess.run([sys.executable, "-c", child], check=True, capture_output=True, env=without_tunables())
+    assert memory.peak_resident_mb() >= size_mb
