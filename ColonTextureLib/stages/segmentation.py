@@ -11,7 +11,9 @@
    lying within ``interface_gap_mm`` below air and above fluid joins the lumen.
 5. The colon is the labelled component holding the rectum, caecum and seed points (or the
    largest air-holding one inside the body); fluid joins only where it lies in that lumen like a
-   pool, a drowned stretch or a lump, so bone, contrast-filled vessels and kidneys stay out.
+   pool, a drowned stretch or a lump, and only its part that is plausibly colon content (split at
+   walls' HU valleys; a level under the air; not at the border, far from or much larger than the
+   air it touches), so bone, bowel loops, contrast-filled vessels and kidneys stay out.
    The lumen then takes its partial-volume skin (the voxels between its air and its fluid, and
    those past the level halfway from the wall to the lumen's content beside them) and enclosed
    holes are filled.

@@ -342,7 +342,9 @@ def _touching_anatomy(hu: np.ndarray, geometry: ImageGeometry, frame: _Frame, rn
     tree = cKDTree(frame.points)
     masks = {kind: np.zeros(geometry.shape, dtype=bool) for kind in ("bone_mask", "bowel_mask", "vessel_mask")}
     for item in _TOUCHING:
-        sample = int(np.searchsorted(frame.arc, np.interp(item.control, np.arange(len(frame.control_arc)), frame.control_arc)))
+        sample = int(
+            np.searchsorted(frame.arc, np.interp(item.control, np.arange(len(frame.control_arc)), frame.control_arc))
+        )
         sample = min(sample, len(frame.arc) - 1)
         centre, radius = frame.points[sample], float(frame.radius[sample])
         tangent = frame.points[min(sample + 3, len(frame.arc) - 1)] - frame.points[max(sample - 3, 0)]

@@ -37,8 +37,11 @@ def test_nothing_outside_the_colon(segmented):
     fluid_recall = np.count_nonzero(found & fluid) / fluid.sum()
     far = ndimage.distance_transform_edt(~lumen, sampling=phantom.geometry.spacing_zyx) > 2.0
     kept_far = {kind: int(np.count_nonzero(found & far & (truth[kind] > 0))) for kind in ("bone_mask", "bowel_mask")}
-    print(f"\n{truth['position']}: Dice {dice:.4f}, precision {precision:.4f}, fluid recall {fluid_recall:.4f}, {kept_far}")
-    # the phantom is hard: tagged structures touch the lumen, and what it is today was taken before
+    print(
+        f"\n{truth['position']}: Dice {dice:.4f}, precision {precision:.4f}, "
+        f"fluid recall {fluid_recall:.4f}, {kept_far}"
+    )
+    # the phantom is hard: bone, bowel and vessels touch the lumen or lie within 2 voxels of it
     near = ndimage.binary_dilation(lumen, iterations=2)
     assert all(np.count_nonzero(near & (truth[kind] > 0)) > 0 for kind in ("bone_mask", "bowel_mask", "vessel_mask"))
     assert dice >= 0.98 and precision >= 0.98 and fluid_recall >= 0.98

@@ -131,7 +131,9 @@ print(json.dumps({"total": memory.peak_resident_mb(), "stage": timer.peak_rss_mb
 """
 
 
-@pytest.mark.skipif(not (sys.platform.startswith("linux") and os.path.exists("/usr/bin/time")), reason="needs GNU time on Linux")
+@pytest.mark.skipif(
+    not (sys.platform.startswith("linux") and os.path.exists("/usr/bin/time")), reason="needs GNU time on Linux"
+)
 def test_peak_resident_memory_is_the_os_measure():
     """The process's peak as GNU time reports it (within 5 %), however short, never below a stage's sample."""
     run = subprocess.run(
