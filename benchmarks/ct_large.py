@@ -59,7 +59,7 @@ def _run(out: Path) -> tuple[float, float]:
 def _scores(out: Path) -> dict:
     from scipy import ndimage  # (heavy: only for the truth's distances)
 
-    from ColonTextureLib import io
+    from ColonTextureLib import io  # (after the run: the child's memory is measured alone)
 
     found, geometry = io.image_to_array(io.read_image(out / "segmentation.nrrd"))
     found = found > 0

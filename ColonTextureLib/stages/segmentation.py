@@ -274,10 +274,7 @@ def segment_colon(
     with step("select", 0.85):
         gravity_ = _Gravity(axis, sign, found.gap)
         faces = [(lo == 0, hi == n) for lo, hi, n in zip(lower, upper, ct.shape)]  # the box's faces on the image's
-        selection = _select_colon(
-            found.air, found.fluid_labels, found.layer, gravity_, crop_geometry, body[box], points, parameters, smooth,
-            faces,
-        )  # fmt: skip
+        selection = _select_colon(found, gravity_, crop_geometry, body[box], points, parameters, smooth, faces)
         keep = fill_holes(selection.mask)
 
     mask = np.zeros(ct.shape, dtype=np.uint8)
@@ -426,9 +423,7 @@ MAX_CHAIN_ROUNDS = 8  # air - fluid - air ... links followed from the chosen air
 POOL_REPORT_MIN_ML = 0.5  # fluid regions touching the colon are listed in report.json from this volume
 
 
-def _select_colon(
-    air, fluid_labels, layer, gravity: _Gravity, geometry, body, points, parameters, smooth, box_faces=None
-) -> _Selection:
+def _select_colon(found, gravity: _Gravity, geometry, body, points, parameters, smooth, box_faces=None) -> _Selection:
     """The colon: air components (with the merged layer) holding the points, or the largest; plus the
     fluid regions that lie in it like pools; and the air resting on those, link by link; joined
     across collapsed segments.
@@ -442,7 +437,8 @@ def _select_colon(
     of the way from the wall to the fluid near it (partial volume: a weakly tagged pool's edge is
     not a strong one's).
     """
-    gaseous = air | layer
+    air, fluid_labels = found.air, found.fluid_labels
+    gaseous = air | found.layer
     air_labels, air_count = label_components(gaseous)
     chain = _Chain(air_labels, air_count, gaseous, fluid_labels, int(fluid_labels.max()))
     voxels = _seed_components(chain, air, points, geometry, body, parameters)
