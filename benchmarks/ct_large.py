@@ -1,6 +1,6 @@
 """A large CT colonography scan with tagged anatomy touching the colon, end to end: the adversarial
-phantom (``synthetic.ct_phantom.hard_abdomen_phantom``) on a 707 x 469 x 499 grid at
-0.81 x 0.81 x 0.7 mm, supine, through ``colontexture run``.
+phantom (``synthetic.ct_phantom.hard_abdomen_phantom``) on a 707 x 469 x 499 grid (z, y, x) at
+0.81 x 0.81 mm pixels and 0.7 mm slices, supine, through ``colontexture run``.
 
 Run time and peak resident memory as the operating system counts them (GNU ``time -v``) beside
 ``report.json``'s ``peak_rss_mb.total`` and its per-stage times; the segmentation's Dice,
@@ -26,7 +26,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 from common import REPO, publish, run_child, table
 
 CACHE = Path(tempfile.gettempdir()) / "colontexture-benchmark-hard-large.nrrd"
-SIZE, SPACING = (707, 469, 499), (0.81, 0.81, 0.7)
+SIZE, SPACING = (499, 469, 707), (0.81, 0.81, 0.7)  # (x, y, z): 707 slices
 
 GENERATE = f"""
 import SimpleITK as sitk, json, numpy as np
@@ -68,9 +68,9 @@ def _scores(out: Path) -> dict:
     hit = np.count_nonzero(found & lumen)
     far = ndimage.distance_transform_edt(~lumen, sampling=geometry.spacing_zyx) > 2.0
     return {
-        "dice": round(2 * hit / (found.sum() + lumen.sum()), 4),
-        "precision": round(hit / found.sum(), 4),
-        "fluid_recall": round(np.count_nonzero(found & fluid) / fluid.sum(), 4),
+        "dice": f"{2 * hit / (found.sum() + lumen.sum()):.4f}",
+        "precision": f"{hit / found.sum():.4f}",
+        "fluid_recall": f"{np.count_nonzero(found & fluid) / fluid.sum():.4f}",
         "bone_far": int(np.count_nonzero(found & far & (truth["bone"] > 0))),
         "bowel_far": int(np.count_nonzero(found & far & (truth["bowel"] > 0))),
     }
@@ -89,7 +89,7 @@ def main() -> None:
     row.update({f"seg_{k}_s": v for k, v in report["segmentation"]["timings_s"].items()})
     if (out / "segmentation.nrrd").is_file():
         row.update(_scores(out))
-    columns = [(key, key.replace("_s", "").replace("_", " ")) for key in row]
+    columns = [(key, key.removesuffix("_s").replace("_", " ")) for key in row]
     publish("ct large", table([row], columns))
 
 
