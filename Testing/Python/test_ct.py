@@ -202,7 +202,8 @@ def test_progress_is_shown_on_a_terminal_and_silenced_by_quiet(ct_files, tmp_pat
 
     assert f"[{len(STAGES)}/{len(STAGES)}]" in text and "00:0" in text  # stage counter and elapsed time
     quiet = colontexture("run", mask, "--mask", "--out", tmp_path / "q", "--quiet")
-    assert quiet.returncode == 0 and quiet.stderr == ""
+    assert quiet.returncode == 0  # (--quiet: no progress and no summary; a run's warnings still print)
+    assert all(line.startswith("warning: ") for line in quiet.stderr.splitlines()), quiet.stderr
 
 
 # --- real clinical files -----------------------------------------------------------------------
