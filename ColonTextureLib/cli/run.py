@@ -123,7 +123,11 @@ def _check_input_outside_the_run(given, out) -> None:
     """Refuse an input that is one of ``--out``'s own files: the new set replaces or removes them."""
     from ..targets import run_folder_inputs, same_file  # (imported here: --help stays fast)
 
-    for what, file in run_folder_inputs(out).items():
+    try:
+        inputs = run_folder_inputs(out)
+    except OSError:  # (a name too long, a folder not readable: the run's own folder check says which)
+        return
+    for what, file in inputs.items():
         if Path(given).is_file() and same_file(Path(given), file):
             msg = f"the input '{given}' is one of --out's own files ({what}); the run replaces or removes it"
             raise InputError(msg)

@@ -51,9 +51,11 @@ def test_harmonic_baseline_says_why_not(torus_result):
 
 
 def test_harmonic_baseline_rejects_a_handle():
-    """Two tubes joined by a bridge: cutting the ends leaves a surface with a handle."""
+    """Two tubes joined by a bridge: cutting the ends leaves a surface with a handle (kept: the handle
+    repair would fill or cut it)."""
     from ColonTextureLib import pipeline
     from ColonTextureLib.geometry import ImageGeometry
+    from ColonTextureLib.parameters import Parameters
 
     mask = np.zeros((40, 60, 110), np.uint8)
     z, y, x = np.ogrid[:40, :60, :110]
@@ -61,7 +63,8 @@ def test_harmonic_baseline_rejects_a_handle():
     mask[ring] = 1
     mask[((y - 30) ** 2 + (z - 20) ** 2 < 300) & ((y - 30) ** 2 + (z - 20) ** 2 > 160) & (x > 30) & (x < 80)] = 1
     mask[(np.abs(z - 20) < 3) & (np.abs(y - 30) < 17) & (((x > 30) & (x < 36)) | ((x > 74) & (x < 80)))] = 1
-    result = pipeline.texture_mask(mask, ImageGeometry(mask.shape), rectum=(10, 30, 20), caecum=(100, 30, 20))
+    result = pipeline.texture_mask(mask, ImageGeometry(mask.shape), rectum=(10, 30, 20), caecum=(100, 30, 20),
+                                   parameters=Parameters(keep_handles=True))  # fmt: skip
     points = points_of(result.surface)
     with pytest.raises(baselines.NotApplicableError, match="Euler characteristic"):
         baselines.harmonic_tcoords(points, polydata_triangles(result.surface), result.centreline)
