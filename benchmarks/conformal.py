@@ -7,12 +7,12 @@ pole holding 5 % of the area are left out of the conformal set's measure (and of
 like comparison), as the conformal map cannot be regular at the poles.
 
 Cases: the curved tube phantom (0.7 x 0.7 x 1.0 mm) and the shared real colon (its reference end
-points). Methods: the paper's (U pi r, V L), the conformal (U', W), and, when their Python packages
-are installed (``pip install xatlas libigl``; kept out of the package's dependencies), xatlas with
-its defaults and libigl's LSCM with the mesh cut at the U wrap. Blender's unwrappers need ``bpy``
-and are measured only where it imports.
+points). Methods: the paper's (U pi r, V L), the conformal (U', W), and, where their Python packages
+import (kept out of the package's dependencies), xatlas with its defaults and libigl's LSCM with the
+mesh cut open at the U wrap. Blender's unwrappers need ``bpy`` and are measured only where it imports.
 
-    .venv/bin/python benchmarks/conformal.py
+    pip install --target /tmp/extra xatlas libigl   # then remove /tmp/extra/numpy* and /tmp/extra/scipy*
+    PYTHONPATH=/tmp/extra .venv/bin/python benchmarks/conformal.py
 """
 
 from __future__ import annotations
@@ -23,12 +23,15 @@ import sys
 import time
 
 import numpy as np
+from scipy import sparse
+from scipy.sparse import csgraph
 
 sys.path.insert(0, os.path.dirname(__file__))
 from common import phantom_and_real_results, publish, table
 from vtk.util import numpy_support
 
 from ColonTextureLib import fielddata
+from ColonTextureLib.outputs.export import split_along_cut
 from ColonTextureLib.stages import conformal as conformal_stage
 from ColonTextureLib.stages import quality
 
@@ -40,10 +43,14 @@ def _mesh(surface):
     return points, triangles, uv
 
 
-def _measure(points, triangles, chart, keep) -> dict:
+def _measure(points, triangles, chart, keep, charts=None) -> dict:
+    """The metrics over the triangles ``keep``; a triangle is folded against its own chart's majority
+    (``charts``: each triangle's chart, one chart when None)."""
     per = quality.triangle_distortion(points, triangles, chart)
     signed = quality.signed_areas(chart)
-    folded = int(np.sum((np.sign(signed) != np.sign(np.sum(signed))) & (signed != 0) & keep))
+    charts = np.zeros(len(triangles), np.int64) if charts is None else charts
+    majority = np.sign(np.bincount(charts, weights=signed))[charts]
+    folded = int(np.sum((np.sign(signed) != majority) & (signed != 0) & keep))
     scale = np.sqrt(np.nansum(per["area_chart"]) / np.nansum(per["area_3d"]))
     area = per["area_ratio"] * scale**2
     area = np.maximum(area, 1.0 / area)
@@ -71,17 +78,35 @@ def _others(points, triangles, uv):
         began = time.perf_counter()
         mapping, faces, coords = xatlas.parametrize(points.astype(np.float32), triangles.astype(np.uint32))
         seconds = time.perf_counter() - began
-        found.append((f"xatlas {getattr(xatlas, '__version__', '')}".strip(), (points[mapping], faces, coords),
-                      seconds, f"{len(np.unique(coords.round(6), axis=0))} UV vertices"))  # fmt: skip
+        charts = _charts(faces, len(coords))
+        found.append((f"xatlas {importlib.import_module('importlib.metadata').version('xatlas')}",
+                      (points[mapping], faces, coords, charts), seconds, f"{charts.max() + 1} charts"))  # fmt: skip
     try:
-        importlib.import_module("igl")
+        igl = importlib.import_module("igl")
     except ImportError:
         found.append(("libigl LSCM", None, None, "not installed (pip install libigl)"))
+    else:
+        source, corners, _ = split_along_cut(triangles, uv[:, 0])  # (one chart: the mesh cut at the U wrap)
+        ends = np.array([np.argmin(uv[source, 1]), np.argmax(uv[source, 1])])
+        began = time.perf_counter()
+        result = igl.lscm(points[source], corners.astype(np.int64), ends, np.array([[0.0, 0.0], [1.0, 0.0]]))
+        seconds = time.perf_counter() - began
+        coords = result[0] if isinstance(result, tuple) else result  # (libigl 2.6: the UV and the system matrix)
+        version = importlib.import_module("importlib.metadata").version("libigl")
+        found.append((f"libigl {version} LSCM", (points[source], corners, coords, None), seconds,
+                      "the U wrap, cut open (its two sides do not match)"))  # fmt: skip
     try:
         importlib.import_module("bpy")
     except ImportError:
         found.append(("Blender", None, None, "bpy not installed (pip install bpy)"))
     return found
+
+
+def _charts(faces: np.ndarray, count: int) -> np.ndarray:
+    """Each face's connected piece of a UV mesh (xatlas's charts)."""
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])
+    graph = sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(count, count))
+    return csgraph.connected_components(graph, directed=False)[1][faces[:, 0]]
 
 
 def main() -> None:
@@ -108,9 +133,9 @@ def main() -> None:
         for method, found, seconds, note in _others(points, triangles, uv):
             row = {"case": name, "method": method, "seams": note}
             if found is not None:
-                mesh_points, faces, coords = found
+                mesh_points, faces, coords, charts = found
                 row.update(seconds=f"{seconds:.2f}", **_measure(mesh_points, faces, coords[faces],
-                                                                np.ones(len(faces), bool)))  # fmt: skip
+                                                                np.ones(len(faces), bool), charts))  # fmt: skip
             rows.append(row)
     columns = [("case", "case"), ("method", "method"), ("seconds", "time (s)"), ("seams", "seams"),
                ("folded", "folded"), ("l2", "L2 median / p95"), ("area", "area median / p95"),
