@@ -5,7 +5,7 @@ are); VTK gets the same functions through ``vtkShaderProperty`` replacements of 
 shader templates, with the two textures bound to the actor's property. Methods:
 
 ``two-texture``  the paper's method: strip textures at U1 and U2 added (eq. 11-12);
-``single``       one ordinary periodic texture, seam-free by picking U/2 or U/2 + 1/2 per fragment;
+``single``       one ordinary periodic texture, seam-free by picking one of three copies of U/2 per fragment;
 ``mirrored``     one texture at U1 (the traditional mirroring, with its fold artefacts);
 ``naive``        one texture at U/2 (a visible seam where U wraps).
 
@@ -120,7 +120,7 @@ def _vertex_code(method: str) -> tuple[str, str]:
     """(declarations, implementation) added to VTK's vertex shader (VTK declares the vRepeats uniform)."""
     if method == "single":
         return (
-            _block("single_texture.vert", "vertex") + "out vec3 colontextureSeamST;\n",
+            _block("single_texture.vert", "vertex") + "out vec4 colontextureSeamST;\n",
             "colontextureSeamST = colontextureSeamCoordinates(tcoord, vRepeats);\n",
         )
     declarations = _block("two_texture.vert", "vertex") + "out vec2 colontextureUV1;\nout vec2 colontextureUV2;\n"
@@ -145,7 +145,7 @@ def _fragment_code(method: str) -> tuple[str, str]:
     modulate = "gl_FragData[0] = vec4(gl_FragData[0].rgb * colontextureAlbedo, gl_FragData[0].a);\n"
     if method == "single":
         return (
-            "in vec3 colontextureSeamST;\n" + _block("single_texture.frag", "fragment"),
+            "in vec4 colontextureSeamST;\n" + _block("single_texture.frag", "fragment"),
             "vec3 colontextureAlbedo = colontextureSeamless(colonTexture, colontextureSeamST);\n" + modulate,
         )
     declarations = "in vec2 colontextureUV1;\nin vec2 colontextureUV2;\n" + _block("two_texture.frag", "fragment")

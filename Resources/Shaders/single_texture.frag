@@ -1,31 +1,35 @@
 #version 330 core
 // ColonTexture: single-texture seam-free variant, fragment stage (beyond the paper).
-// Chooses per fragment the circumference coordinate that does not jump inside this triangle.
+// Chooses per fragment a circumference coordinate that does not jump inside this triangle.
 //
 // Uniforms: colonTexture (periodic in s and t, GL_REPEAT).
 
 uniform sampler2D colonTexture;
 
-in vec3 colontextureSeamST;
+in vec4 colontextureSeamST;
 in vec3 normalVC;
 in vec3 positionVC;
 
 out vec4 fragmentColour;
 
 // BEGIN colontexture fragment functions
-vec3 colontextureSeamless(sampler2D image, vec3 st)
+// How far y is from fract(x + 1/3), round the circle: 0 where two copies agree (neither jumps here).
+float colontextureSeamGap(float x, float y)
 {
-  // Where neither coordinate jumps inside the triangle, the interpolated values keep
-  // sB = fract(sA + 1/2) exactly: use sA there. Elsewhere one of them jumps (across 0/1) while
-  // the other is smooth and, being half a turn away from its own jump, close to 1/2: use that one.
-  // The decision needs no derivatives, so it holds however small the triangles are on screen.
-  float gap = abs(fract(st.x + 0.5) - st.y);
-  bool consistent = min(gap, 1.0 - gap) < 1e-3;
-  bool useA = consistent || abs(st.x - 0.5) <= abs(st.y - 0.5);
-  // sB - 1/2 addresses the same texel as sA. Plain texture() (not textureGrad/textureLod with
-  // per-pixel gradients, which Mesa's llvmpipe resolves per 2 x 2 quad and gets wrong): only a
+  float d = abs(fract(x + 1.0 / 3.0) - y);
+  return min(d, 1.0 - d);
+}
+
+vec3 colontextureSeamless(sampler2D image, vec4 st)
+{
+  // The copy that jumps inside this triangle (at most one) disagrees with both others; the other
+  // two agree at every fragment, the jumping one's midpoint included. sA serves unless it disagrees
+  // with both sB and sC (it jumps here): then sB - 1/3 addresses the same texel. No derivatives:
+  // the choice holds however small the triangles are on screen. Plain texture() (not textureGrad or
+  // textureLod with per-pixel gradients, which Mesa's llvmpipe resolves per 2 x 2 quad): only a
   // pixel quad straddling the seam line itself sees the one-turn step and takes a coarse mip level.
-  return texture(image, vec2(useA ? st.x : st.y - 0.5, st.z)).rgb;
+  bool aJumps = colontextureSeamGap(st.x, st.y) > 1e-3 && colontextureSeamGap(st.z, st.x) > 1e-3;
+  return texture(image, vec2(aJumps ? st.y - 1.0 / 3.0 : st.x, st.w)).rgb;
 }
 // END colontexture fragment functions
 

@@ -1,10 +1,12 @@
 #version 330 core
 // ColonTexture: single-texture seam-free variant, vertex stage (beyond the paper).
-// Passes two copies of the circumference coordinate: sA = U / 2 in [0, 1), which jumps at the
-// U = 0/2 seam, and sB = fract(U / 2 + 1/2), which jumps half way round instead. Each triangle is
-// smooth in at least one of them; the fragment stage picks it (Tarini 2012, "Cylindrical and
-// toroidal parameterizations without vertex seams"). One ordinary periodic texture wraps
-// without mirroring.
+// Passes three copies of the circumference coordinate a third of a turn apart: sA = U / 2 in
+// [0, 1), which jumps at the U = 0/2 seam, sB = fract(U / 2 + 1/3) and sC = fract(U / 2 + 2/3),
+// which jump a third and two thirds of the way round. A triangle spans less than a third of a
+// turn, so at most one copy jumps inside it; the fragment stage uses one of the two that do not
+// (after Tarini 2012, "Cylindrical and toroidal parameterizations without vertex seams", with a
+// third copy so the choice needs no derivatives). One ordinary periodic texture wraps without
+// mirroring.
 //
 // Attributes: position, normal, textureCoordinates (U, V). Uniforms as two_texture.vert.
 
@@ -17,16 +19,16 @@ in vec3 position;
 in vec3 normal;
 in vec2 textureCoordinates;
 
-out vec3 colontextureSeamST;
+out vec4 colontextureSeamST;
 out vec3 normalVC;
 out vec3 positionVC;
 
 // BEGIN colontexture vertex functions
-// (sA, sB, t): the two circumference coordinates and the repeated V.
-vec3 colontextureSeamCoordinates(vec2 uv, float repeats)
+// (sA, sB, sC, t): the three circumference coordinates and the repeated V.
+vec4 colontextureSeamCoordinates(vec2 uv, float repeats)
 {
   float a = 0.5 * uv.x;
-  return vec3(a, fract(a + 0.5), uv.y * repeats);
+  return vec4(a, fract(a + 1.0 / 3.0), fract(a + 2.0 / 3.0), uv.y * repeats);
 }
 // END colontexture vertex functions
 

@@ -134,3 +134,26 @@ def test_apply_shading_on_an_existing_actor_matches(small_tube_result):
     b = render.render_actors([ours], size=(200, 150), background=(0, 0, 0), camera=camera).astype(float)
     assert (a.sum(axis=2) > 0).mean() > 0.5
     assert np.abs(a - b).mean() < 1.0
+
+
+def _isolated(image: np.ndarray) -> np.ndarray:
+    """Pixels unlike every one of their eight neighbours (a wrong texel among right ones)."""
+    grey = image.astype(float).mean(axis=2) / 255
+    centre = grey[1:-1, 1:-1]
+    apart = np.stack([np.abs(centre - grey[1 + dy : grey.shape[0] - 1 + dy, 1 + dx : grey.shape[1] - 1 + dx])
+                      for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]).min(axis=0)  # fmt: skip
+    return apart > 0.15
+
+
+def test_single_shading_leaves_no_dotted_line_along_the_cut(small_tube_result):
+    """Inside the tube with the checker, the single method's pixels unlike all their neighbours (a
+    wrong texel among right ones) are only the few the checker's corners alias to. With two copies of
+    U/2 the copy that jumps inside a triangle was taken at its midpoint, a dotted line along U = 0
+    and U = 1 (31 such pixels in these three views; 8 with three copies)."""
+    line = small_tube_result.centreline_polydata
+    isolated = 0
+    for v in (0.3, 0.45, 0.6):
+        image = render.render(small_tube_result.surface, method="single", texture="checker", view="endoscopic",
+                              v=v, centreline=line, size=(640, 480))  # fmt: skip
+        isolated += int(_isolated(image).sum())
+    assert isolated <= 12
