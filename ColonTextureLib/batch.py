@@ -37,6 +37,7 @@ from .memory import huge_page_environment
 from .parameters import Parameters, SegmentationParameters
 from .report import Report
 from .runfolder import read_complete_run
+from .targets import same_file
 
 __all__ = ["Case", "case_request", "check_summary_targets", "local_workers", "read_cases", "run_batch", "run_case",
            "summarise"]  # fmt: skip
@@ -324,7 +325,7 @@ def check_summary_targets(source: str | os.PathLike, root: str | os.PathLike) ->
         if target.is_dir() or not target.is_file():
             msg = f"'{target}' is not a file; the batch writes its summary there: move it or use another --out"
             raise InputError(msg)
-        if source.is_file() and os.path.samefile(target, source):
+        if source.is_file() and same_file(target, source):
             msg = f"the manifest '{source}' is the batch's '{name}': --out must not be the manifest's folder"
             raise InputError(msg)
         if not _is_summary(target):

@@ -23,7 +23,7 @@ from .files import input_sha256
 from .report import REPORT_NAME, Report
 from .runfolder import check_output_file, remove_dead_partials
 
-__all__ = ["Output", "check_outputs", "run_folder_inputs", "written_by_this_tool"]
+__all__ = ["Output", "check_outputs", "recorded_outputs", "run_folder_inputs", "same_file", "written_by_this_tool"]
 
 
 @dataclass(frozen=True)
@@ -94,15 +94,24 @@ def same_file(a: Path, b: Path) -> bool:
     return os.path.realpath(a) == os.path.realpath(b)
 
 
-def run_folder_inputs(folder: Path) -> dict[str, Path]:
-    """The files of a run folder that its commands read: ``report.json`` and every output it names there."""
-    folder = Path(folder)
-    inputs = {f"the run folder's {REPORT_NAME}": folder / REPORT_NAME}
+def recorded_outputs(folder: Path) -> dict | None:
+    """The ``outputs`` a run folder's ``report.json`` names (None where it has no readable report);
+    read once and handed to :func:`run_folder_inputs` and :func:`written_by_this_tool`."""
     try:
-        report = Report.read(folder)
+        return Report.read(folder).outputs
     except InputError:
+        return None
+
+
+def run_folder_inputs(folder: Path, outputs: dict | None = ...) -> dict[str, Path]:
+    """The files of a run folder that its commands read: ``report.json`` and every output it names
+    there (``outputs``: :func:`recorded_outputs`, read here when not given)."""
+    folder = Path(folder)
+    outputs = recorded_outputs(folder) if outputs is ... else outputs
+    inputs = {f"the run folder's {REPORT_NAME}": folder / REPORT_NAME}
+    if outputs is None:
         return inputs
-    for name in report.outputs:
+    for name in outputs:
         if not Path(name).is_absolute():
             inputs[f"the run folder's {name}"] = folder / name
     for name in ("colon.vtp", "centreline.vtp", "segmentation.nrrd", "normal_map.png", "report.html", "ct.nrrd"):
@@ -110,14 +119,12 @@ def run_folder_inputs(folder: Path) -> dict[str, Path]:
     return inputs
 
 
-def written_by_this_tool(folder: Path) -> Callable[[Path], bool]:
+def written_by_this_tool(folder: Path, outputs: dict | None = ...) -> Callable[[Path], bool]:
     """The ``owned`` test of :func:`check_outputs` for a command on run folder ``folder``: a file its
     ``report.json`` names among its outputs (by its absolute path, or inside the folder) with the
-    sha256 it has now."""
-    try:
-        outputs = Report.read(folder).outputs
-    except InputError:
-        outputs = {}
+    sha256 it has now (``outputs``: :func:`recorded_outputs`, read here when not given)."""
+    outputs = recorded_outputs(folder) if outputs is ... else outputs
+    outputs = outputs or {}
 
     def owned(path: Path) -> bool:
         absolute = Path(path).absolute()

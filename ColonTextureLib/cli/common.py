@@ -88,10 +88,17 @@ def check_command_outputs(folder: Path, outputs, inputs: dict | None = None) -> 
     """The rule of every command that writes from a run folder (:func:`ColonTextureLib.targets.check_outputs`):
     no output is one of the folder's own files, another input (``inputs``: ``{what: path}``) or another
     output, and a side file replaces only a file this tool wrote."""
-    from ..targets import check_outputs, run_folder_inputs, written_by_this_tool  # (imported here: --help stays fast)
+    from ..targets import (  # (imported here: --help stays fast)
+        check_outputs,
+        recorded_outputs,
+        run_folder_inputs,
+        written_by_this_tool,
+    )
 
     given = {what: Path(file) for what, file in (inputs or {}).items() if file is not None}
-    check_outputs(outputs, {**run_folder_inputs(folder), **given}, owned=written_by_this_tool(folder))
+    recorded = recorded_outputs(folder)  # (the report read once for both)
+    check_outputs(outputs, {**run_folder_inputs(folder, recorded), **given},
+                  owned=written_by_this_tool(folder, recorded))  # fmt: skip
 
 
 def print_warnings(report) -> None:

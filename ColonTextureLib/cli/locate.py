@@ -83,15 +83,20 @@ class _Queries:
 
 
 def _check_uv(chart, queries: _Queries) -> None:
-    for k, (u, v) in enumerate(queries.values):
-        if not (np.isfinite(u) and np.isfinite(v)):
-            msg = f"{queries.where[k]}: U and V must be finite numbers"
-            raise InputError(msg)
-        if not chart.closed and not 0.0 <= v <= 1.0:
-            low, high = chart.v_range
-            msg = (f"{queries.where[k]}: V must be between 0 and 1 (0 at the rectum; this colon's wall spans "
-                   f"{low:.4f} to {high:.4f})")  # fmt: skip
-            raise InputError(msg)
+    values = queries.values
+    finite = np.isfinite(values).all(axis=1)
+    in_range = chart.closed | ((values[:, 1] >= 0.0) & (values[:, 1] <= 1.0))
+    bad = np.flatnonzero(~(finite & in_range))
+    if bad.size == 0:
+        return
+    k = bad[0]  # (the first bad row, with what is wrong with it)
+    if not finite[k]:
+        msg = f"{queries.where[k]}: U and V must be finite numbers"
+        raise InputError(msg)
+    low, high = chart.v_range
+    msg = (f"{queries.where[k]}: V must be between 0 and 1 (0 at the rectum; this colon's wall spans "
+           f"{low:.4f} to {high:.4f})")  # fmt: skip
+    raise InputError(msg)
 
 
 def _locate_uv(chart, uv: np.ndarray):
@@ -125,10 +130,10 @@ def _located(chart, queries: _Queries):
         points, notes = _locate_uv(chart, uv)
         distance = np.zeros(len(uv))
     else:
-        for k, point in enumerate(queries.values):
-            if not np.all(np.isfinite(point)):
-                msg = f"{queries.where[k]}: the LPS coordinates must be finite numbers"
-                raise InputError(msg)
+        bad = np.flatnonzero(~np.isfinite(queries.values).all(axis=1))
+        if bad.size:
+            msg = f"{queries.where[bad[0]]}: the LPS coordinates must be finite numbers"
+            raise InputError(msg)
         check_near_wall(chart.points, queries.values, queries.where)
         closest = closest_wall_points(chart, queries.values)
         uv, points, distance = chart.uv_at(closest.triangle_ids, closest.barycentric), closest.points, closest[3]

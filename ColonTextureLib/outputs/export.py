@@ -264,12 +264,17 @@ def _tiled_split(arrays: dict, repeats: float, uv: str):
     source, corners, unwrapped = split_along_cut(arrays["triangles"], arrays["uv"][:, 0])
     if uv == "paper":
         return source, corners, unwrapped, np.column_stack([unwrapped, arrays["uv"][:, 1][source] * repeats])
+    conformal = _conformal_set(arrays)[source]
+    again, corners, around = split_along_cut(corners, conformal[:, 0])
+    return source[again], corners, unwrapped[again], np.column_stack([around, conformal[again, 1]])
+
+
+def _conformal_set(arrays: dict) -> np.ndarray:
+    """The mesh's ``(N, 2)`` conformal set (U', W), or a ValueError saying it has none."""
     if "conformal" not in arrays:
         msg = f"the mesh has no {CONFORMAL_ARRAY} (a closed loop, or made before there was one): use --uv paper"
         raise ValueError(msg)
-    conformal = arrays["conformal"][source]
-    again, corners, around = split_along_cut(corners, conformal[:, 0])
-    return source[again], corners, unwrapped[again], np.column_stack([around, conformal[again, 1]])
+    return arrays["conformal"]
 
 
 def cut_frame(normals: np.ndarray, tangents: np.ndarray, bitangents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -678,9 +683,7 @@ def write_obj(
     repeats = v_repeats_of(surface) if v_repeats is None else float(v_repeats)
     path = Path(path)
     triangles = arrays["triangles"]
-    if uv == "conformal" and "conformal" not in arrays:
-        _tiled_split(arrays, repeats, uv)  # (raises: no conformal set)
-    around, along = (arrays["uv"][:, 0], arrays["uv"][:, 1] * repeats) if uv == "paper" else arrays["conformal"].T
+    around, along = (arrays["uv"][:, 0], arrays["uv"][:, 1] * repeats) if uv == "paper" else _conformal_set(arrays).T
     u = around[triangles]
     # unwrap each triangle's corners to within half a turn of its first corner
     s = u[:, :1] + wrap(u - u[:, :1], 2.0)  # the glb's base-colour texels (TEXCOORD_0)
