@@ -293,6 +293,7 @@ class _Jobs:
     texture: Background | None = None  # the surface voxels' U, V and their search tree
     radius: Background | None = None  # the mesh's mean radius
     measured: Background | None = None  # the map's quality
+    harmonic: Background | None = None  # the conformal set's W, which needs no U
 
     def mesh(self, lumen: np.ndarray) -> None:
         """Begin meshing ``lumen`` in the background, in place of the mesh begun before (cancelled)."""
@@ -308,7 +309,7 @@ class _Jobs:
 
     def cancel(self) -> None:
         """Stop every job begun (see :meth:`~ColonTextureLib.concurrency.Background.cancel`)."""
-        for job in (self.meshed, self.uncut_topology, self.texture, self.radius, self.measured):
+        for job in (self.meshed, self.uncut_topology, self.texture, self.radius, self.measured, self.harmonic):
             if job is not None:
                 job.cancel()
 
@@ -390,6 +391,10 @@ def _stages_after_prepare(state: _LumenRun) -> _Textured:
     with state.timer("texture"):
         textures = state.jobs.texture.result()
         vertex = _vertex_tcoords(mesh.points, correspondence, textures, state.parameters, state.closed)
+    if not state.closed:  # (the conformal set's W needs only the poles, which the map repair leaves: found beside it)
+        poles = conformal_stage.poles_of(vertex.v.astype(np.float32))  # (as colon.vtp stores V)
+        state.jobs.harmonic = Background(conformal_stage.harmonic_coordinate, mesh.points, mesh.triangles, poles,
+                                         threaded=True, low=False)  # fmt: skip
     map_repair, v_repeats = _repair_stage(state, mesh, vertex, traced.centreline)
     quality, topology, repairs = _quality_stage(state, mesh, vertex, corresponded, map_repair, traced.centreline)
     conformal = _conformal_stage(state, mesh)
@@ -414,7 +419,9 @@ def _conformal_stage(state: _LumenRun, mesh: _Meshed) -> dict:
     with state.timer("conformal"):
         uv = numpy_support.vtk_to_numpy(mesh.surface.GetPointData().GetTCoords()).astype(float)
         try:
-            mapped = conformal_stage.conformal_map(mesh.points, mesh.triangles, uv[:, 0], uv[:, 1])
+            harmonic = state.jobs.harmonic.result() if state.jobs.harmonic is not None else None
+            state.jobs.harmonic = None
+            mapped = conformal_stage.conformal_map(mesh.points, mesh.triangles, uv[:, 0], uv[:, 1], harmonic=harmonic)
         except ValueError as error:
             return {"omitted": str(error)}
         add_point_array(mesh.surface, conformal_stage.CONFORMAL_ARRAY, np.column_stack([mapped.u, mapped.w]),
@@ -640,14 +647,16 @@ def _cut_contacts(
 
 
 def _handle_report(handles: _HandleRepair, centreline, applied: bool) -> dict:
-    cuts = []
-    for cut in handles.cuts:
+    cuts, made = [], []
+    for found in handles.cuts:
+        cut = {k: value for k, value in found.items() if k != "flat"}  # (the voxels go with the repair's record)
         if "s_mm" in cut:
-            cut = {**cut, "v": [round(s / centreline.length, 4) for s in cut["s_mm"]]}
+            cut["v"] = [round(s / centreline.length, 4) for s in cut["s_mm"]]
         cuts.append(cut)
+        if "voxels" in cut:
+            made.append({"kind": cut["kind"], "repair": "cut", "_flat": found.get("flat"),
+                         **{k: cut[k] for k in ("voxels", "position_lps", "s_mm", "v") if k in cut}})  # fmt: skip
     local = [] if handles.local is None else [_local_record(r, centreline) for r in handles.local.repairs]
-    made = [{"kind": c["kind"], "repair": "cut", **{k: c[k] for k in ("voxels", "position_lps", "s_mm", "v") if k in c}}
-            for c in cuts if "voxels" in c]  # fmt: skip
     repairs = sorted(local + made, key=lambda r: min(r.get("v") or [0.0]))
     return {
         "applied": applied,

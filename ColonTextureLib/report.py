@@ -15,7 +15,7 @@ Schema, version :data:`REPORT_VERSION` (keys in this order; all lengths in mm, t
   meshed: after the handle cuts)
 - ``centreline_length_mm``, ``centreline_grid_factor``, ``centreline_extension``,
   ``texture_v_repeats``, ``centreline_holonomy_deg``, ``laplace``, ``surface`` (``grid_factor``:
-  the grid contoured, 1 or 2, and ``grid_factor_requested``; ``contour_triangles``; ``decimation``,
+  the grid contoured, 1 or 2, and ``grid_factor_requested``; ``walls_held``; ``contour_triangles``; ``decimation``,
   the fraction of them removed; ``defects``, what keeps the mesh from being one closed, consistently
   oriented 2-manifold, each counted (all 0 but where a warning says so); ``mesh_repair``, how the
   surface stage repaired one, or null), ``quality`` (of the map written,

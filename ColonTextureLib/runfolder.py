@@ -580,14 +580,28 @@ class RunFolder:
 
 
 def replay_repairs(lumen, report: Report):
-    """The input mask's lumen as the run repaired it: each handle the mask's repair cut or filled
-    (``repairs.handles.repairs[*].input_voxels``) cut or filled again, in place; returns ``lumen``.
-    Reports written before the fills were recorded replay nothing."""
+    """The input mask's lumen as the run repaired it: each handle cut or filled, on the mask or where
+    the correspondence jumped (``repairs.handles.repairs[*].input_voxels``), cut or filled again in
+    place, and where a cut had detached lumen from the ends, only the largest part kept (the ends'
+    part). Returns the lumen (a new array where parts were dropped). Reports written before the
+    voxels were recorded replay nothing."""
+    handles = (report.repairs or {}).get("handles") or {}
     flat = lumen.reshape(-1)
-    for repair in ((report.repairs or {}).get("handles") or {}).get("repairs", []):
+    replayed = False
+    for repair in handles.get("repairs", []):
         voxels = repair.get("input_voxels")
         if voxels:
             flat[voxels] = repair.get("repair") == "fill"
+            replayed = True
+    if replayed and handles.get("detached_voxels"):
+        import numpy as np  # (NumPy and ITK load only when a bake reads a lumen)
+
+        from .arrays import label_components  # (as NumPy)
+
+        labels, count = label_components(lumen)
+        if count > 1:
+            sizes = np.bincount(labels.reshape(-1), minlength=count + 1)
+            lumen = (labels == 1 + int(sizes[1:].argmax())).astype(lumen.dtype)
     return lumen
 
 

@@ -135,7 +135,7 @@ def _run_lumen(folder: Path, report: Report):
     lumen = case.array != 0 if label is None else case.array == label
     if (report.parameters or {}).get("fill_holes", True):
         lumen = fill_holes(lumen)
-    lumen = replay_repairs(np.ascontiguousarray(lumen), report)  # (the strands filled, the pinholes cut)
+    lumen = replay_repairs(np.ascontiguousarray(lumen), report)  # (the strands filled, the pinholes and contacts cut)
     return lumen, case.geometry, f"'{path.name}'"
 
 

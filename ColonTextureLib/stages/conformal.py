@@ -35,8 +35,8 @@ from scipy.sparse.linalg import spsolve
 
 from . import quality as quality_stage
 
-__all__ = ["CONFORMAL_ARRAY", "POLE_AREA_FRACTION", "ConformalMap", "chart", "conformal_map", "conformal_quality",
-           "pole_band"]  # fmt: skip
+__all__ = ["CONFORMAL_ARRAY", "POLE_AREA_FRACTION", "ConformalMap", "HarmonicCoordinate", "chart", "conformal_map",
+           "conformal_quality", "harmonic_coordinate", "pole_band", "poles_of"]  # fmt: skip
 
 CONFORMAL_ARRAY = "TextureCoordinatesConformal"  # colon.vtp's point array (U', W)
 POLE_AREA_FRACTION = 0.05  # of the wall's area nearest each pole, measured apart from the rest
@@ -54,7 +54,54 @@ class ConformalMap:
     period_flux: float  # P: the flux of grad h through a loop (the annulus's conformal modulus is 1 / P)
 
 
-def conformal_map(points: np.ndarray, triangles: np.ndarray, u: np.ndarray, v: np.ndarray) -> ConformalMap:
+@dataclass
+class HarmonicCoordinate:
+    """W before its conjugate: harmonic between the two pole vertices, 0 at the first and ``repeats``
+    at the second, with the triangles' areas, hat-function gradients and normals it was found on."""
+
+    w: np.ndarray
+    poles: tuple[int, int]
+    period_flux: float
+    areas: np.ndarray
+    gradients: np.ndarray
+    normals: np.ndarray
+
+
+def poles_of(v: np.ndarray) -> tuple[int, int]:
+    """The pole vertices: those of least and greatest V (the rectum's and the caecum's ends; where
+    several share it, the first)."""
+    return int(np.argmin(v)), int(np.argmax(v))
+
+
+def harmonic_coordinate(points: np.ndarray, triangles: np.ndarray, poles: tuple[int, int]) -> HarmonicCoordinate:
+    """W of :func:`conformal_map` between ``poles`` (it needs no U: a run finds it beside the map repair).
+
+    Raises
+    ------
+    ValueError
+        A wall without flux between its poles (not one connected surface).
+    """
+    points, triangles = np.asarray(points, float), np.asarray(triangles, np.int64)
+    areas, gradients, normals = _triangle_gradients(points, triangles)
+    stiffness = _stiffness(triangles, areas, gradients, len(points))
+    fixed = np.zeros(len(points), bool)
+    fixed[list(poles)] = True
+    h = _dirichlet(stiffness, np.where(np.arange(len(points)) == poles[1], 1.0, 0.0), fixed)
+    flux = -float((stiffness @ h)[poles[0]])
+    if not flux > 0:
+        msg = "the harmonic coordinate has no flux between the poles: the wall is not one connected surface"
+        raise ValueError(msg)
+    return HarmonicCoordinate((2.0 / flux) * h, tuple(poles), flux, areas, gradients, normals)
+
+
+def conformal_map(
+    points: np.ndarray,
+    triangles: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    *,
+    harmonic: HarmonicCoordinate | None = None,
+) -> ConformalMap:
     """The conformal map (U', W) of an open colon's closed wall.
 
     Parameters
@@ -63,7 +110,11 @@ def conformal_map(points: np.ndarray, triangles: np.ndarray, u: np.ndarray, v: n
         The wall: ``(N, 3)`` LPS mm vertices, ``(M, 3)`` consistently oriented triangles (one closed
         surface of genus 0).
     u, v
-        The paper's map per vertex: U in [0, 2) winds once round the colon; V picks the poles.
+        The paper's map per vertex: U in [0, 2) winds once round the colon; V picks the poles
+        (:func:`poles_of`).
+    harmonic
+        W found before (:func:`harmonic_coordinate`) on this wall, with its poles (a run takes them
+        from V as interpolated, before the map repair); else found here, between :func:`poles_of` V.
 
     Returns
     -------
@@ -74,18 +125,11 @@ def conformal_map(points: np.ndarray, triangles: np.ndarray, u: np.ndarray, v: n
     ValueError
         A wall without flux between its poles (not one connected surface).
     """
-    points, triangles = np.asarray(points, float), np.asarray(triangles, np.int64)
-    areas, gradients, normals = _triangle_gradients(points, triangles)
-    stiffness = _stiffness(triangles, areas, gradients, len(points))
-    poles = (int(np.argmin(v)), int(np.argmax(v)))
-    fixed = np.zeros(len(points), bool)
-    fixed[list(poles)] = True
-    h = _dirichlet(stiffness, np.where(np.arange(len(points)) == poles[1], 1.0, 0.0), fixed)
-    flux = -float((stiffness @ h)[poles[0]])
-    if not flux > 0:
-        msg = "the harmonic coordinate has no flux between the poles: the wall is not one connected surface"
-        raise ValueError(msg)
-    w = (2.0 / flux) * h
+    triangles = np.asarray(triangles, np.int64)
+    if harmonic is None:
+        harmonic = harmonic_coordinate(points, triangles, poles_of(v))
+    poles = harmonic.poles
+    w, areas, gradients, normals = harmonic.w, harmonic.areas, harmonic.gradients, harmonic.normals
     # the pole's own triangles left out: there the conjugate turns round a point, which no function
     # on the triangles follows, and its error would spread several radii along the colon
     away = ~np.isin(triangles, poles).any(axis=1)
@@ -93,7 +137,7 @@ def conformal_map(points: np.ndarray, triangles: np.ndarray, u: np.ndarray, v: n
     for pole in poles:  # (U' at a pole is any angle: its neighbours' mean keeps the chart's corners close)
         ring = np.unique(triangles[np.isin(triangles, [pole]).any(axis=1)])
         phi[pole] = np.mean(phi[ring[ring != pole]])
-    return ConformalMap(np.mod(u + phi, 2.0), w, float(w[poles[1]]), poles, flux)
+    return ConformalMap(np.mod(u + phi, 2.0), w, float(w[poles[1]]), poles, harmonic.period_flux)
 
 
 def _triangle_gradients(points: np.ndarray, triangles: np.ndarray):

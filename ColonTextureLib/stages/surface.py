@@ -8,7 +8,10 @@ A large lumen can be contoured on a grid twice as coarse instead (``grid_factor=
 2 x 2 x 2 blocks averaged, contoured at one half. That contour has about a quarter of the full
 grid's triangles, the count the default decimation (0.75) keeps, so the decimation, most of the
 stage's time, has little or nothing left to remove. It is taken only where it has the full grid
-contour's number of parts and genus; else the full grid's contour is decimated.
+contour's number of parts and genus. Where it has not, the usual cause is a wall a voxel or two
+thick between two stretches (a block holding lumen on both sides of it is more than half full, so
+the coarse grid joins them): the blocks that hold a thin part of the wall are then held outside and
+the coarse contour tried again; only where that fails too is the full grid's contour decimated.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from ..compat import VTK_DECIMATION_REGULARIZES
 from ..errors import CancelledError
 from ..geometry import ImageGeometry, block_counts
 from .quality import surface_topology
+from .topology import thin_parts
 
 __all__ = ["coarse_marching_cubes", "marching_cubes", "mesh_lumen", "numpy_to_vtk_image"]
 
@@ -64,7 +68,7 @@ def _flying_edges(volume: np.ndarray, value: float) -> vtk.vtkPolyData:
     return surface
 
 
-def coarse_marching_cubes(mask: np.ndarray) -> vtk.vtkPolyData:
+def coarse_marching_cubes(mask: np.ndarray, *, keep_walls: bool = False) -> vtk.vtkPolyData:
     """The iso-surface at one half of the mask's 2 x 2 x 2 block means, in :func:`marching_cubes`' index space.
 
     Block ``b`` (voxels ``2 b`` and ``2 b + 1`` on each axis; on an odd axis the last block has
@@ -74,6 +78,10 @@ def coarse_marching_cubes(mask: np.ndarray) -> vtk.vtkPolyData:
     boundary sampled at twice the spacing, without the aliasing of taking every second voxel. A
     block exactly half full counts as inside (:data:`COARSE_CONTOUR_LEVEL`).
 
+    With ``keep_walls``, a block holding background that a closing by a 3 x 3 x 3 cube fills (a
+    wall or strand one or two voxels thick) is held outside (:data:`WALL_BLOCK_VALUE`), so the
+    coarse contour does not join the stretches on its two sides.
+
     Examples
     --------
     >>> m = np.zeros((20, 20, 20), np.uint8); m[4:16, 4:16, 4:16] = 1
@@ -81,6 +89,8 @@ def coarse_marching_cubes(mask: np.ndarray) -> vtk.vtkPolyData:
     True
     """
     block = block_counts(mask)  # each 2 x 2 x 2 block's lumen voxels (0-8)
+    if keep_walls:
+        block = _walls_held_outside(mask, block)
     surface = _flying_edges(np.pad(block, 1), COARSE_CONTOUR_LEVEL)
     del block
     if surface.GetNumberOfPoints():
@@ -96,6 +106,21 @@ def coarse_marching_cubes(mask: np.ndarray) -> vtk.vtkPolyData:
 # the crossings of all its edges on one point: zero-area triangles that cleaning merges into
 # non-manifold edges). The crossing moves by at most 1/64 of a coarse cell, next to such vertices.
 COARSE_CONTOUR_LEVEL = 4.0 - 1.0 / 64.0
+# A thin wall's block, held outside: with lumen blocks (8) on both sides the contour crosses a fifth
+# of a coarse cell from its centre on each, so the wall's two sides stay about a fine voxel apart,
+# as the full grid's contour has them.
+WALL_BLOCK_VALUE = 3.0
+
+
+def _walls_held_outside(mask: np.ndarray, block: np.ndarray) -> np.ndarray:
+    """``block`` as ``float32``, its blocks that hold thin background (:func:`thin_parts`) at most
+    :data:`WALL_BLOCK_VALUE`."""
+    _, walls = thin_parts(mask, 1)
+    held = block_counts(walls) > 0
+    del walls
+    values = block.astype(np.float32)
+    values[held] = np.minimum(values[held], WALL_BLOCK_VALUE)
+    return values
 
 
 def mesh_lumen(
@@ -144,8 +169,9 @@ def mesh_lumen(
         as the running VTK filter ends (no Python callback runs inside the filters: from a
         background thread each would take the GIL from the voxel stages).
     details
-        When given, filled with ``grid_factor`` (the grid contoured), ``contour_triangles`` and
-        ``decimation`` (the fraction of the contour's triangles removed).
+        When given, filled with ``grid_factor`` (the grid contoured), ``walls_held`` (whether the
+        coarse contour held thin walls outside), ``contour_triangles`` and ``decimation`` (the
+        fraction of the contour's triangles removed).
 
     Returns
     -------
@@ -168,11 +194,12 @@ def mesh_lumen(
             msg = "meshing was cancelled"
             raise CancelledError(msg)
 
-    surface, reduction, passband, used_factor = _contour(
+    surface, reduction, passband, used_factor, walls_held = _contour(
         mask, decimation_target_reduction, smoothing_passband, grid_factor, check
     )
     if details is not None:
-        details.update(grid_factor=used_factor, contour_triangles=int(surface.GetNumberOfPolys()),
+        details.update(grid_factor=used_factor, walls_held=walls_held,
+                       contour_triangles=int(surface.GetNumberOfPolys()),
                        decimation=round(float(reduction), 4))  # fmt: skip
     # physical space before smoothing so anisotropic voxels are smoothed isotropically in mm
     _transform_points(surface, geometry, (-1.0, -1.0, -1.0))
@@ -351,18 +378,17 @@ def _check_mesh_arguments(reduction: float, passband: float, grid_factor: int) -
 
 def _contour(mask: np.ndarray, reduction: float, passband: float, grid_factor: int, check):
     """The lumen's contour on the full grid, or on the coarser one where it serves:
-    ``(surface, decimation still to do, smoothing pass band, grid factor used)``."""
+    ``(surface, decimation still to do, smoothing pass band, grid factor used, walls held)``."""
     surface = marching_cubes(mask)
     check()
     if surface.GetNumberOfPoints() == 0:
         msg = "the lumen mask produced an empty surface"
         raise ValueError(msg)
     kept = (1.0 - reduction) * surface.GetNumberOfPolys()  # triangles the decimation keeps
-    used_factor = 1
+    used_factor, walls_held = 1, False
     if grid_factor > 1:
-        coarse = coarse_marching_cubes(mask)
-        check()
-        if _coarse_contour_serves(coarse, surface, kept):
+        coarse, walls_held = _serving_coarse_contour(mask, surface, kept, check)
+        if coarse is not None:
             surface, used_factor = coarse, grid_factor
             reduction = 1.0 - kept / surface.GetNumberOfPolys()
             if reduction < MINIMUM_DECIMATION:  # the contour is at the count already
@@ -370,8 +396,19 @@ def _contour(mask: np.ndarray, reduction: float, passband: float, grid_factor: i
             # edges grid_factor times as long: the same low-pass in mm takes a band grid_factor^2 as wide
             passband = min(passband * grid_factor**2, MAXIMUM_COARSE_PASSBAND)
         del coarse
+    return surface, reduction, passband, used_factor, walls_held
+
+
+def _serving_coarse_contour(mask: np.ndarray, full: vtk.vtkPolyData, kept: float, check):
+    """The coarse contour, or where it does not serve (:func:`_coarse_contour_serves`) the one with
+    thin walls held outside, or None where neither does: ``(contour or None, walls held)``."""
+    for keep_walls in (False, True):
+        coarse = coarse_marching_cubes(mask, keep_walls=keep_walls)
         check()
-    return surface, reduction, passband, used_factor
+        if _coarse_contour_serves(coarse, full, kept):
+            return coarse, keep_walls
+        del coarse
+    return None, False
 
 
 MINIMUM_DECIMATION = 0.05  # a coarse contour within 5 % of the count to keep is not decimated (the pass costs seconds)

@@ -61,7 +61,7 @@ class CutResult:
     """A lumen with cuts, and the record of each cut."""
 
     lumen: np.ndarray  # uint8, the component holding the endpoints
-    cuts: list[dict] = field(default_factory=list)  # position_lps, s_mm (the two arc lengths), voxels, kind
+    cuts: list[dict] = field(default_factory=list)  # position_lps, s_mm (the two arc lengths), voxels, kind, flat
     detached_voxels: int = 0  # lumen voxels a cut separated from the endpoints' component (dropped)
 
 
@@ -282,6 +282,7 @@ def apply_cuts(
                 "position_lps": [round(float(x), 2) for x in centre],
                 "s_mm": two_sides(np.asarray(s_mm)[members]),
                 "voxels": int(members.sum()),
+                "flat": flat[members],
             }
         )
     refused = int(count - accepted.sum()) - adding
@@ -391,6 +392,7 @@ def shortcut_cuts(lumen: np.ndarray, geometry: ImageGeometry, necks: list[Neck],
                 "position_lps": [round(float(x), 2) for x in neck.point_lps],
                 "voxels": int(np.count_nonzero(section)),
                 "neck_mm": round(2.0 * neck.depth_mm, 2),
+                "flat": np.ravel_multi_index(tuple((np.argwhere(section) + lower).T), result.lumen.shape),
             }
         )
         result.lumen = keep.astype(np.uint8)
@@ -410,28 +412,41 @@ def shortcut_cuts(lumen: np.ndarray, geometry: ImageGeometry, necks: list[Neck],
 def euler_characteristic(mask: np.ndarray) -> int:
     """Euler characteristic of a mask, the lumen 6-connected and the background 26-connected.
 
+    Its cells (voxels, the edges, squares and cubes between face neighbours inside) are counted in
+    slabs of :data:`EULER_SLAB` slices, each cell by its lowest slice: a slab's temporaries stay in
+    the processor's cache, where whole-grid ones would go through memory once per cell type.
+
     Examples
     --------
     >>> ring = np.ones((3, 3, 1), bool); ring[1, 1, 0] = False
     >>> euler_characteristic(ring), euler_characteristic(np.ones((4, 4, 4), bool))
     (0, 1)
     """
-    inside = np.asarray(mask) != 0
+    inside = np.asarray(mask)
+    if inside.dtype != bool:
+        inside = inside != 0
     chi = 0
-    for spans in np.ndindex(2, 2, 2):  # the cell types: an axis spanned joins two voxels along it
-        cell = inside
-        for axis, spanned in enumerate(spans):
-            if spanned:
-                cell = cell[_shifted(axis, 0)] & cell[_shifted(axis, 1)]
-        chi += (-1) ** sum(spans) * int(np.count_nonzero(cell))
+    for z0 in range(0, inside.shape[0], EULER_SLAB):
+        slab = inside[z0 : z0 + EULER_SLAB + 1]  # (and the next slice, for the cells spanning z)
+        if slab.any():
+            chi += _slab_euler(slab, min(EULER_SLAB, inside.shape[0] - z0))
+    return int(chi)
+
+
+EULER_SLAB = 4  # slices per slab
+
+
+def _slab_euler(slab: np.ndarray, own: int) -> int:
+    """The alternating count of the cells whose lowest slice is one of ``slab``'s first ``own``."""
+    along_x = slab[:, :, :-1] & slab[:, :, 1:]
+    along_y = slab[:, :-1, :] & slab[:, 1:, :]
+    square_xy = along_x[:, :-1, :] & along_x[:, 1:, :]
+    chi = sum(sign * int(np.count_nonzero(cells[:own])) for sign, cells in
+              ((1, slab), (-1, along_x), (-1, along_y), (1, square_xy)))  # fmt: skip
+    if len(slab) > 1:  # the cells spanning z, each by its lower slice (the last slab has no next slice)
+        chi += sum(sign * int(np.count_nonzero(cells[:-1] & cells[1:])) for sign, cells in
+                   ((-1, slab), (1, along_x), (1, along_y), (-1, square_xy)))  # fmt: skip
     return chi
-
-
-def _shifted(axis: int, start: int) -> tuple:
-    """The slice that drops the last (``start`` 0) or the first (``start`` 1) layer along ``axis``."""
-    index = [slice(None)] * 3
-    index[axis] = slice(start, None if start else -1)
-    return tuple(index)
 
 
 @dataclass

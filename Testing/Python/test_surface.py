@@ -1,9 +1,11 @@
-"""The surface stage's coarse contour: against the analytic torus, and where it must not be used."""
+"""The surface stage's coarse contour: against the analytic torus, with thin walls held outside, and where it
+must not be used."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+import vtk
 
 from ColonTextureLib import pipeline
 from ColonTextureLib.arrays import polydata_points, polydata_triangles
@@ -84,18 +86,26 @@ def test_half_full_blocks_leave_no_point_on_the_level():
 
 
 @pytest.mark.parametrize(("slit_at", "width"), [(5, 1), (6, 1), (5, 2)])
-def test_a_coarse_contour_that_joins_walls_is_not_used(slit_at, width):
-    """A slab with a slit through it (a ring): blocks that straddle the slit join its walls, so the
-    full grid is contoured and the ring's hole kept."""
+def test_a_coarse_contour_holds_thin_walls_outside(slit_at, width):
+    """A slab with a slit through it (a ring), anisotropic voxels: blocks that straddle the slit join
+    its walls; held outside, they keep the ring's hole, and the surface stays within a voxel of the
+    full grid's."""
     mask = np.zeros((12, 30, 40), np.uint8)
     mask[2:10, 2:28, 2 : slit_at + width + 5] = 1
     mask[2:10, 6:24, slit_at : slit_at + width] = 0
-    coarse = surface.coarse_marching_cubes(mask)
-    assert surface_topology(polydata_triangles(coarse))["euler_characteristic"] == 2  # the slit closed
+    full_chi = surface_topology(polydata_triangles(surface.marching_cubes(mask)))["euler_characteristic"]
+    plain, held = surface.coarse_marching_cubes(mask), surface.coarse_marching_cubes(mask, keep_walls=True)
+    assert surface_topology(polydata_triangles(plain))["euler_characteristic"] == 2  # the slit closed
+    assert surface_topology(polydata_triangles(held))["euler_characteristic"] == full_chi == 0
+    geometry = ImageGeometry(mask.shape, spacing=(0.6, 0.8, 1.0))
     details: dict = {}
-    mesh = surface.mesh_lumen(mask, ImageGeometry(mask.shape), grid_factor=2, details=details)
-    assert details["grid_factor"] == 1 and details["decimation"] == 0.75
+    mesh = surface.mesh_lumen(mask, geometry, grid_factor=2, details=details)
+    assert details["grid_factor"] == 2 and details["walls_held"]
     assert surface_topology(polydata_triangles(mesh))["genus"] == 1.0
+    distance = vtk.vtkImplicitPolyDataDistance()
+    distance.SetInput(surface.mesh_lumen(mask, geometry, grid_factor=1))
+    error = np.abs([distance.EvaluateFunction(point) for point in polydata_points(mesh)])
+    assert error.mean() < 0.2 and error.max() < 0.6  # (the smallest voxel is 0.6 mm)
 
 
 def test_a_coarse_contour_whose_gained_handle_and_lost_part_cancel_is_not_used():
@@ -114,7 +124,7 @@ def test_a_coarse_contour_whose_gained_handle_and_lost_part_cancel_is_not_used()
     assert coarse_topology["components"] != full_topology["components"]
     details: dict = {}
     mesh = surface.mesh_lumen(mask, ImageGeometry(mask.shape), grid_factor=2, details=details)
-    assert details["grid_factor"] == 1
+    assert details["grid_factor"] == 1 and not details["walls_held"]  # (holding the slit's wall loses the neck too)
     assert surface_topology(polydata_triangles(mesh))["genus"] == 0.0
 
 

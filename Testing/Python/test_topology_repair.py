@@ -402,14 +402,13 @@ def test_the_mask_repairs_replay_on_the_input_mask(handles):
 
     phantom, result = handles
     listed = result.report["repairs"]["handles"]["repairs"]
-    on_mask = [r for r in listed if "input_voxels" in r]
-    assert {r["kind"] for r in on_mask} >= {"strand", "pinhole"}
-    for r in on_mask:  # a fill's voxels were background, a cut's lumen, as many as it says
+    assert all("input_voxels" in r for r in listed)  # (on the mask and on the correspondence alike)
+    assert {r["kind"] for r in listed} >= {"strand", "pinhole", "contact"}
+    for r in listed:  # a fill's voxels were background, a cut's lumen, as many as it says
         assert len(r["input_voxels"]) == r["voxels"]
         assert set(phantom.mask.reshape(-1)[r["input_voxels"]]) == {0 if r["repair"] == "fill" else 1}
     replayed = replay_repairs(phantom.mask.copy(), result.report)
-    contact_cuts = sum(1 for r in listed if "input_voxels" not in r)  # (cut on the correspondence: not replayed)
-    assert 1 - topology.euler_characteristic(replayed) == contact_cuts
+    assert 1 - topology.euler_characteristic(replayed) == 0  # every handle replayed: genus 0 again
 
 
 def test_a_contact_cut_that_would_open_a_tunnel_is_left():
