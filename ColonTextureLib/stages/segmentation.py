@@ -529,6 +529,7 @@ def _fluid_rule(top: float, contact: float, surface: float, met: bool, parameter
 
 
 LEVEL_SPREAD_MM = 1.5  # a pool's contact with the air lies within this of a plane (its level), beyond a voxel
+LEVEL_TILT_DEG = 4.0  # and that plane within this of the grid's horizontal (the scanner's, where the grid is)
 TOP_SHARE_MIN = 0.3  # a pool (or a drowned stretch, at its two levels) has the air above this share of its top
 CUT_MIN_ML = 0.2  # a piece of a joining region's rest smaller than this stays with it (its rim's crumbs)
 LUMP_MAX_ML = 1.0  # a tagged region this small standing in the air is a lump: it needs no level
@@ -606,12 +607,21 @@ def _refusal(region, air, above, box, rule: str, judge: _Judge, record: dict) ->
         top = region & ~_shift_against_gravity(region, gravity.axis, -gravity.sign, max(gravity.gap, 1))
         share = np.count_nonzero(top & above) / max(np.count_nonzero(top), 1)
         record["air_on_top_of_part"] = round(float(share), 3)
+        if _drowned_levels(top & above, box, judge):
+            record["drowned_levels"] = True  # (its levels at each end: they need not lie in one plane)
+            return _implausible(region, air, box, judge, volume_ml, drowned=True)
         if share < TOP_SHARE_MIN:  # what lies under the air behind a wall meets it with a small patch
             return f"only {100 * share:.0f} % of its top has the colon's air above: it lies beyond the wall"
-        spread = _level_spread(top & above, box, judge)
-        record["level_spread_mm"] = None if spread is None else round(spread, 2)
-        if spread is not None and spread > LEVEL_SPREAD_MM + 0.5 * max(judge.geometry.spacing_zyx):
-            return f"no level: its contact with the air is not flat ({spread:.1f} mm from a plane)"
+        level = _level_fit(top & above, box, judge)
+        if level is not None:
+            spread, rise, allowed = level
+            record["level_spread_mm"], record["level_rise_mm"] = round(spread, 2), round(rise, 2)
+            if spread > LEVEL_SPREAD_MM + 0.5 * max(judge.geometry.spacing_zyx):
+                return f"no level: its contact with the air is not flat ({spread:.1f} mm from a plane)"
+            if rise > allowed:
+                return f"no level: its contact with the air is flat but tilted ({rise:.1f} mm rise across it)"
+        else:
+            record["level_spread_mm"] = None
     return _implausible(region, air, box, judge, volume_ml)
 
 
@@ -653,9 +663,13 @@ def _cut_away(chain: _Chain, box, rest: np.ndarray, label: int, decided: dict, g
     decided[label]["cut_ml"] = round(float(decided[label].get("cut_ml", 0.0) + volume_ml), 2)
 
 
-def _level_spread(contact: np.ndarray, box, judge: _Judge) -> float | None:
-    """How far (mm; 80th percentile) the contact voxels lie from their best-fitting plane across
-    gravity (None: too few voxels to tell)."""
+def _level_fit(contact: np.ndarray, box, judge: _Judge) -> tuple[float, float, float] | None:
+    """How the contact voxels lie about their best-fitting plane across gravity: ``(spread, rise,
+    allowed rise)`` in mm (None: too few voxels to tell). ``spread`` is the 80th percentile of their
+    distance from it; ``rise`` how far the plane climbs across the contact's extent, which a level
+    keeps within :data:`LEVEL_TILT_DEG` of the scanner's horizontal (the grid's gravity axis) and a
+    voxel along gravity (``allowed``): a loop or bone pressed flat against the colon from the side
+    meets its air with a plane too, but not a level one."""
     where = np.nonzero(contact)
     if where[0].size < 12:
         return None
@@ -666,11 +680,45 @@ def _level_spread(contact: np.ndarray, box, judge: _Judge) -> float | None:
     across = np.delete(mm, axis, axis=1)
     design = np.column_stack([across - across.mean(axis=0), np.ones(len(height))])
     fit, *_ = np.linalg.lstsq(design, height, rcond=None)
-    return float(np.percentile(np.abs(height - design @ fit), 80))
+    spread = float(np.percentile(np.abs(height - design @ fit), 80))
+    extent = float(np.max(np.ptp(across, axis=0)))
+    rise = float(np.hypot(fit[0], fit[1])) * extent
+    return spread, rise, float(np.tan(np.radians(LEVEL_TILT_DEG)) * extent + spacing[axis])
 
 
-def _implausible(region, air, box, judge: _Judge, volume_ml: float) -> str | None:
-    """Why a region meeting the colon's air is not colon content by its extent (None: it may be)."""
+def _drowned_levels(contact: np.ndarray, box, judge: _Judge) -> bool:
+    """Whether a region's contact with the air is the two (or more) levels of a drowned stretch: separate
+    patches of at least :data:`DROWNED_LEVEL_MIN_VOXELS`, each a level (:func:`_level_fit`), two of
+    them :data:`DROWNED_LEVELS_APART_MM` or more apart. What lies beyond the wall meets the air where
+    the colon crosses it, with one patch that follows the wall's curve."""
+    patches, count = ndimage.label(contact, structure=np.ones((3, 3, 3)))
+    if count < 2:
+        return False
+    spacing = np.asarray(judge.geometry.spacing_zyx)
+    centres = []
+    for k, found in enumerate(ndimage.find_objects(patches), start=1):
+        patch = np.zeros_like(contact)
+        patch[found] = patches[found] == k
+        if np.count_nonzero(patch) < DROWNED_LEVEL_MIN_VOXELS:
+            continue
+        level = _level_fit(patch, box, judge)
+        if level is None or level[0] > LEVEL_SPREAD_MM + 0.5 * spacing.max() or level[1] > level[2]:
+            return False
+        centres.append(np.mean(np.nonzero(patch), axis=1) * spacing)
+    if len(centres) < 2:
+        return False
+    apart = np.linalg.norm(np.asarray(centres)[:, None] - np.asarray(centres)[None], axis=-1)
+    return bool(apart.max() >= DROWNED_LEVELS_APART_MM)
+
+
+DROWNED_LEVEL_MIN_VOXELS = 12  # a patch this small tells no plane
+DROWNED_LEVELS_APART_MM = 30.0  # a drowned stretch's levels lie at its two ends, this far apart or more
+
+
+def _implausible(region, air, box, judge: _Judge, volume_ml: float, *, drowned: bool = False) -> str | None:
+    """Why a region meeting the colon's air is not colon content by its extent (None: it may be); a
+    drowned stretch (``drowned``) may run far from the air at its ends and hold more fluid than that
+    air, so only the image border counts against it."""
     touches = []
     for axis in range(region.ndim):
         for side, at in ((0, 0), (1, -1)):
@@ -680,6 +728,8 @@ def _implausible(region, air, box, judge: _Judge, volume_ml: float) -> str | Non
     if any(touches):
         return "reaches the image border"
     spacing = judge.geometry.spacing_zyx
+    if drowned:
+        return None
     if air.any():
         far = ndimage.distance_transform_edt(~air, sampling=spacing)[region] > FAR_FROM_AIR_MM
         if far.mean() > FAR_SHARE:

@@ -11,7 +11,8 @@ import pytest
 from ColonTextureLib.stages import segmentation
 from ColonTextureLib.synthetic import ct_phantom
 
-CASES = [("supine", 0), ("prone", 1)]
+# (supine seed 2: a drowned stretch whose levels, at its two ends, hold 12 % of its top; it bridges the colon)
+CASES = [("supine", 0), ("prone", 1), ("supine", 2)]
 
 
 @pytest.fixture(scope="module", params=CASES, ids=[f"{p}-seed{s}" for p, s in CASES])

@@ -1,6 +1,6 @@
 """The CT front end against tagged anatomy touching the colon: bone (directly and across a thin
 wall), small-bowel loops with tagged contents, contrast-filled vessels and a drowned stretch beside
-bone (``synthetic.ct_phantom.hard_abdomen_phantom``), for two positions and seeds."""
+bone (``synthetic.ct_phantom.hard_abdomen_phantom``), for three positions and seeds."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ from ColonTextureLib.synthetic import ct_phantom
 pytestmark = pytest.mark.slow  # (two phantoms of the default field of view, coarse)
 
 COARSER = {"size": (205, 205, 180), "spacing": (1.75, 1.75, 2.5)}  # the same field of view
-CASES = [("supine", 0, {}), ("prone", 1, COARSER)]
+# (left decubitus seed 4: a small-bowel loop meets the caecum's air with a flat contact tilted 9°)
+CASES = [("supine", 0, {}), ("prone", 1, COARSER), ("left-decubitus", 4, {})]
 
 
 @pytest.fixture(scope="module", params=CASES, ids=[f"{p}-seed{s}" for p, s, _ in CASES])

@@ -1,0 +1,71 @@
+"""The CT front end on the adversarial phantom over patient positions and seeds: bone touching the colon
+directly and across thin walls, tagged small-bowel loops, contrast-filled vessels and a drowned
+stretch beside bone (``synthetic.ct_phantom.hard_abdomen_phantom``, its default grid), against its
+truth. Each seed draws its own pools, tagging, tilt and organ places.
+
+Per case: whole-lumen Dice, precision and recall; recall inside the tagged fluid; the bone and
+small-bowel voxels kept more than 2 mm from the true lumen; the regions refused or cut back; the
+segmentation's time. Each case runs in its own process.
+
+    .venv/bin/python benchmarks/ct_hard.py                       # the default positions and seeds
+    .venv/bin/python benchmarks/ct_hard.py supine:0 prone:5
+
+Writes the ``ct hard`` table of docs/performance.md with COLONTEXTURE_BENCHMARK_DOCS=1.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(__file__))
+from common import publish, run_child, table
+
+CASES = [("supine", 0), ("prone", 1), ("supine", 2), ("prone", 3), ("left-decubitus", 4), ("right-decubitus", 5)]
+
+CASE = """
+import time, numpy as np
+from scipy import ndimage
+from ColonTextureLib.stages import segmentation
+from ColonTextureLib.synthetic import ct_phantom
+phantom = ct_phantom.hard_abdomen_phantom(position={position!r}, seed={seed})
+truth = phantom.truth
+start = time.perf_counter()
+result = segmentation.segment_colon(phantom.mask, phantom.geometry, rectum=truth['rectum_lps'],
+                                    caecum=truth['caecum_lps'], position={position!r})
+seconds = time.perf_counter() - start
+found, lumen, fluid = result.mask > 0, truth['lumen_mask'] > 0, truth['fluid_mask'] > 0
+hit = np.count_nonzero(found & lumen)
+far = ndimage.distance_transform_edt(~lumen, sampling=phantom.geometry.spacing_zyx) > 2.0
+pools = result.report['pools']
+RESULT = dict(
+    dice=2 * hit / (found.sum() + lumen.sum()), precision=hit / found.sum(), recall=hit / lumen.sum(),
+    fluid_recall=np.count_nonzero(found & fluid) / fluid.sum(),
+    bone_far=int(np.count_nonzero(found & far & (truth['bone_mask'] > 0))),
+    bowel_far=int(np.count_nonzero(found & far & (truth['bowel_mask'] > 0))),
+    refused=sum(1 for p in pools if not p['joined'] and 'reason' in p),
+    cut=sum(1 for p in pools if p.get('cut_ml')), seconds=seconds,
+)
+"""
+
+
+def main(argv: list[str]) -> None:
+    cases = [(c.split(":")[0], int(c.split(":")[1])) for c in argv] or CASES
+    rows = []
+    for position, seed in cases:
+        result = run_child(CASE.format(position=position, seed=seed))
+        rows.append({"case": f"{position} seed {seed}", **result})
+        print(f"{position} seed {seed}: {result}", file=sys.stderr, flush=True)
+    for row in rows:
+        for key in ("dice", "precision", "recall", "fluid_recall"):
+            row[key] = f"{row[key]:.4f}"
+        row["peak_rss_mb"] = f"{row['peak_rss_mb']:.0f}"
+    columns = [("case", "phantom"), ("dice", "Dice"), ("precision", "precision"), ("recall", "recall"),
+               ("fluid_recall", "fluid recall"), ("bone_far", "bone > 2 mm"), ("bowel_far", "bowel > 2 mm"),
+               ("refused", "regions refused"), ("cut", "regions cut back"), ("seconds", "segmentation s"),
+               ("peak_rss_mb", "peak MB")]  # fmt: skip
+    publish("ct hard", table(rows, columns))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
