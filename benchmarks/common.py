@@ -18,6 +18,17 @@ print(_json.dumps({'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_ma
 """
 
 
+# A CT phantom's segmentation, timed, and its result against the truth (the CT cases' shared lines):
+# needs ``phantom`` and sets ``truth``, ``result``, ``seconds``, ``found``, ``lumen``, ``fluid``, ``hit``.
+SEGMENTED_PHANTOM = """truth = phantom.truth
+start = time.perf_counter()
+result = segmentation.segment_colon(phantom.mask, phantom.geometry, rectum=truth['rectum_lps'],
+                                    caecum=truth['caecum_lps'], position={position!r})
+seconds = time.perf_counter() - start
+found, lumen, fluid = result.mask > 0, truth['lumen_mask'] > 0, truth['fluid_mask'] > 0
+hit = np.count_nonzero(found & lumen)"""
+
+
 def run_child(code: str, *, python: str | None = None, huge_pages: bool | None = None) -> dict:
     """Run ``code`` in a fresh Python (so peak memory is the case's own); it sets ``RESULT``, a dict.
 

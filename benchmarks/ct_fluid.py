@@ -16,7 +16,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import SHARED, publish, run_child, table
+from common import SEGMENTED_PHANTOM, SHARED, publish, run_child, table
 
 CASES = [("supine", 0), ("prone", 1), ("supine", 2), ("prone", 3)]
 
@@ -31,13 +31,7 @@ points, landmarks = np.asarray(path['points']), path['landmarks']
 mask, geometry = io.image_to_array(io.read_image(folder + '/mask.nrrd'))
 midline = points[: (landmarks['ICVc'] + landmarks['AO']) // 2 + 1]
 phantom = ct_phantom.colon_mask_ct_phantom(mask, geometry, midline, position={position!r}, seed={seed})
-truth = phantom.truth
-start = time.perf_counter()
-result = segmentation.segment_colon(phantom.mask, phantom.geometry, rectum=truth['rectum_lps'],
-                                    caecum=truth['caecum_lps'], position={position!r})
-seconds = time.perf_counter() - start
-found, lumen, fluid = result.mask > 0, truth['lumen_mask'] > 0, truth['fluid_mask'] > 0
-hit = np.count_nonzero(found & lumen)
+{segmented}
 millilitre = phantom.geometry.voxel_volume_mm3 / 1000.0
 regions = [truth['pool_labels'] == p['label'] for p in truth['pools']]
 lost = [np.count_nonzero(r & ~found) / r.sum() for r in regions if r.sum() * millilitre >= 1.0]
@@ -58,7 +52,8 @@ def main(argv: list[str]) -> None:
     cases = [(c.split(":")[0], int(c.split(":")[1])) for c in argv] or CASES
     rows = []
     for position, seed in cases:
-        result = run_child(CASE.format(folder=str(folder), position=position, seed=seed))
+        segmented = SEGMENTED_PHANTOM.format(position=position)
+        result = run_child(CASE.format(folder=str(folder), position=position, seed=seed, segmented=segmented))
         rows.append({"case": f"{position} seed {seed}", **result})
         print(f"{position} seed {seed}: {result}", file=sys.stderr, flush=True)
     for row in rows:

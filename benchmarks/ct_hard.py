@@ -19,7 +19,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import publish, run_child, table
+from common import SEGMENTED_PHANTOM, publish, run_child, table
 
 CASES = [("supine", 0), ("prone", 1), ("supine", 2), ("prone", 3), ("left-decubitus", 4), ("right-decubitus", 5)]
 
@@ -29,13 +29,7 @@ from scipy import ndimage
 from ColonTextureLib.stages import segmentation
 from ColonTextureLib.synthetic import ct_phantom
 phantom = ct_phantom.hard_abdomen_phantom(position={position!r}, seed={seed})
-truth = phantom.truth
-start = time.perf_counter()
-result = segmentation.segment_colon(phantom.mask, phantom.geometry, rectum=truth['rectum_lps'],
-                                    caecum=truth['caecum_lps'], position={position!r})
-seconds = time.perf_counter() - start
-found, lumen, fluid = result.mask > 0, truth['lumen_mask'] > 0, truth['fluid_mask'] > 0
-hit = np.count_nonzero(found & lumen)
+{segmented}
 far = ndimage.distance_transform_edt(~lumen, sampling=phantom.geometry.spacing_zyx) > 2.0
 pools = result.report['pools']
 RESULT = dict(
@@ -53,7 +47,8 @@ def main(argv: list[str]) -> None:
     cases = [(c.split(":")[0], int(c.split(":")[1])) for c in argv] or CASES
     rows = []
     for position, seed in cases:
-        result = run_child(CASE.format(position=position, seed=seed))
+        segmented = SEGMENTED_PHANTOM.format(position=position)
+        result = run_child(CASE.format(position=position, seed=seed, segmented=segmented))
         rows.append({"case": f"{position} seed {seed}", **result})
         print(f"{position} seed {seed}: {result}", file=sys.stderr, flush=True)
     for row in rows:
