@@ -50,6 +50,9 @@ __all__ = [
 ]
 
 STAGING_PREFIX = ".colontexture-staging-"  # + 8 random characters: never near a file system's name limit
+# a staging folder until its lock is held: then renamed to STAGING_PREFIX and the same characters, so
+# a staging folder is never seen without its run's lock (a kill or a reader between the two steps)
+PENDING_PREFIX = ".colontexture-pending-"
 PROBE_PREFIX = ".colontexture-probe-"  # the empty folder that tests, before a run, that it can write
 LOCK_NAME = ".colontexture-lock"  # inside a staging folder: held (flock) by the run that writes it
 COMMIT_NAME = ".colontexture-commit.json"  # inside a staging folder: the set is complete, what to install
@@ -186,9 +189,10 @@ def recover_output_dir(out_dir: str | os.PathLike) -> None:
     """Clean up after runs into ``out_dir`` that were killed: this tool's stale staging folders.
 
     A stale staging folder (its run is over: the lock inside it is free) that was committed is
-    installed (its set was complete), any other is deleted; staging folders of runs still going
-    are left alone. Also removes the tool's leftover lock and temporary report files, and older
-    versions' ``.DIR.partial-*`` folders beside ``out_dir``. Best effort: a folder that cannot be
+    installed (its set was complete), any other is deleted, as is a folder a run made and was
+    killed before naming it for staging; staging folders of runs still going are left alone. Also
+    removes the tool's leftover lock and temporary report files, and older versions'
+    ``.DIR.partial-*`` folders beside ``out_dir``. Best effort: a folder that cannot be
     written is left as it is.
     """
     out_dir = Path(out_dir).absolute()
@@ -197,7 +201,7 @@ def recover_output_dir(out_dir: str | os.PathLike) -> None:
         if not place.is_dir() or not os.access(place, os.W_OK):
             continue
         with contextlib.suppress(OSError), _flock(place):
-            for staging in place.glob(STAGING_PREFIX + "*"):
+            for staging in [*place.glob(STAGING_PREFIX + "*"), *place.glob(PENDING_PREFIX + "*")]:
                 if staging.is_dir() and not staging.is_symlink() and _staging_is_stale(staging):
                     _recover(staging)
             if place == out_dir:
@@ -271,16 +275,19 @@ def atomic_output_dir(out_dir: str | os.PathLike, *, previous=None) -> Iterator[
     out_dir = check_output_folder(out_dir)
     home = out_dir if out_dir.is_dir() else out_dir.parent
     home.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=home))
+    pending = Path(tempfile.mkdtemp(prefix=PENDING_PREFIX, dir=home))
+    staging = home / (STAGING_PREFIX + pending.name[len(PENDING_PREFIX) :])
     umask = os.umask(0)
     os.umask(umask)
     try:
-        with _flock(staging / LOCK_NAME):
+        with _flock(pending / LOCK_NAME):
+            pending.rename(staging)  # (the lock is held on the open file: it moves with the folder)
             staging.chmod(0o777 & ~umask)  # mkdtemp makes it private; the result should not be
             yield staging
             with _signals_deferred():
                 _commit(staging, out_dir, previous)
     finally:
+        shutil.rmtree(pending, ignore_errors=True)  # (where the rename never happened)
         if not (staging / COMMIT_NAME).is_file():  # a committed set cut short is finished by the next run
             shutil.rmtree(staging, ignore_errors=True)
         with contextlib.suppress(OSError):

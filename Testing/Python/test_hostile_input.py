@@ -292,7 +292,7 @@ def test_stale_staging_folders_are_cleaned_or_finished(tube_run, tube_mask, tmp_
     import time
 
     from ColonTextureLib.report import Report
-    from ColonTextureLib.runfolder import COMMIT_NAME, LOCK_NAME, STAGING_PREFIX, read_complete_run
+    from ColonTextureLib.runfolder import COMMIT_NAME, LOCK_NAME, PENDING_PREFIX, STAGING_PREFIX, read_complete_run
 
     out = tmp_path / "out"
     shutil.copytree(tube_run, out)
@@ -308,9 +308,12 @@ def test_stale_staging_folders_are_cleaned_or_finished(tube_run, tube_mask, tmp_
     legacy.mkdir()
     old = time.time() - 3600
     os.utime(legacy, (old, old))
+    pending = out / f"{PENDING_PREFIX}killed12"  # a run killed before its staging folder was named
+    pending.mkdir()
+    (pending / LOCK_NAME).write_text("")
     try:
         assert main(["run", str(tube_mask), "--mask", "--out", str(out), "--quiet", "--decimation", "0.6"]) == 0
-        assert not dead.exists() and not legacy.exists() and alive.is_dir()
+        assert not dead.exists() and not legacy.exists() and not pending.exists() and alive.is_dir()
     finally:
         held.close()
     # a run killed half-way through installing a complete set: the next reader finishes the install
