@@ -605,14 +605,15 @@ def _refusal(region, air, above, box, rule: str, judge: _Judge, record: dict) ->
         gravity = judge.gravity
         # its top: no voxel of it above within the vertical filter's reach (noise's holes are no top)
         top = region & ~_shift_against_gravity(region, gravity.axis, -gravity.sign, max(gravity.gap, 1))
-        share = np.count_nonzero(top & above) / max(np.count_nonzero(top), 1)
+        contact = top & above
+        share = np.count_nonzero(contact) / max(np.count_nonzero(top), 1)
         record["air_on_top_of_part"] = round(float(share), 3)
-        if _drowned_levels(top & above, box, judge):
+        if _drowned_levels(contact, box, judge):
             record["drowned_levels"] = True  # (its levels at each end: they need not lie in one plane)
             return _implausible(region, air, box, judge, volume_ml, drowned=True)
         if share < TOP_SHARE_MIN:  # what lies under the air behind a wall meets it with a small patch
             return f"only {100 * share:.0f} % of its top has the colon's air above: it lies beyond the wall"
-        level = _level_fit(top & above, box, judge)
+        level = _level_fit(contact, box, judge)
         if level is not None:
             spread, rise, allowed = level
             record["level_spread_mm"], record["level_rise_mm"] = round(spread, 2), round(rise, 2)

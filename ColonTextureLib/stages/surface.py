@@ -327,9 +327,7 @@ def _without_degenerate(surface: vtk.vtkPolyData) -> vtk.vtkPolyData:
     bad = _degenerate(polydata_triangles(surface).astype(np.int64), polydata_points(surface))
     if not bad.any():
         return surface
-    keep = vtk.vtkIdTypeArray()
-    for index in np.flatnonzero(~bad):
-        keep.InsertNextValue(int(index))
+    keep = numpy_support.numpy_to_vtkIdTypeArray(np.flatnonzero(~bad).astype(np.int64), deep=True)
     selection = vtk.vtkSelectionNode()
     selection.SetFieldType(vtk.vtkSelectionNode.CELL)
     selection.SetContentType(vtk.vtkSelectionNode.INDICES)
@@ -402,10 +400,11 @@ def _contour(mask: np.ndarray, reduction: float, passband: float, grid_factor: i
 def _serving_coarse_contour(mask: np.ndarray, full: vtk.vtkPolyData, kept: float, check):
     """The coarse contour, or where it does not serve (:func:`_coarse_contour_serves`) the one with
     thin walls held outside, or None where neither does: ``(contour or None, walls held)``."""
+    full_topology: dict = {}  # (counted once, for the first attempt that needs it)
     for keep_walls in (False, True):
         coarse = coarse_marching_cubes(mask, keep_walls=keep_walls)
         check()
-        if _coarse_contour_serves(coarse, full, kept):
+        if _coarse_contour_serves(coarse, full, kept, full_topology):
             return coarse, keep_walls
         del coarse
     return None, False
@@ -416,17 +415,19 @@ COARSE_TRIANGLE_SHORTFALL = 0.9  # a coarse contour with fewer than this share o
 MAXIMUM_COARSE_PASSBAND = 1.0  # the scaled smoothing pass band stays a low-pass (the band must be below 2)
 
 
-def _coarse_contour_serves(coarse: vtk.vtkPolyData, full: vtk.vtkPolyData, kept: float) -> bool:
+def _coarse_contour_serves(coarse: vtk.vtkPolyData, full: vtk.vtkPolyData, kept: float, full_topology: dict) -> bool:
     """Whether the coarse contour can stand for the full grid's: the same number of parts and the same
     Euler characteristic (so the same genus: a coarser grid can join walls a voxel or two apart, a
     handle the repair cut, or lose a part a voxel thin), no non-manifold edge, and at least
     :data:`COARSE_TRIANGLE_SHORTFALL` of the triangles the decimation is to keep (a decimation below
-    about 0.75 asks for more triangles than the coarse grid has)."""
+    about 0.75 asks for more triangles than the coarse grid has). ``full_topology`` caches the full
+    grid contour's :func:`surface_topology` between attempts (filled here where empty)."""
     if coarse.GetNumberOfPolys() < COARSE_TRIANGLE_SHORTFALL * kept:
         return False
     mine = surface_topology(polydata_triangles(coarse), coarse.GetNumberOfPoints())
-    theirs = surface_topology(polydata_triangles(full), full.GetNumberOfPoints())
-    same = all(mine[key] == theirs[key] for key in ("components", "euler_characteristic"))
+    if not full_topology:
+        full_topology.update(surface_topology(polydata_triangles(full), full.GetNumberOfPoints()))
+    same = all(mine[key] == full_topology[key] for key in ("components", "euler_characteristic"))
     return same and mine["non_manifold_edges"] == 0
 
 
