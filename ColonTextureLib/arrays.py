@@ -225,12 +225,14 @@ class _ImageBuffer:
         self.__array_interface__ = sitk.GetArrayViewFromImage(image).__array_interface__
 
 
-def label_components(mask: np.ndarray) -> tuple[np.ndarray, int]:
-    """Face-connected components of ``mask``: ``uint32`` labels ``1 .. count`` and ``count``.
+def label_components(mask: np.ndarray, *, fully_connected: bool = False) -> tuple[np.ndarray, int]:
+    """Face-connected components of ``mask`` (with ``fully_connected``, voxels sharing an edge or a
+    corner connect too): ``uint32`` labels ``1 .. count`` and ``count``.
 
     The components are numbered as ``scipy.ndimage.label`` numbers them (by their first voxel in
-    C order; the labels are equal voxel for voxel), by ITK's multi-threaded run-length filter,
-    faster than ndimage's on a colon-sized mask.
+    C order; the labels are equal voxel for voxel, with its 3 x 3 x 3 structure where fully
+    connected), by ITK's multi-threaded run-length filter, faster than ndimage's on a colon-sized
+    mask.
 
     Examples
     --------
@@ -247,7 +249,7 @@ def label_components(mask: np.ndarray) -> tuple[np.ndarray, int]:
     elif mask.dtype != np.uint8:  # (ITK takes every nonzero voxel as foreground)
         mask = (mask != 0).view(np.uint8)
     components = sitk.ConnectedComponentImageFilter()
-    components.SetFullyConnected(False)
+    components.SetFullyConnected(fully_connected)
     image = components.Execute(sitk.GetImageFromArray(mask))
     return np.asarray(_ImageBuffer(image)), int(components.GetObjectCount())
 

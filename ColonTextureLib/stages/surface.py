@@ -27,7 +27,7 @@ from ..compat import VTK_DECIMATION_REGULARIZES
 from ..errors import CancelledError
 from ..geometry import ImageGeometry, block_counts
 from .quality import surface_topology
-from .topology import thin_parts
+from .topology import thin_background
 
 __all__ = ["coarse_marching_cubes", "marching_cubes", "mesh_lumen", "numpy_to_vtk_image"]
 
@@ -113,9 +113,9 @@ WALL_BLOCK_VALUE = 3.0
 
 
 def _walls_held_outside(mask: np.ndarray, block: np.ndarray) -> np.ndarray:
-    """``block`` as ``float32``, its blocks that hold thin background (:func:`thin_parts`) at most
+    """``block`` as ``float32``, its blocks that hold thin background (:func:`thin_background`) at most
     :data:`WALL_BLOCK_VALUE`."""
-    _, walls = thin_parts(mask, 1)
+    walls = thin_background(mask, 1)
     held = block_counts(walls) > 0
     del walls
     values = block.astype(np.float32)

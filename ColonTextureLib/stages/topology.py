@@ -466,19 +466,78 @@ THIN_RADII = (1, 2)  # the passes: channels and strands thinner than a cube of 2
 
 def thin_parts(lumen: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
     """The lumen an opening by a cube of ``2 radius + 1`` voxels removes (thin channels: the candidate
-    cuts) and the background a closing adds (thin strands and plates: the candidate fills)."""
-    from scipy.ndimage import maximum_filter, minimum_filter  # (reason: separable cube filters, here only)
+    cuts) and the background a closing adds (:func:`thin_background`: the candidate fills)."""
 
-    inside = (
-        (np.asarray(lumen) != 0).view(np.uint8) if np.asarray(lumen).dtype == bool else (lumen != 0).astype(np.uint8)
-    )
-    size = 2 * radius + 1
-    opened = maximum_filter(minimum_filter(inside, size, mode="constant", cval=0), size, mode="constant", cval=0)
-    cut = inside > opened
-    del opened
-    closed = minimum_filter(maximum_filter(inside, size, mode="constant", cval=0), size, mode="constant", cval=1)
-    fill = closed > inside
-    return cut, fill
+    def cut(block: np.ndarray) -> np.ndarray:  # (the grid's border is background, as outside it)
+        opened = _cube(_cube(block, radius, np.logical_and, False), radius, np.logical_or, False)
+        return block & ~opened
+
+    return _by_chunks(lumen, 2 * radius, cut), thin_background(lumen, radius)
+
+
+def thin_background(lumen: np.ndarray, radius: int) -> np.ndarray:
+    """The background a closing of ``lumen`` by a cube of ``2 radius + 1`` voxels adds: thin walls
+    between stretches, strands and plates across the lumen, pinholes."""
+
+    def fill(block: np.ndarray) -> np.ndarray:  # (nothing beyond the grid's border closes it)
+        closed = _cube(_cube(block, radius, np.logical_or, False), radius, np.logical_and, True)
+        return closed & ~block
+
+    return _by_chunks(lumen, 2 * radius, fill)
+
+
+def _cube(block: np.ndarray, radius: int, combine, outside: bool) -> np.ndarray:
+    """A dilation (``combine`` logical_or) or an erosion (logical_and) of a boolean block by a cube
+    of ``2 radius + 1`` voxels, the voxels beyond the block ``outside``: each voxel combined with its
+    two neighbours along each axis in turn, ``radius`` times (cubes add up)."""
+    for _ in range(radius):
+        for axis in range(3):
+            low, high = [slice(None)] * 3, [slice(None)] * 3
+            low[axis], high[axis] = slice(None, -1), slice(1, None)
+            low, high = tuple(low), tuple(high)
+            grown = block.copy()
+            combine(grown[high], block[low], out=grown[high])
+            combine(grown[low], block[high], out=grown[low])
+            if outside == (combine is np.logical_or):  # (an outside that decides the first and last voxels)
+                edge = [slice(None)] * 3
+                for end in (0, -1):
+                    edge[axis] = end
+                    grown[tuple(edge)] = outside
+            block = grown
+    return block
+
+
+THIN_CHUNK = 32  # voxels a side of the chunks a thin-part filter runs on
+
+
+def _by_chunks(lumen: np.ndarray, halo: int, change) -> np.ndarray:
+    """``change`` (a filter's changed voxels in a boolean block, a boolean grid of its shape) over
+    the whole grid of ``lumen`` (nonzero inside),
+    run only on chunks that hold both lumen and background within ``halo`` voxels: the changes of a
+    thin-part filter lie where both are, so a box mostly empty or inside costs what its lumen's
+    boundary does (each chunk read with its halo: the same voxels as one pass over the grid)."""
+    inside = np.asarray(lumen)
+    inside = inside.view(np.uint8) if inside.dtype == bool else inside
+    result = np.zeros(inside.shape, dtype=bool)
+    step, shape = THIN_CHUNK, inside.shape
+    for z0 in range(0, shape[0], step):
+        zs = slice(max(z0 - halo, 0), min(z0 + step + halo, shape[0]))
+        slab = inside[zs]
+        seen_in, seen_out = slab.max(axis=0) != 0, slab.min(axis=0) != 0  # (any lumen, all lumen along z)
+        for y0 in range(0, shape[1], step):
+            ys = slice(max(y0 - halo, 0), min(y0 + step + halo, shape[1]))
+            for x0 in range(0, shape[2], step):
+                xs = slice(max(x0 - halo, 0), min(x0 + step + halo, shape[2]))
+                if not seen_in[ys, xs].any():
+                    continue  # (all background: nothing to open or close)
+                at_border = any(w.start == 0 or w.stop == n for w, n in zip((zs, ys, xs), shape))
+                if seen_out[ys, xs].all() and not at_border:
+                    continue  # (all lumen away from the grid's border, whose constant the filters read)
+                changed = change(slab[:, ys, xs] != 0)
+                core = tuple(slice(c - w.start, c - w.start + min(step, n - c))
+                             for c, w, n in zip((z0, y0, x0), (zs, ys, xs), shape))  # fmt: skip
+                result[z0 : z0 + step, y0 : y0 + step, x0 : x0 + step] = changed[core]
+    return result
 
 
 def repair_local_handles(
@@ -528,19 +587,22 @@ def repair_local_handles(
     """
     from scipy.ndimage import find_objects  # (reason: only the handle search boxes its candidates)
 
+    left = 1 - euler_characteristic(lumen) - target_genus  # (one part, its cavities filled: its genus)
+    if left <= 0:
+        return LocalRepair(np.asarray(lumen))
     work = np.asarray(lumen) != 0
     margin = np.maximum(np.ceil(margin_mm / np.asarray(geometry.spacing_zyx)).astype(int), 2)
     result = LocalRepair(work)
-    left = 1 - euler_characteristic(work) - target_genus  # (one part, its cavities filled: its genus)
     far: list = []
     for radius in radii:
         if left <= 0:
             break
         cut, fill = thin_parts(work, radius)
         for kind, candidates in (("cut", cut), ("fill", fill)):
-            labels, count = ndimage.label(candidates, structure=np.ones((3, 3, 3)))
+            labels, count = label_components(candidates, fully_connected=True)
             boxes = find_objects(labels)
-            sizes = np.bincount(labels.reshape(-1), minlength=count + 1)
+            labelled = labels.reshape(-1)
+            sizes = np.bincount(labelled[labelled != 0], minlength=count + 1)  # (the few candidate voxels)
             for k in np.argsort(sizes[1:], kind="stable") + 1:
                 if sizes[k] > max_voxels or left <= 0:
                     break
@@ -588,19 +650,20 @@ def _try_change(work: np.ndarray, labels: np.ndarray, k: int, box: tuple, kind: 
     old = work[wide]
     new = old.copy()
     new[mine] = kind == "fill"
+    # the change's own box in the wide one, grown by a voxel: where its neighbours are
+    tight = tuple(slice(max(n.start - w.start - 1, 0), n.stop - w.start + 1) for n, w in zip(box, wide))
     if _parts(new) != _parts(old):
         if kind == "fill":
             return None  # (a fill that joins parts)
         deferred = True  # a part split off here, or a loop that closes farther away
-    elif not _background_open(new, mine):
+    elif not _background_open(new, mine, tight):
         return None  # a cavity made
     else:
         deferred = False
         work[wide] = new
     zyx = np.argwhere(mine) + [s.start for s in wide]
-    sides = np.argwhere(ndimage.binary_dilation(mine) & ~mine & (new if kind == "cut" else old)) + [
-        s.start for s in wide
-    ]
+    near = ndimage.binary_dilation(mine[tight]) & ~mine[tight] & (new if kind == "cut" else old)[tight]
+    sides = np.argwhere(near) + [w.start + t.start for w, t in zip(wide, tight)]
     if len(sides) > 400:  # (enough to tell the two sides' places along the centreline)
         sides = sides[np.linspace(0, len(sides) - 1, 400).astype(int)]
     flat = np.ravel_multi_index(tuple(zyx.T), work.shape)
@@ -644,11 +707,11 @@ def _parts(mask: np.ndarray) -> int:
     return int(ndimage.label(mask)[1])
 
 
-def _background_open(mask: np.ndarray, changed: np.ndarray) -> bool:
-    """Whether every part of the box's background (26-connected) next to the changed voxels reaches
-    the box's border (none enclosed by the change)."""
+def _background_open(mask: np.ndarray, changed: np.ndarray, tight: tuple) -> bool:
+    """Whether every part of the box's background (26-connected) next to the changed voxels (all
+    within ``tight``) reaches the box's border (none enclosed by the change)."""
     background, _ = ndimage.label(~mask, structure=np.ones((3, 3, 3)))
-    touching = unique(background[ndimage.binary_dilation(changed, structure=np.ones((3, 3, 3)))])
+    touching = unique(background[tight][ndimage.binary_dilation(changed[tight], structure=np.ones((3, 3, 3)))])
     touching = touching[touching > 0]
     border = np.zeros(int(background.max()) + 1, dtype=bool)
     for axis in range(3):

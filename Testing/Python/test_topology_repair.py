@@ -424,3 +424,25 @@ def test_a_contact_cut_that_would_open_a_tunnel_is_left():
     assert cut.cuts == [
         {"kind": "contact", "left": 1, "reason": "it would open a tunnel (add a handle), not remove one"}
     ]
+
+
+@pytest.mark.parametrize("radius", [1, 2])
+def test_thin_parts_by_chunks_are_the_whole_grid_opening_and_closing(monkeypatch, radius):
+    # chunks far smaller than the grid: lumen at the grid's border, chunks all inside, all outside
+    from scipy.ndimage import gaussian_filter, maximum_filter, minimum_filter
+
+    from ColonTextureLib.stages import topology
+
+    monkeypatch.setattr(topology, "THIN_CHUNK", 8)
+    rng = np.random.default_rng(radius)
+    size = 2 * radius + 1
+    for shape in [(23, 40, 31), (9, 17, 50)]:
+        lumen = gaussian_filter(rng.random(shape), 1.5) > 0.5
+        lumen[:, :12, :12] = True
+        lumen[:, -10:, -10:] = False
+        inside = lumen.view(np.uint8)
+        opened = maximum_filter(minimum_filter(inside, size, mode="constant", cval=0), size, mode="constant", cval=0)
+        closed = minimum_filter(maximum_filter(inside, size, mode="constant", cval=0), size, mode="constant", cval=1)
+        cut, fill = topology.thin_parts(lumen.astype(np.uint8) * 3, radius)
+        assert np.array_equal(cut, inside > opened) and np.array_equal(fill, closed > inside)
+        assert cut.any() and fill.any()
