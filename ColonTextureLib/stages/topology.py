@@ -30,7 +30,7 @@ import numpy as np
 from scipy import ndimage, sparse
 from scipy.sparse.csgraph import connected_components
 
-from ..arrays import Threads, label_components, unique, worker_threads
+from ..arrays import Threads, dilate, erode, label_components, unique, worker_threads
 from ..geometry import ImageGeometry
 
 __all__ = [
@@ -468,9 +468,8 @@ def thin_parts(lumen: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
     """The lumen an opening by a cube of ``2 radius + 1`` voxels removes (thin channels: the candidate
     cuts) and the background a closing adds (:func:`thin_background`: the candidate fills)."""
 
-    def cut(block: np.ndarray) -> np.ndarray:  # (the grid's border is background, as outside it)
-        opened = _cube(_cube(block, radius, np.logical_and, False), radius, np.logical_or, False)
-        return block & ~opened
+    def cut(block: np.ndarray) -> np.ndarray:  # (beyond the grid's border is background)
+        return block & ~dilate(erode(block, radius, cube=True), radius, cube=True)
 
     return _by_chunks(lumen, 2 * radius, cut), thin_background(lumen, radius)
 
@@ -479,32 +478,12 @@ def thin_background(lumen: np.ndarray, radius: int) -> np.ndarray:
     """The background a closing of ``lumen`` by a cube of ``2 radius + 1`` voxels adds: thin walls
     between stretches, strands and plates across the lumen, pinholes."""
 
-    def fill(block: np.ndarray) -> np.ndarray:  # (nothing beyond the grid's border closes it)
-        closed = _cube(_cube(block, radius, np.logical_or, False), radius, np.logical_and, True)
+    def fill(block: np.ndarray) -> np.ndarray:  # (nothing beyond the grid's border closes it: lumen there)
+        grown = np.pad(dilate(block, radius, cube=True), radius, constant_values=True)
+        closed = erode(grown, radius, cube=True)[(slice(radius, -radius),) * 3]
         return closed & ~block
 
     return _by_chunks(lumen, 2 * radius, fill)
-
-
-def _cube(block: np.ndarray, radius: int, combine, outside: bool) -> np.ndarray:
-    """A dilation (``combine`` logical_or) or an erosion (logical_and) of a boolean block by a cube
-    of ``2 radius + 1`` voxels, the voxels beyond the block ``outside``: each voxel combined with its
-    two neighbours along each axis in turn, ``radius`` times (cubes add up)."""
-    for _ in range(radius):
-        for axis in range(3):
-            low, high = [slice(None)] * 3, [slice(None)] * 3
-            low[axis], high[axis] = slice(None, -1), slice(1, None)
-            low, high = tuple(low), tuple(high)
-            grown = block.copy()
-            combine(grown[high], block[low], out=grown[high])
-            combine(grown[low], block[high], out=grown[low])
-            if outside == (combine is np.logical_or):  # (an outside that decides the first and last voxels)
-                edge = [slice(None)] * 3
-                for end in (0, -1):
-                    edge[axis] = end
-                    grown[tuple(edge)] = outside
-            block = grown
-    return block
 
 
 THIN_CHUNK = 32  # voxels a side of the chunks a thin-part filter runs on
