@@ -615,11 +615,11 @@ def _refusal(region, air, above, box, rule: str, judge: _Judge, record: dict) ->
             return f"only {100 * share:.0f} % of its top has the colon's air above: it lies beyond the wall"
         level = _level_fit(contact, box, judge)
         if level is not None:
-            spread, rise, allowed = level
+            spread, rise, flat_within, rise_within = level
             record["level_spread_mm"], record["level_rise_mm"] = round(spread, 2), round(rise, 2)
-            if spread > LEVEL_SPREAD_MM + 0.5 * max(judge.geometry.spacing_zyx):
+            if spread > flat_within:
                 return f"no level: its contact with the air is not flat ({spread:.1f} mm from a plane)"
-            if rise > allowed:
+            if rise > rise_within:
                 return f"no level: its contact with the air is flat but tilted ({rise:.1f} mm rise across it)"
         else:
             record["level_spread_mm"] = None
@@ -664,13 +664,14 @@ def _cut_away(chain: _Chain, box, rest: np.ndarray, label: int, decided: dict, g
     decided[label]["cut_ml"] = round(float(decided[label].get("cut_ml", 0.0) + volume_ml), 2)
 
 
-def _level_fit(contact: np.ndarray, box, judge: _Judge) -> tuple[float, float, float] | None:
-    """How the contact voxels lie about their best-fitting plane across gravity: ``(spread, rise,
-    allowed rise)`` in mm (None: too few voxels to tell). ``spread`` is the 80th percentile of their
-    distance from it; ``rise`` how far the plane climbs across the contact's extent, which a level
-    keeps within :data:`LEVEL_TILT_DEG` of the scanner's horizontal (the grid's gravity axis) and a
-    voxel along gravity (``allowed``): a loop or bone pressed flat against the colon from the side
-    meets its air with a plane too, but not a level one."""
+def _level_fit(contact: np.ndarray, box, judge: _Judge) -> tuple[float, float, float, float] | None:
+    """How the contact voxels lie about their best-fitting plane across gravity, and what a level
+    allows: ``(spread, rise, allowed spread, allowed rise)`` in mm (None: too few voxels to tell).
+    ``spread`` is the 80th percentile of their distance from it, which a level keeps within
+    :data:`LEVEL_SPREAD_MM` and half a voxel; ``rise`` how far the plane climbs across the
+    contact's extent, which a level keeps within :data:`LEVEL_TILT_DEG` of the scanner's horizontal
+    (the grid's gravity axis) and a voxel along gravity: a loop or bone pressed flat against the
+    colon from the side meets its air with a plane too, but not a level one."""
     where = np.nonzero(contact)
     if where[0].size < 12:
         return None
@@ -684,7 +685,8 @@ def _level_fit(contact: np.ndarray, box, judge: _Judge) -> tuple[float, float, f
     spread = float(np.percentile(np.abs(height - design @ fit), 80))
     extent = float(np.max(np.ptp(across, axis=0)))
     rise = float(np.hypot(fit[0], fit[1])) * extent
-    return spread, rise, float(np.tan(np.radians(LEVEL_TILT_DEG)) * extent + spacing[axis])
+    flat_within = LEVEL_SPREAD_MM + 0.5 * float(spacing.max())
+    return spread, rise, flat_within, float(np.tan(np.radians(LEVEL_TILT_DEG)) * extent + spacing[axis])
 
 
 def _drowned_levels(contact: np.ndarray, box, judge: _Judge) -> bool:
@@ -703,7 +705,7 @@ def _drowned_levels(contact: np.ndarray, box, judge: _Judge) -> bool:
         if np.count_nonzero(patch) < DROWNED_LEVEL_MIN_VOXELS:
             continue
         level = _level_fit(patch, box, judge)
-        if level is None or level[0] > LEVEL_SPREAD_MM + 0.5 * spacing.max() or level[1] > level[2]:
+        if level is None or level[0] > level[2] or level[1] > level[3]:
             return False
         centres.append(np.mean(np.nonzero(patch), axis=1) * spacing)
     if len(centres) < 2:
