@@ -29,6 +29,19 @@ found, lumen, fluid = result.mask > 0, truth['lumen_mask'] > 0, truth['fluid_mas
 hit = np.count_nonzero(found & lumen)"""
 
 
+def segmentation_rows(case: str, argv: list[str], default: list, **fields) -> list[dict]:
+    """Run a CT case (code with ``{position}``, ``{seed}``, ``{segmented}`` and ``fields``) for each
+    ``position:seed`` in ``argv`` (or ``default``), each in its own process: one row a case."""
+    cases = [(c.split(":")[0], int(c.split(":")[1])) for c in argv] or default
+    rows = []
+    for position, seed in cases:
+        segmented = SEGMENTED_PHANTOM.format(position=position)
+        result = run_child(case.format(position=position, seed=seed, segmented=segmented, **fields))
+        rows.append({"case": f"{position} seed {seed}", **result})
+        print(f"{position} seed {seed}: {result}", file=sys.stderr, flush=True)
+    return rows
+
+
 def run_child(code: str, *, python: str | None = None, huge_pages: bool | None = None) -> dict:
     """Run ``code`` in a fresh Python (so peak memory is the case's own); it sets ``RESULT``, a dict.
 

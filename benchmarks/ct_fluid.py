@@ -16,7 +16,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import SEGMENTED_PHANTOM, SHARED, publish, run_child, table
+from common import SHARED, publish, segmentation_rows, table
 
 CASES = [("supine", 0), ("prone", 1), ("supine", 2), ("prone", 3)]
 
@@ -49,13 +49,7 @@ def main(argv: list[str]) -> None:
     folder = SHARED / "data" / "gca-edin-00090"
     if not (folder / "mask.nrrd").is_file():
         sys.exit(f"needs the shared real colon in {folder}")
-    cases = [(c.split(":")[0], int(c.split(":")[1])) for c in argv] or CASES
-    rows = []
-    for position, seed in cases:
-        segmented = SEGMENTED_PHANTOM.format(position=position)
-        result = run_child(CASE.format(folder=str(folder), position=position, seed=seed, segmented=segmented))
-        rows.append({"case": f"{position} seed {seed}", **result})
-        print(f"{position} seed {seed}: {result}", file=sys.stderr, flush=True)
+    rows = segmentation_rows(CASE, argv, CASES, folder=str(folder))
     for row in rows:
         for key in ("dice", "precision", "recall", "fluid_recall", "worst_pool_lost", "stool_kept"):
             row[key] = f"{row[key]:.4f}" if key != "worst_pool_lost" else f"{100 * row[key]:.1f} %"

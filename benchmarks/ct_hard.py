@@ -19,7 +19,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import SEGMENTED_PHANTOM, publish, run_child, table
+from common import publish, segmentation_rows, table
 
 CASES = [("supine", 0), ("prone", 1), ("supine", 2), ("prone", 3), ("left-decubitus", 4), ("right-decubitus", 5)]
 
@@ -44,13 +44,7 @@ RESULT = dict(
 
 
 def main(argv: list[str]) -> None:
-    cases = [(c.split(":")[0], int(c.split(":")[1])) for c in argv] or CASES
-    rows = []
-    for position, seed in cases:
-        segmented = SEGMENTED_PHANTOM.format(position=position)
-        result = run_child(CASE.format(position=position, seed=seed, segmented=segmented))
-        rows.append({"case": f"{position} seed {seed}", **result})
-        print(f"{position} seed {seed}: {result}", file=sys.stderr, flush=True)
+    rows = segmentation_rows(CASE, argv, CASES)
     for row in rows:
         for key in ("dice", "precision", "recall", "fluid_recall"):
             row[key] = f"{row[key]:.4f}"
