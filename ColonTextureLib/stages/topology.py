@@ -566,12 +566,10 @@ def repair_local_handles(
     """
     from scipy.ndimage import find_objects  # (reason: only the handle search boxes its candidates)
 
-    left = 1 - euler_characteristic(lumen) - target_genus  # (one part, its cavities filled: its genus)
-    if left <= 0:
-        return LocalRepair(np.asarray(lumen))
     work = np.asarray(lumen) != 0
     margin = np.maximum(np.ceil(margin_mm / np.asarray(geometry.spacing_zyx)).astype(int), 2)
     result = LocalRepair(work)
+    left = 1 - euler_characteristic(work) - target_genus  # (one part, its cavities filled: its genus)
     far: list = []
     for radius in radii:
         if left <= 0:
