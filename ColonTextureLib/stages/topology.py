@@ -462,6 +462,7 @@ class LocalRepair:
 
 HANDLE_MARGIN_MM = 30.0  # a local handle's loop closes within this of its change (a hairpin, a fold)
 THIN_RADII = (1, 2)  # the passes: channels and strands thinner than a cube of 2 r + 1 voxels
+GAINS_AT_ONCE_VOXELS = 256  # candidates up to this size have their Euler change counted together
 
 
 def thin_parts(lumen: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
@@ -534,8 +535,9 @@ def repair_local_handles(
 
     The candidates are the thin parts (:func:`thin_parts`) of each pass of ``radii``, tried
     smallest first: a candidate is kept where it lowers the genus (its Euler characteristic
-    rises, counted in a box round it) and leaves the lumen's and the background's parts as they
-    were within ``margin_mm`` of it (no part split off, no cavity made). A handle has a cut and a
+    rises: :func:`euler_gains` counts the small ones' all at once, a box round a larger one its
+    own) and leaves the lumen's and the background's parts as they were within ``margin_mm`` of
+    it (no part split off, no cavity made). A handle has a cut and a
     fill; the smaller is tried first and, once made, the other changes nothing and is dropped.
     A thin channel whose loop closes farther away (a contact between distant stretches, a few
     voxels across) is cut afterwards where the lumen stays one part (``cut_far``; a closed loop's
@@ -564,8 +566,6 @@ def repair_local_handles(
     -------
     LocalRepair
     """
-    from scipy.ndimage import find_objects  # (reason: only the handle search boxes its candidates)
-
     work = np.asarray(lumen) != 0
     margin = np.maximum(np.ceil(margin_mm / np.asarray(geometry.spacing_zyx)).astype(int), 2)
     result = LocalRepair(work)
@@ -577,14 +577,22 @@ def repair_local_handles(
         cut, fill = thin_parts(work, radius)
         for kind, candidates in (("cut", cut), ("fill", fill)):
             labels, count = label_components(candidates, fully_connected=True)
-            boxes = find_objects(labels)
-            labelled = labels.reshape(-1)
-            sizes = np.bincount(labelled[labelled != 0], minlength=count + 1)  # (the few candidate voxels)
+            where = np.flatnonzero(candidates)  # (the few candidate voxels)
+            owner = labels.reshape(-1)[where].astype(np.intp)
+            sizes = np.bincount(owner, minlength=count + 1)
+            # the many small ones' Euler changes all at once (a big one costs what its box does)
+            small = sizes[owner] <= GAINS_AT_ONCE_VOXELS
+            gains = euler_gains(work, labels, where[small], count, kind)
+            gains[sizes > GAINS_AT_ONCE_VOXELS] = 1  # (not counted: tried)
+            tried = (sizes <= max_voxels) & (gains > 0)
+            boxes = _boxes(where, owner, tried, work.shape)
             for k in np.argsort(sizes[1:], kind="stable") + 1:
                 if sizes[k] > max_voxels or left <= 0:
                     break
                 result.candidates += 1
-                record = _try_change(work, labels, int(k), boxes[k - 1], kind, margin)
+                if gains[k] <= 0:
+                    continue  # (it removes no handle: what _try_change would find first)
+                record = _try_change(work, labels, int(k), boxes[k], kind, margin)
                 if record is not None and record.pop("deferred"):
                     result.deferred += 1
                     if cut_far and radius == radii[0]:  # (only the thinnest: a narrowed colon is wider)
@@ -603,6 +611,53 @@ def repair_local_handles(
         record["sides_lps"] = geometry.zyx_to_lps(record.pop("sides_zyx"))
     result.lumen = work.astype(np.uint8)
     return result
+
+
+# the cells of the cubical complex by their extent along z, y, x (0: one voxel wide, 1: two)
+_CELLS = [(dz, dy, dx) for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)]
+
+
+def euler_gains(work: np.ndarray, labels: np.ndarray, where: np.ndarray, count: int, kind: str) -> np.ndarray:
+    """How much cutting (``kind`` "cut") or filling each candidate alone would raise the Euler
+    characteristic of ``work``: by candidate ``1 .. count`` of ``labels``, whose voxels lie at the
+    flat indices ``where``.
+
+    A change's effect is the alternating count of the cells holding one of its voxels, in the lumen
+    as it stands with the candidate in it; candidates are apart in 26-connectivity, so no cell holds
+    two, and all are counted at once.
+    """
+    shape = np.asarray(work.shape)
+    inside, owners = work.reshape(-1), labels.reshape(-1)
+    zyx = np.stack(np.unravel_index(where, work.shape), axis=1)
+    strides = np.array([shape[1] * shape[2], shape[2], 1])
+    count_of = np.zeros(count + 1, dtype=np.int64)
+    for extent in _CELLS:
+        offsets = list(np.ndindex(*(e + 1 for e in extent)))
+        lows = np.concatenate([zyx - o for o in offsets])
+        lows = np.unique(lows[np.all((lows >= 0) & (lows + extent < shape), axis=1)] @ strides)  # (each cell once)
+        present = np.ones(lows.size, dtype=bool)
+        label = np.zeros(lows.size, dtype=np.intp)
+        for o in offsets:
+            at = lows + int(np.dot(o, strides))
+            mine = owners[at]
+            present &= inside[at] | ((mine != 0) if kind == "fill" else False)
+            label = np.maximum(label, mine)
+        count_of += (-1) ** sum(extent) * np.bincount(label[present], minlength=count + 1)
+    count_of[0] = 0
+    return -count_of if kind == "cut" else count_of
+
+
+def _boxes(where: np.ndarray, owner: np.ndarray, wanted: np.ndarray, shape) -> dict:
+    """The bounding boxes (slices) of the labels ``wanted`` marks, from their voxels' flat indices."""
+    keep = wanted[owner]
+    if not keep.any():
+        return {}
+    zyx = np.stack(np.unravel_index(where[keep], shape), axis=1)
+    order = np.argsort(owner[keep], kind="stable")
+    labels, starts = np.unique(owner[keep][order], return_index=True)
+    low = np.minimum.reduceat(zyx[order], starts, axis=0)
+    high = np.maximum.reduceat(zyx[order], starts, axis=0) + 1
+    return {int(k): tuple(slice(int(a), int(b)) for a, b in zip(lo, hi)) for k, lo, hi in zip(labels, low, high)}
 
 
 def _box(box: tuple, grow, shape) -> tuple:
@@ -629,7 +684,7 @@ def _try_change(work: np.ndarray, labels: np.ndarray, k: int, box: tuple, kind: 
     new[mine] = kind == "fill"
     # the change's own box in the wide one, grown by a voxel: where its neighbours are
     tight = tuple(slice(max(n.start - w.start - 1, 0), n.stop - w.start + 1) for n, w in zip(box, wide))
-    if _parts(new) != _parts(old):
+    if _parts_changed(old, new, mine, tight, kind):
         if kind == "fill":
             return None  # (a fill that joins parts)
         deferred = True  # a part split off here, or a loop that closes farther away
@@ -682,6 +737,23 @@ def _cut_far_loops(work: np.ndarray, deferred: list) -> list:
 def _parts(mask: np.ndarray) -> int:
     """Face-connected parts of a box's lumen."""
     return int(ndimage.label(mask)[1])
+
+
+def _parts_changed(old: np.ndarray, new: np.ndarray, mine: np.ndarray, tight: tuple, kind: str) -> bool:
+    """Whether cutting or filling ``mine`` (``old`` to ``new``, a box's lumen; the change within
+    ``tight``) changes how many face-connected parts the box's lumen has.
+
+    A face-connected change needs one labelling: a cut lies in one part of ``old`` and leaves as
+    many parts of it as ``new`` has parts beside it, a fill makes one part of ``new`` with those of
+    ``old`` beside it; the count holds where that is one part.
+    """
+    piece = mine[tight]
+    if ndimage.label(piece)[1] != 1:
+        return _parts(new) != _parts(old)
+    labelled, _ = ndimage.label(new if kind == "cut" else old)
+    beside = ndimage.binary_dilation(piece) & ~piece
+    parts = unique(labelled[tight][beside])
+    return np.count_nonzero(parts) != 1
 
 
 def _background_open(mask: np.ndarray, changed: np.ndarray, tight: tuple) -> bool:

@@ -446,3 +446,54 @@ def test_thin_parts_by_chunks_are_the_whole_grid_opening_and_closing(monkeypatch
         cut, fill = topology.thin_parts(lumen.astype(np.uint8) * 3, radius)
         assert np.array_equal(cut, inside > opened) and np.array_equal(fill, closed > inside)
         assert cut.any() and fill.any()
+
+
+def test_euler_gains_are_each_candidates_own_change():
+    # every thin part of random masks, cut or filled alone: the change of the whole mask's count
+    from scipy.ndimage import gaussian_filter
+
+    from ColonTextureLib.arrays import label_components
+    from ColonTextureLib.stages import topology
+
+    rng = np.random.default_rng(7)
+    tried = 0
+    for shape in [(14, 21, 17), (25, 12, 30), (8, 29, 9)]:
+        lumen = gaussian_filter(rng.random(shape), 1.2) > 0.5
+        for radius in (1, 2):
+            for kind, candidates in zip(("cut", "fill"), topology.thin_parts(lumen, radius)):
+                labels, count = label_components(candidates, fully_connected=True)
+                gains = topology.euler_gains(lumen, labels, np.flatnonzero(candidates), count, kind)
+                for k in range(1, count + 1):
+                    changed = lumen.copy()
+                    changed[labels == k] = kind == "fill"
+                    want = topology.euler_characteristic(changed) - topology.euler_characteristic(lumen)
+                    assert gains[k] == want, (shape, radius, kind, k)
+                    tried += 1
+    assert tried > 100
+
+
+def test_one_labelling_tells_whether_a_change_keeps_the_parts():
+    # face-connected and not: cuts that split or keep a part, fills that join parts or keep them
+    from scipy.ndimage import gaussian_filter, label
+
+    from ColonTextureLib.arrays import label_components
+    from ColonTextureLib.stages import topology
+
+    rng = np.random.default_rng(3)
+    two_plates = np.zeros((9, 9, 9), bool)
+    two_plates[1:4, 1:8, 1:8] = two_plates[5:8, 1:8, 1:8] = True  # (a one-voxel wall between)
+    masks = [gaussian_filter(rng.random(shape), 1.0) > 0.5 for shape in [(16, 18, 20), (10, 30, 12), (22, 9, 24)]]
+    outcomes = set()
+    for lumen in [*masks, two_plates]:
+        for kind, candidates in zip(("cut", "fill"), topology.thin_parts(lumen, 1)):
+            labels, count = label_components(candidates, fully_connected=True)
+            for k in range(1, count + 1):
+                mine = labels == k
+                new = lumen.copy()
+                new[mine] = kind == "fill"
+                where = np.argwhere(mine)
+                tight = tuple(slice(max(a - 1, 0), b + 2) for a, b in zip(where.min(axis=0), where.max(axis=0)))
+                want = label(new)[1] != label(lumen)[1]
+                assert topology._parts_changed(lumen, new, mine, tight, kind) == want, (lumen.shape, kind, k)
+                outcomes.add((kind, want, label(mine[tight])[1] == 1))
+    assert {("cut", True, True), ("cut", False, True), ("fill", True, True), ("fill", False, True)} <= outcomes
