@@ -6,7 +6,7 @@ Per case: whole-lumen Dice, precision and recall; recall inside the tagged fluid
 lost by a pool of 1 mL or more; the share of the tagged stool lumps kept; contrast voxels (vessel,
 kidneys, bladder, bone) in the result; the segmentation's time. Each case runs in its own process.
 
-    .venv/bin/python benchmarks/ct_fluid.py                      # supine/prone, seeds 0-3
+    .venv/bin/python benchmarks/ct_fluid.py                      # supine/prone seeds 0-3, left decubitus 4
     .venv/bin/python benchmarks/ct_fluid.py supine:0 left-decubitus:4
 """
 
@@ -18,7 +18,7 @@ import sys
 sys.path.insert(0, os.path.dirname(__file__))
 from common import SHARED, publish, segmentation_rows, table
 
-CASES = [("supine", 0), ("prone", 1), ("supine", 2), ("prone", 3)]
+CASES = [("supine", 0), ("prone", 1), ("supine", 2), ("prone", 3), ("left-decubitus", 4)]
 
 CASE = """
 import json, time, numpy as np

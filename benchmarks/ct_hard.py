@@ -9,8 +9,10 @@ segmentation's time. Each case runs in its own process.
 
     .venv/bin/python benchmarks/ct_hard.py                       # the default positions and seeds
     .venv/bin/python benchmarks/ct_hard.py supine:0 prone:5
+    .venv/bin/python benchmarks/ct_hard.py --coarser             # the same field of view, coarser voxels
 
-Writes the ``ct hard`` table of docs/performance.md with COLONTEXTURE_BENCHMARK_DOCS=1.
+Writes the ``ct hard`` table (``ct hard coarser`` with ``--coarser``) of docs/performance.md with
+COLONTEXTURE_BENCHMARK_DOCS=1.
 """
 
 from __future__ import annotations
@@ -22,13 +24,15 @@ sys.path.insert(0, os.path.dirname(__file__))
 from common import publish, segmentation_rows, table
 
 CASES = [("supine", 0), ("prone", 1), ("supine", 2), ("prone", 3), ("left-decubitus", 4), ("right-decubitus", 5)]
+COARSER = {"size": (205, 205, 180), "spacing": (1.75, 1.75, 2.5)}  # (1.4 x 1.4 x 2 mm by default)
+COARSER_CASES = [("supine", 0), ("prone", 1), ("left-decubitus", 2), ("left-decubitus", 4), ("right-decubitus", 5)]
 
 CASE = """
 import time, numpy as np
 from scipy import ndimage
 from ColonTextureLib.stages import segmentation
 from ColonTextureLib.synthetic import ct_phantom
-phantom = ct_phantom.hard_abdomen_phantom(position={position!r}, seed={seed})
+phantom = ct_phantom.hard_abdomen_phantom(position={position!r}, seed={seed}, **{grid!r})
 {segmented}
 far = ndimage.distance_transform_edt(~lumen, sampling=phantom.geometry.spacing_zyx) > 2.0
 pools = result.report['pools']
@@ -44,7 +48,9 @@ RESULT = dict(
 
 
 def main(argv: list[str]) -> None:
-    rows = segmentation_rows(CASE, argv, CASES)
+    coarser = "--coarser" in argv
+    argv = [a for a in argv if a != "--coarser"]
+    rows = segmentation_rows(CASE, argv, COARSER_CASES if coarser else CASES, grid=COARSER if coarser else {})
     for row in rows:
         for key in ("dice", "precision", "recall", "fluid_recall"):
             row[key] = f"{row[key]:.4f}"
@@ -53,7 +59,10 @@ def main(argv: list[str]) -> None:
                ("fluid_recall", "fluid recall"), ("bone_far", "bone > 2 mm"), ("bowel_far", "bowel > 2 mm"),
                ("refused", "regions refused"), ("cut", "regions cut back"), ("seconds", "segmentation s"),
                ("peak_rss_mb", "peak MB")]  # fmt: skip
-    publish("ct hard", table(rows, columns))
+    if coarser:
+        publish("ct hard coarser", table(rows, columns))
+    else:
+        publish("ct hard", table(rows, columns))
 
 
 if __name__ == "__main__":

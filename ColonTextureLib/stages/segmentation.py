@@ -531,6 +531,8 @@ def _fluid_rule(top: float, contact: float, surface: float, met: bool, parameter
 LEVEL_SPREAD_MM = 1.5  # a pool's contact with the air lies within this of a plane (its level), beyond a voxel
 LEVEL_TILT_DEG = 4.0  # and that plane within this of the grid's horizontal (the scanner's, where the grid is)
 TOP_SHARE_MIN = 0.3  # a pool (or a drowned stretch, at its two levels) has the air above this share of its top
+DEEP_TOP_MM = 10.0  # what covers a pool where the air does not (its ceiling) lies at most about this below its level
+DEEP_TOP_MAX = 0.2  # a region with more of its top that deep under tissue is not a pool (unless drowned)
 CUT_MIN_ML = 0.2  # a piece of a joining region's rest smaller than this stays with it (its rim's crumbs)
 LUMP_MAX_ML = 1.0  # a tagged region this small standing in the air is a lump: it needs no level
 FAR_FROM_AIR_MM = 50.0  # colon content lies within this of the colon's air
@@ -613,6 +615,13 @@ def _refusal(region, air, above, box, rule: str, judge: _Judge, record: dict) ->
             return _implausible(region, air, box, judge, volume_ml, drowned=True)
         if share < TOP_SHARE_MIN:  # what lies under the air behind a wall meets it with a small patch
             return f"only {100 * share:.0f} % of its top has the colon's air above: it lies beyond the wall"
+        deep = _deep_top_share(top, contact, judge)
+        record["top_deep_below_level"] = round(deep, 3)
+        if deep > DEEP_TOP_MAX:
+            return (
+                f"{100 * deep:.0f} % of its top lies under tissue more than {DEEP_TOP_MM:g} mm below where it meets "
+                "the air: its own wall curves away, beyond the colon's"
+            )
         level = _level_fit(contact, box, judge)
         if level is not None:
             spread, rise, flat_within, rise_within = level
@@ -624,6 +633,23 @@ def _refusal(region, air, above, box, rule: str, judge: _Judge, record: dict) ->
         else:
             record["level_spread_mm"] = None
     return _implausible(region, air, box, judge, volume_ml)
+
+
+def _deep_top_share(top: np.ndarray, contact: np.ndarray, judge: _Judge) -> float:
+    """The share of a region's top (``top``) that has no air above it and lies more than
+    :data:`DEEP_TOP_MM` below its contact with the air (``contact``, the median height).
+
+    Fluid cannot stand above its level, and the wall over a pool's covered part (the ceiling of a
+    stretch it nearly fills, a fold hanging into it) lies close under the level; a loop or bone
+    beyond the wall whose side meets the air with a patch as flat as a level has its own round top
+    falling away from that patch. (A drowned stretch's ceiling falls too: it has two levels and is
+    judged by them.)
+    """
+    gravity = judge.gravity
+    step = judge.geometry.spacing_zyx[gravity.axis] * gravity.sign  # (mm down per voxel along the axis)
+    level = float(np.median(np.nonzero(contact)[gravity.axis])) * step
+    covered = np.nonzero(top & ~contact)[gravity.axis] * step
+    return float(np.count_nonzero(covered - level > DEEP_TOP_MM)) / max(np.count_nonzero(top), 1)
 
 
 def _label_box(labels: np.ndarray, label: int, judge: _Judge, *, margin_mm: float) -> tuple[slice, ...]:

@@ -11,8 +11,10 @@ import pytest
 from ColonTextureLib.stages import segmentation
 from ColonTextureLib.synthetic import ct_phantom
 
-# (supine seed 2: a drowned stretch whose levels, at its two ends, hold 12 % of its top; it bridges the colon)
-CASES = [("supine", 0), ("prone", 1), ("supine", 2)]
+# (prone seed 1: a true pool with little of its top under the air, and the weakest pool; supine seed 2: a
+# drowned stretch whose levels, at its two ends, hold little of its top; it bridges the colon. More
+# seeds and positions, supine seed 0 among them: benchmarks/ct_fluid.py)
+CASES = [("prone", 1), ("supine", 2)]
 
 
 @pytest.fixture(scope="module", params=CASES, ids=[f"{p}-seed{s}" for p, s in CASES])
@@ -54,8 +56,7 @@ def test_tagged_fluid_on_an_unseen_colon(segmented):
         f"pools reported {[(p['volume_ml'], p['joined'], p['rule']) for p in result.report['pools']]}"
     )
     assert {pool["kind"] for pool in truth["pools"]} >= {"rectum", "caecum", "thin", "weak"}  # the phantom is hard
-    # measured: Dice 0.989 / 0.991, precision 0.987 / 0.990, fluid recall 0.990 / 0.982 (supine / prone);
-    # benchmarks/ct_fluid.py runs more seeds and positions
+    # measured: Dice, precision and fluid recall in docs/explanation/quality.md
     assert dice >= 0.98 and precision >= 0.98 and recall >= 0.985
     assert fluid_recall >= 0.98
     for name, share in missed.items():

@@ -14,11 +14,13 @@ from ColonTextureLib.synthetic import ct_phantom
 pytestmark = pytest.mark.slow  # (two phantoms of the default field of view, coarse)
 
 COARSER = {"size": (205, 205, 180), "spacing": (1.75, 1.75, 2.5)}  # the same field of view
-# (left decubitus seed 4: a small-bowel loop meets the caecum's air with a flat contact tilted 9°)
-CASES = [("supine", 0, {}), ("prone", 1, COARSER), ("left-decubitus", 4, {})]
+# (left decubitus: a small-bowel loop presses on the caecum's dependent wall with no wall between;
+# seed 4's contact with the air is tilted, and on the coarser grid seed 2's is level within a voxel:
+# only its own round top, falling away from the contact, tells it from a pool)
+CASES = [("supine", 0, {}), ("prone", 1, COARSER), ("left-decubitus", 4, {}), ("left-decubitus", 2, COARSER)]
 
 
-@pytest.fixture(scope="module", params=CASES, ids=[f"{p}-seed{s}" for p, s, _ in CASES])
+@pytest.fixture(scope="module", params=CASES, ids=[f"{p}-seed{s}{'-coarser' * bool(g)}" for p, s, g in CASES])
 def segmented(request):
     position, seed, grid = request.param
     phantom = ct_phantom.hard_abdomen_phantom(position=position, seed=seed, **grid)
