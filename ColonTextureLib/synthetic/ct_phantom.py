@@ -446,6 +446,16 @@ class _PoolSpec:
 CONTRAST_HU = {"vessel": 300.0, "kidney": 230.0, "bladder": 450.0, "bone": 700.0}
 
 
+def _ellipsoid(lps: np.ndarray, index, semi_mm, spacing_zyx) -> np.ndarray:
+    """The voxels of the grid whose centres (``lps``) lie in the axis-aligned ellipsoid of
+    semi-axes ``semi_mm`` round voxel ``index``'s centre, tested only in the box that can hold it."""
+    reach = np.ceil(float(np.max(semi_mm)) / np.asarray(spacing_zyx)).astype(int) + 1
+    box = tuple(slice(max(int(i) - r, 0), int(i) + r + 1) for i, r in zip(index, reach))
+    inside = np.zeros(lps.shape[:-1], dtype=bool)
+    inside[box] = (((lps[box] - lps[tuple(index)]) / semi_mm) ** 2).sum(axis=-1) <= 1.0
+    return inside
+
+
 def _smooth_field(rng, shape, spacing_zyx, correlation_mm: float) -> np.ndarray:
     """Unit-variance Gaussian random field correlated over ``correlation_mm``."""
     field = ndimage.gaussian_filter(
@@ -583,20 +593,22 @@ def _body_and_contrast(lps: np.ndarray, mask: np.ndarray, spacing, margin_mm: fl
     lumen, so they never touch it.
     """
     shape = mask.shape
-    centre = lps[mask].mean(axis=0)
-    semi = 0.5 * (np.ptp(lps[mask], axis=0)[:2]) + margin_mm * 0.8
+    colon = lps[mask]
+    centre = colon.mean(axis=0)
+    semi = 0.5 * (np.ptp(colon, axis=0)[:2]) + margin_mm * 0.8
 
     def superellipse(points: np.ndarray) -> np.ndarray:
         return np.abs((points[..., 0] - centre[0]) / semi[0]) ** 6 + np.abs((points[..., 1] - centre[1]) / semi[1]) ** 6
 
-    semi = semi * max(1.0, float(superellipse(lps[mask]).max()) / 0.6) ** (1.0 / 6.0)
+    semi = semi * max(1.0, float(superellipse(colon).max()) / 0.6) ** (1.0 / 6.0)
     radial = superellipse(lps)
     hu = np.full(shape, HU["air"], dtype=np.float32)
     hu[radial <= 1.0] = HU["fat"]
     hu[radial <= 0.85] = HU["soft"]
     clearance = ndimage.distance_transform_edt(~mask, sampling=spacing) >= 4.0
     contrast = np.zeros(shape, dtype=bool)
-    low, high = lps[mask].min(axis=0), lps[mask].max(axis=0)
+    low, high = colon.min(axis=0), colon.max(axis=0)
+    del colon
     allowed = clearance & (radial <= 0.85)
     free = np.argwhere(clearance & (radial <= 0.7))
     del clearance, radial
@@ -609,8 +621,8 @@ def _body_and_contrast(lps: np.ndarray, mask: np.ndarray, spacing, margin_mm: fl
     mid = 0.5 * (low + high)
     organs = (("kidney", (22.0, 18.0, 45.0)), ("kidney", (22.0, 18.0, 45.0)), ("bladder", (35.0, 30.0, 25.0)))
     for kind, size_mm in organs:  # centred on a random free point, clipped by the clearance
-        point = lps[tuple(free[rng.integers(len(free))])]
-        place(kind, (((lps - point) / np.asarray(size_mm)) ** 2).sum(axis=-1) <= 1.0)
+        index = free[rng.integers(len(free))]
+        place(kind, _ellipsoid(lps, index, np.asarray(size_mm), spacing))
     vessel_x, vessel_y = mid[0] + rng.uniform(-20, 20), mid[1] + rng.uniform(-10, 10)
     place("vessel", np.hypot(lps[..., 0] - vessel_x, lps[..., 1] - vessel_y) <= 8.0)
     place("bone", np.hypot((lps[..., 0] - mid[0]) / 20.0, (lps[..., 1] - high[1] - 5.0) / 18.0) <= 1.0)
@@ -703,8 +715,7 @@ def _lumen_content(mask, lps, height, gravity, geometry, lumen_fraction, pools: 
     for _ in range(stool_lumps):
         if not len(wall):
             break
-        point = lps[tuple(wall[rng.integers(len(wall))])]
-        blob = (((lps - point) / rng.uniform(2.0, 4.0)) ** 2).sum(axis=-1) <= 1.0
-        stool |= blob & mask
+        index = wall[rng.integers(len(wall))]
+        stool |= _ellipsoid(lps, index, rng.uniform(2.0, 4.0), spacing) & mask
     content[stool] = rng.uniform(300.0, 600.0)
     return content, stool
