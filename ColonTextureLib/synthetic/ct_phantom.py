@@ -21,7 +21,7 @@ from ..geometry import ImageGeometry
 from ..position import canonical, gravity_lps
 from .phantoms import COLON_FRAME, Phantom, colon_frame_centreline
 
-__all__ = ["CONTRAST_HU", "HU", "abdomen_phantom", "colon_mask_ct_phantom", "hard_abdomen_phantom"]
+__all__ = ["COARSER_GRID", "CONTRAST_HU", "HU", "abdomen_phantom", "colon_mask_ct_phantom", "hard_abdomen_phantom"]
 
 # Hounsfield units of the tissues
 HU = {
@@ -179,6 +179,11 @@ def abdomen_phantom(
         ``fluid_mask``, ``rectum_lps``, ``caecum_lps``, ``position`` and the colon centreline.
     """
     return _abdomen(size, spacing, position, seed, noise_hu, blur_mm, direction, collapse, hard=False)
+
+
+# the abdomen phantoms' field of view on voxels coarser across gravity and along z (keywords of
+# abdomen_phantom and hard_abdomen_phantom), where thin walls vanish into partial volume
+COARSER_GRID = {"size": (205, 205, 180), "spacing": (1.75, 1.75, 2.5)}
 
 
 def hard_abdomen_phantom(
@@ -452,7 +457,7 @@ def _ellipsoid(lps: np.ndarray, index, semi_mm, spacing_zyx) -> np.ndarray:
     reach = np.ceil(float(np.max(semi_mm)) / np.asarray(spacing_zyx)).astype(int) + 1
     box = tuple(slice(max(int(i) - r, 0), int(i) + r + 1) for i, r in zip(index, reach))
     inside = np.zeros(lps.shape[:-1], dtype=bool)
-    inside[box] = (((lps[box] - lps[tuple(index)]) / semi_mm) ** 2).sum(axis=-1) <= 1.0
+    inside[box] = (_ellipse(lps[box].reshape(-1, 3), lps[tuple(index)], semi_mm) <= 1.0).reshape(inside[box].shape)
     return inside
 
 
@@ -716,6 +721,7 @@ def _lumen_content(mask, lps, height, gravity, geometry, lumen_fraction, pools: 
         if not len(wall):
             break
         index = wall[rng.integers(len(wall))]
-        stool |= _ellipsoid(lps, index, rng.uniform(2.0, 4.0), spacing) & mask
+        radius = np.float32(rng.uniform(2.0, 4.0))  # (a float32 radius: the lumps' test stays in float32)
+        stool |= _ellipsoid(lps, index, radius, spacing) & mask
     content[stool] = rng.uniform(300.0, 600.0)
     return content, stool
