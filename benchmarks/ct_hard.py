@@ -24,7 +24,6 @@ sys.path.insert(0, os.path.dirname(__file__))
 from common import publish, segmentation_rows, table
 
 CASES = [("supine", 0), ("prone", 1), ("supine", 2), ("prone", 3), ("left-decubitus", 4), ("right-decubitus", 5)]
-COARSER = {"size": (205, 205, 180), "spacing": (1.75, 1.75, 2.5)}  # (1.4 x 1.4 x 2 mm by default)
 COARSER_CASES = [("supine", 0), ("prone", 1), ("left-decubitus", 2), ("left-decubitus", 4), ("right-decubitus", 5)]
 
 CASE = """
@@ -32,7 +31,7 @@ import time, numpy as np
 from scipy import ndimage
 from ColonTextureLib.stages import segmentation
 from ColonTextureLib.synthetic import ct_phantom
-phantom = ct_phantom.hard_abdomen_phantom(position={position!r}, seed={seed}, **{grid!r})
+phantom = ct_phantom.hard_abdomen_phantom(position={position!r}, seed={seed}{grid})
 {segmented}
 far = ndimage.distance_transform_edt(~lumen, sampling=phantom.geometry.spacing_zyx) > 2.0
 pools = result.report['pools']
@@ -50,7 +49,8 @@ RESULT = dict(
 def main(argv: list[str]) -> None:
     coarser = "--coarser" in argv
     argv = [a for a in argv if a != "--coarser"]
-    rows = segmentation_rows(CASE, argv, COARSER_CASES if coarser else CASES, grid=COARSER if coarser else {})
+    grid = ", **ct_phantom.COARSER_GRID" if coarser else ""
+    rows = segmentation_rows(CASE, argv, COARSER_CASES if coarser else CASES, grid=grid)
     for row in rows:
         for key in ("dice", "precision", "recall", "fluid_recall"):
             row[key] = f"{row[key]:.4f}"

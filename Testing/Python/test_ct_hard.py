@@ -13,7 +13,7 @@ from ColonTextureLib.synthetic import ct_phantom
 
 pytestmark = pytest.mark.slow  # (two phantoms of the default field of view, coarse)
 
-COARSER = {"size": (205, 205, 180), "spacing": (1.75, 1.75, 2.5)}  # the same field of view
+COARSER = ct_phantom.COARSER_GRID  # the same field of view
 # (left decubitus: a small-bowel loop presses on the caecum's dependent wall with no wall between;
 # seed 4's contact with the air is tilted, and on the coarser grid seed 2's is level within a voxel:
 # only its own round top, falling away from the contact, tells it from a pool)
