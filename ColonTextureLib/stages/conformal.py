@@ -31,12 +31,12 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import sparse
-from scipy.sparse.linalg import spsolve
+from scipy.sparse.linalg import splu, spsolve
 
 from . import quality as quality_stage
 
-__all__ = ["CONFORMAL_ARRAY", "POLE_AREA_FRACTION", "ConformalMap", "HarmonicCoordinate", "chart", "conformal_map",
-           "conformal_quality", "harmonic_coordinate", "pole_band", "poles_of"]  # fmt: skip
+__all__ = ["CONFORMAL_ARRAY", "POLE_AREA_FRACTION", "ConformalMap", "ConjugateSystem", "HarmonicCoordinate", "chart",
+           "conformal_map", "conformal_quality", "harmonic_coordinate", "pole_band", "poles_of"]  # fmt: skip
 
 CONFORMAL_ARRAY = "TextureCoordinatesConformal"  # colon.vtp's point array (U', W)
 POLE_AREA_FRACTION = 0.05  # of the wall's area nearest each pole, measured apart from the rest
@@ -57,7 +57,8 @@ class ConformalMap:
 @dataclass
 class HarmonicCoordinate:
     """W before its conjugate: harmonic between the two pole vertices, 0 at the first and ``repeats``
-    at the second, with the triangles' areas, hat-function gradients and normals it was found on."""
+    at the second, with the triangles' areas, hat-function gradients and normals it was found on, and
+    the conjugate's system on them."""
 
     w: np.ndarray
     poles: tuple[int, int]
@@ -65,6 +66,17 @@ class HarmonicCoordinate:
     areas: np.ndarray
     gradients: np.ndarray
     normals: np.ndarray
+    conjugate: ConjugateSystem
+
+
+@dataclass(frozen=True)
+class ConjugateSystem:
+    """The Poisson problem of U' (:func:`conformal_map` step 3) as far as it depends on the wall alone:
+    the triangles away from the poles, the vertices solved for, and their stiffness factorised."""
+
+    away: np.ndarray
+    free: np.ndarray
+    factor: object  # (SciPy's SuperLU)
 
 
 def poles_of(v: np.ndarray) -> tuple[int, int]:
@@ -91,7 +103,9 @@ def harmonic_coordinate(points: np.ndarray, triangles: np.ndarray, poles: tuple[
     if not flux > 0:
         msg = "the harmonic coordinate has no flux between the poles: the wall is not one connected surface"
         raise ValueError(msg)
-    return HarmonicCoordinate((2.0 / flux) * h, tuple(poles), flux, areas, gradients, normals)
+    # (factorised here: a run finds W beside the map repair, and U' then needs only the solve)
+    conjugate = _conjugate_system(triangles, areas, gradients, poles, len(points))
+    return HarmonicCoordinate((2.0 / flux) * h, tuple(poles), flux, areas, gradients, normals, conjugate)
 
 
 def conformal_map(
@@ -129,14 +143,11 @@ def conformal_map(
     if harmonic is None:
         harmonic = harmonic_coordinate(points, triangles, poles_of(v))
     poles = harmonic.poles
-    w, areas, gradients, normals = harmonic.w, harmonic.areas, harmonic.gradients, harmonic.normals
-    # the pole's own triangles left out: there the conjugate turns round a point, which no function
-    # on the triangles follows, and its error would spread several radii along the colon
-    away = ~np.isin(triangles, poles).any(axis=1)
-    phi = _conjugate_correction(triangles[away], areas[away], gradients[away], normals[away], np.asarray(u, float), w)
+    phi = _conjugate_correction(harmonic, triangles, np.asarray(u, float))
     for pole in poles:  # (U' at a pole is any angle: its neighbours' mean keeps the chart's corners close)
         ring = np.unique(triangles[np.isin(triangles, [pole]).any(axis=1)])
         phi[pole] = np.mean(phi[ring[ring != pole]])
+    w = harmonic.w
     return ConformalMap(np.mod(u + phi, 2.0), w, float(w[poles[1]]), poles, harmonic.period_flux)
 
 
@@ -172,10 +183,32 @@ def _dirichlet(stiffness, values: np.ndarray, fixed: np.ndarray, domain: np.ndar
     return result
 
 
-def _conjugate_correction(triangles, areas, gradients, normals, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+def _conjugate_system(triangles, areas, gradients, poles, count: int) -> ConjugateSystem:
+    """:class:`ConjugateSystem` of the wall between ``poles``.
+
+    The poles' own triangles are left out: there the conjugate turns round a point, which no function
+    on the triangles follows, and its error would spread several radii along the colon.
+    """
+    away = ~np.isin(triangles, poles).any(axis=1)
+    stiffness = _stiffness(triangles[away], areas[away], gradients[away], count)
+    used = np.unique(triangles[away])
+    free = used[1:]  # (phi is found up to a constant: the first vertex used is held at 0)
+    try:
+        factor = splu(stiffness[free][:, free].tocsc())
+    except RuntimeError as error:  # (SuperLU: exactly singular)
+        msg = "the conjugate's system is singular: the wall is not one connected surface"
+        raise ValueError(msg) from error
+    return ConjugateSystem(away, free, factor)
+
+
+def _conjugate_correction(harmonic: HarmonicCoordinate, triangles: np.ndarray, u: np.ndarray) -> np.ndarray:
     """``phi`` (single-valued) with ``grad (U + phi) = n x grad W`` in the least-squares sense: a Poisson
     problem on the per-triangle gradients, U unwrapped within each triangle (it winds once, as the
     conjugate does)."""
+    system, w = harmonic.conjugate, harmonic.w
+    away = system.away
+    triangles, areas = triangles[away], harmonic.areas[away]
+    gradients, normals = harmonic.gradients[away], harmonic.normals[away]
     grad_w = np.einsum("tk,tkd->td", w[triangles], gradients)
     corners = u[triangles]
     unwrapped = corners[:, :1] + quality_stage.circular_difference(corners, corners[:, :1], 2.0)
@@ -185,11 +218,8 @@ def _conjugate_correction(triangles, areas, gradients, normals, u: np.ndarray, w
     target = orientation * rotated - grad_u
     rhs = np.zeros(len(u))
     np.add.at(rhs, triangles.ravel(), (np.einsum("tkd,td->tk", gradients, target) * areas[:, None]).ravel())
-    stiffness = _stiffness(triangles, areas, gradients, len(u))
-    used = np.unique(triangles)
-    free = used[1:]  # (phi is found up to a constant: the first vertex used is held at 0)
     phi = np.zeros(len(u))
-    phi[free] = spsolve(stiffness[free][:, free].tocsc(), rhs[free])
+    phi[system.free] = system.factor.solve(rhs[system.free])
     return phi
 
 

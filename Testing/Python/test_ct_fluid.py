@@ -11,10 +11,9 @@ import pytest
 from ColonTextureLib.stages import segmentation
 from ColonTextureLib.synthetic import ct_phantom
 
-# (prone seed 1: a true pool with little of its top under the air, and the weakest pool; supine seed 2: a
-# drowned stretch whose levels, at its two ends, hold little of its top; it bridges the colon. More
-# seeds and positions, supine seed 0 among them: benchmarks/ct_fluid.py)
-CASES = [("prone", 1), ("supine", 2)]
+# (prone seed 1: a true pool with little of its top under the air, and the weakest pool. A drowned
+# stretch is test_ct_hard's; supine seeds 0 and 2 and more positions: benchmarks/ct_fluid.py)
+CASES = [("prone", 1)]
 
 
 @pytest.fixture(scope="module", params=CASES, ids=[f"{p}-seed{s}" for p, s in CASES])
