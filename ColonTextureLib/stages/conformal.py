@@ -40,6 +40,7 @@ __all__ = ["CONFORMAL_ARRAY", "POLE_AREA_FRACTION", "ConformalMap", "ConjugateSy
 
 CONFORMAL_ARRAY = "TextureCoordinatesConformal"  # colon.vtp's point array (U', W)
 POLE_AREA_FRACTION = 0.05  # of the wall's area nearest each pole, measured apart from the rest
+LOW_RANK_MAX = 400  # rows of a Dirichlet system that may differ from the conjugate's for a low-rank solve
 
 
 @dataclass
@@ -76,7 +77,8 @@ class ConjugateSystem:
 
     away: np.ndarray
     free: np.ndarray
-    factor: object  # (SciPy's SuperLU)
+    matrix: sparse.csc_matrix
+    factor: object  # (SciPy's SuperLU of matrix)
 
 
 def poles_of(v: np.ndarray) -> tuple[int, int]:
@@ -96,15 +98,15 @@ def harmonic_coordinate(points: np.ndarray, triangles: np.ndarray, poles: tuple[
     points, triangles = np.asarray(points, float), np.asarray(triangles, np.int64)
     areas, gradients, normals = _triangle_gradients(points, triangles)
     stiffness = _stiffness(triangles, areas, gradients, len(points))
+    # (factorised here, where a run finds W beside the map repair: U' then needs only the solve)
+    conjugate = _conjugate_system(triangles, areas, gradients, poles, stiffness)
     fixed = np.zeros(len(points), bool)
     fixed[list(poles)] = True
-    h = _dirichlet(stiffness, np.where(np.arange(len(points)) == poles[1], 1.0, 0.0), fixed)
+    h = _dirichlet(stiffness, np.where(np.arange(len(points)) == poles[1], 1.0, 0.0), fixed, conjugate)
     flux = -float((stiffness @ h)[poles[0]])
     if not flux > 0:
         msg = "the harmonic coordinate has no flux between the poles: the wall is not one connected surface"
         raise ValueError(msg)
-    # (factorised here: a run finds W beside the map repair, and U' then needs only the solve)
-    conjugate = _conjugate_system(triangles, areas, gradients, poles, len(points))
     return HarmonicCoordinate((2.0 / flux) * h, tuple(poles), flux, areas, gradients, normals, conjugate)
 
 
@@ -170,35 +172,75 @@ def _stiffness(triangles: np.ndarray, areas: np.ndarray, gradients: np.ndarray, 
     return sparse.csr_matrix((values, (rows, cols)), shape=(count, count))
 
 
-def _dirichlet(stiffness, values: np.ndarray, fixed: np.ndarray, domain: np.ndarray | None = None) -> np.ndarray:
-    """The harmonic function on ``domain`` (all vertices when None) that equals ``values`` where ``fixed``."""
-    domain = np.ones(len(values), bool) if domain is None else domain
-    free = domain & ~fixed
+def _dirichlet(stiffness, values: np.ndarray, fixed: np.ndarray, near: ConjugateSystem | None = None) -> np.ndarray:
+    """The harmonic function that equals ``values`` where ``fixed``; by :func:`_solve_near` where the
+    system differs from ``near``'s in a few rows only."""
     result = np.where(fixed, values, 0.0).astype(float)
-    free_index = np.flatnonzero(free)
+    free_index = np.flatnonzero(~fixed)
     if free_index.size:
-        system = stiffness[free_index][:, free_index].tocsc()
+        system = stiffness[free_index][:, free_index].tocsr()
         rhs = -(stiffness[free_index] @ np.where(fixed, values, 0.0))
-        result[free_index] = spsolve(system, rhs)
+        solved = None if near is None else _solve_near(system, rhs, free_index, near)
+        result[free_index] = spsolve(system.tocsc(), rhs) if solved is None else solved
     return result
 
 
-def _conjugate_system(triangles, areas, gradients, poles, count: int) -> ConjugateSystem:
-    """:class:`ConjugateSystem` of the wall between ``poles``.
+def _solve_near(system: sparse.csr_matrix, rhs: np.ndarray, index: np.ndarray, near: ConjugateSystem):
+    """``system^-1 rhs`` (rows and columns ``index`` of the wall) from ``near``'s factor: the two differ
+    only in the few rows round the poles' triangles and in ``near``'s vertex held at 0, so the
+    difference is a low-rank update (Woodbury, in the form without the update's inverse). None where
+    it is not (more than :data:`LOW_RANK_MAX` rows differ, or ``near`` lacks a row of ``index``)."""
+    inside = np.isin(index, near.free)
+    held = np.flatnonzero(~inside)
+    diagonal = system.diagonal()
+    if not np.array_equal(index[inside], near.free) or held.size > LOW_RANK_MAX or np.any(diagonal[held] == 0):
+        return None
+    # B: near's matrix on its rows, the diagonal on the others; E = system - B, nonzero on a few rows
+    placed = np.flatnonzero(inside)
+    known = near.matrix.tocoo()
+    base = sparse.csr_matrix(
+        (np.r_[known.data, diagonal[held]], (np.r_[placed[known.row], held], np.r_[placed[known.col], held])),
+        shape=system.shape,
+    )
+    difference = (system - base).tocsr()
+    difference.eliminate_zeros()
+    rows = np.flatnonzero(np.diff(difference.indptr))
+    if rows.size > LOW_RANK_MAX:
+        return None
+
+    def base_solve(right: np.ndarray) -> np.ndarray:  # B^-1 right
+        out = np.empty_like(right)
+        out[inside] = near.factor.solve(np.ascontiguousarray(right[inside]))
+        out[held] = right[held] / (diagonal[held] if right.ndim == 1 else diagonal[held, None])
+        return out
+
+    block = difference[rows][:, rows].toarray()  # E's only nonzero block
+    unit = np.zeros((len(index), rows.size))
+    unit[rows, np.arange(rows.size)] = 1.0
+    spread, first = base_solve(unit), base_solve(rhs)  # B^-1 P, B^-1 rhs
+    capacitance = np.eye(rows.size) + block @ spread[rows]
+    return first - spread @ np.linalg.solve(capacitance, block @ first[rows])
+
+
+def _conjugate_system(triangles, areas, gradients, poles, stiffness: sparse.csr_matrix) -> ConjugateSystem:
+    """:class:`ConjugateSystem` of the wall between ``poles`` (``stiffness``: the whole wall's).
 
     The poles' own triangles are left out: there the conjugate turns round a point, which no function
     on the triangles follows, and its error would spread several radii along the colon.
     """
+    count = stiffness.shape[0]
     away = ~np.isin(triangles, poles).any(axis=1)
-    stiffness = _stiffness(triangles[away], areas[away], gradients[away], count)
-    used = np.unique(triangles[away])
+    fan = ~away  # (the few pole triangles taken off the whole wall's stiffness)
+    stiffness = stiffness - _stiffness(triangles[fan], areas[fan], gradients[fan], count)
+    used = np.flatnonzero(np.bincount(triangles[away].ravel(), minlength=count))
     free = used[1:]  # (phi is found up to a constant: the first vertex used is held at 0)
+    matrix = stiffness[free][:, free].tocsc()
     try:
-        factor = splu(stiffness[free][:, free].tocsc())
+        factor = splu(matrix)
     except RuntimeError as error:  # (SuperLU: exactly singular)
         msg = "the conjugate's system is singular: the wall is not one connected surface"
         raise ValueError(msg) from error
-    return ConjugateSystem(away, free, factor)
+    return ConjugateSystem(away, free, matrix, factor)
 
 
 def _conjugate_correction(harmonic: HarmonicCoordinate, triangles: np.ndarray, u: np.ndarray) -> np.ndarray:

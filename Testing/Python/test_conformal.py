@@ -122,3 +122,25 @@ def test_a_closed_loop_goes_without_and_says_so():
     assert result.surface.GetPointData().GetArray(conformal_stage.CONFORMAL_ARRAY) is None
     with pytest.raises(ValueError, match="use --uv paper"):
         write_glb(result.surface, "unused.glb", uv="conformal")
+
+
+def test_w_from_the_conjugates_factor_is_the_direct_solve(curved):
+    """W is solved with the conjugate's factorised system and a low-rank update for the rows round the
+    poles: the same W as a direct solve of its own system, to rounding."""
+    from scipy.sparse.linalg import spsolve
+
+    points, triangles, _ = _arrays(curved.surface)
+    triangles = triangles.astype(np.int64)
+    v = numpy_support.vtk_to_numpy(curved.surface.GetPointData().GetTCoords())[:, 1]
+    poles = conformal_stage.poles_of(v)
+    harmonic = conformal_stage.harmonic_coordinate(points, triangles, poles)
+    areas, gradients, _ = conformal_stage._triangle_gradients(points, triangles)
+    stiffness = conformal_stage._stiffness(triangles, areas, gradients, len(points)).tocsr()
+    free = np.setdiff1d(np.arange(len(points)), poles)
+    system, rhs = stiffness[free][:, free], -stiffness[free][:, [poles[1]]].toarray().ravel()
+    assert conformal_stage._solve_near(system, rhs, free, harmonic.conjugate) is not None  # (the low-rank path)
+    h = np.zeros(len(points))
+    h[poles[1]], h[free] = 1.0, spsolve(system.tocsc(), rhs)
+    flux = -float((stiffness @ h)[poles[0]])
+    assert harmonic.period_flux == pytest.approx(flux, rel=1e-9)
+    assert np.max(np.abs(harmonic.w - 2.0 / flux * h)) <= 1e-9 * np.max(harmonic.w)
