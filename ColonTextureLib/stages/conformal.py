@@ -27,7 +27,7 @@ each pole that hold :data:`POLE_AREA_FRACTION` of the area, and the poles on the
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import sparse
@@ -40,7 +40,8 @@ __all__ = ["CONFORMAL_ARRAY", "POLE_AREA_FRACTION", "ConformalMap", "ConjugateSy
 
 CONFORMAL_ARRAY = "TextureCoordinatesConformal"  # colon.vtp's point array (U', W)
 POLE_AREA_FRACTION = 0.05  # of the wall's area nearest each pole, measured apart from the rest
-LOW_RANK_MAX = 400  # rows of a Dirichlet system that may differ from the conjugate's for a low-rank solve
+LOW_RANK_MAX = 64  # rows of W's system that may differ from the conjugate's for a low-rank solve (a solve each)
+LOW_RANK_COLUMNS = 16  # of those solved at once
 
 
 @dataclass
@@ -77,7 +78,7 @@ class ConjugateSystem:
 
     away: np.ndarray
     free: np.ndarray
-    matrix: sparse.csc_matrix
+    matrix: sparse.csc_matrix | None  # (None once W is solved)
     factor: object  # (SciPy's SuperLU of matrix)
 
 
@@ -93,7 +94,8 @@ def harmonic_coordinate(points: np.ndarray, triangles: np.ndarray, poles: tuple[
     Raises
     ------
     ValueError
-        A wall without flux between its poles (not one connected surface).
+        A wall without flux between its poles, or whose conjugate's system is singular (not one
+        connected surface).
     """
     points, triangles = np.asarray(points, float), np.asarray(triangles, np.int64)
     areas, gradients, normals = _triangle_gradients(points, triangles)
@@ -103,6 +105,7 @@ def harmonic_coordinate(points: np.ndarray, triangles: np.ndarray, poles: tuple[
     fixed = np.zeros(len(points), bool)
     fixed[list(poles)] = True
     h = _dirichlet(stiffness, np.where(np.arange(len(points)) == poles[1], 1.0, 0.0), fixed, conjugate)
+    conjugate = replace(conjugate, matrix=None)  # (served: U' needs only the factor)
     flux = -float((stiffness @ h)[poles[0]])
     if not flux > 0:
         msg = "the harmonic coordinate has no flux between the poles: the wall is not one connected surface"
@@ -215,11 +218,16 @@ def _solve_near(system: sparse.csr_matrix, rhs: np.ndarray, index: np.ndarray, n
         return out
 
     block = difference[rows][:, rows].toarray()  # E's only nonzero block
-    unit = np.zeros((len(index), rows.size))
-    unit[rows, np.arange(rows.size)] = 1.0
-    spread, first = base_solve(unit), base_solve(rhs)  # B^-1 P, B^-1 rhs
-    capacitance = np.eye(rows.size) + block @ spread[rows]
-    return first - spread @ np.linalg.solve(capacitance, block @ first[rows])
+    spread = np.empty((rows.size, rows.size))  # P^T B^-1 P, a few columns at a time (no N x k array)
+    for start in range(0, rows.size, LOW_RANK_COLUMNS):
+        part = rows[start : start + LOW_RANK_COLUMNS]
+        unit = np.zeros((len(index), part.size))
+        unit[part, np.arange(part.size)] = 1.0
+        spread[:, start : start + part.size] = base_solve(unit)[rows]
+    first = base_solve(rhs)
+    update = np.zeros(len(index))
+    update[rows] = np.linalg.solve(np.eye(rows.size) + block @ spread, block @ first[rows])
+    return first - base_solve(update)
 
 
 def _conjugate_system(triangles, areas, gradients, poles, stiffness: sparse.csr_matrix) -> ConjugateSystem:
