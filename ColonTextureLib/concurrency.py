@@ -19,6 +19,8 @@ __all__ = ["BACKGROUND_NICE", "Background", "lower_thread_priority", "stop_all"]
 
 BACKGROUND_NICE = 10  # niceness of the background thread (Linux): it takes the cores the voxel stages leave
 
+START_POLL_S = 0.05  # a wait's check whether the job's thread has started at all
+START_WITHIN_S = 1.0  # a thread being started has its identity by then
 _RUNNING: set[Background] = set()  # jobs whose thread has not ended (stop_all; no lock: a signal handler reads it)
 
 
@@ -75,7 +77,14 @@ class Background:
         # Not Thread.join alone: on Python 3.9-3.12 a join that a signal handler's exception interrupts
         # marks the thread ended while it still runs, so every later join returns at once, and the
         # interpreter then shuts down under a running VTK filter (heap corruption, a signal death).
-        self._ended.wait()
+        waited = 0.0
+        while not self._ended.wait(START_POLL_S):
+            waited += START_POLL_S
+            if self._thread.ident is None and waited >= START_WITHIN_S:
+                # never started: the signal's handler (stop_all) ran in __init__ between the job's
+                # registration and its thread's start, which only this thread could make
+                _RUNNING.discard(self)
+                return
         self._thread.join()
 
     def stop(self) -> None:

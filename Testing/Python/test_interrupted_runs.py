@@ -145,6 +145,36 @@ def test_an_interrupted_wait_on_a_background_job_still_waits_for_it_when_cancell
         signal.signal(signal.SIGALRM, previous)
 
 
+def test_a_signal_between_a_jobs_registration_and_its_start_does_not_hang_the_handler(monkeypatch):
+    """SIGTERM's handler stops every registered job (``stop_all``). Where it runs in ``Background``'s
+    constructor after the job is registered and before its thread is started, it must not wait for
+    that thread, which only the interrupted constructor could start."""
+    from ColonTextureLib import concurrency
+
+    start = threading.Thread.start
+
+    def interrupted_start(thread) -> None:  # (the job's start: the handler runs first, and raises)
+        if thread.name != "colontexture-sleep":
+            return start(thread)
+        concurrency.stop_all()
+        raise KeyboardInterrupt
+
+    outcome = []
+
+    def construct() -> None:
+        try:
+            concurrency.Background(time.sleep, 0.0, abort=threading.Event(), threaded=True)
+        except KeyboardInterrupt:
+            outcome.append("interrupted")
+
+    monkeypatch.setattr(threading.Thread, "start", interrupted_start)
+    runner = threading.Thread(target=construct, daemon=True)  # (a hung one must not hold the test run)
+    runner.start()
+    runner.join(timeout=30)
+    assert not runner.is_alive(), "stop_all waited for a job whose thread was never started"
+    assert outcome == ["interrupted"]
+
+
 REAL_COLON = Path(__file__).resolve().parents[3] / "shared" / "data" / "gca-edin-00090" / "mask.nrrd"
 
 
@@ -172,8 +202,9 @@ def _terminate_after(command: list[str], stage: str, delay: float) -> tuple[int,
                                env=environment)  # fmt: skip
     os.close(follower)
     seen, sent = b"", False
+    deadline = time.monotonic() + TIMEOUT_S
     try:
-        while True:
+        while time.monotonic() < deadline:  # (a run that hangs fails the test instead of holding it)
             if not sent and f"] {stage} ".encode() in seen:
                 time.sleep(delay)
                 process.send_signal(signal.SIGTERM)
@@ -188,7 +219,9 @@ def _terminate_after(command: list[str], stage: str, delay: float) -> tuple[int,
                 seen += chunk
             elif process.poll() is not None:
                 break
-        return process.wait(timeout=TIMEOUT_S), seen.decode(errors="replace").replace("\r", "\n")
+        return process.wait(timeout=max(deadline - time.monotonic(), 1.0)), seen.decode(errors="replace").replace(
+            "\r", "\n"
+        )
     finally:
         os.close(leader)
         if process.poll() is None:
