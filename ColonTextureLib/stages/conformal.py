@@ -27,7 +27,7 @@ each pole that hold :data:`POLE_AREA_FRACTION` of the area, and the poles on the
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import sparse
@@ -78,8 +78,7 @@ class ConjugateSystem:
 
     away: np.ndarray
     free: np.ndarray
-    matrix: sparse.csc_matrix | None  # (None once W is solved)
-    factor: object  # (SciPy's SuperLU of matrix)
+    factor: object  # (SciPy's SuperLU of the stiffness on the free vertices)
 
 
 def poles_of(v: np.ndarray) -> tuple[int, int]:
@@ -101,11 +100,11 @@ def harmonic_coordinate(points: np.ndarray, triangles: np.ndarray, poles: tuple[
     areas, gradients, normals = _triangle_gradients(points, triangles)
     stiffness = _stiffness(triangles, areas, gradients, len(points))
     # (factorised here, where a run finds W beside the map repair: U' then needs only the solve)
-    conjugate = _conjugate_system(triangles, areas, gradients, poles, stiffness)
+    conjugate, conjugate_matrix = _conjugate_system(triangles, areas, gradients, poles, stiffness)
     fixed = np.zeros(len(points), bool)
     fixed[list(poles)] = True
-    h = _dirichlet(stiffness, np.where(np.arange(len(points)) == poles[1], 1.0, 0.0), fixed, conjugate)
-    conjugate = replace(conjugate, matrix=None)  # (served: U' needs only the factor)
+    h = _dirichlet(stiffness, np.where(np.arange(len(points)) == poles[1], 1.0, 0.0), fixed, conjugate,
+                   conjugate_matrix)  # fmt: skip
     flux = -float((stiffness @ h)[poles[0]])
     if not flux > 0:
         msg = "the harmonic coordinate has no flux between the poles: the wall is not one connected surface"
@@ -175,24 +174,25 @@ def _stiffness(triangles: np.ndarray, areas: np.ndarray, gradients: np.ndarray, 
     return sparse.csr_matrix((values, (rows, cols)), shape=(count, count))
 
 
-def _dirichlet(stiffness, values: np.ndarray, fixed: np.ndarray, near: ConjugateSystem | None = None) -> np.ndarray:
-    """The harmonic function that equals ``values`` where ``fixed``; by :func:`_solve_near` where the
-    system differs from ``near``'s in a few rows only."""
+def _dirichlet(stiffness, values: np.ndarray, fixed: np.ndarray, near: ConjugateSystem, near_matrix) -> np.ndarray:
+    """The harmonic function that equals ``values`` where ``fixed``: by :func:`_solve_near` where the
+    system differs from ``near``'s (``near_matrix``, factorised) in a few rows only, else directly."""
     result = np.where(fixed, values, 0.0).astype(float)
     free_index = np.flatnonzero(~fixed)
     if free_index.size:
         system = stiffness[free_index][:, free_index].tocsr()
         rhs = -(stiffness[free_index] @ np.where(fixed, values, 0.0))
-        solved = None if near is None else _solve_near(system, rhs, free_index, near)
+        solved = _solve_near(system, rhs, free_index, near, near_matrix)
         result[free_index] = spsolve(system.tocsc(), rhs) if solved is None else solved
     return result
 
 
-def _solve_near(system: sparse.csr_matrix, rhs: np.ndarray, index: np.ndarray, near: ConjugateSystem):
-    """``system^-1 rhs`` (rows and columns ``index`` of the wall) from ``near``'s factor: the two differ
-    only in the few rows round the poles' triangles and in ``near``'s vertex held at 0, so the
-    difference is a low-rank update (Woodbury, in the form without the update's inverse). None where
-    it is not (more than :data:`LOW_RANK_MAX` rows differ, or ``near`` lacks a row of ``index``)."""
+def _solve_near(system: sparse.csr_matrix, rhs: np.ndarray, index: np.ndarray, near: ConjugateSystem, near_matrix):
+    """``system^-1 rhs`` (rows and columns ``index`` of the wall) from ``near``'s factor of
+    ``near_matrix``: the two differ only in the few rows round the poles' triangles and in ``near``'s
+    vertex held at 0, so the difference is a low-rank update (Woodbury, in the form without the
+    update's inverse). None where it is not (more than :data:`LOW_RANK_MAX` rows differ, or ``near``
+    lacks a row of ``index``)."""
     inside = np.isin(index, near.free)
     held = np.flatnonzero(~inside)
     diagonal = system.diagonal()
@@ -200,7 +200,7 @@ def _solve_near(system: sparse.csr_matrix, rhs: np.ndarray, index: np.ndarray, n
         return None
     # B: near's matrix on its rows, the diagonal on the others; E = system - B, nonzero on a few rows
     placed = np.flatnonzero(inside)
-    known = near.matrix.tocoo()
+    known = near_matrix.tocoo()
     base = sparse.csr_matrix(
         (np.r_[known.data, diagonal[held]], (np.r_[placed[known.row], held], np.r_[placed[known.col], held])),
         shape=system.shape,
@@ -213,7 +213,7 @@ def _solve_near(system: sparse.csr_matrix, rhs: np.ndarray, index: np.ndarray, n
 
     def base_solve(right: np.ndarray) -> np.ndarray:  # B^-1 right
         out = np.empty_like(right)
-        out[inside] = near.factor.solve(np.ascontiguousarray(right[inside]))
+        out[inside] = near.factor.solve(right[inside])
         out[held] = right[held] / (diagonal[held] if right.ndim == 1 else diagonal[held, None])
         return out
 
@@ -230,8 +230,9 @@ def _solve_near(system: sparse.csr_matrix, rhs: np.ndarray, index: np.ndarray, n
     return first - base_solve(update)
 
 
-def _conjugate_system(triangles, areas, gradients, poles, stiffness: sparse.csr_matrix) -> ConjugateSystem:
-    """:class:`ConjugateSystem` of the wall between ``poles`` (``stiffness``: the whole wall's).
+def _conjugate_system(triangles, areas, gradients, poles, stiffness: sparse.csr_matrix):
+    """:class:`ConjugateSystem` of the wall between ``poles`` (``stiffness``: the whole wall's), and the
+    matrix it factorised (W's solve starts from it).
 
     The poles' own triangles are left out: there the conjugate turns round a point, which no function
     on the triangles follows, and its error would spread several radii along the colon.
@@ -248,7 +249,7 @@ def _conjugate_system(triangles, areas, gradients, poles, stiffness: sparse.csr_
     except RuntimeError as error:  # (SuperLU: exactly singular)
         msg = "the conjugate's system is singular: the wall is not one connected surface"
         raise ValueError(msg) from error
-    return ConjugateSystem(away, free, matrix, factor)
+    return ConjugateSystem(away, free, factor), matrix
 
 
 def _conjugate_correction(harmonic: HarmonicCoordinate, triangles: np.ndarray, u: np.ndarray) -> np.ndarray:

@@ -138,9 +138,9 @@ def test_w_from_the_conjugates_factor_is_the_direct_solve(curved):
     stiffness = conformal_stage._stiffness(triangles, areas, gradients, len(points)).tocsr()
     free = np.setdiff1d(np.arange(len(points)), poles)
     system, rhs = stiffness[free][:, free], -stiffness[free][:, [poles[1]]].toarray().ravel()
-    near = conformal_stage._conjugate_system(triangles, areas, gradients, poles, stiffness)
+    near, near_matrix = conformal_stage._conjugate_system(triangles, areas, gradients, poles, stiffness)
     direct = spsolve(system.tocsc(), rhs)
-    low_rank = conformal_stage._solve_near(system, rhs, free, near)
+    low_rank = conformal_stage._solve_near(system, rhs, free, near, near_matrix)
     assert low_rank is not None and np.max(np.abs(low_rank - direct)) <= 1e-9 * np.max(np.abs(direct))
     h = np.zeros(len(points))
     h[poles[1]], h[free] = 1.0, direct
