@@ -129,9 +129,18 @@ def folded_area_fraction(chart: np.ndarray, folded: np.ndarray) -> float:
 
 def mesh_edges(triangles: np.ndarray) -> np.ndarray:
     """Unique undirected edges ``(E, 2)`` of a triangle mesh."""
-    edges = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
-    edges.sort(axis=1)
-    return unique_rows(edges)
+    return unique_rows(_triangle_edges(triangles))
+
+
+def _triangle_edges(triangles: np.ndarray) -> np.ndarray:
+    """Every triangle's three edges ``(3 T, 2)``, each as (smaller, larger) vertex (a row-wise sort
+    of pairs is many times slower than a minimum and a maximum)."""
+    triangles = np.asarray(triangles).reshape(-1, 3)
+    following = np.roll(triangles, -1, axis=1)
+    edges = np.empty((len(triangles), 3, 2), dtype=triangles.dtype)
+    np.minimum(triangles, following, out=edges[:, :, 0])
+    np.maximum(triangles, following, out=edges[:, :, 1])
+    return edges.reshape(-1, 2)
 
 
 def tear_edges(
@@ -306,10 +315,9 @@ def surface_topology(triangles: np.ndarray, vertex_count: int | None = None) -> 
     from scipy.sparse.csgraph import connected_components  # (heavy: SciPy's sparse graphs, only for this count)
 
     triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
-    used = unique(triangles)
-    count = int(vertex_count if vertex_count is not None else (used.max() + 1 if used.size else 0))
-    half = np.sort(triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    edges, multiplicity = unique_rows(half, return_counts=True)
+    count = int(vertex_count if vertex_count is not None else (triangles.max() + 1 if triangles.size else 0))
+    used = np.flatnonzero(np.bincount(triangles.reshape(-1), minlength=count))
+    edges, multiplicity = unique_rows(_triangle_edges(triangles), return_counts=True)
     graph = sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(count, count))
     _, labels = connected_components(graph, directed=False)
     components = int(unique(labels[used]).size)

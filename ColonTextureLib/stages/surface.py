@@ -267,7 +267,10 @@ def mesh_defects(surface: vtk.vtkPolyData) -> dict:
     directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     key = np.minimum(directed[:, 0], directed[:, 1]) * n + np.maximum(directed[:, 0], directed[:, 1])
     order = np.argsort(key, kind="stable")
-    _, first, counts = np.unique(key[order], return_index=True, return_counts=True)
+    ordered = key[order]
+    first = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]]) if len(ordered) else np.zeros(0, np.intp)
+    counts = np.diff(np.r_[first, len(ordered)])
+    del ordered
     pair = counts == 2
     a, b = order[first[pair]], order[first[pair] + 1]
     misoriented = int(np.count_nonzero(directed[a, 0] == directed[b, 0]))
@@ -290,8 +293,8 @@ def mesh_defects(surface: vtk.vtkPolyData) -> dict:
     fans = unique_rows(np.stack([triangles.reshape(-1), fan], axis=1))[:, 0]
     non_manifold_vertices = int(np.count_nonzero(np.bincount(fans, minlength=n) > 1))
     vertex_graph = sparse.coo_matrix((np.ones(len(directed)), (directed[:, 0], directed[:, 1])), shape=(n, n))
-    used = np.unique(triangles)
-    parts = int(np.unique(connected_components(vertex_graph, directed=False)[1][used]).size) if used.size else 0
+    used = np.flatnonzero(np.bincount(triangles.reshape(-1), minlength=n))
+    parts = int(np.count_nonzero(np.bincount(connected_components(vertex_graph, directed=False)[1][used])))
     return {
         "boundary_edges": int(np.count_nonzero(counts == 1)),
         "non_manifold_edges": int(np.count_nonzero(counts > 2)),
