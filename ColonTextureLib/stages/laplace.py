@@ -348,6 +348,11 @@ class _RowBlocks:
     def to_csr(self) -> sparse.csr_array:
         return sparse.csr_array(sparse.vstack(self.parts, format="csr"))
 
+    def add_to_diagonal(self, values: np.ndarray) -> None:
+        """Add ``values`` to the diagonal, in place: slot 3 of each row's 7 (see :func:`_laplace_blocks`)."""
+        for (start, stop), part in zip(self.ranges, self.parts):
+            part.data[3::7] += values[start:stop].astype(part.dtype)
+
     def product(self, x: np.ndarray, threads: Threads, *, into: np.ndarray | None = None, scale: float = 1.0):
         """``matrix @ x``, or ``into += scale matrix @ x`` (in place)."""
         out = np.empty(self.shape[0], dtype=np.result_type(self.dtype, x.dtype)) if into is None else into
@@ -370,7 +375,7 @@ class _Level:
     domain: LaplaceDomain
     matrix: _RowBlocks
     rhs: np.ndarray  # of the deficit 10000 V - u (see laplace_system), which the V-cycle solves for
-    diagonal: float  # every row's diagonal (the stencil's weights do not vary)
+    diagonal: float | np.ndarray  # the rows' diagonal: the stencil's sum, per row on a coarse grid (_lump_sinks)
     rhs_norm: float  # |b| of u's right-hand side, to which the tolerance is relative
     prolongation: _RowBlocks | None = None  # from the next coarser grid: its unknowns, then 10000 V, then 0 V
     factor: object = None  # coarsest grid: its sparse LU factorisation
@@ -382,22 +387,15 @@ class _Level:
 
         def rows(k: int) -> None:
             start, stop = self.matrix.ranges[k]
-            out[start:stop] = correction[start:stop] + step * self._residual_rows(k, correction, residual)
+            weight = step if np.isscalar(step) else step[start:stop]
+            out[start:stop] = correction[start:stop] + weight * self._residual_rows(k, correction, residual)
 
         threads.map(rows, len(self.matrix.parts))
         return out
 
     def restrict(self, correction: np.ndarray, residual: np.ndarray, threads: Threads) -> np.ndarray:
-        """``P^T (residual - matrix correction)`` on the coarser grid's unknowns (block partial sums, in order)."""
-
-        def rows(k: int) -> np.ndarray:
-            return self.prolongation.parts[k].T @ self._residual_rows(k, correction, residual)
-
-        partials = threads.map(rows, len(self.matrix.parts))
-        total = partials[0]
-        for partial in partials[1:]:
-            total += partial
-        return total[:-2]
+        """``P^T (residual - matrix correction)`` on the coarser grid's unknowns."""
+        return _restricted(self, lambda k: self._residual_rows(k, correction, residual), threads)
 
     def residual_norm(self, x: np.ndarray, threads: Threads) -> float:
         """``|rhs - matrix x|`` in float64 (block by block: no float64 copy of the whole matrix)."""
@@ -440,6 +438,7 @@ def _multigrid_levels(
             break
         level.prolongation = _prolongation(domain, coarse, dtype=dtype, threads=threads)
         domain, geometry = coarse, coarse_geometry
+    _lump_sinks(levels, threads)
     coarsest = levels[-1]
     if coarsest.domain.n_unknown <= 4 * DIRECT_SOLVE_UNKNOWNS:
         canonical = sparse.csc_matrix(coarsest.matrix.to_csr().astype(np.float64))
@@ -447,6 +446,51 @@ def _multigrid_levels(
         canonical.eliminate_zeros()
         coarsest.factor = splu(canonical)
     return levels
+
+
+def _lump_sinks(levels: list[_Level], threads: Threads) -> None:
+    """Give each coarse row at least the share of the Galerkin operator's row sum that is its own.
+
+    A coarse grid drops what is thinner than its cells: a tissue strand across the lumen, a fold,
+    the part of a wall a boundary cell half covers. The fine rows there are held by those voxels
+    (their row sums, the weights to 10000 V and to C, are positive) and the coarse rows that stand
+    for them are not, so the coarse correction overshoots there and the fine grid needs many more
+    iterations. The row sums of ``P^T A P`` (one product each way, ``A`` the finer grid's operator
+    as corrected) say how strongly each coarse row is held; a coarse row held less than
+    :data:`COARSE_CORRECTION` of that gets the difference on its diagonal (only added: the matrix
+    stays diagonally dominant, so positive definite). The problem solved is the finest grid's,
+    unchanged; only the preconditioner is better.
+    """
+    for fine, coarse in zip(levels, levels[1:]):
+        extra = _missing_sinks(fine, coarse, threads)
+        coarse.matrix.add_to_diagonal(extra)
+        coarse.diagonal = coarse.diagonal + extra
+
+
+def _missing_sinks(fine: _Level, coarse: _Level, threads: Threads) -> np.ndarray:
+    """How much less each coarse row is held than :data:`COARSE_CORRECTION` of ``(P^T A P) 1`` (or 0)."""
+    dtype, count = coarse.rhs.dtype, coarse.domain.n_unknown
+    # P 1: the coarse unknowns at 1, the held columns (10000 V, C) at 0
+    spread = fine.prolongation.product(np.r_[np.ones(count, dtype), np.zeros(2, dtype)], threads)
+    product = fine.matrix.product(spread, threads)
+    del spread
+    held = _restricted(fine, lambda k: product[slice(*fine.matrix.ranges[k])], threads)
+    own = coarse.matrix.product(np.ones(count, dtype), threads)
+    return np.maximum(COARSE_CORRECTION * held - own, 0).astype(dtype)
+
+
+def _restricted(level: _Level, block: Callable[[int], np.ndarray], threads: Threads) -> np.ndarray:
+    """``P^T v`` on the coarser grid's unknowns, ``block(k)`` being v's rows of block ``k`` (partial
+    sums added in block order: the same digits whatever the threads)."""
+
+    def rows(k: int) -> np.ndarray:
+        return level.prolongation.parts[k].T @ block(k)
+
+    partials = threads.map(rows, len(level.matrix.parts))
+    total = partials[0]
+    for partial in partials[1:]:
+        total += partial
+    return total[:-2]
 
 
 def _prolongation(fine: LaplaceDomain, coarse: LaplaceDomain, *, dtype, threads: Threads | None = None) -> _RowBlocks:

@@ -64,7 +64,7 @@ def _flying_edges(volume: np.ndarray, value: float) -> vtk.vtkPolyData:
     contour.ComputeScalarsOff()
     contour.Update()
     surface = vtk.vtkPolyData()
-    surface.DeepCopy(contour.GetOutput())
+    surface.ShallowCopy(contour.GetOutput())  # (its arrays are counted references: no copy needed)
     return surface
 
 
@@ -261,7 +261,7 @@ def mesh_defects(surface: vtk.vtkPolyData) -> dict:
     from scipy import sparse  # (reason: SciPy's sparse graphs, only for the fans and the parts)
     from scipy.sparse.csgraph import connected_components  # (reason: as above)
 
-    triangles = polydata_triangles(surface).astype(np.int64)
+    triangles = polydata_triangles(surface)
     points = polydata_points(surface)
     n = max(surface.GetNumberOfPoints(), 1)
     directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
@@ -314,10 +314,16 @@ def _degenerate(triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
     )
     if not len(triangles):
         return repeated
-    corners = points[triangles]
-    area2 = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
-    longest2 = np.max(np.sum((corners - np.roll(corners, 1, axis=1)) ** 2, axis=2), axis=1)
+    first, second, third = (points[triangles[:, k]] for k in range(3))
+    along, across, last = second - first, third - first, third - second
+    area2 = np.linalg.norm(np.cross(along, across), axis=1)
+    longest2 = np.maximum(np.maximum(_squared(across), _squared(along)), _squared(last))
     return repeated | (area2 <= DEGENERATE_AREA_RATIO * longest2)
+
+
+def _squared(vectors: np.ndarray) -> np.ndarray:
+    """Squared lengths of ``(N, 3)`` vectors, summed x, y, z in that order."""
+    return (vectors[:, 0] * vectors[:, 0] + vectors[:, 1] * vectors[:, 1]) + vectors[:, 2] * vectors[:, 2]
 
 
 DEGENERATE_AREA_RATIO = (
@@ -327,7 +333,7 @@ DEGENERATE_AREA_RATIO = (
 
 def _without_degenerate(surface: vtk.vtkPolyData) -> vtk.vtkPolyData:
     """``surface`` with its degenerate triangles (:func:`_degenerate`) removed where there are any."""
-    bad = _degenerate(polydata_triangles(surface).astype(np.int64), polydata_points(surface))
+    bad = _degenerate(polydata_triangles(surface), polydata_points(surface))
     if not bad.any():
         return surface
     keep = numpy_support.numpy_to_vtkIdTypeArray(np.flatnonzero(~bad).astype(np.int64), deep=True)
@@ -346,7 +352,7 @@ def _without_degenerate(surface: vtk.vtkPolyData) -> vtk.vtkPolyData:
     clean.SetInputConnection(geometry.GetOutputPort())
     clean.Update()
     result = vtk.vtkPolyData()
-    result.DeepCopy(clean.GetOutput())
+    result.ShallowCopy(clean.GetOutput())
     return result
 
 
@@ -487,5 +493,5 @@ def _largest_with_inward_normals(surface: vtk.vtkPolyData) -> vtk.vtkPolyData:
     clean_again.SetInputConnection(normals.GetOutputPort())
     clean_again.Update()
     result = vtk.vtkPolyData()
-    result.DeepCopy(clean_again.GetOutput())
+    result.ShallowCopy(clean_again.GetOutput())
     return result

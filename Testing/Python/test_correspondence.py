@@ -134,6 +134,51 @@ def test_v_cycle_is_symmetric_and_positive_definite(monkeypatch):
     two.close()
 
 
+def stranded_tube_domain(spacing=(0.5, 0.6, 0.55)):
+    """The tube of :func:`tube_domain` crossed every few millimetres by a strand one voxel thick
+    (tissue left in the lumen): the coarser grids do not see the strands."""
+    mask, g = straight_tube(spacing)
+    nz, ny, nx = mask.shape
+    for k, x in enumerate(range(12, nx - 12, 9)):
+        if k % 2:
+            mask[:, ny // 2 + 4, x] = 0  # along z, off the axis
+        else:
+            mask[nz // 2 - 5, :, x] = 0  # along y
+    axis = np.stack([np.linspace(0, 60, 600), np.zeros(600), np.zeros(600)], axis=1)
+    flat, _ = co.voxelise_centreline(cl.build_centreline(axis, smoothing_window_mm=0), mask, g)
+    return co.build_domain(mask, flat), g
+
+
+def test_coarse_rows_are_held_at_least_as_the_galerkin_rows_say(monkeypatch):
+    # each coarse row sum is at least COARSE_CORRECTION of the row sum of P^T A P, A the finer
+    # grid's operator as used; only the diagonal changes, so each matrix stays symmetric
+    monkeypatch.setattr(la, "DIRECT_SOLVE_UNKNOWNS", 1000)  # three grids and more on a small tube
+    domain, g = stranded_tube_domain()
+    levels = la._multigrid_levels(domain, g, dtype=np.float64)
+    assert len(levels) >= 3
+    for fine, coarse in zip(levels, levels[1:]):
+        a, c = fine.matrix.to_csr(), coarse.matrix.to_csr()
+        p = fine.prolongation.to_csr()[:, : coarse.domain.n_unknown]
+        galerkin = (p.T @ a @ p).sum(axis=1)
+        own = c.sum(axis=1)
+        assert np.all(own >= la.COARSE_CORRECTION * galerkin - 1e-9)
+        assert abs(c - c.T).max() < 1e-12
+        assert np.allclose(c.diagonal(), coarse.diagonal)  # the Jacobi sweeps read the same diagonal
+    # the strands hold rows the coarse grid left free: some rows changed
+    assert np.any(levels[1].diagonal > float(la._stencil_weights(g).sum()))
+
+
+def test_holding_the_coarse_rows_saves_iterations_and_keeps_the_solution(monkeypatch):
+    monkeypatch.setattr(la, "DIRECT_SOLVE_UNKNOWNS", 1000)
+    domain, g = stranded_tube_domain()
+    held = co.solve_laplace(domain, g, tolerance=1e-8, dtype=np.float64)
+    monkeypatch.setattr(la, "_lump_sinks", lambda levels, threads: None)
+    free = co.solve_laplace(domain, g, tolerance=1e-8, dtype=np.float64)
+    assert held.relative_residual <= 1e-8 and free.relative_residual <= 1e-8
+    assert np.max(np.abs(held.potential - free.potential)) < 0.01  # volts, of 10000
+    assert held.iterations <= 0.8 * free.iterations
+
+
 def test_the_thread_count_changes_no_digit_of_the_potential(monkeypatch):
     monkeypatch.setattr(la, "SYSTEM_BLOCK_ROWS", 1000)
     domain, g = tube_domain((0.5, 0.6, 0.55))
