@@ -181,7 +181,7 @@ def _dirichlet(stiffness, values: np.ndarray, fixed: np.ndarray, near: Conjugate
     free_index = np.flatnonzero(~fixed)
     if free_index.size:
         system = stiffness[free_index][:, free_index].tocsr()
-        rhs = -(stiffness[free_index] @ np.where(fixed, values, 0.0))
+        rhs = -(stiffness[free_index] @ result)  # (result holds the fixed values, 0 elsewhere)
         solved = _solve_near(system, rhs, free_index, near, near_matrix)
         result[free_index] = spsolve(system.tocsc(), rhs) if solved is None else solved
     return result
