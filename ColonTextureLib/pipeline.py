@@ -273,6 +273,7 @@ class _Textured:
     repairs: dict
     meshing: dict  # the report's surface section: the grid contoured, its triangles, the decimation
     conformal: dict | None = None  # the report's conformal section (the second texture-coordinate set)
+    extent: tuple[float, float] | None = None  # (:func:`_centreline_extent`; None for a closed loop)
 
     @property
     def centreline(self) -> centreline_stage.Centreline:
@@ -294,6 +295,7 @@ class _Jobs:
     radius: Background | None = None  # the mesh's mean radius
     measured: Background | None = None  # the map's quality
     harmonic: Background | None = None  # the conformal set's W, which needs no U
+    extent: Background | None = None  # how far the centreline reaches (:func:`_centreline_extent`)
 
     def mesh(self, lumen: np.ndarray) -> None:
         """Begin meshing ``lumen`` in the background, in place of the mesh begun before (cancelled)."""
@@ -304,12 +306,18 @@ class _Jobs:
     def mesh_the_cut(self, cut_lumen: np.ndarray) -> None:
         """The cut lumen's mesh, begun as soon as it is cut, and beside it the topology before the cuts."""
         self.mesh(cut_lumen)
+        self.count_uncut_topology()
+
+    def count_uncut_topology(self) -> None:
+        """Begin counting the topology of the lumen before any cut (the report's ``before_repair``),
+        unless begun already."""
         if self.uncut_topology is None:  # (VTK work: in a thread only where VTK releases the GIL)
             self.uncut_topology = Background(_marching_cubes_topology, self.uncut, threaded=VTK_RELEASES_GIL)
 
     def cancel(self) -> None:
         """Stop every job begun (see :meth:`~ColonTextureLib.concurrency.Background.cancel`)."""
-        for job in (self.meshed, self.uncut_topology, self.texture, self.radius, self.measured, self.harmonic):
+        jobs = (self.meshed, self.uncut_topology, self.texture, self.radius, self.measured, self.harmonic, self.extent)
+        for job in jobs:
             if job is not None:
                 job.cancel()
 
@@ -328,14 +336,18 @@ class _LumenRun:
     local_seconds: float = 0.0  # what that took (counted in the handles stage's time)
 
 
-def _repair_local_handles(prepared, parameters: Parameters, *, closed: bool):
+def _repair_local_handles(prepared, parameters: Parameters, jobs: _Jobs, *, closed: bool):
     """Strands, fold holes, pinholes and thin contacts cut or filled on the prepared lumen, and the
-    seconds it took (the handles stage's time includes them)."""
+    seconds it took (the handles stage's time includes them). Where the lumen has handles, the
+    topology before the repairs is counted beside the search (which leaves the second core idle)."""
     if parameters.keep_handles:
         return None, 0.0
     start = time.perf_counter()
+    euler = topology_stage.euler_characteristic(prepared.lumen)
+    if 1 - euler > int(closed):  # (one part: its genus; see repair_local_handles)
+        jobs.count_uncut_topology()
     local = topology_stage.repair_local_handles(
-        prepared.lumen, prepared.geometry, cut_far=not closed, target_genus=int(closed)
+        prepared.lumen, prepared.geometry, cut_far=not closed, target_genus=int(closed), euler=euler
     )
     if local.repairs:
         prepared.lumen = local.lumen
@@ -360,18 +372,14 @@ def _texture_lumen(mask: np.ndarray, geometry: ImageGeometry, request: CaseReque
         prepared = prepare_stage.prepare_lumen(
             mask, geometry, request.rectum, request.caecum, parameters, label=request.label
         )
-    uncut = prepared.lumen
-    local, local_seconds = _repair_local_handles(prepared, parameters, closed=request.closed)
-    # the surface of this lumen, meshed on the second core while the centreline and Laplace run on
-    # the first; it is the surface when no cut changes the lumen, else the cut lumen is meshed again
-    jobs = _Jobs(prepared.geometry, parameters, uncut)
-    if local is not None and local.repairs:
-        jobs.mesh_the_cut(prepared.lumen)
-    else:
-        jobs.mesh(prepared.lumen)
-    state = _LumenRun(parameters, request.closed, not parameters.keep_handles, prepared, jobs, timer, local,
-                      local_seconds)  # fmt: skip
+    jobs = _Jobs(prepared.geometry, parameters, prepared.lumen)
     try:
+        local, local_seconds = _repair_local_handles(prepared, parameters, jobs, closed=request.closed)
+        # the surface of this lumen, meshed on the second core while the centreline and Laplace run on
+        # the first; it is the surface when no cut changes the lumen, else the cut lumen is meshed again
+        jobs.mesh(prepared.lumen)
+        state = _LumenRun(parameters, request.closed, not parameters.keep_handles, prepared, jobs, timer, local,
+                          local_seconds)  # fmt: skip
         return _stages_after_prepare(state)
     except BaseException:  # a failed or cancelled run: stop the jobs beside it before the error (see Background)
         jobs.cancel()
@@ -388,6 +396,9 @@ def _stages_after_prepare(state: _LumenRun) -> _Textured:
     # so at its own priority)
     state.jobs.texture = Background(_voxel_tcoords, correspondence, traced.centreline, threaded=True, low=False)
     mesh = _surface_stage(state, corresponded.lumen)
+    if not state.closed:  # (the report's warnings read it at the end: found on the time the other stages leave)
+        state.jobs.extent = Background(_centreline_extent, mesh.points, traced.centreline, corresponded.lumen,
+                                       state.prepared.geometry, threaded=True)  # fmt: skip
     with state.timer("texture"):
         textures = state.jobs.texture.result()
         vertex = _vertex_tcoords(mesh.points, correspondence, textures, state.parameters, state.closed)
@@ -407,8 +418,9 @@ def _stages_after_prepare(state: _LumenRun) -> _Textured:
         "triangles": int(surface.GetNumberOfPolys()),
     }
     prepared, laplace = state.prepared, corresponded.laplace
+    extent = None if state.jobs.extent is None else state.jobs.extent.result()
     return _Textured(prepared, surface, traced, counts, laplace, v_repeats, quality, topology, repairs, mesh.meshing,
-                     conformal)  # fmt: skip
+                     conformal, extent)  # fmt: skip
 
 
 def _conformal_stage(state: _LumenRun, mesh: _Meshed) -> dict:
@@ -937,11 +949,9 @@ LOOP_END_FRACTION = 0.15  # a handle cut joining the first and the last this muc
 def _centreline_warnings(textured: _Textured, closed: bool) -> list[dict]:
     """Warnings about a centreline that does not follow the whole lumen (endpoints too close, a loop run open)."""
     centreline = textured.centreline
-    if closed:
+    if closed or textured.extent is None:
         return []
-    points = polydata_points(textured.surface)
-    nearest = centreline.nearest_sample(points)
-    beyond = float(np.mean((nearest == 0) | (nearest == len(centreline.points) - 1)))
+    beyond, diameter = textured.extent
     joins_ends = [
         cut
         for cut in textured.repairs["handles"]["cuts"]
@@ -953,10 +963,17 @@ def _centreline_warnings(textured: _Textured, closed: bool) -> list[dict]:
         ends = [np.asarray(textured.prepared.endpoints[name].get("used_lps", np.nan)) for name in ("rectum", "caecum")]
         apart = float(np.linalg.norm(ends[0] - ends[1]))
         return [warning_table.make("surface-beyond-ends", length=centreline.length, percent=100 * beyond, apart=apart)]
-    diameter = centreline_stage.geodesic_diameter_mm(textured.prepared.lumen, textured.prepared.geometry)
     if centreline.length < warning_table.WARNINGS["short-centreline"].threshold * diameter:
         return [warning_table.make("short-centreline", length=centreline.length, diameter=diameter)]
     return []
+
+
+def _centreline_extent(points: np.ndarray, centreline, lumen: np.ndarray, geometry: ImageGeometry) -> tuple:
+    """The share of the surface whose nearest centreline sample is an end one, and the lumen's longest
+    geodesic (mm): what :func:`_centreline_warnings` compares the centreline with."""
+    nearest = centreline.nearest_sample(points)
+    beyond = float(np.mean((nearest == 0) | (nearest == len(centreline.points) - 1)))
+    return beyond, centreline_stage.geodesic_diameter_mm(lumen, geometry)
 
 
 def _quality_warnings(quality: dict, triangles: int) -> list[dict]:

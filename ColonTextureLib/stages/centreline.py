@@ -42,6 +42,7 @@ __all__ = [
 ]
 
 LOCATE_BLOCK_POINTS = 131_072  # points located at a time by a thread (Centreline.locate)
+LOCATE_ALONE_POINTS = 4096  # fewer points are located on the calling thread alone
 ANTERIOR_LPS = np.array([0.0, -1.0, 0.0])  # patient anterior is -Y in LPS
 SUPERIOR_LPS = np.array([0.0, 0.0, 1.0])
 UNREACHED = 1e10  # arrival times above this were not reached through the lumen
@@ -562,8 +563,8 @@ class Centreline:
         """
         points = np.asarray(points, dtype=float).reshape(-1, 3)
         block = LOCATE_BLOCK_POINTS
-        if len(points) <= block:
-            return self._locate(points)
+        if len(points) <= block:  # (a few points: the tree's worker threads would cost more than they save)
+            return self._locate(points, workers=-1 if len(points) > LOCATE_ALONE_POINTS else 1)
         with Threads(worker_threads()) as threads:
             parts = threads.map(lambda k: self._locate(points[k * block : (k + 1) * block], workers=1),
                                 -(-len(points) // block))  # fmt: skip

@@ -37,9 +37,11 @@ __all__ = [
     "CutResult",
     "Neck",
     "apply_cuts",
+    "euler_characteristic",
     "find_contacts",
     "necks_along_path",
     "radius_profile",
+    "repair_local_handles",
     "shortcut_cuts",
     "two_sides",
 ]
@@ -529,6 +531,7 @@ def repair_local_handles(
     max_voxels: int = 20_000,
     cut_far: bool = True,
     target_genus: int = 0,
+    euler: int | None = None,
 ) -> LocalRepair:
     """Cut or fill every handle whose loop closes near it: tissue strands across the lumen, holes
     through folds, pinholes between neighbouring stretches.
@@ -561,6 +564,8 @@ def repair_local_handles(
     target_genus
         The search ends once the lumen's genus (counted at the start, less each repair's handles)
         is down to this (0; 1 for a closed loop): a lumen of genus 0 costs one count over its box.
+    euler
+        The lumen's :func:`euler_characteristic`, where the caller has counted it already.
 
     Returns
     -------
@@ -569,7 +574,8 @@ def repair_local_handles(
     work = np.asarray(lumen) != 0
     margin = np.maximum(np.ceil(margin_mm / np.asarray(geometry.spacing_zyx)).astype(int), 2)
     result = LocalRepair(work)
-    left = 1 - euler_characteristic(work) - target_genus  # (one part, its cavities filled: its genus)
+    euler = euler_characteristic(work) if euler is None else euler
+    left = 1 - euler - target_genus  # (one part, its cavities filled: its genus)
     far: list = []
     for radius in radii:
         if left <= 0:
