@@ -42,6 +42,19 @@ def segmentation_rows(case: str, argv: list[str], default: list, **fields) -> li
     return rows
 
 
+PIPELINE_CALL = "\nr = pipeline."  # the line of a case's code that runs the pipeline (its result: ``r``)
+
+
+def timed(code: str) -> str:
+    """A case's code with the pipeline call clocked: ``end_to_end_s`` is then set, the whole call's
+    wall time (the stages, the report and its warnings), next to the report's stage timings."""
+    if code.count(PIPELINE_CALL) != 1:
+        msg = "a case's code must call the pipeline once, as r = pipeline.<function>(...)"
+        raise ValueError(msg)
+    start = "\nimport time as _time\n_start = _time.perf_counter()" + PIPELINE_CALL
+    return code.replace(PIPELINE_CALL, start) + "\nend_to_end_s = _time.perf_counter() - _start\n"
+
+
 def run_child(code: str, *, python: str | None = None, huge_pages: bool | None = None) -> dict:
     """Run ``code`` in a fresh Python (so peak memory is the case's own); it sets ``RESULT``, a dict.
 

@@ -27,7 +27,7 @@ import sys
 sys.path.insert(0, os.path.dirname(__file__))
 from pathlib import Path
 
-from common import REPO, SHARED, publish, run_child, table
+from common import REPO, SHARED, publish, run_child, table, timed
 
 CASES = {
     "torus 0.5 mm": """
@@ -93,7 +93,7 @@ if 'p' in dir() and 'centreline_lps' in p.truth:
     keep = (c.arc_length >= e['rectum_mm'] + 1) & (c.arc_length <= c.length - e['caecum_mm'] - 1)
     error = float(cKDTree(np.asarray(p.truth['centreline_lps'])).query(c.points[keep])[0].mean())
 RESULT = {'voxels': r.report['counts']['lumen_voxels'], 'triangles': r.report['counts']['triangles'],
-          'total_s': sum(t.values()), **{k + '_s': v for k, v in t.items()},
+          'total_s': sum(t.values()), 'end_to_end_s': end_to_end_s, **{k + '_s': v for k, v in t.items()},
           'folded': r.report['quality']['folded_triangles'], 'tears': r.report['quality']['tears'],
           'centreline_error_mm': error, 'grid': r.report['centreline_grid_factor'],
           'genus': f"{r.report['topology']['before_repair']['genus']:g} -> {r.report['topology']['genus']:g}",
@@ -123,20 +123,21 @@ def main(selected: list[str], *, python: str | None = None, plot: str | None = N
         if "real" in name and not (SHARED / "data" / "gca-edin-00090").is_dir():
             print(f"skipping {name}: ../shared is absent")
             continue
-        result = run_child(code + SUFFIX, python=python, huge_pages=huge_pages)
+        result = run_child(timed(code) + SUFFIX, python=python, huge_pages=huge_pages)
         rows.append({"case": name, **result, "peak_gb": result["peak_rss_mb"] / 1024})
-        print(f"{name}: {result['total_s']:.1f} s, peak {result['peak_rss_mb'] / 1024:.2f} GB", flush=True)
+        print(f"{name}: {result['end_to_end_s']:.1f} s, peak {result['peak_rss_mb'] / 1024:.2f} GB", flush=True)
     stages = pipeline_stages()
     on = python is None if huge_pages is None else huge_pages
     print(f"(each case's process: glibc malloc on transparent huge pages {'on' if on else 'off'})")
     for row in rows:
-        row["s_per_million"] = row["total_s"] / (row["voxels"] / 1e6)
+        row["s_per_million"] = row["end_to_end_s"] / (row["voxels"] / 1e6)
         for stage in stages:
             row[f"{stage}_share"] = f"{100 * row.get(f'{stage}_s', 0.0) / row['total_s']:.0f} %"
     columns = [("case", "case"), ("voxels", "lumen voxels"), ("triangles", "triangles")]
     columns += [(f"{s}_s", s) for s in stages]
     columns += [
         ("total_s", "total s"),
+        ("end_to_end_s", "end to end s"),
         ("s_per_million", "s per M voxels"),
         ("peak_gb", "peak GB"),
         ("grid", "centreline grid"),

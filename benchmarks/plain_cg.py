@@ -20,7 +20,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
 
-from common import SHARED, publish, run_child, table
+from common import SHARED, publish, run_child, table, timed
 from core import CASES
 
 DEFAULT_CASES = ("8M-voxel lumen with 96 handles", "real colon at 0.4 mm")
@@ -49,7 +49,7 @@ def _count(_):
     _iterations[0] += 1
 _start = time.perf_counter()
 _, _info = cg(_matrix, _rhs, rtol=1e-6, maxiter=100000, callback=_count)
-RESULT = {'voxels': r.report['counts']['lumen_voxels'], 'total_s': sum(r.report['timings_s'].values()),
+RESULT = {'voxels': r.report['counts']['lumen_voxels'], 'total_s': end_to_end_s,
           'laplace_iterations': r.report['laplace']['iterations'], 'cg_s': time.perf_counter() - _start,
           'cg_iterations': _iterations[0], 'cg_converged': _info == 0}
 """
@@ -62,7 +62,7 @@ def main(selected: list[str], rounds: int) -> None:
             if "real" in name and not (SHARED / "data" / "gca-edin-00090").is_dir():
                 print(f"skipping {name}: ../shared is absent")
                 continue
-            result = run_child(CAPTURE + CASES[name] + PLAIN_CG)
+            result = run_child(CAPTURE + timed(CASES[name]) + PLAIN_CG)
             ratio = result["total_s"] / result["cg_s"]
             rows.append({"case": name, "round": round_number, **result, "ratio": ratio})
             print(f"{name}: {result['total_s']:.1f} s against {result['cg_s']:.1f} s ({ratio:.2f})", flush=True)
