@@ -51,8 +51,8 @@ def timed(code: str) -> str:
     if code.count(PIPELINE_CALL) != 1:
         msg = "a case's code must call the pipeline once, as r = pipeline.<function>(...)"
         raise ValueError(msg)
-    start = "\nimport time as _time\n_start = _time.perf_counter()" + PIPELINE_CALL
-    return code.replace(PIPELINE_CALL, start) + "\nend_to_end_s = _time.perf_counter() - _start\n"
+    start = "\nimport time as _time\n_pipeline_start = _time.perf_counter()" + PIPELINE_CALL
+    return code.replace(PIPELINE_CALL, start) + "\nend_to_end_s = _time.perf_counter() - _pipeline_start\n"
 
 
 def run_child(code: str, *, python: str | None = None, huge_pages: bool | None = None) -> dict:

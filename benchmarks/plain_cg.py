@@ -49,7 +49,7 @@ def _count(_):
     _iterations[0] += 1
 _start = time.perf_counter()
 _, _info = cg(_matrix, _rhs, rtol=1e-6, maxiter=100000, callback=_count)
-RESULT = {'voxels': r.report['counts']['lumen_voxels'], 'total_s': end_to_end_s,
+RESULT = {'voxels': r.report['counts']['lumen_voxels'], 'end_to_end_s': end_to_end_s,
           'laplace_iterations': r.report['laplace']['iterations'], 'cg_s': time.perf_counter() - _start,
           'cg_iterations': _iterations[0], 'cg_converged': _info == 0}
 """
@@ -63,14 +63,14 @@ def main(selected: list[str], rounds: int) -> None:
                 print(f"skipping {name}: ../shared is absent")
                 continue
             result = run_child(CAPTURE + timed(CASES[name]) + PLAIN_CG)
-            ratio = result["total_s"] / result["cg_s"]
+            ratio = result["end_to_end_s"] / result["cg_s"]
             rows.append({"case": name, "round": round_number, **result, "ratio": ratio})
-            print(f"{name}: {result['total_s']:.1f} s against {result['cg_s']:.1f} s ({ratio:.2f})", flush=True)
+            print(f"{name}: {result['end_to_end_s']:.1f} s against {result['cg_s']:.1f} s ({ratio:.2f})", flush=True)
     columns = [
         ("case", "case"),
         ("round", "round"),
         ("voxels", "lumen voxels"),
-        ("total_s", "pipeline s"),
+        ("end_to_end_s", "pipeline s"),
         ("laplace_iterations", "multigrid fine iterations"),
         ("cg_s", "plain CG s"),
         ("cg_iterations", "plain CG iterations"),
