@@ -67,9 +67,7 @@ def main() -> None:
         ("segment_s", "segment"),
     ]
     stages += [(k, k[4:-2].replace("_", " ")) for k in result if k.startswith("seg_")]
-    stages += [
-        (f"{s}_s", s) for s in STAGES
-    ]
+    stages += [(f"{s}_s", s) for s in STAGES]
     stages += [("lumen_voxels", "lumen voxels"), ("triangles", "triangles"), ("folded", "folded"), ("tears", "tears")]
     publish("ct", table([result], stages))
 

@@ -71,7 +71,7 @@ def main(argv: list[str]) -> None:
                 ("seconds", "segmentation s"),
                 ("peak_rss_mb", "peak MB"),
             ],
-        )
+        ),
     )
 
 

@@ -671,7 +671,11 @@ def write_marker_atlas(atlas: MarkerAtlas, path: str | Path) -> Path:
 
 
 def write_obj(
-    surface: vtk.vtkPolyData, path: str | Path, *, texture: str = "mucosa", v_repeats: float | None = None,
+    surface: vtk.vtkPolyData,
+    path: str | Path,
+    *,
+    texture: str = "mucosa",
+    v_repeats: float | None = None,
     uv: str = "paper",
 ) -> list[Path]:
     """Write ``path`` (.obj), the ``.mtl`` beside it and the texture PNG (LPS millimetres); ``uv`` as

@@ -82,11 +82,17 @@ def main(argv=None):
 
         phantom = phantoms.tube_phantom(spacing=(1.5, 1.5, 1.5))
         truth = phantom.truth
-        result = run(CaseRequest(phantom.mask, phantom.geometry, mode="mask", rectum=truth["rectum_lps"],
-                                 caecum=truth["caecum_lps"]))
+        result = run(
+            CaseRequest(
+                phantom.mask, phantom.geometry, mode="mask", rectum=truth["rectum_lps"], caecum=truth["caecum_lps"]
+            )
+        )
         shared["tube"] = result
-        return {"points": result.surface.GetNumberOfPoints(), "tears": result.report["quality"]["tears"],
-                "folded": result.report["quality"]["folded_triangles"]}
+        return {
+            "points": result.surface.GetNumberOfPoints(),
+            "tears": result.report["quality"]["tears"],
+            "folded": result.report["quality"]["folded_triangles"],
+        }
 
     def torus():
         from ColonTextureLib.pipeline import run
@@ -104,8 +110,11 @@ def main(argv=None):
 
         phantom = ct_phantom.abdomen_phantom(size=(128, 128, 113), spacing=(2.8, 2.8, 4.0), seed=1)
         truth = phantom.truth
-        result = run(CaseRequest(phantom.mask, phantom.geometry, mode="ct", rectum=truth["rectum_lps"],
-                                 caecum=truth["caecum_lps"]))
+        result = run(
+            CaseRequest(
+                phantom.mask, phantom.geometry, mode="ct", rectum=truth["rectum_lps"], caecum=truth["caecum_lps"]
+            )
+        )
         return {"points": result.surface.GetNumberOfPoints(), "tears": result.report["quality"]["tears"]}
 
     def export():
