@@ -38,6 +38,7 @@ __all__ = [
     "polydata_points",
     "polydata_triangles",
     "return_free_memory",
+    "triangle_cells",
     "unique",
     "unique_rows",
     "worker_threads",
@@ -405,6 +406,15 @@ def polydata_triangles(polydata: vtk.vtkPolyData) -> np.ndarray:
         msg = "mesh must contain triangles only"
         raise ValueError(msg)
     return numpy_support.vtk_to_numpy(polys.GetConnectivityArray()).reshape(-1, 3).astype(np.int64)
+
+
+def triangle_cells(triangles: np.ndarray) -> vtk.vtkCellArray:
+    """``(N, 3)`` vertex indices as a VTK cell array of triangles (copied)."""
+    triangles = np.ascontiguousarray(triangles, dtype=np.int64)
+    cells = vtk.vtkCellArray()
+    offsets = numpy_support.numpy_to_vtkIdTypeArray(np.arange(0, triangles.size + 1, 3, dtype=np.int64), deep=True)
+    cells.SetData(offsets, numpy_support.numpy_to_vtkIdTypeArray(triangles.ravel(), deep=True))
+    return cells
 
 
 def add_point_array(polydata: vtk.vtkPolyData, name: str, values, *, dtype=np.float32, field: bool = False):

@@ -22,6 +22,7 @@ Examples
 from __future__ import annotations
 
 import dataclasses
+import functools
 import threading
 import time
 from dataclasses import dataclass
@@ -47,6 +48,7 @@ from .stages import conformal as conformal_stage
 from .stages import correspondence as correspondence_stage
 from .stages import prepare as prepare_stage
 from .stages import quality as quality_stage
+from .stages import remesh as remesh_stage
 from .stages import repair as repair_stage
 from .stages import surface as surface_stage
 from .stages import tcoords as tcoords_stage
@@ -290,6 +292,7 @@ class _Jobs:
     uncut: np.ndarray  # the prepared lumen, before any cut
     meshed: Background | None = None  # the surface of meshed_lumen, made beside the voxel stages
     meshed_lumen: np.ndarray | None = None
+    patched_from: list = dataclasses.field(default_factory=list)  # the meshes a patched mesh is made from
     uncut_topology: Background | None = None  # the report's topology before the cuts
     texture: Background | None = None  # the surface voxels' U, V and their search tree
     radius: Background | None = None  # the mesh's mean radius
@@ -303,9 +306,21 @@ class _Jobs:
             self.meshed.cancel()
         self.meshed, self.meshed_lumen = _mesh_beside(lumen, self.grid, self.parameters), lumen
 
-    def mesh_the_cut(self, cut_lumen: np.ndarray) -> None:
-        """The cut lumen's mesh, begun as soon as it is cut, and beside it the topology before the cuts."""
-        self.mesh(cut_lumen)
+    def mesh_the_cut(self, cut_lumen: np.ndarray, *, patch: bool = False) -> None:
+        """The cut lumen's mesh, begun as soon as it is cut, and beside it the topology before the cuts.
+        With ``patch`` (a cut made late, when the mesh begun before is nearly made) that mesh goes on
+        and the cut lumen's is made from it, meshed again only round the cuts
+        (:mod:`~ColonTextureLib.stages.remesh`), where VTK runs beside the caller."""
+        if not patch or self.meshed is None or not VTK_RELEASES_GIL:  # (else the lumen is meshed twice)
+            self.mesh(cut_lumen)
+        else:
+            self.patched_from.append(self.meshed)
+            abort = threading.Event()
+            self.meshed = Background(
+                _mesh_patched, self.meshed, self.meshed_lumen, cut_lumen, self.grid, self.parameters, abort,
+                abort=abort, threaded=True,
+            )  # fmt: skip
+            self.meshed_lumen = cut_lumen
         self.count_uncut_topology()
 
     def count_uncut_topology(self) -> None:
@@ -316,7 +331,8 @@ class _Jobs:
 
     def cancel(self) -> None:
         """Stop every job begun (see :meth:`~ColonTextureLib.concurrency.Background.cancel`)."""
-        jobs = (self.meshed, self.uncut_topology, self.texture, self.radius, self.measured, self.harmonic, self.extent)
+        jobs = (self.meshed, *self.patched_from, self.uncut_topology, self.texture, self.radius, self.measured,
+                self.harmonic, self.extent)  # fmt: skip
         for job in jobs:
             if job is not None:
                 job.cancel()
@@ -481,7 +497,7 @@ def _correspondence_stages(state: _LumenRun, traced: _Traced) -> _Corresponded:
         if state.repair_handles:
             lumen, correspondence = _cut_contacts(
                 prepared, traced, domain, correspondence, centre_lps, handles, parameters,
-                on_cut=state.jobs.mesh_the_cut,
+                on_cut=functools.partial(state.jobs.mesh_the_cut, patch=True),
             )  # fmt: skip
             prepared.lumen = lumen
         del domain
@@ -555,18 +571,20 @@ def _mesh(
     factor = parameters.surface_grid or (2 if np.count_nonzero(lumen) > AUTO_COARSE_SURFACE_VOXELS else 1)
     details: dict = {}
     surface = surface_stage.mesh_lumen(
-        lumen,
-        grid,
-        smoothing_iterations=parameters.smoothing_iterations,
-        smoothing_passband=parameters.smoothing_passband,
-        decimation_target_reduction=parameters.decimation,
-        decimation_regularization=parameters.decimation_regularization,
-        relaxation_iterations=parameters.relaxation_iterations,
-        grid_factor=factor,
-        abort=abort,
-        details=details,
+        lumen, grid, **_mesh_options(parameters), grid_factor=factor, abort=abort, details=details
     )
-    return surface, {"grid_factor_requested": factor, **details}
+    return surface, {"grid_factor_requested": factor, **details, "patch": None}
+
+
+def _mesh_options(parameters: Parameters) -> dict:
+    """The request's settings of :func:`~ColonTextureLib.stages.surface.mesh_lumen`."""
+    return {
+        "smoothing_iterations": parameters.smoothing_iterations,
+        "smoothing_passband": parameters.smoothing_passband,
+        "decimation_target_reduction": parameters.decimation,
+        "decimation_regularization": parameters.decimation_regularization,
+        "relaxation_iterations": parameters.relaxation_iterations,
+    }
 
 
 @dataclass
@@ -590,6 +608,30 @@ def _mesh_analysed(
     if abort is not None and abort.is_set():  # (a cut made this mesh useless: no graph for it)
         msg = "meshing was cancelled"
         raise CancelledError(msg)
+    points, triangles = polydata_points(surface), polydata_triangles(surface)
+    graph = repair_stage.mesh_graph(points, triangles) if parameters.map_repair else None
+    topology = quality_stage.surface_topology(triangles, surface.GetNumberOfPoints())
+    return _Meshed(surface, meshing, points, triangles, graph, topology)
+
+
+def _mesh_patched(
+    uncut: Background, before: np.ndarray, after: np.ndarray, grid: ImageGeometry, parameters: Parameters,
+    abort: threading.Event,
+) -> _Meshed:  # fmt: skip
+    """The surface of ``after`` from ``uncut``'s mesh of ``before``, meshed again round the cuts only
+    (:func:`~ColonTextureLib.stages.remesh.patch_surface`), else ``after`` meshed whole; the report's
+    ``surface.patch`` says which."""
+    meshed = uncut.result()
+    if abort.is_set():
+        msg = "meshing was cancelled"
+        raise CancelledError(msg)
+    options = {**_mesh_options(parameters), "grid_factor": meshed.meshing["grid_factor"]}
+    surface, patch = remesh_stage.patch_surface(meshed.surface, before, after, grid, **options)
+    if surface is None:
+        whole = _mesh_analysed(after, grid, parameters, abort)
+        whole.meshing["patch"] = patch
+        return whole
+    meshing = {**meshed.meshing, "defects": patch.pop("defects", meshed.meshing.get("defects")), "patch": patch}
     points, triangles = polydata_points(surface), polydata_triangles(surface)
     graph = repair_stage.mesh_graph(points, triangles) if parameters.map_repair else None
     topology = quality_stage.surface_topology(triangles, surface.GetNumberOfPoints())

@@ -18,8 +18,11 @@ Schema, version :data:`REPORT_VERSION` (keys in this order; all lengths in mm, t
   the grid contoured, 1 or 2, and ``grid_factor_requested``; ``walls_held``; ``contour_triangles``; ``decimation``,
   the fraction of them removed; ``defects``, what keeps the mesh from being one closed, consistently
   oriented 2-manifold, each counted (all 0 but where a warning says so); ``mesh_repair``, how the
-  surface stage repaired one, or null), ``quality`` (of the map written,
-  after the map repair; the paper's map's counts are ``repairs.map.before``), ``timings_s``,
+  surface stage repaired one, or null; ``patch``: null where the lumen was meshed whole, else how
+  the surface of a lumen cut after its mesh was begun was made from that mesh, ``boxes`` meshed
+  again round the cuts and ``replaced_triangles``, or ``refused``, why it was meshed whole instead),
+  ``quality`` (of the map written, after the map repair; the paper's map's counts are
+  ``repairs.map.before``), ``timings_s``,
   ``peak_rss_mb`` (each stage's largest resident memory of the process, MB; sampled every 20 ms, on
   Linux; empty elsewhere; and ``total``, the operating system's peak for the process and its
   children, ``ru_maxrss`` or ``VmHWM``, which no stage's exceeds; where the system keeps one)

@@ -97,7 +97,9 @@ RESULT = {'voxels': r.report['counts']['lumen_voxels'], 'triangles': r.report['c
           'folded': r.report['quality']['folded_triangles'], 'tears': r.report['quality']['tears'],
           'centreline_error_mm': error, 'grid': r.report['centreline_grid_factor'],
           'genus': f"{r.report['topology']['before_repair']['genus']:g} -> {r.report['topology']['genus']:g}",
-          'surface_grid': r.report['surface']['grid_factor']}
+          'surface_grid': r.report['surface']['grid_factor'], 'patch': r.report['surface'].get('patch')}
+RESULT['patch'] = '' if not RESULT['patch'] else (
+    'whole: ' + RESULT['patch']['refused'] if 'refused' in RESULT['patch'] else f"{RESULT['patch']['boxes']} boxes")
 """
 
 
@@ -146,6 +148,7 @@ def main(selected: list[str], *, python: str | None = None, plot: str | None = N
         ("tears", "tears"),
         ("genus", "genus"),
         ("surface_grid", "surface grid"),
+        ("patch", "cut meshed"),
     ]
     shares = table(rows, [("case", "case"), *((f"{s}_share", s) for s in stages)])
     publish("core", f"{table(rows, columns)}\n\nShare of each stage in the total (the same runs):\n\n{shares}")

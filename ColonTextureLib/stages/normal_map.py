@@ -56,7 +56,7 @@ import vtk
 from scipy import ndimage, sparse
 from vtk.util import numpy_support
 
-from ..arrays import polydata_points, polydata_triangles, unique, wrap
+from ..arrays import polydata_points, polydata_triangles, triangle_cells, unique, wrap
 from ..errors import InputError
 from ..fielddata import CENTRELINE_LENGTH_MM, MEAN_RADIUS_MM, field_value
 from ..geometry import ImageGeometry
@@ -703,10 +703,7 @@ def source_surface(
     facing = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     backwards = np.sum(facing * normals[triangles[:, 0]], axis=1) < 0
     triangles[backwards] = triangles[backwards][:, ::-1]  # front faces into the lumen, as colon.vtp's
-    polys = vtk.vtkCellArray()
-    offsets = numpy_support.numpy_to_vtkIdTypeArray(np.arange(0, triangles.size + 1, 3, dtype=np.int64), deep=True)
-    polys.SetData(offsets, numpy_support.numpy_to_vtkIdTypeArray(triangles.ravel(), deep=True))
-    mesh.SetPolys(polys)
+    mesh.SetPolys(triangle_cells(triangles))
     array = numpy_support.numpy_to_vtk(normals, deep=True)
     array.SetName("Normals")
     mesh.GetPointData().SetNormals(array)

@@ -133,6 +133,7 @@ def mesh_lumen(
     decimation_regularization: float = 0.05,
     relaxation_iterations: int = 10,
     grid_factor: int = 1,
+    largest_part: bool = True,
     abort: threading.Event | None = None,
     details: dict | None = None,
 ) -> vtk.vtkPolyData:
@@ -164,6 +165,9 @@ def mesh_lumen(
         parts and genus and at least 0.9 of the triangles the decimation keeps (a decimation of
         about 0.75 or more); else the full grid's is used. The smoothing pass band is then scaled
         by 4 (edges twice as long: the same low-pass in millimetres), at most to 1.
+    largest_part
+        Keep only the largest connected surface (cavities of the mask would add inner shells);
+        False keeps every part (a box of a larger lumen, :mod:`~ColonTextureLib.stages.remesh`).
     abort
         When set (from another thread), :class:`~ColonTextureLib.errors.CancelledError` is raised
         as the running VTK filter ends (no Python callback runs inside the filters: from a
@@ -211,22 +215,22 @@ def mesh_lumen(
     if reduction > 0:
         surface = _decimate(surface, reduction, decimation_regularization)
         check()
-    surface = _finish(surface, relaxation_iterations)
+    surface = _finish(surface, relaxation_iterations, largest_part)
     check()
-    surface, defects, repair = _checked(surface, smoothed, reduction, relaxation_iterations, check)
+    surface, defects, repair = _checked(surface, smoothed, reduction, relaxation_iterations, largest_part, check)
     if details is not None:
         details.update(defects=defects, mesh_repair=repair)
     return surface
 
 
-def _checked(surface, smoothed, reduction: float, relaxation_iterations: int, check):
+def _checked(surface, smoothed, reduction: float, relaxation_iterations: int, largest: bool, check):
     """The finished surface's defects (:func:`mesh_defects`) and, where the quadric decimation pinched
     it (an edge of three triangles, a bowtie vertex), the smoothed contour decimated again by edge
     collapses that keep the topology, kept where it has fewer: ``(surface, defects, repair or None)``."""
     defects = mesh_defects(surface)
     if reduction <= 0 or not any(defects.values()):
         return surface, defects, None
-    repaired = _finish(_decimate_keeping_topology(smoothed, reduction), relaxation_iterations)
+    repaired = _finish(_decimate_keeping_topology(smoothed, reduction), relaxation_iterations, largest)
     check()
     again = mesh_defects(repaired)
     if sum(again.values()) < sum(defects.values()):
@@ -234,11 +238,11 @@ def _checked(surface, smoothed, reduction: float, relaxation_iterations: int, ch
     return surface, defects, None
 
 
-def _finish(surface: vtk.vtkPolyData, relaxation_iterations: int) -> vtk.vtkPolyData:
-    """The relaxation, then the largest part with normals into the lumen, no degenerate triangle."""
+def _finish(surface: vtk.vtkPolyData, relaxation_iterations: int, largest: bool = True) -> vtk.vtkPolyData:
+    """The relaxation, then the largest part (or every part) with normals into the lumen, no degenerate triangle."""
     if relaxation_iterations > 0:
         surface = _windowed_sinc(surface, relaxation_iterations, RELAXATION_PASSBAND)
-    return _without_degenerate(_largest_with_inward_normals(surface))
+    return _without_degenerate(_with_inward_normals(surface, largest))
 
 
 def mesh_defects(surface: vtk.vtkPolyData) -> dict:
@@ -472,17 +476,20 @@ def _decimate(surface: vtk.vtkPolyData, reduction: float, regularization: float)
     return decimate.GetOutput()
 
 
-def _largest_with_inward_normals(surface: vtk.vtkPolyData) -> vtk.vtkPolyData:
-    """The largest connected surface (cavities of the mask would add inner shells), with point normals
-    made consistent and then flipped: the camera sits inside the lumen."""
+def _with_inward_normals(surface: vtk.vtkPolyData, largest: bool = True) -> vtk.vtkPolyData:
+    """The largest connected surface (cavities of the mask would add inner shells), or every part,
+    with point normals made consistent and then flipped: the camera sits inside the lumen."""
     clean = vtk.vtkCleanPolyData()
     clean.SetInputData(surface)
     clean.PointMergingOn()
-    connectivity = vtk.vtkPolyDataConnectivityFilter()
-    connectivity.SetInputConnection(clean.GetOutputPort())
-    connectivity.SetExtractionModeToLargestRegion()
     normals = vtk.vtkPolyDataNormals()
-    normals.SetInputConnection(connectivity.GetOutputPort())
+    if largest:
+        connectivity = vtk.vtkPolyDataConnectivityFilter()
+        connectivity.SetInputConnection(clean.GetOutputPort())
+        connectivity.SetExtractionModeToLargestRegion()
+        normals.SetInputConnection(connectivity.GetOutputPort())
+    else:
+        normals.SetInputConnection(clean.GetOutputPort())
     normals.ComputePointNormalsOn()
     normals.ComputeCellNormalsOff()
     normals.SplittingOff()

@@ -72,6 +72,9 @@ def test_touching_limbs_are_cut_apart(limbs):
     assert topology["components"] == 1 and topology["boundary_edges"] == 0
     assert quality_numbers["tears"] == 0 and quality_numbers["folded_triangles"] == 0
     assert quality_numbers["degenerate_triangles"] == 0
+    # the contact is cut once the correspondence is known: a box round it meshed again and sewn in
+    patch = report["surface"]["patch"]
+    assert patch["boxes"] == 1 and "refused" not in patch, patch
     # the centreline follows the U, not the contact: its length is the U's (plus the two end caps)
     assert report["centreline_length_mm"] > limbs.truth["length_mm"]
     kinds = {cut["kind"] for cut in cuts}
@@ -187,6 +190,11 @@ def test_real_colon_is_made_genus_0_and_continuous(real_colon, real_colon_result
     assert topology["before_repair"]["genus"] == 2.0 and topology["genus"] == 0.0
     assert topology["components"] == 1 and topology["boundary_edges"] == 0 and topology["non_manifold_edges"] == 0
     assert repaired.report["repairs"]["handles"]["detached_voxels"] == 0
+    # the contacts are cut after the mesh was begun: the cut lumen's surface is that mesh with the
+    # boxes round the cuts meshed again, one closed manifold (stages/remesh.py)
+    patch = repaired.report["surface"]["patch"]
+    assert patch["boxes"] >= 1 and "refused" not in patch, patch
+    assert kept.report["surface"]["patch"] is None
     assert all(len(cut["v"]) == 2 and cut["v"][1] - cut["v"][0] > 0.02 for cut in cuts)
     assert q["tears"] / edges <= 0.0002  # the bound: 0.02 % of the edges
     assert q["folded_area_fraction"] <= 0.001  # 0.1 % of the chart's area
