@@ -626,7 +626,10 @@ def _mesh_patched(
         msg = "meshing was cancelled"
         raise CancelledError(msg)
     options = {**_mesh_options(parameters), "grid_factor": meshed.meshing["grid_factor"]}
-    surface, patch = remesh_stage.patch_surface(meshed.surface, before, after, grid, **options)
+    try:
+        surface, patch = remesh_stage.patch_surface(meshed.surface, before, after, grid, **options)
+    except (ValueError, IndexError, RuntimeError) as error:  # (a shortcut failing: the lumen meshed whole)
+        surface, patch = None, {"refused": f"{type(error).__name__}: {error}"}
     if surface is None:
         whole = _mesh_analysed(after, grid, parameters, abort)
         whole.meshing["patch"] = patch

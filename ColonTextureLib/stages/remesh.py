@@ -169,11 +169,23 @@ def _patch(after: np.ndarray, geometry: ImageGeometry, lo, hi, mesh_options):
         return None
     mesh = mesh_lumen(region, geometry.crop(outer_lo, outer_hi), largest_part=False, **mesh_options)
     points, triangles = polydata_points(mesh), polydata_triangles(mesh)
-    inside = _inside(geometry.lps_to_zyx(points), lo, hi)[triangles].all(axis=1)
-    if not inside.any():
+    inside = triangles[_inside(geometry.lps_to_zyx(points), lo, hi)[triangles].all(axis=1)]
+    inside = inside[_reach_the_rim(inside, len(points))]
+    if not len(inside):
         return None
     normals = numpy_support.vtk_to_numpy(mesh.GetPointData().GetNormals()).astype(float)
-    return points, triangles[inside], normals
+    return points, inside, normals
+
+
+def _reach_the_rim(triangles: np.ndarray, n: int) -> np.ndarray:
+    """The triangles of the parts that reach the box's rim (a boundary edge); a part closed inside the
+    box is a cavity's shell or a piece cut off, which meshing the lumen whole leaves out too."""
+    directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64)
+    boundary = ~np.isin(directed[:, 1] * n + directed[:, 0], directed[:, 0] * n + directed[:, 1])
+    graph = sparse.coo_matrix((np.ones(len(directed)), (directed[:, 0], directed[:, 1])), shape=(n, n))
+    _, part = connected_components(graph, directed=False)
+    open_parts = np.unique(part[directed[boundary, 0]])
+    return np.isin(part[triangles[:, 0]], open_parts)
 
 
 SEAM_MIN_SHAPE = 1e-3  # twice a seam triangle's area over its longest edge squared: below this a sliver

@@ -114,3 +114,22 @@ def test_a_cut_that_splits_the_lumen_is_meshed_whole_and_a_chunk_cut_out_is_patc
     assert patched is not None, info
     assert sum(surface.mesh_defects(patched).values()) == 0 and _genus(patched) == _genus(whole) == 0.0
     assert np.percentile(_distances(polydata_points(patched), whole), 99) < 0.1 * min(geometry.spacing)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_random_cuts_are_patched_as_the_whole_re_mesh(ring, seed):
+    """Two boxes cut out round random lumen voxels (through the wall, or a cavity inside): one closed
+    manifold of the whole re-mesh's genus, within a tenth of a voxel of it."""
+    before, geometry, uncut = ring
+    rng = np.random.default_rng(seed)
+    after = before.copy()
+    inside = np.argwhere(before)
+    for _ in range(2):  # (boxes centred in the lumen, of 2-9 voxels a side)
+        centre, size = inside[rng.integers(len(inside))], rng.integers(2, 10, 3)
+        after[tuple(slice(max(int(c - s // 2), 0), int(c + s - s // 2)) for c, s in zip(centre, size))] = False
+    patched, info = remesh.patch_surface(uncut, before, after, geometry, **OPTIONS)
+    assert patched is not None, info  # (a cavity cut inside the lumen: its shell left out, as meshing whole does)
+    whole = surface.mesh_lumen(after, geometry, **OPTIONS)
+    assert sum(surface.mesh_defects(patched).values()) == 0
+    assert _genus(patched) == _genus(whole)
+    assert np.percentile(_distances(polydata_points(patched), whole), 99) < 0.1 * min(geometry.spacing)
