@@ -105,7 +105,7 @@ def _sewn_box(mesh, after, geometry, lo, hi, mesh_options):
     n = len(points) + len(patch_points)
     points, normals = np.concatenate([points, patch_points]), np.concatenate([normals, patch_normals])
     kept, rim = triangles[~inner], patch_triangles + len(mesh[0])
-    holes, rims = _loops(kept, n), _loops(rim, n)
+    holes, rims = _holes(kept, triangles[inner], n), _loops(rim, n)
     if not holes or rims is None or len(holes) != len(rims):
         return None
     pairs = _paired(holes, rims, points)
@@ -191,13 +191,24 @@ def _reach_the_rim(triangles: np.ndarray, n: int) -> np.ndarray:
 SEAM_MIN_SHAPE = 1e-3  # twice a seam triangle's area over its longest edge squared: below this a sliver
 
 
-def _loops(triangles: np.ndarray, n: int) -> list[np.ndarray] | None:
+def _holes(kept: np.ndarray, removed: np.ndarray, n: int) -> list[np.ndarray] | None:
+    """:func:`_loops` of the kept triangles, looked for only among those that touch a removed one: an
+    edge of the holes joins two corners of removed triangles, and both its triangles touch them."""
+    corner = np.zeros(n, bool)
+    corner[removed.ravel()] = True
+    near = kept[corner[kept].any(axis=1)]
+    return _loops(near, n, ends=corner)
+
+
+def _loops(triangles: np.ndarray, n: int, ends: np.ndarray | None = None) -> list[np.ndarray] | None:
     """The boundary loops of an oriented triangle set, each in the order of its triangles' edges;
     None where a boundary vertex has two boundary edges leaving it (the loops are not simple)."""
     directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64)
     key = directed[:, 0] * n + directed[:, 1]
     reverse = directed[:, 1] * n + directed[:, 0]
     boundary = directed[~np.isin(reverse, key)]
+    if ends is not None:  # (only edges between two of these vertices)
+        boundary = boundary[ends[boundary[:, 0]] & ends[boundary[:, 1]]]
     if not len(boundary):
         return []
     if len(np.unique(boundary[:, 0])) != len(boundary):
