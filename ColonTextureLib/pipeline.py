@@ -474,6 +474,7 @@ def _correspondence_stages(state: _LumenRun, traced: _Traced) -> _Corresponded:
     the lumen as the handle repair leaves it (its cut lumen is meshed as soon as it is cut)."""
     parameters, prepared, timer = state.parameters, state.prepared, state.timer
     grid, lumen = prepared.geometry, prepared.lumen
+    search = _contacts_possible(state, traced)
     with timer("laplace"):
         centre_flat, centre_lps = correspondence_stage.voxelise_centreline(traced.centreline, lumen, grid)
         domain = correspondence_stage.build_domain(lumen, centre_flat)
@@ -489,12 +490,12 @@ def _correspondence_stages(state: _LumenRun, traced: _Traced) -> _Corresponded:
 
     with timer("correspondence"):
         correspondence = correspondence_stage.eulerian_correspondence(
-            domain, grid, laplace, centre_lps, keep_nodes=state.repair_handles
+            domain, grid, laplace, centre_lps, keep_nodes=search
         )
 
     with timer("handles"):
         handles = _HandleRepair(list(traced.cuts), traced.detached_voxels, state.local)
-        if state.repair_handles:
+        if search:
             lumen, correspondence = _cut_contacts(
                 prepared, traced, domain, correspondence, centre_lps, handles, parameters,
                 on_cut=functools.partial(state.jobs.mesh_the_cut, patch=True),
@@ -503,6 +504,17 @@ def _correspondence_stages(state: _LumenRun, traced: _Traced) -> _Corresponded:
         del domain
     timer.timings["handles"] = round(timer.timings["handles"] + state.local_seconds, 3)
     return _Corresponded(lumen, correspondence, laplace, handles, int(centre_flat.size))
+
+
+def _contacts_possible(state: _LumenRun, traced: _Traced) -> bool:
+    """Whether the correspondence is searched for contacts: not where the mask's repair counted the
+    lumen down to its target genus (one part, its cavities filled: a contact between two stretches
+    would be a handle) and no shortcut cut changed it since."""
+    if not state.repair_handles:
+        return False
+    local = state.local
+    at_target = local is not None and local.handles_left <= 0 and state.parameters.fill_holes
+    return not (at_target and not traced.cuts)
 
 
 def _surface_stage(state: _LumenRun, lumen: np.ndarray) -> _Meshed:

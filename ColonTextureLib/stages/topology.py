@@ -460,6 +460,7 @@ class LocalRepair:
     repairs: list = field(default_factory=list)  # each: repair, handles, voxels, position_lps, flat, sides_lps
     candidates: int = 0  # thin parts tested
     deferred: int = 0  # thin parts whose loop reaches beyond their box (left to the contact repair)
+    handles_left: int = 0  # above the target genus, by the count: none where the repairs reached it
 
 
 HANDLE_MARGIN_MM = 30.0  # a local handle's loop closes within this of its change (a hairpin, a fold)
@@ -570,6 +571,8 @@ def repair_local_handles(
     Returns
     -------
     LocalRepair
+        Its ``handles_left`` is the genus above ``target_genus`` that the count leaves (0 or less:
+        the lumen, one part without cavities, has no handle left for a later repair to find).
     """
     work = np.asarray(lumen) != 0
     margin = np.maximum(np.ceil(margin_mm / np.asarray(geometry.spacing_zyx)).astype(int), 2)
@@ -609,9 +612,11 @@ def repair_local_handles(
                     left -= record["handles"]
             del labels
     if not result.repairs and not far:
-        result.lumen = np.asarray(lumen)
+        result.lumen, result.handles_left = np.asarray(lumen), left
         return result
-    result.repairs += _cut_far_loops(work, far)
+    made = _cut_far_loops(work, far)
+    result.handles_left = left + sum(r["handles"] for r in far if not any(r is m for m in made))
+    result.repairs += made
     for record in result.repairs:
         record["position_lps"] = [round(float(x), 2) for x in geometry.zyx_to_lps(record.pop("centre_zyx")[None])[0]]
         record["sides_lps"] = geometry.zyx_to_lps(record.pop("sides_zyx"))

@@ -190,12 +190,12 @@ def test_real_colon_is_made_genus_0_and_continuous(real_colon, real_colon_result
     assert topology["before_repair"]["genus"] == 2.0 and topology["genus"] == 0.0
     assert topology["components"] == 1 and topology["boundary_edges"] == 0 and topology["non_manifold_edges"] == 0
     assert repaired.report["repairs"]["handles"]["detached_voxels"] == 0
-    # the contacts are cut after the mesh was begun: the cut lumen's surface is that mesh with the
-    # boxes round the cuts meshed again, one closed manifold (stages/remesh.py)
-    patch = repaired.report["surface"]["patch"]
-    assert patch["boxes"] >= 1 and "refused" not in patch, patch
+    # both handles are pinholes the mask's repair cuts: the lumen is then of genus 0, so the
+    # correspondence is not searched for contacts and the mesh begun is the surface
+    handles = repaired.report["repairs"]["handles"]
+    assert handles["counts"]["pinhole"] == 2 and sum(handles["counts"].values()) == 2
+    assert cuts == [] and repaired.report["surface"]["patch"] is None
     assert kept.report["surface"]["patch"] is None
-    assert all(len(cut["v"]) == 2 and cut["v"][1] - cut["v"][0] > 0.02 for cut in cuts)
     assert q["tears"] / edges <= 0.0002  # the bound: 0.02 % of the edges
     assert q["folded_area_fraction"] <= 0.001  # 0.1 % of the chart's area
     assert q["folded_fraction"] <= 0.0005  # 0.05 % of the triangles
@@ -390,6 +390,7 @@ def test_a_strand_is_filled_and_a_fold_hole_cut_with_few_voxels():
     assert genus == 2 and topology.euler_characteristic(found.lumen) == 1
     assert kinds == [("cut", 2), ("fill", 16)]  # the strand's voxels, the pinhole's
     assert np.count_nonzero(found.lumen != lumen) == 18
+    assert found.handles_left == 0  # (no handle for the contact search to find)
 
 
 def test_the_torus_keeps_its_loop_but_loses_a_strand(torus_phantom):
@@ -402,6 +403,7 @@ def test_the_torus_keeps_its_loop_but_loses_a_strand(torus_phantom):
     assert 1 - topology.euler_characteristic(lumen) == 2
     assert 1 - topology.euler_characteristic(found.lumen) == 1  # the loop stays
     assert [r["repair"] for r in found.repairs] == ["fill"]
+    assert found.handles_left == 1  # the loop, above the default target of genus 0
 
 
 def test_the_mask_repairs_replay_on_the_input_mask(handles):
