@@ -421,9 +421,10 @@ def _harmonic_rounds(points, triangles, edges, adjacency, weights, centreline, u
         # each region on its own: its solve is kept only where it leaves fewer defects round it (a
         # region round a cap's pole, where U is undefined, can fold more than the paper's map did)
         better = _better_parts(region, adjacency, triangles, edges, cache["incident"], current, trial)
-        u = np.where(better, solved_u, u)
-        v = np.where(better, solved_v, v)
-        current = defects(points, triangles, edges, u, v, centreline, jump_limit=jump_limit, cache=cache)
+        if better.any():  # (none kept: the map, and so its defects, as they were)
+            u = np.where(better, solved_u, u)
+            v = np.where(better, solved_v, v)
+            current = defects(points, triangles, edges, u, v, centreline, jump_limit=jump_limit, cache=cache)
         history.append({"region_vertices": int(region.sum()), "kept_vertices": int(better.sum()), **current["counts"]})
         if not current["vertices"].any():
             break
@@ -628,6 +629,8 @@ def _repair_passes(points, triangles, graph: MeshGraph, centreline, start, setti
         if not current["vertices"].any():
             break
         trial_v = new_v
+        if pass_index > 0 and not current["steep"].any():
+            break  # (a later pass spreads steep slopes: without one it would retry the last pass's regions)
         if not centreline.closed and pass_index > 0:
             trial_v = _limit_steep_parts(
                 points,

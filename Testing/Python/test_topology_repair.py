@@ -116,6 +116,23 @@ def test_map_repair_removes_injected_folds_and_tears_and_keeps_the_rest(tube_res
     assert np.array_equal(new_v[far], broken_v[far]) and np.array_equal(new_u[far], broken_u[far])  # untouched
     assert stats["after"]["torn"] == 0 and stats["changed_vertices"] >= patch.sum()
     assert stats["max_jump_per_mm_after"]["along"] <= 3.0 and stats["max_jump_per_mm_after"]["around"] <= 3.0
+    # a later pass (spreading steep slopes) runs only where the pass before it left a steep edge
+    passes = [r["pass"] for r in stats["rounds"]]
+    for later in set(passes) - {0}:
+        assert [r for r in stats["rounds"] if r["pass"] == later - 1][-1]["steep"] > 0
+
+
+@pytest.mark.real_data
+def test_the_map_repair_makes_no_round_that_keeps_nothing_twice(real_colon_result):
+    # rounds that keep no vertex leave the map as it was, and no pass starts from a map without a
+    # steep edge (its rounds would grow the regions the pass before it tried)
+    rounds = real_colon_result.report["repairs"]["map"]["rounds"]
+    for later in {r["pass"] for r in rounds} - {0}:
+        assert [r for r in rounds if r["pass"] == later - 1][-1]["steep"] > 0
+    for before, after in zip(rounds, rounds[1:]):
+        if after["pass"] == before["pass"] and after["kept_vertices"] == 0:
+            assert all(after[k] == before[k] for k in ("folded", "torn", "steep", "vertices"))
+    assert real_colon_result.report["repairs"]["map"]["after"]["vertices"] == 0
 
 
 def test_a_mesh_graph_built_beforehand_repairs_the_same_and_one_of_another_mesh_is_refused(tube_result):
