@@ -514,7 +514,7 @@ def _contacts_possible(state: _LumenRun, traced: _Traced) -> bool:
         return False
     local = state.local
     at_target = local is not None and local.handles_left <= 0 and state.parameters.fill_holes
-    return not (at_target and not traced.cuts)
+    return not at_target or bool(traced.cuts)
 
 
 def _surface_stage(state: _LumenRun, lumen: np.ndarray) -> _Meshed:

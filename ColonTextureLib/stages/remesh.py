@@ -180,12 +180,18 @@ def _patch(after: np.ndarray, geometry: ImageGeometry, lo, hi, mesh_options):
 def _reach_the_rim(triangles: np.ndarray, n: int) -> np.ndarray:
     """The triangles of the parts that reach the box's rim (a boundary edge); a part closed inside the
     box is a cavity's shell or a piece cut off, which meshing the lumen whole leaves out too."""
-    directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64)
-    boundary = ~np.isin(directed[:, 1] * n + directed[:, 0], directed[:, 0] * n + directed[:, 1])
+    directed, boundary = _boundary_edges(triangles, n)
     graph = sparse.coo_matrix((np.ones(len(directed)), (directed[:, 0], directed[:, 1])), shape=(n, n))
     _, part = connected_components(graph, directed=False)
     open_parts = np.unique(part[directed[boundary, 0]])
     return np.isin(part[triangles[:, 0]], open_parts)
+
+
+def _boundary_edges(triangles: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The directed edges of an oriented triangle set (three per triangle, in its order) and which of
+    them are on its boundary (no triangle runs the edge the other way)."""
+    directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64)
+    return directed, ~np.isin(directed[:, 1] * n + directed[:, 0], directed[:, 0] * n + directed[:, 1])
 
 
 SEAM_MIN_SHAPE = 1e-3  # twice a seam triangle's area over its longest edge squared: below this a sliver
@@ -203,10 +209,8 @@ def _holes(kept: np.ndarray, removed: np.ndarray, n: int) -> list[np.ndarray] | 
 def _loops(triangles: np.ndarray, n: int, ends: np.ndarray | None = None) -> list[np.ndarray] | None:
     """The boundary loops of an oriented triangle set, each in the order of its triangles' edges;
     None where a boundary vertex has two boundary edges leaving it (the loops are not simple)."""
-    directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64)
-    key = directed[:, 0] * n + directed[:, 1]
-    reverse = directed[:, 1] * n + directed[:, 0]
-    boundary = directed[~np.isin(reverse, key)]
+    directed, on_boundary = _boundary_edges(triangles, n)
+    boundary = directed[on_boundary]
     if ends is not None:  # (only edges between two of these vertices)
         boundary = boundary[ends[boundary[:, 0]] & ends[boundary[:, 1]]]
     if not len(boundary):

@@ -615,7 +615,7 @@ def repair_local_handles(
         result.lumen, result.handles_left = np.asarray(lumen), left
         return result
     made = _cut_far_loops(work, far)
-    result.handles_left = left + sum(r["handles"] for r in far if not any(r is m for m in made))
+    result.handles_left = left + sum(r["handles"] for r in far) - sum(r["handles"] for r in made)  # (far not cut)
     result.repairs += made
     for record in result.repairs:
         record["position_lps"] = [round(float(x), 2) for x in geometry.zyx_to_lps(record.pop("centre_zyx")[None])[0]]
